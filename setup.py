@@ -1,0 +1,39 @@
+"""Installs navimaster_jax. `make venv` runs `pip install -e '.[test]'` into .venv."""
+
+from setuptools import find_packages, setup
+
+setup(
+    name="navimaster_jax",
+    version="0.1.0",
+    description="NaviMaster in JAX/Flax: one VLM policy for GUI and embodied navigation, trained with GRPO.",
+    python_requires=">=3.11,<3.14",
+    packages=find_packages(include=["navimaster_jax", "navimaster_jax.*"]),
+    install_requires=[
+        "jax>=0.10.2,<0.13",
+        "jaxlib>=0.10.2,<0.13",
+        "flax>=0.12.8,<0.13",
+        "optax>=0.2.8,<0.3",
+        "orbax-checkpoint>=0.12.8,<0.13",
+        "numpy>=2.0,<3",
+        "transformers>=5.0,<6",
+        "tokenizers>=0.22,<0.24",
+        "safetensors>=0.5,<0.9",
+        "einops>=0.8,<0.9",
+        "tensorboardX>=2.6,<3",
+        "absl-py>=2.1,<3",
+        "ml_collections>=1.0,<2",
+        "pillow>=11,<14",
+        "tqdm>=4.66,<5",
+        "matplotlib>=3.9,<4",
+    ],
+    extras_require={
+        # torch is only a test oracle (transformers' PyTorch model); the library never imports it.
+        "test": [
+            "torch==2.13.0",
+            "pytest>=8,<10",
+            "hypothesis>=6.100,<7",
+            "pytest-xdist>=3.5,<4",
+            "ruff>=0.6,<0.18",
+        ],
+    },
+)

@@ -10,6 +10,7 @@ Conventions every loader and simulator converts to:
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 from typing import NamedTuple
 
@@ -114,3 +115,22 @@ class RewardInputs(NamedTuple):
     gt_end_depth: np.ndarray  # float32
     image_size: np.ndarray  # float32 (B, 2): (width, height) of the frame the coordinates live in
     domain: np.ndarray  # int32 Domain
+
+
+@dataclasses.dataclass(frozen=True)
+class Action:
+    """One action of the unified space.
+
+    Attributes:
+      type: the action type.
+      point: (x, y) pixel for click / long_press / moveto / input_text (optional) / scroll start.
+      end_point: (x, y) scroll end point, when the scroll is given as start/end.
+      direction: scroll direction (content direction), when given (or derivable from start/end).
+      text: typed text for input_text, app name for open_app.
+    """
+
+    type: ActionType
+    point: tuple[float, float] | None = None
+    end_point: tuple[float, float] | None = None
+    direction: Direction = Direction.NONE
+    text: str | None = None

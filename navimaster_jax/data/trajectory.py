@@ -1,0 +1,69 @@
+"""The unified trajectory τ = {I, (o_i, t_i, a_i)} for GUI and embodied navigation (paper §3.1).
+
+One type for both domains. Images are uint8 RGB arrays (H, W, 3) in memory; depth maps are float32 metres
+(H, W) (embodied only; GUI steps carry None and the reward treats the depth as all zero). Coordinates in
+actions and targets are pixels of that step's observation (the original frame, see DESIGN.md).
+
+The on-disk format (JSONL + PNG/.npy, streaming reader, appending writer) lives in `data/dataset.py`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+from navimaster_jax.actions import Action, Domain
+
+
+@dataclasses.dataclass
+class Step:
+    """One step (o_i, t_i, a_i) with its metadata.
+
+    Attributes:
+      image: observation o_i, uint8 (H, W, 3).
+      action: the ground-truth action a_i, coordinates in pixels of `image`.
+      thought: reasoning thought t_i ("" until generated).
+      depth: metric depth map h_i, float32 (H, W), or None (GUI screenshots: treated as zeros).
+      target_box: ground-truth element box (x0, y0, x1, y1) in pixels, where known (GUI).
+      target_mask: ground-truth region mask bool (H, W), where known (affordance samples).
+      meta: free-form JSON-serialisable metadata (source ids, pose, step index in the source, ...).
+    """
+
+    image: np.ndarray
+    action: Action
+    thought: str = ""
+    depth: np.ndarray | None = None
+    target_box: tuple[float, float, float, float] | None = None
+    target_mask: np.ndarray | None = None
+    meta: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(width, height) of the observation."""
+        return int(self.image.shape[1]), int(self.image.shape[0])
+
+
+@dataclasses.dataclass
+class Trajectory:
+    """τ = {I, (o_0, t_0, a_0), …, (o_n, t_n, a_n)}.
+
+    Attributes:
+      instruction: the user instruction I.
+      domain: Domain.GUI or Domain.EMBODIED.
+      steps: the steps in order.
+      source: where it came from ("gui_sim", "gui_odyssey", "android_control", "embodied_sim", ...).
+      episode_id: unique id within the source; (source, episode_id) is the dataset key.
+      meta: free-form JSON-serialisable metadata (scene seed, target category, app, task kind, ...).
+    """
+
+    instruction: str
+    domain: Domain
+    steps: list[Step]
+    source: str
+    episode_id: str
+    meta: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.steps)

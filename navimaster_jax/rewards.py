@@ -1,0 +1,420 @@
+"""NaviMaster's distance-aware reward (paper §3.3, appendices E and H) as a jitted, vmapped kernel.
+
+R(i, j) = λ1·R_F + λ2·R_T + λ3·R_G with
+  R_F = format_ok,  R_T = [pred_type = gt_type],
+  R_G = shaping(d)·[p < θh]  (paper eq. 7 for the dense variant: (1 − d/θd)·[d < θd, p < θh]).
+
+The reward is one pure per-example function `(pred, gt, params) -> (reward, components)` lifted with
+`jax.vmap` over rollouts G and then prompts B. The variant (dense / sparse / stepped / relative) is static;
+every number (θd, θh, λ, radii) is a traced array, so changing θd never recompiles and θd can be vmapped
+(`compute_rewards_multi_threshold`).
+
+Departures from the public code (official_code.md §2.5), on purpose:
+  * R_T is binary, as in the paper; the public code's 0.5 partial type credit for a wrong input_text is
+    not reproduced.
+  * look_down earns grounding 1 when the type matches (the public code gives it 0, an omission).
+  * The depth gate applies to every variant; `theta_h=None` turns it off (the public code has none).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import functools
+import math
+import numbers
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from navimaster_jax.actions import ActionType, RewardInputs
+
+#: Incremented each time a kernel body is traced; tests assert it stays put on repeated calls.
+TRACE_COUNTS: collections.Counter[str] = collections.Counter()
+
+_POINT_TYPES = (ActionType.CLICK, ActionType.LONG_PRESS, ActionType.MOVETO)
+# Types whose argument is the type itself: grounding is 1 on a type match.
+_ARGLESS_TYPES = (
+    ActionType.NAVIGATE_HOME,
+    ActionType.NAVIGATE_BACK,
+    ActionType.WAIT,
+    ActionType.TURN_LEFT,
+    ActionType.TURN_RIGHT,
+    ActionType.TURN_AROUND,
+    ActionType.LOOK_DOWN,
+    ActionType.STOP,
+)
+
+
+class RewardParams(NamedTuple):
+    """Traced numbers of the reward, all float32 scalars (or a leading axis when vmapped)."""
+
+    theta_d: jax.Array  # θd, pixels
+    theta_h: jax.Array  # θh, metres; +inf when the depth gate is off
+    lambdas: jax.Array  # (3,): λ1 format, λ2 type, λ3 grounding
+    sparse_radius: jax.Array  # θ̂d of the sparse ablation, pixels
+    relative_threshold: jax.Array  # threshold on 0–1000 normalised coordinates
+
+
+# ---------------------------------------------------------------------------------------------------
+# Variants: how a point is measured (pixels or 0–1000 normalised) and how a distance becomes R_G.
+
+
+def _pixel_distance(a: jax.Array, b: jax.Array, size: jax.Array) -> jax.Array:
+    del size
+    return jnp.sqrt(jnp.sum(jnp.square(a - b)))
+
+
+def _normalised_distance(a: jax.Array, b: jax.Array, size: jax.Array) -> jax.Array:
+    # x·1000/W, y·1000/H: each axis is normalised by its own side, as appendix H describes.
+    return jnp.sqrt(jnp.sum(jnp.square((a - b) * 1000.0 / size)))
+
+
+def _linear(d: jax.Array, threshold: jax.Array) -> jax.Array:
+    return jnp.where(d < threshold, 1.0 - d / threshold, 0.0)
+
+
+def shape_dense(d: jax.Array, params: RewardParams) -> jax.Array:
+    """Paper eq. 7: (1 − d/θd)·[d < θd]."""
+    return _linear(d, params.theta_d)
+
+
+def shape_sparse(d: jax.Array, params: RewardParams) -> jax.Array:
+    """The paper's "hard reward" ablation: [d < θ̂d], θ̂d = sparse_radius (20 px)."""
+    return (d < params.sparse_radius).astype(jnp.float32)
+
+
+def shape_stepped(d: jax.Array, params: RewardParams) -> jax.Array:
+    """The public code's 10-level step: 1 for d ≤ s, 1.1 − 0.1·⌈d/s⌉ for s < d ≤ θd, 0 beyond (s = θd/10).
+
+    Level k is the smallest integer with d ≤ k·s, exactly the public code's chain of `d <= k*θ` tests.
+    ⌈d/s⌉ alone can be off by one when d/s rounds across an integer, so it is corrected both ways.
+    """
+    step = params.theta_d / 10.0
+    k = jnp.maximum(jnp.ceil(d / step), 1.0)
+    k = jnp.where((k - 1.0) * step >= d, k - 1.0, k)
+    k = jnp.where(k * step < d, k + 1.0, k)
+    k = jnp.maximum(k, 1.0)
+    return jnp.where(d <= params.theta_d, (11.0 - k) / 10.0, 0.0)
+
+
+def shape_relative(d: jax.Array, params: RewardParams) -> jax.Array:
+    """Appendix H: the dense form on 0–1000 normalised coordinates, threshold `relative_threshold`."""
+    return _linear(d, params.relative_threshold)
+
+
+class Variant(NamedTuple):
+    """A grounding variant: the metric, the shaping, and the RewardParams field a threshold sweep varies."""
+
+    distance: Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+    shaping: Callable[[jax.Array, RewardParams], jax.Array]
+    threshold_field: str
+
+
+VARIANTS: dict[str, Variant] = {
+    "dense": Variant(_pixel_distance, shape_dense, "theta_d"),
+    "sparse": Variant(_pixel_distance, shape_sparse, "sparse_radius"),
+    "stepped": Variant(_pixel_distance, shape_stepped, "theta_d"),
+    "relative": Variant(_normalised_distance, shape_relative, "relative_threshold"),
+}
+
+
+# ---------------------------------------------------------------------------------------------------
+# Config.
+
+
+def _is_real(value: object) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _check_positive(name: str, value: float) -> None:
+    if not (_is_real(value) and value > 0):
+        raise ValueError(f"RewardConfig.{name} must be a finite number > 0, got {value!r}")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class RewardConfig:
+    """The reward block of the config.
+
+    Attributes:
+      variant: grounding shaping, one of VARIANTS: dense (paper), sparse (hard-reward ablation), stepped
+        (the public code), relative (appendix H).
+      theta_d: θd, the distance threshold in pixels of the original frame (200, defined on ≥1280×720).
+      theta_h: θh, the depth-disparity threshold in metres (1.0); None switches the depth gate off. It must
+        be > 0: θh = 0 would make [p < θh] false everywhere, GUI included, i.e. no grounding reward at
+        all, which is never what a config means.
+      lambdas: (λ1, λ2, λ3) weights of format, type and grounding, each finite and ≥ 0.
+      sparse_radius: θ̂d of the sparse variant in pixels (20).
+      relative_threshold: the relative variant's threshold on 0–1000 normalised coordinates (140).
+    """
+
+    variant: str = "dense"
+    theta_d: float = 200.0
+    theta_h: float | None = 1.0
+    lambdas: tuple[float, float, float] = (0.1, 1.0, 1.0)
+    sparse_radius: float = 20.0
+    relative_threshold: float = 140.0
+
+    def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise ValueError(
+                f"RewardConfig.variant={self.variant!r} is unknown; known variants: {sorted(VARIANTS)}"
+            )
+        _check_positive("theta_d", self.theta_d)
+        _check_positive("sparse_radius", self.sparse_radius)
+        _check_positive("relative_threshold", self.relative_threshold)
+        if self.theta_h is not None and not (_is_real(self.theta_h) and self.theta_h > 0):
+            raise ValueError(
+                f"RewardConfig.theta_h must be None (gate off) or a finite number > 0, got {self.theta_h!r}"
+            )
+        try:
+            lambdas = tuple(self.lambdas)
+        except TypeError:
+            lambdas = ()
+        if len(lambdas) != 3:
+            raise ValueError(f"RewardConfig.lambdas must have 3 entries (λ1, λ2, λ3), got {self.lambdas!r}")
+        for i, lam in enumerate(lambdas):
+            if not (_is_real(lam) and lam >= 0):
+                raise ValueError(f"RewardConfig.lambdas[{i}] must be finite and ≥ 0, got {lam!r}")
+        object.__setattr__(self, "lambdas", tuple(float(x) for x in lambdas))
+
+    @property
+    def max_reward(self) -> float:
+        """λ1 + λ2 + λ3, the largest total a response can earn."""
+        return float(sum(self.lambdas))
+
+    def params(self) -> RewardParams:
+        """The traced numbers as float32 arrays (θh = +inf when the gate is off)."""
+        f32 = np.float32
+        return RewardParams(
+            theta_d=jnp.asarray(self.theta_d, f32),
+            theta_h=jnp.asarray(np.inf if self.theta_h is None else self.theta_h, f32),
+            lambdas=jnp.asarray(self.lambdas, f32),
+            sparse_radius=jnp.asarray(self.sparse_radius, f32),
+            relative_threshold=jnp.asarray(self.relative_threshold, f32),
+        )
+
+
+# ---------------------------------------------------------------------------------------------------
+# The per-example reward.
+
+_PRED_FIELDS = (
+    "valid",
+    "format_ok",
+    "pred_type",
+    "pred_point",
+    "pred_end",
+    "pred_has_point",
+    "pred_has_end",
+    "pred_direction",
+    "pred_text_match",
+    "pred_depth",
+    "pred_end_depth",
+)
+_GT_FIELDS = tuple(f for f in RewardInputs._fields if f not in _PRED_FIELDS)
+_PAIR_FIELDS = frozenset({"pred_point", "pred_end", "gt_point", "gt_end", "image_size"})
+_INT_FIELDS = frozenset({"pred_type", "pred_direction", "gt_type", "gt_direction", "domain"})
+_FLOAT_FIELDS = frozenset({"pred_depth", "pred_end_depth", "gt_depth", "gt_end_depth"}) | _PAIR_FIELDS
+
+
+def _any_of(value: jax.Array, options: tuple[int, ...]) -> jax.Array:
+    return jnp.any(jnp.stack([value == int(o) for o in options]))
+
+
+def reward_one(
+    pred: dict[str, jax.Array], gt: dict[str, jax.Array], params: RewardParams, *, variant: str
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """The reward of one response against its ground truth.
+
+    Args:
+      pred: the prediction fields of RewardInputs for one (prompt, rollout), scalars and (2,) points.
+      gt: the ground-truth fields of RewardInputs for one prompt.
+      params: RewardParams (scalars).
+      variant: a key of VARIANTS (static).
+
+    Returns:
+      (R, components): R = λ1·R_F + λ2·R_T + λ3·R_G, and float32 scalars format, type, grounding,
+      distance (pixels; max over the two endpoints for a scroll), depth_gap (metres, p), in_image,
+      depth_ok and measured. distance, depth_gap, in_image and depth_ok are 0 unless `measured`: the
+      types match and both sides carry the point(s) the grounding compares.
+    """
+    metric, shaping, _ = VARIANTS[variant]
+    size = gt["image_size"]  # (2,): (W, H)
+    live = pred["valid"] & gt["prompt_valid"]
+    type_ok = live & (pred["pred_type"] == gt["gt_type"])
+    gt_type = gt["gt_type"]
+
+    def inside(p: jax.Array) -> jax.Array:
+        # [0, W) × [0, H): a point on the far edge is already off the image.
+        return (p[0] >= 0) & (p[0] < size[0]) & (p[1] >= 0) & (p[1] < size[1])
+
+    d_start = metric(pred["pred_point"], gt["gt_point"], size)
+    d_end = metric(pred["pred_end"], gt["gt_end"], size)
+    gap_start = jnp.abs(pred["pred_depth"] - gt["gt_depth"])
+    gap_end = jnp.abs(pred["pred_end_depth"] - gt["gt_end_depth"])
+    in_start = pred["pred_has_point"] & inside(pred["pred_point"])
+    in_end = pred["pred_has_end"] & inside(pred["pred_end"])
+
+    # A single point: click / long_press / moveto, and input_text whose GT carries a point.
+    point_ok = in_start & (gap_start < params.theta_h)
+    point_g = jnp.where(point_ok, shaping(d_start, params), 0.0)
+    # Scroll by start/end: both endpoints on the image and through the gate; the worse one decides.
+    scroll_pts = gt["gt_has_point"] & gt["gt_has_end"] & pred["pred_has_point"] & pred["pred_has_end"]
+    scroll_ok = in_start & in_end & (gap_start < params.theta_h) & (gap_end < params.theta_h)
+    scroll_g = jnp.where(
+        scroll_pts,
+        jnp.where(scroll_ok, shaping(jnp.maximum(d_start, d_end), params), 0.0),
+        ((pred["pred_direction"] == gt["gt_direction"]) & (gt["gt_direction"] != 0)).astype(jnp.float32),
+    )
+    text = pred["pred_text_match"].astype(jnp.float32)
+    input_g = text * jnp.where(gt["gt_has_point"], point_g, 1.0)
+
+    is_point = _any_of(gt_type, _POINT_TYPES)
+    is_input = gt_type == int(ActionType.INPUT_TEXT)
+    is_scroll = gt_type == int(ActionType.SCROLL)
+    grounding = jnp.select(
+        [
+            is_point,
+            is_input,
+            is_scroll,
+            gt_type == int(ActionType.OPEN_APP),
+            _any_of(gt_type, _ARGLESS_TYPES),
+        ],
+        [point_g, input_g, scroll_g, text, jnp.ones_like(text)],
+        0.0,
+    )
+    grounding = jnp.where(type_ok, grounding, 0.0)
+
+    r_format = (live & pred["format_ok"]).astype(jnp.float32)
+    r_type = type_ok.astype(jnp.float32)
+    lam = params.lambdas
+    total = lam[0] * r_format + lam[1] * r_type + lam[2] * grounding
+
+    # Diagnostics in pixels and metres whatever the variant's metric.
+    one_point = (is_point | (is_input & gt["gt_has_point"])) & pred["pred_has_point"]
+    two_points = is_scroll & scroll_pts
+    measured = type_ok & (one_point | two_points)
+    px_start = _pixel_distance(pred["pred_point"], gt["gt_point"], size)
+    px_end = _pixel_distance(pred["pred_end"], gt["gt_end"], size)
+    distance = jnp.where(two_points, jnp.maximum(px_start, px_end), px_start)
+    depth_gap = jnp.where(two_points, jnp.maximum(gap_start, gap_end), gap_start)
+    in_image = jnp.where(two_points, in_start & in_end, in_start)
+    depth_ok = depth_gap < params.theta_h
+    f32 = jnp.float32
+    components = {
+        "format": r_format,
+        "type": r_type,
+        "grounding": grounding,
+        "distance": jnp.where(measured, distance, 0.0),
+        "depth_gap": jnp.where(measured, depth_gap, 0.0),
+        "in_image": (measured & in_image).astype(f32),
+        "depth_ok": (measured & depth_ok).astype(f32),
+        "measured": measured.astype(f32),
+    }
+    return total, components
+
+
+def _reward_grid(pred, gt, params, variant):
+    # vmap over rollouts G (the ground truth is shared), then over prompts B.
+    one = functools.partial(reward_one, variant=variant)
+    over_g = jax.vmap(one, in_axes=(0, None, None))
+    return jax.vmap(over_g, in_axes=(0, 0, None))(pred, gt, params)
+
+
+@functools.partial(jax.jit, static_argnames=("variant",))
+def _rewards_jit(pred, gt, params, variant):
+    TRACE_COUNTS["compute_rewards"] += 1
+    return _reward_grid(pred, gt, params, variant)
+
+
+@functools.partial(jax.jit, static_argnames=("variant",))
+def _rewards_multi_jit(pred, gt, params, thresholds, variant):
+    TRACE_COUNTS["compute_rewards_multi_threshold"] += 1
+    field = VARIANTS[variant].threshold_field
+
+    def at(threshold):
+        return _reward_grid(pred, gt, params._replace(**{field: threshold}), variant)
+
+    return jax.vmap(at)(thresholds)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Host-side entry points.
+
+
+def split_inputs(inputs: RewardInputs) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Checks shapes and dtypes of RewardInputs and splits them into prediction and ground-truth dicts.
+
+    Args:
+      inputs: RewardInputs with B prompts × G rollouts.
+
+    Returns:
+      (pred, gt) dicts of numpy arrays cast to bool / int32 / float32.
+
+    Raises:
+      ValueError: naming the field whose shape is wrong, or the prompt whose image size is not > 0.
+    """
+    if not isinstance(inputs, RewardInputs):
+        raise ValueError(f"compute_rewards expects RewardInputs, got {type(inputs).__name__}")
+    valid = np.asarray(inputs.valid)
+    if valid.ndim != 2 or 0 in valid.shape:
+        raise ValueError(f"RewardInputs.valid must have shape (B, G) with B, G ≥ 1, got {valid.shape}")
+    b, g = valid.shape
+    pred, gt = {}, {}
+    for name in RewardInputs._fields:
+        lead = (b, g) if name in _PRED_FIELDS else (b,)
+        want = (*lead, 2) if name in _PAIR_FIELDS else lead
+        dtype = np.float32 if name in _FLOAT_FIELDS else np.int32 if name in _INT_FIELDS else np.bool_
+        value = np.asarray(getattr(inputs, name), dtype=dtype)
+        if value.shape != want:
+            raise ValueError(
+                f"RewardInputs.{name} must have shape {want} for B={b}, G={g}, got {value.shape}"
+            )
+        (pred if name in _PRED_FIELDS else gt)[name] = value
+    size = gt["image_size"]
+    bad = gt["prompt_valid"] & ~np.all(np.isfinite(size) & (size > 0), axis=-1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"RewardInputs.image_size[{i}] must be finite and > 0, got {size[i].tolist()}")
+    return pred, gt
+
+
+def compute_rewards(inputs: RewardInputs, config: RewardConfig) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Rewards of B prompts × G rollouts.
+
+    Args:
+      inputs: RewardInputs (host numpy arrays, see actions.py).
+      config: RewardConfig; its variant picks the compiled kernel, its numbers are traced.
+
+    Returns:
+      (total, components): total R (B, G) float32 and a dict of (B, G) float32 components (see
+      `reward_one`); padding rows are 0 everywhere.
+    """
+    pred, gt = split_inputs(inputs)
+    return _rewards_jit(pred, gt, config.params(), variant=config.variant)
+
+
+def compute_rewards_multi_threshold(
+    inputs: RewardInputs, config: RewardConfig, theta_ds: np.ndarray | jax.Array
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Rewards for K thresholds at once (reward-vs-threshold curves), one compiled vmap over the threshold.
+
+    The swept field is the variant's threshold: θd for dense and stepped, θ̂d (sparse_radius) for sparse,
+    relative_threshold for relative.
+
+    Args:
+      inputs: RewardInputs with B prompts × G rollouts.
+      config: RewardConfig; every other number is taken from it.
+      theta_ds: (K,) thresholds, each > 0.
+
+    Returns:
+      (total, components) with a leading K axis: (K, B, G).
+    """
+    thresholds = np.asarray(theta_ds, dtype=np.float32)
+    if thresholds.ndim != 1 or thresholds.size == 0 or not np.all(np.isfinite(thresholds) & (thresholds > 0)):
+        raise ValueError(f"theta_ds must be a non-empty (K,) array of finite values > 0, got {theta_ds!r}")
+    pred, gt = split_inputs(inputs)
+    return _rewards_multi_jit(pred, gt, config.params(), thresholds, variant=config.variant)

@@ -1,0 +1,247 @@
+"""The paper's training prompts (appendix B) and chat-message construction for one sample.
+
+Three templates, chosen by the sample's task kind:
+  * "gui": the GUI prompt (click, long_press, input_text, navigate_home, navigate_back, scroll by
+    start/end). Sources whose ground truth also uses open_app, wait and direction scrolls (AndroidControl)
+    get three extra action lines (`extra_gui_actions`), otherwise the policy could never name them. As in
+    the public `mygui` template, the text opens with "In this photo <image>," and ends with "The task and
+    history is:" followed by the task and the history.
+  * "navigation": the navigation prompt, with the task and the history inline ('{text}', '{history}').
+  * "affordance": the spatial-referring question (the instruction) followed by the spatial-referring
+    suffix; no history (single-image pointing questions).
+
+ONE image per prompt, the current observation o_i, as the public code does (earlier screenshots are never
+shown). Where the paper writes `<image>`, the message has its image item: content is
+`[{"type": "text", ...}, {"type": "image"}, {"type": "text", ...}]` (`image_position="inline"`), or with
+`image_position="first"` `[{"type": "image"}, {"type": "text", ...}]` with "<image>" removed. Both are
+the transformers multimodal chat format; the processor supplies the pixels.
+
+History H_i is rendered as text lines, one per earlier step, pairing thought and action (paper §3.1):
+`Step k: <thought> Action: {"action": "click", "point": [x, y]}`. No history renders as "None".
+"""
+
+from __future__ import annotations
+
+import json
+from typing import TYPE_CHECKING, Any, Literal
+
+from navimaster_jax.actions import Action
+from navimaster_jax.data.dataset import action_to_dict
+
+if TYPE_CHECKING:
+    from navimaster_jax.data.samples import Sample
+
+IMAGE_PLACEHOLDER = "<image>"
+TASK_KINDS = ("gui", "navigation", "affordance")
+#: Sources whose prompts list open_app / wait / scroll-by-direction as well.
+EXTRA_GUI_ACTION_SOURCES = frozenset({"android_control"})
+
+GUI_PROMPT = (
+    "In this photo <image>, A conversation between User and Assistant. The user asks a question, and the "
+    "Assistant solves it step by step. The assistant first thinks about the reasoning process in the mind "
+    "and then provides the user with the answer.\n"
+    "At each step, you will be given the current screenshot and the history of the conversation (include "
+    "screenshot and action in each step). Based on these pieces of information and the goal, you must give "
+    "the whole content of what you think and then choose to perform one of the actions in the following "
+    "list (action description followed by the JSON format) by outputting the action in the correct JSON "
+    "format.\n"
+    "Click/tap on an element on the screen. We have defined the width and height of the screenshot, use the "
+    "coordinates (x, y) (x is the pixel from left to right and y is the pixel from top to bottom) to "
+    "indicate which element you want to click, both x and y are integers:\n"
+    '[{"action": "click", "point": [x(position in horizontal(width)), y(position in vertical(height))]}]\n'
+    "Long press on an element on the screen, similar with the click action above, use the coordinates "
+    "(x, y) to indicate which element you want to long press:\n"
+    '[{"action": "long_press", "point": [x(position in horizontal(width)), y(position in vertical(height))]}]\n'
+    "Type text into a text field (this action contains clicking on the target field, typing in the text and "
+    "pressing the enter), use the coordinates (x, y) to indicate which element you want to click, both x "
+    "and y are integers:\n"
+    '[{"action": "input_text", "text": <text_input>, "point": [x(position in horizontal(width)), '
+    "y(position in vertical(height))]}]\n"
+    "Navigate to the home screen:\n"
+    '[{"action": "navigate_home"}]\n'
+    "Navigate back:\n"
+    '[{"action": "navigate_back"}]\n'
+    "Scroll the screen or a scrollable UI element from start point to end point, use the coordinates (x, y) "
+    "to indicate the two points you want to scroll:\n"
+    '[{"action": "scroll", "start_point": [<start position in horizontal(width)>, <start position in '
+    'vertical(height)>], "end_point": [<end position in horizontal(width)>, <end position in '
+    "vertical(height)>]}]\n"
+    "{extra_actions}"
+    "NOTICES:\n"
+    "1.Coordinates are absolute coordinates (a center point defined by top-left and bottom-right "
+    "coordinates).\n"
+    "2.The reasoning process and answer are enclosed within <think> ... </think> and <answer> ... </answer> "
+    "tags, respectively.\n"
+    "Example:\n"
+    '<think> reasoning process here </think>\n<answer>[{"action": "click",\n"point": [378, 871]}]</answer>\n'
+    "The task and history is:\n"
+    "Task: {task}\n"
+    "History:\n{history}"
+)
+
+GUI_EXTRA_ACTIONS = (
+    "Scroll the screen in a direction (the direction the content moves: down shows what is below), "
+    "direction is one of up, down, left, right:\n"
+    '[{"action": "scroll", "direction": <direction>}]\n'
+    "Open an app by its name:\n"
+    '[{"action": "open_app", "app_name": <app_name>}]\n'
+    "Wait for the screen to update:\n"
+    '[{"action": "wait"}]\n'
+)
+
+NAVIGATION_PROMPT = (
+    "You are a Navigation Robot in an unfamiliar environment. In this photo <image>, the task is '{task}', "
+    "with the history being '{history}'\n"
+    "You need to use your prior knowledge about where items are typically located within a home.\n"
+    "Please predict next action to find target item.\n"
+    "Your action can be in the following list:\n"
+    "Basic Action(move to a point on the ground in the picture):\n"
+    "- Based on the image, predict the optimal location to move next to finish the task, use the "
+    "coordinates (x, y)(x is the pixel from left to right and y is the pixel from top to bottom) to "
+    "indicate where you want to move to:\n"
+    '[{"action": "moveto", "point": [x(position in horizontal(width)), y(position in vertical(height))]}].\n'
+    "View Adjustment Actions(adjust view as current photo does not have suitable position):\n"
+    "- Executes a 90-degree rotation to the left from the current facing direction. Ideal for navigating "
+    "around obstacles on the right, aligning with a leftward path, or adjusting the view to inspect the left "
+    "side of the environment. Use this when the task requires a lateral shift to the left:\n"
+    '[{"action": "turn_left"}].\n'
+    "- Rotates the perspective 90 degrees to the right. This action is useful when the target object or "
+    "destination is positioned on the right, or when you need to change the direction to follow a rightward "
+    "route:\n"
+    '[{"action": "turn_right"}].\n'
+    "- Performs a 180-degree rotation, flipping the orientation to face the opposite direction. This is "
+    "valuable for finding a possible way if there is no path in front of you:\n"
+    '[{"action": "turn_around"}].\n'
+    "- Adjusts the camera view to look downwards, without physically moving the position. This is "
+    "particularly useful for examining details on the ground, such as identifying objects, reading markings, "
+    "or inspecting lower-level structures:\n"
+    '[{"action": "look_down"}].\n'
+    "Stop Action:\n"
+    "- Carefully inspect the environment and judge from history, if you find your target in your view and "
+    "has been close enough for about 1 meter, stop at current position:\n"
+    '[{"action": "stop"}].\n'
+    "Output the thinking process in <think> </think> tags, and the final answer in <answer> </answer> tags "
+    "as follows:\n"
+    "<think> ... </think> <answer> answer here </answer>\n"
+    "Note: The 'point' should contain the coordinates of the next destination. Coordinates are absolute "
+    "coordinates(a center point defined by top-left and bottom-right coordinates). Ensure the predicted "
+    "Example:\n"
+    '{"action": "moveto", "point": [123, 300]}'
+)
+
+SPATIAL_REFERRING_SUFFIX = (
+    "Your answer should be formatted as a tuple, i.e. [x, y], where the tuple contains the x and y "
+    "coordinates of a point satisfying the conditions above.\n"
+    "Output the thinking process in <think> ... </think> tags, and the final answer in:\n"
+    '<answer>[{"action": "moveto", "point": [x, y]}]</answer>\n'
+    "Note: The coordinates should be between the size of picture, indicating the absolute pixel locations "
+    "of the points in the image.\n"
+    "Example:\n"
+    '[{"action": "moveto", "point": [123, 300]}]'
+)
+
+
+def _scaled(action: Action, scale: tuple[float, float] | None) -> dict[str, Any]:
+    d = action_to_dict(action)
+    if scale is None:
+        return d
+    sx, sy = scale
+    for key in ("point", "start_point", "end_point"):
+        if key in d:
+            d[key] = [round(d[key][0] * sx), round(d[key][1] * sy)]
+    return d
+
+
+def render_history(
+    history: list[tuple[str, Action]], *, first_step: int = 0, scale: tuple[float, float] | None = None
+) -> str:
+    """History H_i as text: one line per (thought, action) pair, or "None".
+
+    Args:
+      history: (thought, action) pairs, oldest first.
+      first_step: index of history[0] in the trajectory (after truncation dropped older steps), so step
+        numbers stay those of the trajectory.
+      scale: (sx, sy) multiplying coordinates (original frame → the frame the model is shown); None keeps
+        the stored pixels.
+    Returns:
+      The history text.
+    """
+    if not history:
+        return "None"
+    lines = []
+    for k, (thought, action) in enumerate(history):
+        act = json.dumps(_scaled(action, scale), ensure_ascii=False)
+        lines.append(
+            f"Step {first_step + k + 1}: {thought.strip()} Action: {act}"
+            if thought.strip()
+            else f"Step {first_step + k + 1}: Action: {act}"
+        )
+    return "\n".join(lines)
+
+
+def task_text(sample: Sample) -> str:
+    """The task line: the instruction, plus the current step instruction in AC-Low style samples."""
+    if sample.step_instruction:
+        return f"{sample.instruction} You need to: {sample.step_instruction}"
+    return sample.instruction
+
+
+def prompt_text(
+    sample: Sample, *, extra_gui_actions: bool | None = None, scale: tuple[float, float] | None = None
+) -> str:
+    """The user prompt text of a sample, with the `<image>` placeholder where the image goes.
+
+    Args:
+      sample: the sample (its `task` picks the template).
+      extra_gui_actions: list open_app / wait / direction scroll in the GUI prompt; None → only for
+        sources in EXTRA_GUI_ACTION_SOURCES.
+      scale: coordinate scale for the history (see `render_history`).
+    Returns:
+      The prompt text.
+    """
+    history = render_history(sample.history, first_step=sample.history_start, scale=scale)
+    if sample.task == "gui":
+        extra = sample.source in EXTRA_GUI_ACTION_SOURCES if extra_gui_actions is None else extra_gui_actions
+        return (
+            GUI_PROMPT.replace("{extra_actions}", GUI_EXTRA_ACTIONS if extra else "")
+            .replace("{task}", task_text(sample))
+            .replace("{history}", history)
+        )
+    if sample.task == "navigation":
+        return NAVIGATION_PROMPT.replace("{task}", task_text(sample)).replace("{history}", history)
+    if sample.task == "affordance":
+        return f"{IMAGE_PLACEHOLDER}\n{task_text(sample)}\n{SPATIAL_REFERRING_SUFFIX}"
+    raise ValueError(f"Sample.task must be one of {TASK_KINDS}, got {sample.task!r}")
+
+
+def build_messages(
+    sample: Sample,
+    *,
+    image_position: Literal["inline", "first"] = "inline",
+    extra_gui_actions: bool | None = None,
+    scale: tuple[float, float] | None = None,
+) -> list[dict[str, Any]]:
+    """Chat messages for one sample: a single user turn with one image (the current observation).
+
+    Args:
+      sample: the sample.
+      image_position: "inline" puts the image item where the template says <image>; "first" puts it
+        before the text and drops the placeholder.
+      extra_gui_actions: see `prompt_text`.
+      scale: see `render_history`.
+    Returns:
+      `[{"role": "user", "content": [...]}]` in the transformers multimodal format.
+    """
+    text = prompt_text(sample, extra_gui_actions=extra_gui_actions, scale=scale)
+    before, sep, after = text.partition(IMAGE_PLACEHOLDER)
+    if not sep:
+        raise AssertionError("every template carries the image placeholder")
+    if image_position == "first":
+        # Drop the placeholder together with a separating space/newline so no double blank is left.
+        content = [{"type": "image"}, {"type": "text", "text": (before.rstrip(" ") + after).lstrip("\n")}]
+    elif image_position == "inline":
+        content = [{"type": "text", "text": before}] if before else []
+        content += [{"type": "image"}, {"type": "text", "text": after}]
+    else:
+        raise ValueError(f"image_position must be 'inline' or 'first', got {image_position!r}")
+    return [{"role": "user", "content": content}]

@@ -1,0 +1,199 @@
+"""Training samples from trajectories (paper §3.2: step i of τ is sample i) and history truncation.
+
+A sample is {I, H_i, o_i, h_i, a_i}: the instruction, the (thought, action) history of the earlier steps,
+the current observation and depth, and the ground-truth action, plus where it came from. Its prompt is
+built by `prompts.build_messages`.
+
+History truncation (appendix E): when the prompt exceeds `max_prompt_length` tokens (7000 in the paper),
+drop the fewest OLDEST history steps until it fits. Token counts are monotone in the number of kept steps
+(each kept step only adds text), so the longest fitting suffix is found by binary search: O(log n) calls
+of the counter instead of n. A sample that does not fit even with no history is rejected and reported,
+never cut.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import numpy as np
+
+from navimaster_jax.actions import Action, Domain
+from navimaster_jax.data import prompts
+from navimaster_jax.data.trajectory import Trajectory
+
+DEFAULT_MAX_PROMPT_LENGTH = 7000
+CountTokens = Callable[[list[dict[str, Any]]], int]
+
+
+@dataclasses.dataclass
+class Sample:
+    """One training / evaluation sample.
+
+    Attributes:
+      instruction: user instruction I (AndroidControl: the goal).
+      history: H_i = [(t_0, a_0), …, (t_{i-1}, a_{i-1})], possibly without its oldest steps (truncation).
+      image: o_i, uint8 (H, W, 3).
+      action: a_i, the ground truth (pixels of `image`).
+      domain: Domain.GUI or Domain.EMBODIED.
+      task: "gui", "navigation" or "affordance" (picks the prompt template).
+      source, episode_id, step_index: where it came from (step i of that trajectory).
+      thought: t_i, the step's own thought (not shown in the prompt).
+      depth: h_i float32 (H, W) or None (GUI: treated as zeros).
+      target_box, target_mask: grounding targets, where known.
+      step_instruction: the low-level instruction shown with the task (AC-Low), else None.
+      history_start: how many oldest history steps truncation dropped (history[0] is step history_start).
+    """
+
+    instruction: str
+    history: list[tuple[str, Action]]
+    image: np.ndarray
+    action: Action
+    domain: Domain
+    task: str
+    source: str
+    episode_id: str
+    step_index: int
+    thought: str = ""
+    depth: np.ndarray | None = None
+    target_box: tuple[float, float, float, float] | None = None
+    target_mask: np.ndarray | None = None
+    step_instruction: str | None = None
+    history_start: int = 0
+
+    @property
+    def key(self) -> tuple[str, str, int]:
+        """(source, episode_id, step_index)."""
+        return self.source, self.episode_id, self.step_index
+
+
+@dataclasses.dataclass(frozen=True)
+class Rejected:
+    """A sample that could not be made to fit the prompt budget."""
+
+    key: tuple[str, str, int]
+    tokens: int  # prompt length with no history at all
+    reason: str
+
+
+def task_kind(traj: Trajectory) -> str:
+    """The prompt template of a trajectory's samples: GUI → "gui"; embodied → `traj.meta["task"]` when it
+    is "affordance" or "navigation", else "navigation"."""
+    if traj.domain == Domain.GUI:
+        return "gui"
+    kind = traj.meta.get("task", "navigation")
+    if kind not in ("navigation", "affordance"):
+        raise ValueError(
+            f"trajectory {traj.episode_id!r}: meta['task'] must be navigation/affordance, got {kind!r}"
+        )
+    return kind
+
+
+def samples_from_trajectory(traj: Trajectory, *, instruction_mode: str | None = None) -> list[Sample]:
+    """Step i → sample i with the full history of steps 0..i-1.
+
+    Args:
+      traj: the trajectory (thoughts may be "" if not generated yet).
+      instruction_mode: "high" (instruction only) or "low" (also the step's `meta["step_instruction"]`);
+        None → `traj.meta.get("instruction_mode", "high")`.
+    Returns:
+      len(traj) samples.
+    """
+    mode = instruction_mode or traj.meta.get("instruction_mode", "high")
+    if mode not in ("high", "low"):
+        raise ValueError(f"instruction_mode must be 'high' or 'low', got {mode!r}")
+    kind = task_kind(traj)
+    pairs = [(s.thought, s.action) for s in traj.steps]
+    out = []
+    for i, s in enumerate(traj.steps):
+        step_instr = s.meta.get("step_instruction") if mode == "low" else None
+        if mode == "low" and not step_instr:
+            raise ValueError(
+                f"trajectory {traj.episode_id!r} step {i}: low mode needs meta['step_instruction']"
+            )
+        out.append(
+            Sample(
+                instruction=traj.instruction,
+                history=pairs[:i] if kind != "affordance" else [],
+                image=s.image,
+                action=s.action,
+                domain=traj.domain,
+                task=kind,
+                source=traj.source,
+                episode_id=traj.episode_id,
+                step_index=i,
+                thought=s.thought,
+                depth=s.depth,
+                target_box=s.target_box,
+                target_mask=s.target_mask,
+                step_instruction=step_instr,
+            )
+        )
+    return out
+
+
+def _drop_oldest(sample: Sample, k: int) -> Sample:
+    return dataclasses.replace(sample, history=sample.history[k:], history_start=sample.history_start + k)
+
+
+def truncate_history(
+    sample: Sample,
+    count_tokens: CountTokens,
+    max_prompt_length: int = DEFAULT_MAX_PROMPT_LENGTH,
+    *,
+    build: Callable[[Sample], list[dict[str, Any]]] = prompts.build_messages,
+) -> Sample | Rejected:
+    """Drops the fewest oldest history steps so that `count_tokens(build(sample)) <= max_prompt_length`.
+
+    Args:
+      sample: the sample with its full history.
+      count_tokens: tokens of a message list (e.g. the chat template + image tokens); must not decrease
+        when a history step is added.
+      max_prompt_length: the budget (paper: 7000).
+      build: message builder (default `prompts.build_messages`).
+    Returns:
+      The sample with the longest fitting history suffix, or a `Rejected` if even no history is too long.
+    """
+    if max_prompt_length <= 0:
+        raise ValueError(f"max_prompt_length must be positive, got {max_prompt_length}")
+
+    def fits(k: int) -> bool:  # k = number of oldest steps dropped
+        return count_tokens(build(_drop_oldest(sample, k))) <= max_prompt_length
+
+    n = len(sample.history)
+    if fits(0):
+        return sample
+    if not fits(n):
+        tokens = count_tokens(build(_drop_oldest(sample, n)))
+        return Rejected(
+            sample.key, tokens, f"prompt has {tokens} tokens with no history > {max_prompt_length}"
+        )
+    lo, hi = 0, n  # invariant: fits(hi) and not fits(lo)
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if fits(mid):
+            hi = mid
+        else:
+            lo = mid
+    return _drop_oldest(sample, hi)
+
+
+def fit_samples(
+    samples: Iterable[Sample],
+    count_tokens: CountTokens,
+    max_prompt_length: int = DEFAULT_MAX_PROMPT_LENGTH,
+    *,
+    build: Callable[[Sample], list[dict[str, Any]]] = prompts.build_messages,
+) -> tuple[list[Sample], list[Rejected]]:
+    """`truncate_history` over many samples.
+
+    Returns:
+      (kept samples in order, rejected samples with reasons).
+    """
+    kept: list[Sample] = []
+    rejected: list[Rejected] = []
+    for s in samples:
+        r = truncate_history(s, count_tokens, max_prompt_length, build=build)
+        (rejected if isinstance(r, Rejected) else kept).append(r)
+    return kept, rejected

@@ -89,9 +89,36 @@ def test_round_trip_bit_exact(tmp_path):
     assert ds.dataset_keys(tmp_path) == {("gui_test", "ep/1"), ("emb_test", "e0"), ("gui_test", "ep 2")}
 
 
+VALID_ACTIONS = [
+    Action(ActionType.CLICK, point=(1.0, 2.5)),
+    Action(ActionType.LONG_PRESS, point=(1.0, 2.0)),
+    Action(ActionType.INPUT_TEXT, text="x y"),
+    Action(ActionType.INPUT_TEXT, point=(3.0, 4.0), text="x"),
+    Action(ActionType.SCROLL, direction=Direction.LEFT),
+    Action(ActionType.SCROLL, point=(5.0, 9.0), end_point=(5.0, 1.0), direction=Direction.DOWN),
+    Action(ActionType.OPEN_APP, text="Clock"),
+    Action(ActionType.MOVETO, point=(7.0, 8.0)),
+    *(
+        Action(t)
+        for t in ActionType
+        if t.name
+        in {
+            "NAVIGATE_HOME",
+            "NAVIGATE_BACK",
+            "WAIT",
+            "TURN_LEFT",
+            "TURN_RIGHT",
+            "TURN_AROUND",
+            "LOOK_DOWN",
+            "STOP",
+        }
+    ),
+]
+
+
 def test_action_codec_round_trip_all_types():
-    for t in ActionType:
-        a = Action(t, point=(1.0, 2.0), end_point=(3.0, 4.0), direction=Direction.LEFT, text="x")
+    assert {a.type for a in VALID_ACTIONS} == set(ActionType)
+    for a in VALID_ACTIONS:
         assert ds.action_from_dict(json.loads(json.dumps(ds.action_to_dict(a)))) == a
     with pytest.raises(ValueError, match="unknown action"):
         ds.action_from_dict({"action": "fly"})
@@ -195,3 +222,29 @@ def test_summary_counts(tmp_path):
     assert s.by_action["embodied"] == {"moveto": 1, "turn_left": 1, "stop": 1}
     lazy = next(iter(ds.DatasetReader(tmp_path, load_images=False)))
     assert lazy.steps[0].image.shape == (24, 16, 3)
+
+
+def test_show_dataset_page(tmp_path):
+    """experiments/show_dataset.py renders every step of both domains, with targets drawn."""
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).parent.parent / "experiments" / "show_dataset.py"
+    spec = importlib.util.spec_from_file_location("show_dataset", path)
+    show = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(show)
+    with ds.DatasetWriter(tmp_path) as w:
+        w.append(_gui_traj("a", n=5))
+        w.append(_emb_traj())
+    page = show.render_page(str(tmp_path), max_episodes=1)
+    assert page.count('alt="step ') == 5 and "gui_test / a" in page and "emb_test / e0" not in page
+    assert "héllo" in page and "&quot;action&quot;: &quot;click&quot;" in page
+    page = show.render_page(str(tmp_path), max_episodes=10)
+    assert page.count('alt="step ') == 8 and page.count('alt="depth"') == 3
+    # The click target is drawn (red pixels near the point), the original image is untouched.
+    t = _gui_traj("a", n=5)
+    drawn = np.asarray(show.draw_step(t.steps[0]))
+    assert drawn.shape == t.steps[0].image.shape and (drawn != t.steps[0].image).any()
+    np.testing.assert_array_equal(t.steps[0].image, _gui_traj("a", n=5).steps[0].image)
+    mask_step = _emb_traj().steps[0]
+    assert show._mask_outline(mask_step.target_mask).sum() <= mask_step.target_mask.sum()

@@ -1,0 +1,238 @@
+"""Algorithm 1 of the paper: turn A* waypoints into a visual-target trajectory of turns, moveto(x, y)
+and a final stop, executing every action in the simulator so each step's observation is what the agent
+actually sees.
+
+For waypoint s_{k+1}, seen from the agent's current pose:
+  * eq. 1: s' = (u', v', w') = R_wc (s_{k+1} − c), the standard world→camera transform (camera.py states the
+    frames: u' right, v' down, w' forward; the paper's "r⁻¹ × (…) × r" denotes the same rotation);
+  * eq. 2: p = (W/2 + f·u'/w', H/2 + f·v'/w');
+  * while p ∉ [0, W) × [0, H): turn_around if w' ≤ 0, else turn_left if x < 0, turn_right if x ≥ W,
+    look_down if y ≥ H — each executed and recorded with its observation; at most `max_view_actions`.
+  * then moveto(p) with the observation in which p is inside the image.
+Departures, each needed to make the recorded actions reproduce the path:
+  * the agent's pose after each moveto comes from the simulator (not the ideal s_{k+1}), so projection
+    errors do not accumulate and the trajectory replays exactly;
+  * a waypoint hidden behind an obstacle (the pixel's depth disagrees with w') is replaced by the farthest
+    visible point of the path toward it; waypoints closer than `min_move` are skipped;
+  * with `look_at` (ObjectNav), before the stop the agent turns until that 3-D point is in view.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from navimaster_jax.actions import Action, ActionType, Domain
+from navimaster_jax.data.trajectory import Step, Trajectory
+from navimaster_jax.envs.embodied.camera import CameraConfig, Pose, project, world_to_camera
+from navimaster_jax.envs.embodied.navgrid import path_length, resample_path
+from navimaster_jax.envs.embodied.scene import Category
+from navimaster_jax.envs.embodied.simulator import Observation, Simulator
+
+
+class TrajectoryCollectionError(RuntimeError):
+    """Algorithm 1 could not bring a waypoint into view or reach it."""
+
+
+@dataclasses.dataclass(frozen=True)
+class VisualTargetConfig:
+    """Knobs of Algorithm 1.
+
+    Attributes:
+      max_view_actions: bound on consecutive turn / look_down actions per waypoint.
+      min_move: waypoints nearer than this (metres) are skipped.
+      occlusion_tol: a pixel shows the waypoint when |depth − w'| ≤ occlusion_tol + 3 % of w'.
+      max_detours: how many times an occluded waypoint may be approached through a nearer visible point.
+    """
+
+    max_view_actions: int = 4
+    min_move: float = 0.3
+    occlusion_tol: float = 0.08
+    max_detours: int = 3
+
+
+def view_action(point_world, pose: Pose, cam: CameraConfig) -> tuple[ActionType | None, np.ndarray]:
+    """Algorithm 1's test for one 3-D point: the view-shifting action needed, or None if it is in view.
+
+    Args:
+      point_world: (x, y, z) world point.
+      pose: the agent pose.
+      cam: the camera.
+
+    Returns:
+      (action type or None, projected pixel (2,); meaningless when the point is behind the camera).
+
+    Raises:
+      TrajectoryCollectionError: if the point is above the image (no look_up action exists).
+    """
+    pc = world_to_camera(np.asarray(point_world, float), pose, cam)
+    if pc[2] <= 1e-6:
+        return ActionType.TURN_AROUND, np.array([np.nan, np.nan])
+    px = project(pc, cam)
+    if px[0] < 0:
+        return ActionType.TURN_LEFT, px
+    if px[0] >= cam.width:
+        return ActionType.TURN_RIGHT, px
+    if px[1] >= cam.height:
+        return ActionType.LOOK_DOWN, px
+    if px[1] < 0:
+        raise TrajectoryCollectionError(
+            f"point {tuple(np.round(point_world, 3))} projects above the image at {px}"
+        )
+    return None, px
+
+
+def _floor(p2) -> np.ndarray:
+    return np.array([p2[0], 0.0, p2[1]])
+
+
+class _Recorder:
+    def __init__(self, sim: Simulator):
+        self.sim, self.steps = sim, []
+        self.obs: Observation = sim.observe()
+
+    def do(self, action: Action, **meta) -> None:
+        o = self.obs
+        self.steps.append(
+            Step(image=o.rgb, action=action, depth=o.depth, meta={"pose": o.pose.to_dict(), **meta})
+        )
+        self.obs = self.sim.step(action)
+
+    def bring_into_view(
+        self, point_world, k: int, cfg: VisualTargetConfig, allow_look_down: bool = True
+    ) -> np.ndarray | None:
+        cam = self.sim.camera
+        for _ in range(cfg.max_view_actions + 1):
+            a, px = view_action(point_world, self.obs.pose, cam)
+            if a is None or (a == ActionType.LOOK_DOWN and not allow_look_down):
+                return px
+            if self._view_run() >= cfg.max_view_actions:
+                break
+            self.do(Action(a), waypoint=k)
+        raise TrajectoryCollectionError(
+            f"waypoint {k}: not in view after {cfg.max_view_actions} view actions"
+        )
+
+    def _view_run(self) -> int:
+        n = 0
+        for s in reversed(self.steps):
+            if s.action.type in (ActionType.MOVETO, ActionType.STOP):
+                break
+            n += 1
+        return n
+
+    def visible(self, point_world, px, cfg: VisualTargetConfig) -> bool:
+        cam = self.sim.camera
+        col, row = int(px[0]), int(px[1])
+        w = world_to_camera(np.asarray(point_world, float), self.obs.pose, cam)[2]
+        d = float(self.obs.depth[row, col])
+        return (
+            int(self.obs.category[row, col]) == Category.FLOOR and abs(d - w) <= cfg.occlusion_tol + 0.03 * w
+        )
+
+
+def collect_visual_target_steps(
+    sim: Simulator,
+    waypoints: np.ndarray,
+    *,
+    config: VisualTargetConfig | None = None,
+    look_at: np.ndarray | None = None,
+) -> list[Step]:
+    """Runs Algorithm 1 from the simulator's current pose (which should be at waypoints[0]).
+
+    Args:
+      sim: a reset simulator.
+      waypoints: (m+1, 2) floor points (x, z) s_0..s_m, consecutive ones within view range.
+      config: algorithm knobs.
+      look_at: optional (x, y, z) point to turn toward before the final stop.
+
+    Returns:
+      The steps (observation, action) ending with stop; Step.depth and Step.meta["pose"] filled.
+
+    Raises:
+      TrajectoryCollectionError: if a waypoint cannot be brought into view or is hidden beyond repair.
+    """
+    cfg = config or VisualTargetConfig()
+    rec = _Recorder(sim)
+    wps = np.asarray(waypoints, float)
+    for k in range(1, len(wps)):
+        target = wps[k]
+        for _detour in range(cfg.max_detours + 1):
+            here = np.array([rec.obs.pose.x, rec.obs.pose.z])
+            if np.linalg.norm(target - here) < cfg.min_move:
+                break
+            px = rec.bring_into_view(_floor(target), k, cfg)
+            goal, final = target, True
+            if not rec.visible(_floor(target), px, cfg):
+                goal, px = _visible_point_toward(rec, here, target, cfg)
+                final = False
+            point = (float(int(px[0])), float(int(px[1])))  # integer pixels, as the public data stores
+            rec.do(
+                Action(ActionType.MOVETO, point=point),
+                waypoint=k,
+                target_world=[float(goal[0]), float(goal[1])],
+            )
+            if final:
+                break
+        else:
+            raise TrajectoryCollectionError(f"waypoint {k} stays hidden after {cfg.max_detours} detours")
+    if look_at is not None:
+        rec.bring_into_view(np.asarray(look_at, float), len(wps), cfg, allow_look_down=False)
+    o = rec.obs
+    rec.steps.append(
+        Step(image=o.rgb, action=Action(ActionType.STOP), depth=o.depth, meta={"pose": o.pose.to_dict()})
+    )
+    return rec.steps
+
+
+def _visible_point_toward(rec: _Recorder, here, target, cfg: VisualTargetConfig):
+    """The farthest point of the navigable path here→target that is in the image and unoccluded."""
+    path = rec.sim.shortest_path(here, target)
+    cam = rec.sim.camera
+    total = path_length(path)
+    dense = resample_path(path, 0.1)
+    for p in dense[::-1]:
+        if np.linalg.norm(p - here) < cfg.min_move:
+            break
+        a, px = view_action(_floor(p), rec.obs.pose, cam)
+        if a is None and rec.visible(_floor(p), px, cfg):
+            return p, px
+    raise TrajectoryCollectionError(
+        f"no visible point on the {total:.2f} m path toward {tuple(np.round(target, 2))}"
+    )
+
+
+def visual_target_trajectory(
+    sim: Simulator,
+    instruction: str,
+    waypoints: np.ndarray,
+    *,
+    source: str,
+    episode_id: str,
+    meta: dict | None = None,
+    look_at: np.ndarray | None = None,
+    config: VisualTargetConfig | None = None,
+) -> Trajectory:
+    """Algorithm 1 wrapped into an embodied `Trajectory` (see `collect_visual_target_steps`)."""
+    steps = collect_visual_target_steps(sim, waypoints, config=config, look_at=look_at)
+    return Trajectory(
+        instruction=instruction,
+        domain=Domain.EMBODIED,
+        steps=steps,
+        source=source,
+        episode_id=episode_id,
+        meta=dict(meta or {}),
+    )
+
+
+def waypoints_along(path: np.ndarray, step_length: float) -> np.ndarray:
+    """A* path → waypoints every `step_length` metres (s_0 = start, s_m = goal).
+
+    Raises:
+      ValueError: if step_length is not positive.
+    """
+    if not math.isfinite(step_length) or step_length <= 0:
+        raise ValueError(f"step_length must be a positive number of metres, got {step_length}")
+    return resample_path(path, step_length)

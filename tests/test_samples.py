@@ -183,27 +183,26 @@ def test_truncation_keeps_step_numbers_and_rejects():
         truncate_history(sample, _char_count, 0)
 
 
-def test_truncation_with_a_real_hf_tokenizer(tmp_path):
-    """AutoTokenizer from a directory (a tiny BPE trained here; no downloads) as the token counter."""
-    import tokenizers
-    from transformers import AutoTokenizer, PreTrainedTokenizerFast
+def test_truncation_with_the_standin_tokenizer(tmp_path):
+    """The real counting path: AutoTokenizer + Qwen chat template + image tokens from a stand-in directory."""
+    from navimaster_jax.models.standin import write_standin
+    from navimaster_jax.models.tokenizer import PromptEncoder
 
+    enc = PromptEncoder.from_pretrained(write_standin(tmp_path / "standin", "tiny"))
     sample = samples_from_trajectory(_traj(8))[-1]
-    corpus = [prompts.prompt_text(sample)] * 3
-    tok = tokenizers.Tokenizer(tokenizers.models.BPE(unk_token="[UNK]"))
-    tok.pre_tokenizer = tokenizers.pre_tokenizers.ByteLevel()
-    tok.train_from_iterator(corpus, tokenizers.trainers.BpeTrainer(vocab_size=300, special_tokens=["[UNK]"]))
-    PreTrainedTokenizerFast(tokenizer_object=tok, unk_token="[UNK]").save_pretrained(tmp_path)
-    hf = AutoTokenizer.from_pretrained(tmp_path)
+    size = sample.image.shape[:2]
 
     def count(messages):
-        return len(hf(_text(messages))["input_ids"]) + 64
+        return enc.count_tokens(messages, image_sizes=[size])
 
     full = count(prompts.build_messages(sample))
-    for budget in (full, full - 1, full - 40, 5):
+    bare = count(prompts.build_messages(samples_mod._drop_oldest(sample, len(sample.history))))
+    assert full > bare > enc.image_processor.num_tokens(*size)
+    for budget in (full, full - 1, (full + bare) // 2, bare, bare - 1):
         got = truncate_history(sample, count, budget)
         want = _brute_force(sample, count, budget)
         if want is None:
-            assert isinstance(got, Rejected)
+            assert isinstance(got, Rejected) and budget < bare
         else:
-            assert got.history_start == want
+            assert got.history_start == want and count(prompts.build_messages(got)) <= budget
+    assert truncate_history(sample, count, full - 1).history_start == 1

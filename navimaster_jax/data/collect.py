@@ -1,0 +1,240 @@
+"""The collection driver: fills a dataset directory from a table of trajectory SOURCES, resumably.
+
+A source is `fn(config, seed, start_index) -> Iterator[Trajectory]` yielding episodes start_index,
+start_index + 1, … in order, each with `episode_id = episode_id(name, index)` so a rerun knows where to
+resume. Adding one is one line: `SOURCES["gui_sim"] = my_generator` (or the `register_source` decorator).
+`config.sources` maps source name → how many episodes the dataset should hold; `collect` writes only the
+missing ones (keys (source, episode_id) already on disk are never duplicated).
+
+Embodied sources ("embodied_objectnav", "embodied_waypoints", "embodied_affordance") read
+`config.embodied` (camera, scene, nav, episode, episodes_per_scene, max_attempts; see configs/collect.py).
+Episode i of a source draws everything from `np.random.default_rng([seed, crc32(name), i, attempt])`, and
+its scene is `scene_seed = seed · 100003 + i // episodes_per_scene (+ 7919 · attempt)`, so runs are
+reproducible and a failed attempt (unreachable goal, hidden waypoint) moves on to a fresh scene.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import logging
+import time
+import zlib
+from collections.abc import Callable, Iterator, Mapping
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from navimaster_jax.data import dataset as ds
+from navimaster_jax.data import embodied_episodes as emb
+from navimaster_jax.data.trajectory import Trajectory
+from navimaster_jax.data.visual_target import TrajectoryCollectionError, VisualTargetConfig
+from navimaster_jax.envs.embodied.camera import CameraConfig
+from navimaster_jax.envs.embodied.navgrid import UnreachableError
+from navimaster_jax.envs.embodied.scene import SceneConfig, generate_scene
+from navimaster_jax.envs.embodied.simulator import ProceduralSimulator, SimConfig
+
+_log = logging.getLogger(__name__)
+SourceFn = Callable[[Any, int, int], Iterator[Trajectory]]
+SOURCES: dict[str, SourceFn] = {}
+
+
+def register_source(name: str) -> Callable[[SourceFn], SourceFn]:
+    """Decorator adding a generator to SOURCES under `name`."""
+
+    def deco(fn: SourceFn) -> SourceFn:
+        SOURCES[name] = fn
+        return fn
+
+    return deco
+
+
+def episode_id(name: str, index: int) -> str:
+    """The episode id of episode `index` of source `name` (the resume point is parsed back from it)."""
+    return f"{name}-{index:06d}"
+
+
+def _as_dict(cfg: Any) -> dict:
+    if hasattr(cfg, "to_dict"):
+        return cfg.to_dict()
+    if isinstance(cfg, Mapping):
+        return {k: _as_dict(v) if isinstance(v, Mapping) else v for k, v in cfg.items()}
+    raise TypeError(f"expected a ConfigDict or mapping, got {type(cfg).__name__}")
+
+
+def _build(cls, values: Mapping | None, where: str, **extra):
+    values = dict(values or {})
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {unknown}; allowed {sorted(names - set(extra))}")
+    for k, v in values.items():
+        if isinstance(v, list):
+            values[k] = tuple(v)
+    return cls(**values, **extra)
+
+
+def embodied_settings(config: Any) -> tuple[SimConfig, emb.EpisodeConfig, int, int]:
+    """Parses `config.embodied` into (SimConfig, EpisodeConfig, episodes_per_scene, max_attempts).
+
+    Raises:
+      ValueError: for a missing `embodied` block, unknown keys (named with their path) or bad values.
+    """
+    c = _as_dict(config)
+    if "embodied" not in c:
+        raise ValueError("config has no 'embodied' block (needed by the embodied_* sources)")
+    e = dict(c["embodied"])
+    allowed = {"camera", "scene", "nav", "episode", "visual_target", "episodes_per_scene", "max_attempts"}
+    unknown = sorted(set(e) - allowed)
+    if unknown:
+        raise ValueError(f"config.embodied: unknown key(s) {unknown}; allowed {sorted(allowed)}")
+    cam = _build(CameraConfig, e.get("camera"), "config.embodied.camera")
+    scene = _build(SceneConfig, e.get("scene"), "config.embodied.scene")
+    sim = _build(SimConfig, e.get("nav"), "config.embodied.nav", camera=cam, scene=scene)
+    vt = _build(VisualTargetConfig, e.get("visual_target"), "config.embodied.visual_target")
+    epi = _build(emb.EpisodeConfig, e.get("episode"), "config.embodied.episode", visual_target=vt)
+    per_scene, attempts = int(e.get("episodes_per_scene", 4)), int(e.get("max_attempts", 8))
+    if per_scene < 1 or attempts < 1:
+        raise ValueError(
+            f"config.embodied: episodes_per_scene and max_attempts must be >= 1, got {per_scene}, {attempts}"
+        )
+    return sim, epi, per_scene, attempts
+
+
+_RECOVERABLE = (emb.EpisodeSamplingError, TrajectoryCollectionError, UnreachableError)
+
+
+def _embodied_source(name: str, make: Callable) -> SourceFn:
+    def gen(config: Any, seed: int, start_index: int) -> Iterator[Trajectory]:
+        sim_cfg, ep_cfg, per_scene, attempts = embodied_settings(config)
+        sim = ProceduralSimulator(sim_cfg)
+        scenes: dict[int, Any] = {}
+        index = start_index
+        while True:
+            for attempt in range(attempts):
+                scene_seed = seed * 100003 + index // per_scene + 7919 * attempt
+                if scene_seed not in scenes:
+                    scenes.clear()  # keep one scene: episodes of a scene are consecutive
+                    scenes[scene_seed] = generate_scene(scene_seed, sim_cfg.scene)
+                rng = np.random.default_rng([seed, zlib.crc32(name.encode()), index, attempt])
+                try:
+                    traj = make(sim, scenes[scene_seed], rng, ep_cfg, episode_id(name, index))
+                except _RECOVERABLE as err:
+                    _log.info("%s episode %d attempt %d: %s", name, index, attempt, err)
+                    continue
+                traj.meta = {**traj.meta, "collect_source": name, "attempt": attempt}
+                yield traj
+                break
+            else:
+                raise RuntimeError(
+                    f"{name}: episode {index} failed {attempts} attempts (config.embodied.max_attempts)"
+                )
+            index += 1
+
+    return gen
+
+
+def _objectnav(sim, scene, rng, cfg, eid):
+    return emb.objectnav_trajectory(sim, emb.sample_objectnav(sim, scene, rng, cfg), cfg, eid)
+
+
+SOURCES["embodied_objectnav"] = _embodied_source("embodied_objectnav", _objectnav)
+SOURCES["embodied_waypoints"] = _embodied_source("embodied_waypoints", emb.waypoint_trajectory)
+SOURCES["embodied_affordance"] = _embodied_source("embodied_affordance", emb.affordance_trajectory)
+
+
+@dataclasses.dataclass
+class CollectSummary:
+    """What `collect` did, and the dataset's step counts per action type afterwards."""
+
+    written: dict[str, int]  # source name -> trajectories written now
+    present: dict[str, int]  # source name -> trajectories already there before
+    by_action: dict[str, int]  # action name -> steps in the whole dataset
+    trajectories: int  # in the whole dataset
+    seconds: float
+
+    def table(self) -> str:
+        """A plain-text table of the action counts."""
+        total = sum(self.by_action.values()) or 1
+        lines = [f"{'action':<14}{'steps':>8}{'share':>8}"]
+        lines += [
+            f"{a:<14}{n:>8}{n / total:>8.1%}"
+            for a, n in sorted(self.by_action.items(), key=lambda kv: -kv[1])
+        ]
+        return "\n".join(lines)
+
+
+def _present_index(keys: set[tuple[str, str]], name: str) -> set[int]:
+    out = set()
+    prefix = name + "-"
+    for _, eid in keys:
+        if eid.startswith(prefix) and eid[len(prefix) :].isdigit():
+            out.add(int(eid[len(prefix) :]))
+    return out
+
+
+def collect(config: Any, out_dir: str, *, progress: bool = True) -> CollectSummary:
+    """Collects `config.sources` (name → episode count) into the dataset at `out_dir`, resuming.
+
+    Args:
+      config: ConfigDict/mapping with `seed`, `sources` and the blocks the sources read.
+      out_dir: dataset directory (created if missing).
+      progress: show a tqdm bar and print the action table at the end.
+
+    Returns:
+      A CollectSummary.
+
+    Raises:
+      ValueError: for an unknown source name or a negative count.
+    """
+    c = _as_dict(config)
+    sources = dict(c.get("sources") or {})
+    for name, n in sources.items():
+        if name not in SOURCES:
+            raise ValueError(f"config.sources: unknown source {name!r}; registered: {sorted(SOURCES)}")
+        if int(n) < 0:
+            raise ValueError(f"config.sources.{name}: count must be >= 0, got {n}")
+    seed = int(c.get("seed", 0))
+    t0 = time.time()
+    written, present = collections.Counter(), {}
+    with ds.DatasetWriter(out_dir) as writer:
+        have = {name: _present_index(writer.keys(), name) for name in sources}
+        present = {name: len(have[name] & set(range(int(n)))) for name, n in sources.items()}
+        todo = sum(int(n) - present[name] for name, n in sources.items())
+        bar = tqdm(total=todo, disable=not progress, desc="collect", unit="traj")
+        for name, n in sources.items():
+            missing = sorted(set(range(int(n))) - have[name])
+            if not missing:
+                continue
+            for traj in SOURCES[name](config, seed, missing[0]):
+                idx = _index_of(traj.episode_id, name)
+                if idx >= int(n):
+                    break
+                if (traj.source, traj.episode_id) in writer or idx in have[name]:
+                    continue  # collected by an earlier run
+                writer.append(traj)
+                have[name].add(idx)
+                written[name] += 1
+                bar.update(1)
+                if len(have[name] & set(range(int(n)))) >= int(n):
+                    break
+        bar.close()
+    s = ds.summary(out_dir)
+    by_action: collections.Counter[str] = collections.Counter()
+    for counts in s.by_action.values():
+        by_action.update(counts)
+    out = CollectSummary(dict(written), present, dict(by_action), s.trajectories, time.time() - t0)
+    if progress:
+        print(
+            f"collected {sum(written.values())} new trajectories in {out.seconds:.1f}s into {out_dir} ({s.trajectories} total)"
+        )
+        print(out.table())
+    return out
+
+
+def _index_of(eid: str, name: str) -> int:
+    prefix = name + "-"
+    if not (eid.startswith(prefix) and eid[len(prefix) :].isdigit()):
+        raise ValueError(f"source {name!r} yielded episode_id {eid!r}; use collect.episode_id(name, index)")
+    return int(eid[len(prefix) :])

@@ -80,6 +80,7 @@ def test_gui_messages():
     content = msgs[0]["content"]
     assert [c["type"] for c in content] == ["text", "image", "text"]  # exactly ONE image, where <image> was
     assert content[0]["text"] == "In this photo "
+    assert prompts.build_messages(s, with_image=True)[0]["content"][1]["image"] is s.image
     text = _text(msgs)
     assert "<image>" not in text and "{task}" not in text and "{history}" not in text
     assert text.endswith(
@@ -124,11 +125,11 @@ def test_navigation_and_affordance_messages():
     assert content[1]["text"].startswith("\nbook a flight\nYour answer should be formatted as a tuple")
 
 
-def _brute_force(sample, count, max_len):
+def _brute_force(sample, count, max_len, build=prompts.build_messages):
     """Smallest number of dropped oldest steps that fits, by trying every length (the reference)."""
     for k in range(len(sample.history) + 1):
         trial = samples_mod._drop_oldest(sample, k)
-        if count(prompts.build_messages(trial)) <= max_len:
+        if count(build(trial)) <= max_len:
             return k
     return None
 
@@ -190,19 +191,23 @@ def test_truncation_with_the_standin_tokenizer(tmp_path):
 
     enc = PromptEncoder.from_pretrained(write_standin(tmp_path / "standin", "tiny"))
     sample = samples_from_trajectory(_traj(8))[-1]
-    size = sample.image.shape[:2]
 
     def count(messages):
-        return enc.count_tokens(messages, image_sizes=[size])
+        # The image travels in the message (with_image=True below), as the trainer will pass it.
+        return len(enc.encode(messages).input_ids)
 
-    full = count(prompts.build_messages(sample))
-    bare = count(prompts.build_messages(samples_mod._drop_oldest(sample, len(sample.history))))
-    assert full > bare > enc.image_processor.num_tokens(*size)
+    def build(s):
+        return prompts.build_messages(s, with_image=True)
+
+    # Reference: the count at every history length, computed once.
+    counts = [count(build(samples_mod._drop_oldest(sample, k))) for k in range(len(sample.history) + 1)]
+    full, bare = counts[0], counts[-1]
+    assert counts == sorted(counts, reverse=True) and full > bare > 16
     for budget in (full, full - 1, (full + bare) // 2, bare, bare - 1):
-        got = truncate_history(sample, count, budget)
-        want = _brute_force(sample, count, budget)
+        got = truncate_history(sample, count, budget, build=build)
+        want = next((k for k, c in enumerate(counts) if c <= budget), None)
         if want is None:
             assert isinstance(got, Rejected) and budget < bare
         else:
-            assert got.history_start == want and count(prompts.build_messages(got)) <= budget
-    assert truncate_history(sample, count, full - 1).history_start == 1
+            assert got.history_start == want and counts[want] <= budget
+    assert truncate_history(sample, count, full - 1, build=build).history_start == 1

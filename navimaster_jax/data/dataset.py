@@ -77,13 +77,25 @@ def action_to_dict(action: Action) -> dict[str, Any]:
     """
     if hasattr(action, "to_dict"):
         return action.to_dict()
+    from navimaster_jax.data.loaders.common import content_direction_from_finger  # fallback only
+
+    def pt(p: tuple[float, float]) -> list[float | int]:
+        return [int(v) if float(v).is_integer() else float(v) for v in p]  # 10.0 → 10, as prompts write it
+
     t = ActionType(action.type)
     d: dict[str, Any] = {"action": t.name.lower()}
     if action.point is not None:
-        d["start_point" if t == ActionType.SCROLL else "point"] = [float(v) for v in action.point]
+        d["start_point" if t == ActionType.SCROLL else "point"] = pt(action.point)
     if action.end_point is not None:
-        d["end_point"] = [float(v) for v in action.end_point]
-    if action.direction != Direction.NONE:
+        d["end_point"] = pt(action.end_point)
+    implied = Direction.NONE
+    if (
+        action.point is not None
+        and action.end_point is not None
+        and tuple(action.point) != tuple(action.end_point)
+    ):
+        implied = content_direction_from_finger(action.point, action.end_point)
+    if action.direction != Direction.NONE and action.direction != implied:
         d["direction"] = Direction(action.direction).name.lower()
     if action.text is not None:
         d["app_name" if t == ActionType.OPEN_APP else "text"] = action.text
@@ -116,6 +128,10 @@ def action_from_dict(d: dict[str, Any]) -> Action:
         direc = Direction.NONE if direction is None else Direction[str(direction).upper()]
     except KeyError:
         raise ValueError(f"unknown direction {direction!r}") from None
+    if direc == Direction.NONE and t == ActionType.SCROLL and point is not None and end is not None:
+        from navimaster_jax.data.loaders.common import content_direction_from_finger
+
+        direc = content_direction_from_finger(_point(point, "start_point"), _point(end, "end_point"))
     text = d.get("app_name", d.get("text"))
     if text is not None and not isinstance(text, str):
         raise ValueError(f"text must be a string, got {text!r}")

@@ -220,6 +220,7 @@ def build_messages(
     image_position: Literal["inline", "first"] = "inline",
     extra_gui_actions: bool | None = None,
     scale: tuple[float, float] | None = None,
+    with_image: bool = False,
 ) -> list[dict[str, Any]]:
     """Chat messages for one sample: a single user turn with one image (the current observation).
 
@@ -229,6 +230,8 @@ def build_messages(
         before the text and drops the placeholder.
       extra_gui_actions: see `prompt_text`.
       scale: see `render_history`.
+      with_image: put the observation array into the image item (`{"type": "image", "image": o_i}`);
+        False leaves a bare marker for the processor to fill.
     Returns:
       `[{"role": "user", "content": [...]}]` in the transformers multimodal format.
     """
@@ -236,12 +239,13 @@ def build_messages(
     before, sep, after = text.partition(IMAGE_PLACEHOLDER)
     if not sep:
         raise AssertionError("every template carries the image placeholder")
+    image: dict[str, Any] = {"type": "image", "image": sample.image} if with_image else {"type": "image"}
     if image_position == "first":
         # Drop the placeholder together with a separating space/newline so no double blank is left.
-        content = [{"type": "image"}, {"type": "text", "text": (before.rstrip(" ") + after).lstrip("\n")}]
+        content = [image, {"type": "text", "text": (before.rstrip(" ") + after).lstrip("\n")}]
     elif image_position == "inline":
         content = [{"type": "text", "text": before}] if before else []
-        content += [{"type": "image"}, {"type": "text", "text": after}]
+        content += [image, {"type": "text", "text": after}]
     else:
         raise ValueError(f"image_position must be 'inline' or 'first', got {image_position!r}")
     return [{"role": "user", "content": content}]

@@ -28,6 +28,7 @@ import numpy as np
 from navimaster_jax.actions import Action, ActionType, Direction
 from navimaster_jax.envs.gui import tasks as tasks_lib
 from navimaster_jax.envs.gui.apps import build_screen
+from navimaster_jax.envs.gui.apps.common import keyboard_box
 from navimaster_jax.envs.gui.layout import Element, Geometry, Route, Screen, inside
 from navimaster_jax.envs.gui.render import render
 from navimaster_jax.envs.gui.world import WorldState, make_world
@@ -224,6 +225,8 @@ class GuiSimulator:
             self._screen = self._loading_screen()
         else:
             self._screen = build_screen(self, self.top)
+            if self.focus is not None and self._screen.keyboard_box is None:
+                self._screen.keyboard_box = keyboard_box(self)
         self._frame = None
 
     def _loading_screen(self) -> Screen:

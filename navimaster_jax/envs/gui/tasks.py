@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from navimaster_jax.envs.gui.apps.calculator import evaluate
+from navimaster_jax.envs.gui.apps.settings import SWITCH_PAGE
 from navimaster_jax.envs.gui.layout import Route
 from navimaster_jax.envs.gui.world import DECOY_APPS, MAIN_APPS, SWITCH_NAMES, WorldState
 
@@ -39,7 +40,8 @@ class Task:
       instruction: the user instruction I.
       app: the app the task is solved in.
       params: kind-specific parameters (switch/on, query/place, contact/text, expr/result, file).
-      setup: overrides applied at reset: {"switches": {...}, "calc_expr": str, "start_app": str}.
+      setup: overrides applied at reset: {"switches": {...}, "calc_expr": str, "start_app": str,
+        "start_page": [page, param]} (start_page: a page of start_app pushed over its main page).
     """
 
     kind: str
@@ -71,6 +73,11 @@ def apply_setup(task: Task, sim) -> None:
     start = task.setup.get("start_app")
     if start and not sim.launch(start):
         raise ValueError(f"Task.setup.start_app: app {start!r} is not installed")
+    page = task.setup.get("start_page")
+    if page:
+        if not start:
+            raise ValueError("Task.setup.start_page needs Task.setup.start_app")
+        sim.push(Route(start, str(page[0]), str(page[1])))
 
 
 def is_success(task: Task, sim) -> bool:
@@ -229,6 +236,35 @@ def sample_task(
             instr = _pick(rng, (f"Delete {f} from Files", f"Remove the file {f} from my phone"))
         task = Task(kind, instr, "Files", {"file": f}, setup)
     if rng.random() < p_start_in_app:
-        others = [a for a in (*MAIN_APPS, *DECOY_APPS) if a != task.app]
-        task.setup["start_app"] = _pick(rng, others)
+        page = _wrong_page(rng, task, world) if rng.random() < 0.5 else None
+        if page is not None:
+            # inside the right app but on a page off the path: the expert has to back out
+            task.setup.update(start_app=task.app, start_page=list(page))
+        else:
+            others = [a for a in (*MAIN_APPS, *DECOY_APPS) if a != task.app]
+            task.setup["start_app"] = _pick(rng, others)
     return task
+
+
+def _wrong_page(rng: np.random.Generator, task: Task, world: WorldState) -> tuple[str, str] | None:
+    """A sub-page of the task's app that is not on the expert's path, or None (single-page apps)."""
+    p = task.params
+    if task.app == "Settings":
+        return (
+            _pick(
+                rng,
+                [
+                    pg
+                    for pg in ("apps", "battery", "storage", "sound", "about")
+                    if pg != SWITCH_PAGE[p["switch"]]
+                ],
+            ),
+            "",
+        )
+    if task.app == "Messages":
+        return ("thread", _pick(rng, [c for c in world.contacts if c != p["contact"]]))
+    if task.app == "Files":
+        return ("viewer", _pick(rng, [f.name for f in world.files if f.name != p["file"]]))
+    if task.app == "Maps":
+        return ("place", _pick(rng, [pl.name for pl in world.places if pl.name != p.get("place")]))
+    return None

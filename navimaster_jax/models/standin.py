@@ -122,6 +122,7 @@ def hf_config(p: StandinPreset) -> dict[str, Any]:
         "text_config": {
             "attention_dropout": 0.0,
             "bos_token_id": special[ENDOFTEXT],
+            "dtype": "float32",
             "eos_token_id": special[IM_END],
             "hidden_act": "silu",
             "hidden_size": p.hidden_size,
@@ -150,6 +151,7 @@ def hf_config(p: StandinPreset) -> dict[str, Any]:
         "video_token_id": special[VIDEO_PAD],
         "vision_config": {
             "depth": p.vision_depth,
+            "dtype": "float32",
             "fullatt_block_indexes": list(p.fullatt_block_indexes),
             "hidden_act": "silu",
             "hidden_size": p.vision_hidden,

@@ -188,10 +188,20 @@ class PromptEncoder:
         )
 
     def render(
-        self, messages: Sequence[Mapping[str, Any]], add_generation_prompt: bool = True
+        self,
+        messages: Sequence[Mapping[str, Any]],
+        images: Sequence[Any] = (),
+        add_generation_prompt: bool = True,
     ) -> tuple[str, list]:
-        """The chat-template text (one image pad per image) and the images in order of appearance."""
-        images, clean = [], []
+        """The chat-template text (one image pad per image) and the images in order of appearance.
+
+        Args:
+          messages: HF chat messages. An image part carries its image in "image", or is a bare
+            `{"type": "image"}` marker filled from `images` in order.
+          images: images for the bare markers.
+          add_generation_prompt: end with the `<|im_start|>assistant\n` header.
+        """
+        found, clean, supplied = [], [], list(images)
         for i, msg in enumerate(messages):
             if "role" not in msg or "content" not in msg:
                 raise ValueError(f"message {i} needs 'role' and 'content', got keys {sorted(msg)}")
@@ -200,37 +210,68 @@ class PromptEncoder:
                 parts = []
                 for part in content:
                     if part.get("type") == "image" or "image" in part:
-                        if part.get("image") is None:
-                            raise ValueError(f"message {i}: image part without an 'image' value")
-                        images.append(part["image"])
+                        if part.get("image") is not None:
+                            found.append(part["image"])
+                        elif supplied:
+                            found.append(supplied.pop(0))
+                        else:
+                            raise ValueError(f"message {i}: image marker with no image (pass images=[...])")
                         part = {"type": "image"}  # the template only needs the marker
                     parts.append(part)
                 content = parts
             clean.append({**msg, "content": content})
+        if supplied:
+            raise ValueError(f"{len(supplied)} image(s) passed but the messages have no marker for them")
         text = self.tokenizer.apply_chat_template(
             clean,
             chat_template=self.chat_template,
             tokenize=False,
             add_generation_prompt=add_generation_prompt,
         )
-        return text, images
+        return text, found
 
-    def encode(
-        self, messages: Sequence[Mapping[str, Any]], add_generation_prompt: bool = True
-    ) -> EncodedPrompt:
-        """One conversation → EncodedPrompt (image tokens expanded, images preprocessed)."""
-        text, images = self.render(messages, add_generation_prompt)
-        done = [
-            im if isinstance(im, ProcessedImage) else self.image_processor.preprocess(im) for im in images
-        ]
+    def _template_ids(self, text: str, n_images: int) -> tuple[np.ndarray, np.ndarray]:
         ids = np.asarray(self.tokenizer(text, add_special_tokens=False)["input_ids"], dtype=np.int32)
         slots = np.flatnonzero(ids == self.image_token_id)
-        if len(slots) != len(done):
-            raise ValueError(f"chat template produced {len(slots)} image placeholders for {len(done)} images")
+        if len(slots) != n_images:
+            raise ValueError(f"chat template produced {len(slots)} image placeholders for {n_images} images")
+        return ids, slots
+
+    def encode(
+        self,
+        messages: Sequence[Mapping[str, Any]],
+        images: Sequence[Any] = (),
+        add_generation_prompt: bool = True,
+    ) -> EncodedPrompt:
+        """One conversation → EncodedPrompt (image tokens expanded, images preprocessed).
+
+        Images may be PIL images, uint8 arrays or `ProcessedImage`s (reused as they are).
+        """
+        text, found = self.render(messages, images, add_generation_prompt)
+        done = [im if isinstance(im, ProcessedImage) else self.image_processor.preprocess(im) for im in found]
+        ids, slots = self._template_ids(text, len(done))
         repeats = np.ones(len(ids), np.int64)
         repeats[slots] = [im.num_tokens(self.image_processor.config.merge_size) for im in done]
         pv, grid, coords = concat_images(done, self.image_processor.config.patch_dim)
         return EncodedPrompt(np.repeat(ids, repeats), pv, grid, tuple(coords))
+
+    def count_tokens(
+        self,
+        messages: Sequence[Mapping[str, Any]],
+        image_sizes: Sequence[tuple[int, int]] = (),
+        add_generation_prompt: bool = True,
+    ) -> int:
+        """Prompt length in tokens (image tokens included) without processing any pixels.
+
+        Args:
+          messages: as for `encode`, with bare image markers.
+          image_sizes: (height, width) of the ORIGINAL image for each marker, in order.
+        """
+        text, _ = self.render(messages, [None] * len(image_sizes), add_generation_prompt)
+        ids, _ = self._template_ids(text, len(image_sizes))
+        return (
+            len(ids) - len(image_sizes) + sum(self.image_processor.num_tokens(h, w) for h, w in image_sizes)
+        )
 
     def batch(self, prompts: Sequence[EncodedPrompt], length: int | None = None) -> PromptBatch:
         """Left-pads prompts to `length`, or to the bucket of the longest prompt."""
@@ -253,11 +294,16 @@ class PromptEncoder:
     def __call__(
         self,
         conversations: Sequence[Sequence[Mapping[str, Any]]],
+        images: Sequence[Sequence[Any]] | None = None,
         add_generation_prompt: bool = True,
         length: int | None = None,
     ) -> PromptBatch:
-        """Encodes and batches several conversations."""
-        return self.batch([self.encode(c, add_generation_prompt) for c in conversations], length)
+        """Encodes and batches several conversations (`images[b]` fills conversation b's bare markers)."""
+        images = images if images is not None else [()] * len(conversations)
+        if len(images) != len(conversations):
+            raise ValueError(f"{len(images)} image lists for {len(conversations)} conversations")
+        encoded = [self.encode(c, im, add_generation_prompt) for c, im in zip(conversations, images)]
+        return self.batch(encoded, length)
 
     def decode(self, ids: Sequence[int], skip_special_tokens: bool = True) -> str:
         """Token ids → text (special tokens dropped by default, as the reward sees responses)."""

@@ -1,0 +1,156 @@
+"""Qwen2 decoder with M-RoPE, GQA and a preallocated KV cache (qwen2_5_vl.md §3).
+
+Positions are always explicit: ``positions`` (3, B, L) int rows (temporal, height, width) from
+:func:`positions.get_rope_index` (prefill) or ``next + rope_delta`` (decode). Nothing is stored on the
+module between calls.
+
+Masks. Without a cache, ``attention_mask`` is (B, L) key validity and attention is causal over the L
+tokens. With a cache of S slots, this call writes its L tokens at slots [cache_index, cache_index + L) of
+every layer (``lax.dynamic_update_slice``) and ``attention_mask`` is (B, S) validity of *all* slots; query
+i sees slot j iff j <= cache_index + i and mask[b, j]. Left padding is just mask 0 on the leading slots.
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from navimaster_jax.models.config import TextConfig
+from navimaster_jax.models.layers import Dense, RMSNorm, masked_softmax, rotate_half
+
+
+class KVCache(NamedTuple):
+    """Per-layer keys and values, stacked: each (layers, B, S, kv_heads, head_dim). A pytree; donate it."""
+
+    k: jax.Array
+    v: jax.Array
+
+
+def init_cache(cfg: TextConfig, batch: int, max_len: int, dtype: jnp.dtype = jnp.float32) -> KVCache:
+    """A zeroed cache for ``batch`` rows of ``max_len`` slots."""
+    shape = (cfg.num_layers, batch, max_len, cfg.num_kv_heads, cfg.head_dim)
+    return KVCache(jnp.zeros(shape, dtype), jnp.zeros(shape, dtype))
+
+
+def mrope_cos_sin(cfg: TextConfig, positions: jax.Array, dtype: jnp.dtype) -> tuple[jax.Array, jax.Array]:
+    """M-RoPE tables (B, L, head_dim): frequency chunk c of mrope_section takes positions from axis c.
+
+    Computed in float32 and cast to the activation dtype, as HF does (text rope then runs in that dtype).
+    """
+    hd = cfg.head_dim
+    inv_freq = 1.0 / (cfg.rope_theta ** (jnp.arange(0, hd, 2, dtype=jnp.float32) / hd))  # (hd/2,)
+    freqs = positions.astype(jnp.float32)[..., None] * inv_freq  # (3, B, L, hd/2)
+    bounds = [0, *itertools.accumulate(cfg.mrope_section)]
+    f = jnp.concatenate([freqs[c, ..., bounds[c]:bounds[c + 1]] for c in range(3)], -1)  # (B, L, hd/2)
+    emb = jnp.concatenate([f, f], -1)
+    return jnp.cos(emb).astype(dtype), jnp.sin(emb).astype(dtype)
+
+
+class Attention(nnx.Module):
+    """q/k/v with biases, o without; GQA with repeat_interleave grouping (query head j → kv head j // G)."""
+
+    def __init__(self, cfg: TextConfig, *, dtype: jnp.dtype, rngs: nnx.Rngs):
+        d, hd = cfg.hidden_size, cfg.head_dim
+        self.q_proj = Dense(d, cfg.num_heads * hd, bias=True, dtype=dtype, rngs=rngs)
+        self.k_proj = Dense(d, cfg.num_kv_heads * hd, bias=True, dtype=dtype, rngs=rngs)
+        self.v_proj = Dense(d, cfg.num_kv_heads * hd, bias=True, dtype=dtype, rngs=rngs)
+        self.o_proj = Dense(cfg.num_heads * hd, d, bias=False, dtype=dtype, rngs=rngs)
+        self.heads, self.kv_heads, self.head_dim = cfg.num_heads, cfg.num_kv_heads, hd
+
+    def __call__(self, x, cos, sin, mask, layer: int, cache: KVCache | None, cache_index):
+        b, n, _ = x.shape
+        kvh, hd = self.kv_heads, self.head_dim
+        g = self.heads // kvh
+        q = self.q_proj(x).reshape(b, n, kvh, g, hd)  # (B, L, KV, G, hd): head j = kv*G + g
+        k = self.k_proj(x).reshape(b, n, kvh, hd)
+        v = self.v_proj(x).reshape(b, n, kvh, hd)
+        c, s = cos[:, :, None, :], sin[:, :, None, :]
+        q = q * c[:, :, None] + rotate_half(q) * s[:, :, None]
+        k = k * c + rotate_half(k) * s
+        if cache is not None:
+            start = (layer, 0, cache_index, 0, 0)
+            cache = KVCache(jax.lax.dynamic_update_slice(cache.k, k[None].astype(cache.k.dtype), start),
+                            jax.lax.dynamic_update_slice(cache.v, v[None].astype(cache.v.dtype), start))
+            k, v = cache.k[layer].astype(x.dtype), cache.v[layer].astype(x.dtype)  # (B, S, KV, hd)
+        scores = jnp.einsum("blkgd,bskd->bkgls", q, k, preferred_element_type=jnp.float32) * hd**-0.5
+        p = masked_softmax(scores, mask).astype(x.dtype)  # mask (B, 1, 1, L, S)
+        out = jnp.einsum("bkgls,bskd->blkgd", p, v).reshape(b, n, self.heads * hd)
+        return self.o_proj(out), cache
+
+
+class MLP(nnx.Module):
+    """down(silu(gate(x)) * up(x)), no biases."""
+
+    def __init__(self, cfg: TextConfig, *, dtype: jnp.dtype, rngs: nnx.Rngs):
+        d, f = cfg.hidden_size, cfg.intermediate_size
+        self.gate_proj = Dense(d, f, bias=False, dtype=dtype, rngs=rngs)
+        self.up_proj = Dense(d, f, bias=False, dtype=dtype, rngs=rngs)
+        self.down_proj = Dense(f, d, bias=False, dtype=dtype, rngs=rngs)
+
+    def __call__(self, x):
+        return self.down_proj(jax.nn.silu(self.gate_proj(x)) * self.up_proj(x))
+
+
+class DecoderLayer(nnx.Module):
+    """Pre-norm: h = x + attn(in_norm(x)); out = h + mlp(post_norm(h))."""
+
+    def __init__(self, cfg: TextConfig, *, dtype: jnp.dtype, rngs: nnx.Rngs):
+        self.input_layernorm = RMSNorm(cfg.hidden_size, eps=cfg.rms_norm_eps, dtype=dtype)
+        self.self_attn = Attention(cfg, dtype=dtype, rngs=rngs)
+        self.post_attention_layernorm = RMSNorm(cfg.hidden_size, eps=cfg.rms_norm_eps, dtype=dtype)
+        self.mlp = MLP(cfg, dtype=dtype, rngs=rngs)
+
+    def __call__(self, x, cos, sin, mask, layer, cache, cache_index):
+        a, cache = self.self_attn(self.input_layernorm(x), cos, sin, mask, layer, cache, cache_index)
+        x = x + a
+        return x + self.mlp(self.post_attention_layernorm(x)), cache
+
+
+def attention_mask_4d(attention_mask: jax.Array, n_query: int, cache_index) -> jax.Array:
+    """(B, 1, 1, L, S) boolean: causal (query i sits at slot cache_index + i) AND key validity."""
+    s = attention_mask.shape[1]
+    qpos = cache_index + jnp.arange(n_query)[:, None]  # (L, 1)
+    causal = jnp.arange(s)[None, :] <= qpos  # (L, S)
+    return (causal[None] & attention_mask.astype(bool)[:, None, :])[:, None, None]
+
+
+class TextModel(nnx.Module):
+    """embed_tokens, decoder layers, final norm (the lm head lives on the full model)."""
+
+    def __init__(self, cfg: TextConfig, *, dtype: jnp.dtype, rngs: nnx.Rngs):
+        self.cfg = cfg
+        self.dtype = dtype
+        emb = jax.random.normal(rngs.params(), (cfg.vocab_size, cfg.hidden_size), jnp.float32) * 0.02
+        self.embed_tokens = nnx.Param(emb.astype(dtype))
+        self.layers = nnx.List([DecoderLayer(cfg, dtype=dtype, rngs=rngs) for _ in range(cfg.num_layers)])
+        self.norm = RMSNorm(cfg.hidden_size, eps=cfg.rms_norm_eps, dtype=dtype)
+
+    def __call__(self, x, positions, attention_mask, cache=None, cache_index=0, return_layers=False):
+        """Decoder over input embeddings.
+
+        Args:
+          x: (B, L, D) input embeddings.
+          positions: (3, B, L) int M-RoPE positions (a (B, L) array is broadcast to 3 rows).
+          attention_mask: (B, L) without cache, (B, S) with cache; 1 = valid key.
+          cache: optional KVCache; this call's keys/values are written at cache_index.
+          cache_index: int or scalar int array, slot of the first token of this call.
+          return_layers: also return every layer's output (before the final norm).
+
+        Returns:
+          (hidden (B, L, D) after the final norm, cache or None[, list of per-layer outputs]).
+        """
+        if positions.ndim == 2:
+            positions = jnp.broadcast_to(positions[None], (3, *positions.shape))
+        cos, sin = mrope_cos_sin(self.cfg, positions, x.dtype)
+        mask = attention_mask_4d(attention_mask, x.shape[1], cache_index if cache is not None else 0)
+        outs = []
+        for i, layer in enumerate(self.layers):
+            x, cache = layer(x, cos, sin, mask, i, cache, cache_index)
+            if return_layers:
+                outs.append(x)
+        h = self.norm(x)
+        return (h, cache, outs) if return_layers else (h, cache)

@@ -1,0 +1,196 @@
+"""Logits / hidden-state / vision parity of the JAX QwenVL with transformers' PyTorch models (float32).
+
+Each oracle is a tiny random HF model with large weights, saved with save_pretrained and loaded through
+our loader (so loading is exercised too). Tolerance on non-pad positions: max|Δ| ≤ 1e-4·max|ref|.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import hf_oracle as O
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from navimaster_jax.models.loading import load_pretrained
+from navimaster_jax.models.positions import decode_positions, get_rope_index
+from navimaster_jax.models.vision_index import vision_inputs
+
+jax.config.update("jax_default_matmul_precision", "highest")
+REL = 1e-4
+
+
+def close(ours, ref, mask=None, rel=REL, what=""):
+    ours, ref = np.asarray(ours, np.float64), np.asarray(ref, np.float64)
+    assert ours.shape == ref.shape, (what, ours.shape, ref.shape)
+    if mask is not None:
+        ours, ref = ours[mask.astype(bool)], ref[mask.astype(bool)]
+    err, scale = np.abs(ours - ref).max(), np.abs(ref).max()
+    assert err <= rel * scale, f"{what}: max|Δ|={err:.3g} > {rel}·{scale:.3g}"
+
+
+def _setup(tmp_path_factory, cfg, name):
+    m = O.hf_model(cfg)
+    d = tmp_path_factory.mktemp(name)
+    m.save_pretrained(d)
+    model, mcfg = load_pretrained(d)
+    return m, model, mcfg
+
+
+@pytest.fixture(scope="module")
+def q25(tmp_path_factory):
+    return _setup(tmp_path_factory, O.config("qwen2_5_vl"), "q25")
+
+
+@pytest.fixture(scope="module")
+def q25_tied(tmp_path_factory):
+    return _setup(tmp_path_factory, O.config("qwen2_5_vl", tie_word_embeddings=True), "q25t")
+
+
+@pytest.fixture(scope="module")
+def q2(tmp_path_factory):
+    return _setup(tmp_path_factory, O.config("qwen2_vl"), "q2")
+
+
+_JIT = {}
+
+
+def _jitted(model):
+    """One jitted (vision + decoder + head) function per model: a compile per input shape, not per op."""
+    if id(model) not in _JIT:
+        graphdef, state = nnx.split(model)
+
+        @jax.jit
+        def fwd(state, pv, vis, ids, pos, mask):
+            m = nnx.merge(graphdef, state)
+            emb = None if pv is None else m.visual(pv, vis)
+            h, _, layers = m.hidden_states(ids, pos, mask, emb, return_layers=True)
+            return m.logits(h), h, layers, emb
+
+        _JIT[id(model)] = (fwd, state, model)  # keep the model alive so its id stays unique
+    fwd, state, _ = _JIT[id(model)]
+    return functools.partial(fwd, state)
+
+
+def ours_forward(model, cfg, ids, mask, grids, pv):
+    pos, _ = get_rope_index(ids, image_token_id=O.IMG, video_token_id=O.VID, image_grid_thw=grids,
+                            attention_mask=mask, spatial_merge_size=cfg.vision.merge_size)
+    vis = vision_inputs(grids, cfg.vision) if len(grids) else None
+    logits, h, layers, emb = _jitted(model)(None if vis is None else pv, vis, ids, pos, mask)
+    return np.asarray(logits), h, layers, emb, pos
+
+
+def check_all(hf, model, cfg, ids, mask, grids, pv, hf_positions=None):
+    ref_logits, ref_hidden, ref_img = O.hf_forward(hf, ids, mask, grids, pv, hf_positions)
+    logits, h, layers, emb, _ = ours_forward(model, cfg, ids, mask, grids, pv)
+    if ref_img is not None:
+        close(emb, ref_img, rel=2e-5, what="vision tower output")  # tanh-GELU alone gives 1.7e-4
+    n = len(layers)
+    for i in range(n - 1):
+        close(layers[i], ref_hidden[i + 1], mask, what=f"decoder layer {i}")
+    close(h, ref_hidden[n], mask, what="final norm")
+    close(logits, ref_logits, mask, what="logits")
+
+
+# grids (t, h, w) in patches; window 56 px → 2 merged units: merged 3×4 has a divisible width (padded
+# window column), 2×2 divisible both ways, 3×5 and 5×2 not divisible / divisible mixes.
+@pytest.mark.parametrize("fixture", ["q25", "q2"])
+def test_one_image(request, fixture):
+    hf, model, cfg = request.getfixturevalue(fixture)
+    ids, mask, grids, pv = O.build_batch([[3, (1, 6, 8), 4]])
+    check_all(hf, model, cfg, ids, mask, grids, pv)
+
+
+@pytest.mark.parametrize("fixture", ["q25", "q2"])
+def test_several_images_left_padding(request, fixture):
+    hf, model, cfg = request.getfixturevalue(fixture)
+    rows = [[2, (1, 4, 4), 3, (1, 6, 10), 2], [5, (1, 10, 4), 1], [4]]
+    ids, mask, grids, pv = O.build_batch(rows, seed=1)
+    assert (mask[1:] == 0).any()  # rows 1 and 2 are left padded
+    check_all(hf, model, cfg, ids, mask, grids, pv)
+
+
+def test_text_only_left_padding(q25):
+    hf, model, cfg = q25
+    ids, mask, grids, pv = O.build_batch([[9], [5]], seed=2)
+    # HF forward without grids would use arange positions over pads; pass generate's cumsum(mask)-1 form.
+    pos, deltas = get_rope_index(ids, image_token_id=O.IMG, attention_mask=mask)
+    assert (deltas == 0).all()
+    check_all(hf, model, cfg, ids, mask, grids, pv, hf_positions=pos)
+
+
+def test_tied_head(q25_tied):
+    hf, model, cfg = q25_tied
+    assert cfg.tie_word_embeddings and model.lm_head is None
+    np.testing.assert_array_equal(model.lm_head_weight(), np.asarray(model.language_model.embed_tokens[...]).T)
+    ids, mask, grids, pv = O.build_batch([[2, (1, 8, 8), 3]], seed=3)
+    check_all(hf, model, cfg, ids, mask, grids, pv)
+
+
+def test_video_like_grid_t2(q25):
+    """t = 2 (two frames): full attention is per frame and windows never cross frames."""
+    hf, model, _ = q25
+    import torch
+
+    g = np.array([[2, 4, 6]])
+    pv = np.random.default_rng(4).standard_normal((48, 1176)).astype(np.float32)
+    with torch.no_grad():
+        ref = hf.model.get_image_features(torch.from_numpy(pv), torch.from_numpy(g)).pooler_output[0].numpy()
+    close(model.encode_images(jnp.asarray(pv), g), ref, what="vision tower, t=2")
+
+
+def test_jit_prefill_and_cached_decode_match_full_forward(q25):
+    """Prefill into a KV cache then decode 3 tokens one by one (jit over graphdef/state) == full forward."""
+    _, model, cfg = q25
+    ids, mask, grids, pv = O.build_batch([[3, (1, 4, 6), 2], [6]], seed=5)
+    new = np.random.default_rng(6).integers(3, 90, size=(2, 3))
+    full_ids = np.concatenate([ids, new], 1)
+    full_mask = np.concatenate([mask, np.ones_like(new)], 1)
+    emb = model.encode_images(jnp.asarray(pv), grids)
+    ref, *_ = ours_forward(model, cfg, full_ids, full_mask, grids, pv)
+
+    graphdef, state = nnx.split(model)
+
+    @jax.jit
+    def step(state, cache, ids, pos, kv_mask, emb, index):
+        return nnx.merge(graphdef, state)(ids, pos, kv_mask, emb, cache, index)
+
+    b, n = ids.shape
+    s = n + 3
+    kv_mask = np.concatenate([mask, np.zeros((b, 3), mask.dtype)], 1)
+    pos, deltas = get_rope_index(ids, image_token_id=O.IMG, image_grid_thw=grids, attention_mask=mask)
+    cache = model.init_cache(b, s)
+    logits, cache = step(state, cache, ids, pos, kv_mask, emb, 0)
+    close(logits, ref[:, :n], mask, what="prefill logits")
+    for t in range(3):
+        kv_mask[:, n + t] = 1
+        p = decode_positions(mask.sum(1), deltas, t)
+        logits, cache = step(state, cache, new[:, t:t + 1], p, kv_mask, None, n + t)
+        close(logits[:, 0], ref[:, n + t], what=f"decode step {t}")
+
+
+def test_bf16_logits_within_tolerance_of_fp32(q25, tmp_path):
+    """bf16 weights/activations vs fp32: documented tolerance 5e-2·max|logits| (bf16 has 8 mantissa bits)."""
+    hf, model, cfg = q25
+    hf.save_pretrained(tmp_path)
+    m16, _ = load_pretrained(tmp_path, dtype=jnp.bfloat16)
+    assert m16.language_model.embed_tokens[...].dtype == jnp.bfloat16
+    ids, mask, grids, pv = O.build_batch([[3, (1, 6, 8), 4]])
+    ref, *_ = ours_forward(model, cfg, ids, mask, grids, pv)
+    got, *_ = ours_forward(m16, cfg, ids, mask, grids, pv)
+    assert got.dtype == jnp.bfloat16
+    close(got.astype(np.float32), ref, rel=5e-2, what="bf16 logits")
+
+
+def test_image_count_mismatch_is_an_error(q25):
+    _, model, _ = q25
+    ids, mask, grids, pv = O.build_batch([[3, (1, 4, 4), 4]])
+    emb = model.encode_images(jnp.asarray(pv), grids)
+    pos, _ = get_rope_index(ids, image_token_id=O.IMG, image_grid_thw=grids)
+    with pytest.raises(ValueError, match="image tokens"):
+        model(ids, pos, mask, emb[:-1])
+    with pytest.raises(ValueError, match="pixel_values shape"):
+        model.encode_images(jnp.asarray(pv[:-4]), grids)

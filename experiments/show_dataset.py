@@ -24,7 +24,7 @@ from absl import app, flags
 from PIL import Image, ImageDraw
 
 from navimaster_jax.actions import ActionType, Direction
-from navimaster_jax.data.dataset import DatasetReader, action_to_dict, summary
+from navimaster_jax.data.dataset import DatasetReader, summary
 from navimaster_jax.data.trajectory import Step, Trajectory
 
 _OUT = flags.DEFINE_string("out", "dataset.html", "Output HTML file.")
@@ -122,7 +122,7 @@ def _episode_html(t: Trajectory, thumb: int) -> str:
             depth = (
                 f'<img alt="depth" src="data:image/png;base64,{_png_b64(_depth_image(s.depth), thumb // 2)}">'
             )
-        act = html.escape(json.dumps(action_to_dict(s.action), ensure_ascii=False))
+        act = html.escape(json.dumps(s.action.to_dict(), ensure_ascii=False))
         cells.append(
             f"<div class=step><div class=idx>step {i} · {s.image_size[0]}×{s.image_size[1]}</div>"
             f'<img alt="step {i}" src="data:image/png;base64,{_png_b64(draw_step(s), thumb)}">{depth}'

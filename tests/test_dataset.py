@@ -119,9 +119,9 @@ VALID_ACTIONS = [
 def test_action_codec_round_trip_all_types():
     assert {a.type for a in VALID_ACTIONS} == set(ActionType)
     for a in VALID_ACTIONS:
-        assert ds.action_from_dict(json.loads(json.dumps(ds.action_to_dict(a)))) == a
+        assert ds.Action.from_dict(json.loads(json.dumps(a.to_dict()))) == a
     with pytest.raises(ValueError, match="unknown action"):
-        ds.action_from_dict({"action": "fly"})
+        ds.Action.from_dict({"action": "fly"})
 
 
 def test_resume_keys_and_duplicates(tmp_path):

@@ -17,10 +17,10 @@ the same string never share files. A record (one line) looks like::
                 "mask": null | "masks/<key>/0.png", "action": {...}, "thought": "...",
                 "target_box": null | [x0, y0, x1, y1], "meta": {...}}, ...]}
 
-All paths are relative to DIR. `action` is `Action.to_dict()` when actions.py provides it, otherwise the
-same JSON the prompts use: `{"action": "click", "point": [x, y]}`, `{"action": "scroll", "start_point":
-[x, y], "end_point": [x, y], "direction": "down"}`, `{"action": "input_text", "text": ...}`,
-`{"action": "open_app", "app_name": ...}` (absent fields omitted; see `action_to_dict`).
+All paths are relative to DIR. `action` is `Action.to_dict()`, the same JSON the prompts use:
+`{"action": "click", "point": [x, y]}`, `{"action": "scroll", "start_point": [x, y], "end_point": [x, y]}`
+or `{"action": "scroll", "direction": "down"}`, `{"action": "input_text", "text": ...}`,
+`{"action": "open_app", "app_name": ...}`; read back with `Action.from_dict`.
 
 Crash safety: a trajectory's files are written first, then its line is appended with ONE `os.write` on an
 O_APPEND descriptor and flushed. A crash therefore leaves at worst orphan image files (overwritten when the
@@ -45,7 +45,7 @@ from typing import Any, Literal
 import numpy as np
 from PIL import Image
 
-from navimaster_jax.actions import Action, ActionType, Direction, Domain
+from navimaster_jax.actions import Action, ActionType, Domain
 from navimaster_jax.data.trajectory import Step, Trajectory
 
 FORMAT_VERSION = 1
@@ -64,84 +64,6 @@ class SkippedRecord:
 
     line: int
     reason: str
-
-
-def action_to_dict(action: Action) -> dict[str, Any]:
-    """JSON-ready dict of an action (delegates to `Action.to_dict` once actions.py provides it).
-
-    Args:
-      action: the action.
-    Returns:
-      `{"action": name, ...}` in the prompts' JSON vocabulary; scroll start/end as start_point/end_point,
-      open_app's name as app_name, direction as the lowercase content direction.
-    """
-    if hasattr(action, "to_dict"):
-        return action.to_dict()
-    from navimaster_jax.data.loaders.common import content_direction_from_finger  # fallback only
-
-    def pt(p: tuple[float, float]) -> list[float | int]:
-        return [int(v) if float(v).is_integer() else float(v) for v in p]  # 10.0 → 10, as prompts write it
-
-    t = ActionType(action.type)
-    d: dict[str, Any] = {"action": t.name.lower()}
-    if action.point is not None:
-        d["start_point" if t == ActionType.SCROLL else "point"] = pt(action.point)
-    if action.end_point is not None:
-        d["end_point"] = pt(action.end_point)
-    implied = Direction.NONE
-    if (
-        action.point is not None
-        and action.end_point is not None
-        and tuple(action.point) != tuple(action.end_point)
-    ):
-        implied = content_direction_from_finger(action.point, action.end_point)
-    if action.direction != Direction.NONE and action.direction != implied:
-        d["direction"] = Direction(action.direction).name.lower()
-    if action.text is not None:
-        d["app_name" if t == ActionType.OPEN_APP else "text"] = action.text
-    return d
-
-
-def _point(v: Any, field: str) -> tuple[float, float]:
-    if not isinstance(v, list | tuple) or len(v) != 2 or not all(isinstance(c, int | float) for c in v):
-        raise ValueError(f"{field} must be [x, y] numbers, got {v!r}")
-    return float(v[0]), float(v[1])
-
-
-def action_from_dict(d: dict[str, Any]) -> Action:
-    """Inverse of `action_to_dict` (delegates to `Action.from_dict` when present).
-
-    Raises:
-      ValueError: unknown action name or a malformed field (named in the message).
-    """
-    if hasattr(Action, "from_dict"):
-        return Action.from_dict(d)
-    name = d.get("action")
-    try:
-        t = ActionType[str(name).upper()]
-    except KeyError:
-        raise ValueError(f"unknown action {name!r}") from None
-    point = d.get("point", d.get("start_point"))
-    end = d.get("end_point")
-    direction = d.get("direction")
-    try:
-        direc = Direction.NONE if direction is None else Direction[str(direction).upper()]
-    except KeyError:
-        raise ValueError(f"unknown direction {direction!r}") from None
-    if direc == Direction.NONE and t == ActionType.SCROLL and point is not None and end is not None:
-        from navimaster_jax.data.loaders.common import content_direction_from_finger
-
-        direc = content_direction_from_finger(_point(point, "start_point"), _point(end, "end_point"))
-    text = d.get("app_name", d.get("text"))
-    if text is not None and not isinstance(text, str):
-        raise ValueError(f"text must be a string, got {text!r}")
-    return Action(
-        type=t,
-        point=None if point is None else _point(point, "point"),
-        end_point=None if end is None else _point(end, "end_point"),
-        direction=direc,
-        text=text,
-    )
 
 
 def episode_key(source: str, episode_id: str) -> str:
@@ -292,7 +214,7 @@ class DatasetWriter:
             "image_size": [w, h],
             "depth": rel_depth,
             "mask": rel_mask,
-            "action": action_to_dict(s.action),
+            "action": s.action.to_dict(),
             "thought": s.thought,
             "target_box": box,
             "meta": s.meta,
@@ -334,7 +256,7 @@ def _validate(rec: Any) -> None:
             if not isinstance(s.get(k), t):
                 raise ValueError(f"steps[{i}].{k} missing or not {t.__name__}")
         try:
-            action_from_dict(s["action"])
+            Action.from_dict(s["action"])
         except (ValueError, KeyError, TypeError) as e:
             raise ValueError(f"steps[{i}].action: {e}") from None
 
@@ -447,7 +369,7 @@ class DatasetReader:
             steps.append(
                 Step(
                     image=image,
-                    action=action_from_dict(s["action"]),
+                    action=Action.from_dict(s["action"]),
                     thought=s.get("thought", ""),
                     depth=depth,
                     target_box=None if box is None else tuple(float(v) for v in box),
@@ -511,7 +433,7 @@ def summary(root: str | os.PathLike, *, on_error: Literal["raise", "skip"] = "ra
             n_steps += 1
             by_domain[rec["domain"]] += 1
             by_source[rec["source"]] += 1
-            by_action[rec["domain"]][ActionType(action_from_dict(s["action"]).type).name.lower()] += 1
+            by_action[rec["domain"]][ActionType(Action.from_dict(s["action"]).type).name.lower()] += 1
     return DatasetSummary(
         trajectories=n_traj,
         steps=n_steps,

@@ -26,7 +26,6 @@ import json
 from typing import TYPE_CHECKING, Any, Literal
 
 from navimaster_jax.actions import Action
-from navimaster_jax.data.dataset import action_to_dict
 
 if TYPE_CHECKING:
     from navimaster_jax.data.samples import Sample
@@ -142,7 +141,7 @@ SPATIAL_REFERRING_SUFFIX = (
 
 
 def _scaled(action: Action, scale: tuple[float, float] | None) -> dict[str, Any]:
-    d = action_to_dict(action)
+    d = action.to_dict()
     if scale is None:
         return d
     sx, sy = scale

@@ -10,8 +10,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from navimaster_jax import actions as _actions
-from navimaster_jax.actions import Direction
+from navimaster_jax.actions import Direction, direction_from_swipe
 
 
 class LoaderError(ValueError):
@@ -39,20 +38,15 @@ def content_direction_from_finger(start: tuple[float, float], end: tuple[float, 
     """Content direction of a finger swipe from `start` to `end` (pixels, y down).
 
     The finger moving UP reveals content further DOWN (see actions.py), so the result is the opposite of
-    the finger's dominant-axis motion. Ties go to the vertical axis (phone screens scroll vertically far
-    more often). Delegates to `actions.direction_from_swipe` when actions.py provides it.
+    the finger's dominant-axis motion; the rule itself is `actions.direction_from_swipe` (ties go to the
+    vertical axis). Unlike it, no motion is an error here: a source record with no motion is malformed.
 
     Raises:
       ValueError: start == end (no motion, no direction).
     """
     if start[0] == end[0] and start[1] == end[1]:
         raise ValueError(f"swipe has no motion: start == end == {tuple(start)}")
-    if hasattr(_actions, "direction_from_swipe"):
-        return Direction(_actions.direction_from_swipe(start, end))
-    dx, dy = end[0] - start[0], end[1] - start[1]
-    if abs(dy) >= abs(dx):
-        return Direction.DOWN if dy < 0 else Direction.UP
-    return Direction.RIGHT if dx < 0 else Direction.LEFT
+    return direction_from_swipe(start, end)
 
 
 def load_rgb(path: Path) -> np.ndarray:

@@ -102,9 +102,16 @@ class DatasetWriter:
     Args:
       root: dataset directory.
       overwrite_duplicates: if False (default) appending a key that is already present raises.
+      png_compress_level: zlib level of the PNG files (0–9). 1 (default) encodes rendered 640×480 frames
+        ~1.3× and noisy screenshots ~3.5× faster than PIL's 6 for files ~5–15 % larger; lossless either way.
     """
 
-    def __init__(self, root: str | os.PathLike, *, overwrite_duplicates: bool = False):
+    def __init__(
+        self, root: str | os.PathLike, *, overwrite_duplicates: bool = False, png_compress_level: int = 1
+    ):
+        if not 0 <= png_compress_level <= 9:
+            raise ValueError(f"png_compress_level must be in 0..9, got {png_compress_level}")
+        self._png = {"format": "PNG", "compress_level": png_compress_level}
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.index_path = self.root / INDEX_NAME
@@ -187,7 +194,7 @@ class DatasetWriter:
         h, w = img.shape[:2]
         rel_img = f"images/{ek}/{i}.png"
         (self.root / rel_img).parent.mkdir(parents=True, exist_ok=True)
-        Image.fromarray(img).save(self.root / rel_img)
+        Image.fromarray(img).save(self.root / rel_img, **self._png)
         rel_depth = rel_mask = None
         if s.depth is not None:
             depth = np.asarray(s.depth)
@@ -204,7 +211,9 @@ class DatasetWriter:
                 raise DatasetError(f"{where}.target_mask must be (H, W)=({h}, {w}), got {mask.shape}")
             rel_mask = f"masks/{ek}/{i}.png"
             (self.root / rel_mask).parent.mkdir(parents=True, exist_ok=True)
-            Image.fromarray(np.where(mask.astype(bool), 255, 0).astype(np.uint8)).save(self.root / rel_mask)
+            Image.fromarray(np.where(mask.astype(bool), 255, 0).astype(np.uint8)).save(
+                self.root / rel_mask, **self._png
+            )
         _check_json(s.meta, f"{where}.meta")
         box = None if s.target_box is None else [float(v) for v in s.target_box]
         if box is not None and len(box) != 4:

@@ -177,6 +177,13 @@ def test_config_key_forms_read_like_transformers(tmp_path, fields):
     )
 
 
+def test_from_pretrained_overrides(model_dir):
+    ip = ImageProcessor.from_pretrained(model_dir, max_pixels=MAX_PX, min_pixels=None)
+    assert (ip.config.min_pixels, ip.config.max_pixels) == (MIN_PX, MAX_PX)
+    assert ip.model_size(1000, 700) == (532, 364) and ip.num_tokens(1000, 700) == 38 * 26 // 4
+    assert ImageProcessor.from_pretrained(model_dir).model_size(1000, 700) == (252, 168)  # tiny: 224² cap
+
+
 def test_config_errors_name_the_culprit(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"preprocessor_config\.json"):
         ImageProcessorConfig.from_pretrained(tmp_path)

@@ -243,9 +243,17 @@ class ImageProcessor:
         self.config = config or ImageProcessorConfig()
 
     @classmethod
-    def from_pretrained(cls, path: str | os.PathLike) -> ImageProcessor:
-        """Builds the processor from an HF directory's preprocessor_config.json."""
-        return cls(ImageProcessorConfig.from_pretrained(path))
+    def from_pretrained(cls, path: str | os.PathLike, **overrides: Any) -> ImageProcessor:
+        """Builds the processor from an HF directory's preprocessor_config.json.
+
+        Args:
+          path: model directory (or the JSON file itself).
+          **overrides: ImageProcessorConfig fields that replace the file's, e.g. max_pixels=1258291 (the
+            public NaviMaster training cap); None values are ignored.
+        """
+        config = ImageProcessorConfig.from_pretrained(path)
+        overrides = {k: v for k, v in overrides.items() if v is not None}
+        return cls(dataclasses.replace(config, **overrides) if overrides else config)
 
     def model_size(self, height: int, width: int) -> tuple[int, int]:
         """The (height, width) the model sees for an original image of this size."""

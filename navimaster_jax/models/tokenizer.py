@@ -170,9 +170,19 @@ class PromptEncoder:
 
     @classmethod
     def from_pretrained(
-        cls, path: str | os.PathLike, buckets: Sequence[int] = DEFAULT_BUCKETS
+        cls,
+        path: str | os.PathLike,
+        buckets: Sequence[int] = DEFAULT_BUCKETS,
+        min_pixels: int | None = None,
+        max_pixels: int | None = None,
     ) -> PromptEncoder:
-        """Tokenizer (AutoTokenizer), chat template, image processor and eos ids from one HF directory."""
+        """Tokenizer (AutoTokenizer), chat template, image processor and eos ids from one HF directory.
+
+        Args:
+          path: model directory.
+          buckets: allowed padded prompt lengths.
+          min_pixels, max_pixels: override preprocessor_config.json's bounds when given.
+        """
         from transformers import AutoTokenizer  # deferred: importing transformers costs ~1 s
 
         path = os.fspath(path)
@@ -181,7 +191,7 @@ class PromptEncoder:
         tokenizer = AutoTokenizer.from_pretrained(path)
         return cls(
             tokenizer,
-            ImageProcessor.from_pretrained(path),
+            ImageProcessor.from_pretrained(path, min_pixels=min_pixels, max_pixels=max_pixels),
             chat_template=_load_chat_template(path, tokenizer),
             buckets=buckets,
             eos_ids=eos_token_ids(path, tokenizer),

@@ -342,3 +342,22 @@ def test_decode_and_eos(encoder, model_dir):
         encoder.tokenizer.convert_tokens_to_ids(["<|im_end|>", "<|endoftext|>"])
     )
     assert encoder.tokenizer.convert_ids_to_tokens(encoder.image_token_id) == IMAGE_PAD
+
+
+def test_chat_template_from_hub_json_and_missing(model_dir, tmp_path, encoder):
+    import shutil
+
+    hub = tmp_path / "hub"
+    shutil.copytree(model_dir, hub)
+    template = (hub / "chat_template.jinja").read_text()
+    (hub / "chat_template.jinja").unlink()
+    (hub / "chat_template.json").write_text(json.dumps({"chat_template": template}))  # hub Qwen2.5-VL form
+    msgs = [{"role": "user", "content": "Open Maps"}]
+    np.testing.assert_array_equal(
+        PromptEncoder.from_pretrained(hub).encode(msgs).input_ids, encoder.encode(msgs).input_ids
+    )
+    (hub / "chat_template.json").unlink()
+    with pytest.raises(FileNotFoundError, match="chat template"):
+        PromptEncoder.from_pretrained(hub)
+    with pytest.raises(FileNotFoundError, match="model directory"):
+        PromptEncoder.from_pretrained(tmp_path / "nope")

@@ -6,6 +6,14 @@ Conventions every loader and simulator converts to:
   * Scroll `direction` is the CONTENT direction (AndroidControl / AndroidWorld / the NaviMaster evaluator):
     `down` reveals content further down, i.e. the finger moves UP (start_y > end_y). GUI-Odyssey names the
     finger direction and is flipped in its loader.
+
+Three parts, one vocabulary:
+  * `Action`, validated on construction, and its JSON: `to_dict` / `to_answer` (the prompts' answer
+    element and `[...]` list), `from_dict` (trusted records; raises naming the field), `to_json` / `from_json`.
+  * `parse_response`: model text → ParsedResponse(status, action, think, answer). Never raises: a malformed
+    response is a status, not an error. The hot path of the reward, so it is written for speed (str.find
+    for the tags, one C-scanner call for the JSON, no validation repeated in Action's constructor).
+  * `encode_batch` / `encode_responses`: parsed rollouts + RewardTargets → RewardInputs, numpy [B, G].
 """
 
 from __future__ import annotations
@@ -636,6 +644,9 @@ def parse_response(text: str) -> ParsedResponse:
     if close - a > MAX_ANSWER_CHARS:
         return ParsedResponse(ParseStatus.BAD_JSON, None, think, None)
     answer = text[a:close].strip()
+    # A JSON list starts with "[" and ends with "]": reject the rest before json raises (~1.5 µs per raise).
+    if answer[:1] != "[" or answer[-1:] != "]":
+        return _tuple_new(ParsedResponse, (ParseStatus.BAD_JSON, None, think, answer))
     try:
         obj, end = _scan_once(answer, 0)
     except (StopIteration, ValueError, RecursionError):  # ValueError includes _Constant, the digits limit

@@ -86,7 +86,7 @@ def same(a: Action, b: Action) -> bool:
 # ------------------------------------------------------------------------------------------ Action / JSON
 
 
-@fast(200)
+@fast(600)
 @given(actions(), st.text().filter(lambda s: "</think>" not in s))
 def test_answer_round_trip(a: Action, think: str) -> None:
     r = parse_response(wrap(a.to_answer(), think))
@@ -217,6 +217,7 @@ CASES = [
     F("text between tags", '<think>x</think> so <answer>[{"action": "stop"}]</answer>', NO_TAGS),
     F("extra text around", "Sure! <think>x</think>  \n\t<answer>" + CLICK + "</answer> bye", OK),
     F("empty think", "<think></think><answer>" + CLICK + "</answer>", OK),
+    F("unicode whitespace between", "<think>x</think>\u2003\t \r<answer>" + CLICK + "</answer>", OK),
     F("later close think", "<think>a</think> b </think> <answer>" + CLICK + "</answer>", OK),
     # JSON
     A("single quotes", "[{'action': 'click', 'point': [1, 2]}]", BAD_JSON),
@@ -643,3 +644,11 @@ def test_encode_responses_mixed_names() -> None:
     assert ri.valid.tolist() == [[True, True], [False, False]]
     assert ri.format_ok.tolist() == [[False, True], [False, False]]
     assert json.loads(parsed[0][1].answer)[0]["point"] == [10, 20]
+
+
+def test_public_names() -> None:
+    import navimaster_jax.actions as actions_mod
+
+    assert all(hasattr(actions_mod, n) for n in actions_mod.__all__)
+    for n in ("Action", "parse_response", "encode_batch", "encode_responses", "RewardTarget", "token_f1"):
+        assert n in actions_mod.__all__

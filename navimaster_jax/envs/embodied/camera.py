@@ -33,6 +33,7 @@ class CameraConfig:
     Attributes:
       width, height: image size in pixels (the paper's embodied frames are 1980×1080 after resizing).
       hfov_deg: horizontal field of view; the focal length is f = (W/2) / tan(hfov/2) (square pixels).
+      focal_px: optional focal length in pixels; when set it overrides hfov_deg.
       camera_height: camera centre above the floor, metres.
       base_pitch_deg: downward tilt after reset / any moveto (VLMnav uses 0.45 rad ≈ 25.8°).
       pitch_step_deg: how far one look_down tilts further down.
@@ -42,6 +43,7 @@ class CameraConfig:
     width: int = 640
     height: int = 360
     hfov_deg: float = 90.0
+    focal_px: float | None = None
     camera_height: float = 1.25
     base_pitch_deg: float = 25.0
     pitch_step_deg: float = 30.0
@@ -54,6 +56,8 @@ class CameraConfig:
             )
         if not 1.0 <= self.hfov_deg <= 170.0:
             raise ValueError(f"CameraConfig.hfov_deg must be in [1, 170], got {self.hfov_deg}")
+        if self.focal_px is not None and not self.focal_px > 0:
+            raise ValueError(f"CameraConfig.focal_px must be > 0 when set, got {self.focal_px}")
         if self.camera_height <= 0:
             raise ValueError(f"CameraConfig.camera_height must be > 0, got {self.camera_height}")
         if not 0 <= self.base_pitch_deg <= self.max_pitch_deg < 90:
@@ -65,6 +69,8 @@ class CameraConfig:
     @property
     def focal(self) -> float:
         """Focal length in pixels."""
+        if self.focal_px is not None:
+            return float(self.focal_px)
         return (self.width / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
 
 

@@ -322,3 +322,54 @@ def _furnish(b: _Builder, rng: np.random.Generator, room, doors, c: SceneConfig)
 
 def _overlap(a, b, gap: float) -> bool:
     return not (a[2] + gap <= b[0] or b[2] + gap <= a[0] or a[3] + gap <= b[1] or b[3] + gap <= a[1])
+
+
+def scene_from_boxes(
+    boxes: list[dict],
+    bounds: tuple[float, float, float, float],
+    *,
+    ceiling_height: float = 2.6,
+    seed: int = -1,
+) -> Scene:
+    """A hand-made scene (tests, demos): each box a dict with `lo`/`hi` corners (axis-aligned) or
+    `center`/`half` (+ optional `yaw`), a `category`, and optional `color` and `texture`.
+
+    Raises:
+      ValueError: for a box without a category or with non-positive extents (the box index is named).
+    """
+    b = _Builder()
+    for i, spec in enumerate(boxes):
+        if "category" not in spec:
+            raise ValueError(f"scene_from_boxes: box {i} has no 'category'")
+        cat = Category(spec["category"])
+        color = spec.get("color", CATEGORY_COLORS.get(cat, (0.5, 0.5, 0.5)))
+        if "lo" in spec:
+            lo, hi = np.asarray(spec["lo"], float), np.asarray(spec["hi"], float)
+            center, half = (lo + hi) / 2, (hi - lo) / 2
+        else:
+            center, half = np.asarray(spec["center"], float), np.asarray(spec["half"], float)
+        if np.any(half <= 0):
+            raise ValueError(f"scene_from_boxes: box {i} has non-positive extents {2 * half}")
+        b.add(
+            None,
+            None,
+            cat,
+            color,
+            spec.get("texture", TEXTURE_PLAIN),
+            yaw=spec.get("yaw", 0.0),
+            center=center,
+            half=half,
+        )
+    center, half, yaw, cat, color, tex = zip(*b.boxes)
+    return Scene(
+        seed=seed,
+        center=np.stack(center),
+        half=np.stack(half),
+        yaw=np.array(yaw),
+        category=np.array(cat, np.int32),
+        color=np.array(color, np.float64),
+        texture=np.array(tex, np.int32),
+        rooms=[tuple(float(v) for v in bounds)],
+        bounds=tuple(float(v) for v in bounds),
+        ceiling_height=float(ceiling_height),
+    )

@@ -1,0 +1,108 @@
+"""The collection driver: a tiny config runs, resumes without duplicates, and rejects bad configs."""
+
+import importlib.util
+import pathlib
+
+import pytest
+
+from navimaster_jax.data import collect as col
+from navimaster_jax.data import dataset as ds
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _tiny(n=2, **sources):
+    return {
+        "seed": 3,
+        "sources": sources or {"embodied_objectnav": n, "embodied_waypoints": 1, "embodied_affordance": n},
+        "embodied": {
+            "camera": {"width": 64, "height": 48, "hfov_deg": 90.0},
+            "scene": {"rows": 1, "cols": 2},
+            "episode": {"min_geodesic": 1.5},
+            "episodes_per_scene": 2,
+        },
+    }
+
+
+def test_collect_runs_and_resumes(tmp_path, capsys):
+    out = tmp_path / "emb"
+    s1 = col.collect(_tiny(2), str(out), progress=True)
+    assert s1.written == {"embodied_objectnav": 2, "embodied_waypoints": 1, "embodied_affordance": 2}
+    assert "moveto" in capsys.readouterr().out  # the action table is printed
+    trajs = list(ds.read_dataset(out))
+    assert len(trajs) == 5
+    assert {t.source for t in trajs} == {"embodied_sim", "embodied_affordance"}
+    for t in trajs:
+        assert t.steps[-1].action.type.name in ("STOP", "MOVETO")
+        assert all(s.depth is not None and "pose" in s.meta for s in t.steps)
+        assert "scene_seed" in t.meta and "target_category" in t.meta
+    aff = [t for t in trajs if t.source == "embodied_affordance"]
+    assert all(t.steps[0].target_mask is not None for t in aff)
+    steps_before = sum(len(t) for t in trajs)
+    assert sum(s1.by_action.values()) == steps_before
+
+    # Same config again: nothing new. A bigger count: only the missing episodes, and identical old ones.
+    assert col.collect(_tiny(2), str(out), progress=False).written == {}
+    s3 = col.collect(_tiny(3), str(out), progress=False)
+    assert s3.written == {"embodied_objectnav": 1, "embodied_affordance": 1}
+    keys = [(t.source, t.episode_id) for t in ds.read_dataset(out, load_images=False)]
+    assert len(keys) == len(set(keys)) == 7
+    # Determinism: a fresh directory collects the same episodes.
+    fresh = tmp_path / "again"
+    col.collect(_tiny(1, embodied_affordance=1), str(fresh), progress=False)
+    (a,) = ds.read_dataset(fresh)
+    b = next(t for t in ds.read_dataset(out) if t.episode_id == a.episode_id)
+    assert a.instruction == b.instruction and a.steps[0].action == b.steps[0].action
+
+
+def test_registration_is_one_line(tmp_path):
+    import numpy as np
+
+    from navimaster_jax.actions import Action, ActionType, Domain
+    from navimaster_jax.data.trajectory import Step, Trajectory
+
+    def toy(config, seed, start):
+        i = start
+        while True:
+            step = Step(image=np.zeros((4, 4, 3), np.uint8), action=Action(ActionType.NAVIGATE_HOME))
+            yield Trajectory("home", Domain.GUI, [step], "toy", col.episode_id("toy", i))
+            i += 1
+
+    col.SOURCES["toy"] = toy
+    try:
+        s = col.collect({"sources": {"toy": 3}}, str(tmp_path), progress=False)
+        assert s.written == {"toy": 3} and s.by_action == {"navigate_home": 3}
+        assert col.collect({"sources": {"toy": 4}}, str(tmp_path), progress=False).written == {"toy": 1}
+    finally:
+        del col.SOURCES["toy"]
+
+
+def test_bad_configs(tmp_path):
+    with pytest.raises(ValueError, match="unknown source 'nope'"):
+        col.collect({"sources": {"nope": 1}}, str(tmp_path))
+    bad = _tiny(1)
+    bad["embodied"]["camera"]["fov"] = 90
+    with pytest.raises(ValueError, match=r"config\.embodied\.camera: unknown key\(s\) \['fov'\]"):
+        col.embodied_settings(bad)
+    bad = _tiny(1)
+    bad["embodied"]["camera"]["width"] = 0
+    with pytest.raises(ValueError, match="width=0"):
+        col.embodied_settings(bad)
+    with pytest.raises(ValueError, match="no 'embodied' block"):
+        col.embodied_settings({"sources": {}})
+
+
+def test_quick_config_parses():
+    spec = importlib.util.spec_from_file_location("collect_cfg", ROOT / "configs" / "collect.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    quick = mod.get_config("quick")
+    sim, _epi, _per_scene, _attempts = col.embodied_settings(quick)
+    assert sim.camera.width == 320 and set(quick.sources) == {
+        "embodied_objectnav",
+        "embodied_waypoints",
+        "embodied_affordance",
+    }
+    assert mod.get_config("").embodied.camera.width >= 1280  # θd = 200 px needs frames ≥ 1280×720
+    with pytest.raises(ValueError, match="unknown arg"):
+        mod.get_config("huge")

@@ -104,3 +104,51 @@ def test_bad_inputs():
         get_rope_index(ids, image_token_id=O.IMG, image_grid_thw=np.array([[1, 4, 4]]), attention_mask=ids[:, :3])
     with pytest.raises(ValueError, match=r"\(B, L\)"):
         get_rope_index(ids[0], image_token_id=O.IMG)
+
+
+# ------------------------------------------------------------------ vision tower host indices (vision_index.py)
+
+
+def test_window_index_worked_example():
+    from navimaster_jax.models.vision_index import window_index
+
+    idx, cu = window_index(np.array([[1, 6, 8]]), merge=2, window_size=56, patch_size=14)
+    assert idx.tolist() == [0, 1, 4, 5, 2, 3, 6, 7, 8, 9, 10, 11]
+    assert cu.tolist() == [0, 16, 32, 40, 48]
+
+
+@settings(max_examples=25, deadline=None)
+@given(grids=st.lists(st.tuples(st.integers(1, 2), st.integers(1, 9).map(lambda x: 2 * x),
+                                st.integers(1, 9).map(lambda x: 2 * x)), min_size=1, max_size=3),
+       window=st.sampled_from([28, 56, 112]))
+def test_vision_indices_match_hf_and_layouts_are_exact(grids, window):
+    import torch
+    from transformers.vision_utils import (
+        get_vision_cu_seqlens,
+        get_vision_position_ids,
+        get_vision_window_index,
+    )
+
+    from navimaster_jax.models.config import from_hf_dict
+    from navimaster_jax.models.vision_index import rotary_positions, vision_inputs, window_index
+
+    g = np.array(grids)
+    tg = torch.from_numpy(g)
+    idx, cu = window_index(g, merge=2, window_size=window, patch_size=14)
+    ref_idx, ref_cu = get_vision_window_index(tg, spatial_merge_size=2, window_size=window, patch_size=14)
+    np.testing.assert_array_equal(idx, ref_idx.numpy())
+    np.testing.assert_array_equal(cu, ref_cu.numpy())
+    np.testing.assert_array_equal(rotary_positions(g, 2), get_vision_position_ids(tg, 2).numpy())
+    vcfg = O.config("qwen2_5_vl")
+    vcfg["vision_config"] = dict(vcfg["vision_config"], window_size=window)
+    vi = vision_inputs(g, from_hf_dict(vcfg).vision)
+    n = int((g[:, 0] * g[:, 1] * g[:, 2]).sum())
+    np.testing.assert_array_equal(np.sort(vi.window_index), np.arange(n // 4))
+    np.testing.assert_array_equal(vi.window_index[vi.reverse_index], np.arange(n // 4))
+    for layout, bounds in ((vi.full, get_vision_cu_seqlens(tg).numpy()), (vi.window, cu)):
+        seg_of_row = np.searchsorted(bounds[1:], np.arange(n), side="right")
+        # scatter then gather is the identity on real rows, and every block holds one segment only
+        np.testing.assert_array_equal(layout.gather.reshape(-1)[layout.scatter], np.arange(n))
+        assert layout.valid.sum() == n
+        blocks = seg_of_row[layout.gather]
+        assert (blocks == blocks[:, :1]).all()

@@ -17,13 +17,14 @@ from navimaster_jax.models.loading import WeightLoadError, export_hf, load_pretr
 from navimaster_jax.models.positions import decode_positions, get_rope_index
 from navimaster_jax.models.qwen2_5_vl import QwenVL
 from navimaster_jax.models.text import KVCache, init_cache
-from navimaster_jax.models.vision_index import VisionInputs, vision_inputs
+from navimaster_jax.models.vision_index import SegmentLayout, VisionInputs, vision_inputs
 
 __all__ = [
     "ConfigError",
     "KVCache",
     "ModelConfig",
     "QwenVL",
+    "SegmentLayout",
     "TextConfig",
     "VisionConfig",
     "VisionInputs",

@@ -60,9 +60,9 @@ class QwenVL(nnx.Module):
           (N_img, D) in the model dtype.
         """
         inputs = vision_inputs(np.asarray(grid_thw), self.config.vision)
-        if pixel_values.shape != (inputs.seg_full.size, self.config.vision.patch_dim):
+        if pixel_values.shape != (inputs.full.scatter.size, self.config.vision.patch_dim):
             raise ValueError(f"pixel_values shape {tuple(pixel_values.shape)} does not match grid_thw "
-                             f"(expects ({inputs.seg_full.size}, {self.config.vision.patch_dim}))")
+                             f"(expects ({inputs.full.scatter.size}, {self.config.vision.patch_dim}))")
         return self.visual(pixel_values, inputs)
 
     def embed(self, input_ids: jax.Array, image_embeds: jax.Array | None = None) -> jax.Array:

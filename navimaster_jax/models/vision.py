@@ -3,7 +3,7 @@
 Qwen2.5-VL blocks: RMSNorm (eps 1e-6), biased SwiGLU, window attention except in
 ``fullatt_block_indexes``; merger ln_q is RMSNorm. Qwen2-VL blocks: LayerNorm, QuickGELU fc1/fc2 MLP,
 full (per-frame) attention everywhere; merger ln_q is LayerNorm. Both: linear patch embedding over
-1176-wide rows, 2-D rotary applied in float32 over the whole head, non-causal block-diagonal attention
+1176-wide rows, 2-D rotary applied in float32 over the whole head, non-causal attention within segments (packed blocks)
 with a float32 softmax, merger Linear → erf GELU → Linear, then the reverse window permutation.
 
 The data-dependent indices come from :func:`vision_index.vision_inputs` on the host, so
@@ -18,7 +18,7 @@ from flax import nnx
 
 from navimaster_jax.models.config import ModelConfig
 from navimaster_jax.models.layers import Dense, LayerNorm, RMSNorm, masked_softmax, rotate_half
-from navimaster_jax.models.vision_index import VisionInputs
+from navimaster_jax.models.vision_index import SegmentLayout, VisionInputs
 
 VISION_EPS = 1e-6  # hard-coded in HF for every vision norm
 
@@ -31,18 +31,20 @@ class VisionAttention(nnx.Module):
         self.proj = Dense(width, width, bias=True, dtype=dtype, rngs=rngs)
         self.heads = heads
 
-    def __call__(self, x: jax.Array, cos: jax.Array, sin: jax.Array, seg: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array, cos: jax.Array, sin: jax.Array, seg: SegmentLayout) -> jax.Array:
         n, d = x.shape
         qkv = self.qkv(x).reshape(n, 3, self.heads, d // self.heads)  # rows [q | k | v], head-major
         q, k, v = qkv[:, 0], qkv[:, 1], qkv[:, 2]  # (N, H, hd)
         c, s = cos[:, None, :], sin[:, None, :]  # float32, broadcast over heads
         q = (q.astype(jnp.float32) * c + rotate_half(q.astype(jnp.float32)) * s).astype(x.dtype)
         k = (k.astype(jnp.float32) * c + rotate_half(k.astype(jnp.float32)) * s).astype(x.dtype)
+        gather = jnp.asarray(seg.gather)
+        qb, kb, vb = q[gather], k[gather], v[gather]  # (S, W, H, hd): one padded block per segment
         scale = (d // self.heads) ** -0.5
-        scores = jnp.einsum("qhd,khd->hqk", q, k, preferred_element_type=jnp.float32) * scale  # (H, N, N)
-        p = masked_softmax(scores, (seg[:, None] == seg[None, :])[None]).astype(x.dtype)
-        out = jnp.einsum("hqk,khd->qhd", p, v).reshape(n, d)
-        return self.proj(out)
+        scores = jnp.einsum("sqhd,skhd->shqk", qb, kb, preferred_element_type=jnp.float32) * scale
+        p = masked_softmax(scores, jnp.asarray(seg.valid)[:, None, None, :]).astype(x.dtype)
+        out = jnp.einsum("shqk,skhd->sqhd", p, vb).reshape(-1, d)  # (S·W, D), padding slots included
+        return self.proj(out[jnp.asarray(seg.scatter)])  # back to (N, D), padding dropped
 
 
 class VisionMLP(nnx.Module):
@@ -134,11 +136,9 @@ class VisionTower(nnx.Module):
         freqs = freqs.reshape(n, -1)
         emb = jnp.concatenate([freqs, freqs], -1)  # (N, hd)
         cos, sin = jnp.cos(emb), jnp.sin(emb)
-        seg_full = jnp.asarray(inputs.seg_full)
-        seg_win = jnp.asarray(inputs.seg_window)
         for i, blk in enumerate(self.blocks):
             full = (not self.windowed) or i in self.fullatt
-            x = blk(x, cos, sin, seg_full if full else seg_win)
+            x = blk(x, cos, sin, inputs.full if full else inputs.window)
         merged = self.merger(x)  # (N/4, out)
         if self.windowed:
             merged = merged[inputs.reverse_index]

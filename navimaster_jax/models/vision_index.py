@@ -6,9 +6,10 @@ of fixed-shape arrays (qwen2_5_vl.md §2 steps 2, 4, 6):
 * ``window_index`` (N/4,): merge-block permutation into window order (Qwen2.5-VL), identity for Qwen2-VL;
 * ``reverse_index`` (N/4,): its inverse (argsort), applied after the merger;
 * ``rot_pos`` (N, 2): [h, w] patch coordinates for the 2-D rotary, already in window order;
-* ``seg_full`` / ``seg_window`` (N,): segment id of every patch row (window order); attention is
-  block-diagonal over equal ids. Full-attention blocks use one segment per image frame, window blocks one
-  per non-empty window.
+* ``full`` / ``window``: :class:`SegmentLayout` of the attention segments (window order). Attention is
+  block-diagonal: full-attention blocks use one segment per image frame, window blocks one per non-empty
+  window. Each layout packs the segments into a padded (n_segments, max_len) gather so attention costs
+  Σ max_len² instead of N² (a 7B screenshot has ~4.8k patch rows but 256-row windows).
 """
 
 from __future__ import annotations
@@ -20,14 +21,26 @@ import numpy as np
 from navimaster_jax.models.config import VisionConfig
 
 
+class SegmentLayout(NamedTuple):
+    """Contiguous attention segments packed into padded blocks.
+
+    gather (S, W): row index of slot j of segment s (padding slots repeat the segment's first row);
+    valid (S, W): slot holds a real row; scatter (N,): flat slot (s·W + j) of every row.
+    """
+
+    gather: np.ndarray
+    valid: np.ndarray
+    scatter: np.ndarray
+
+
 class VisionInputs(NamedTuple):
-    """Index arrays for one vision forward (all int32, N = total patch rows)."""
+    """Index arrays for one vision forward (N = total patch rows)."""
 
     window_index: np.ndarray  # (N/4,)
     reverse_index: np.ndarray  # (N/4,)
     rot_pos: np.ndarray  # (N, 2)
-    seg_full: np.ndarray  # (N,)
-    seg_window: np.ndarray  # (N,)
+    full: SegmentLayout
+    window: SegmentLayout
 
 
 def check_grid(grid_thw: np.ndarray, merge: int) -> np.ndarray:
@@ -78,9 +91,16 @@ def window_index(grid_thw: np.ndarray, merge: int, window_size: int, patch_size:
     return np.concatenate(index), cu[keep]
 
 
-def _segments(cu: np.ndarray, n: int) -> np.ndarray:
-    """Segment id per row from cumulative boundaries [0, …, n]."""
-    return (np.searchsorted(cu[1:], np.arange(n), side="right")).astype(np.int32)
+def segment_layout(cu: np.ndarray) -> SegmentLayout:
+    """Pack the segments with cumulative boundaries cu = [0, …, N] (no empty segments) into blocks."""
+    starts, lens = cu[:-1], np.diff(cu)
+    width = int(lens.max())
+    slot = np.arange(width)[None, :]  # (1, W)
+    valid = slot < lens[:, None]  # (S, W)
+    gather = np.where(valid, starts[:, None] + slot, starts[:, None])
+    seg = np.repeat(np.arange(lens.size), lens)  # (N,)
+    scatter = seg * width + (np.arange(int(cu[-1])) - starts[seg])
+    return SegmentLayout(gather.astype(np.int32), valid, scatter.astype(np.int32))
 
 
 def vision_inputs(grid_thw: np.ndarray, cfg: VisionConfig) -> VisionInputs:
@@ -108,6 +128,6 @@ def vision_inputs(grid_thw: np.ndarray, cfg: VisionConfig) -> VisionInputs:
         window_index=widx.astype(np.int32),
         reverse_index=np.argsort(widx).astype(np.int32),
         rot_pos=pos[rows].astype(np.int32),
-        seg_full=_segments(cu_full, n),
-        seg_window=_segments(cu_win, n),
+        full=segment_layout(cu_full),
+        window=segment_layout(cu_win),
     )

@@ -187,15 +187,21 @@ class RewardConfig:
         return float(sum(self.lambdas))
 
     def params(self) -> RewardParams:
-        """The traced numbers as float32 arrays (θh = +inf when the gate is off)."""
-        f32 = np.float32
-        return RewardParams(
-            theta_d=jnp.asarray(self.theta_d, f32),
-            theta_h=jnp.asarray(np.inf if self.theta_h is None else self.theta_h, f32),
-            lambdas=jnp.asarray(self.lambdas, f32),
-            sparse_radius=jnp.asarray(self.sparse_radius, f32),
-            relative_threshold=jnp.asarray(self.relative_threshold, f32),
-        )
+        """The traced numbers as float32 arrays (θh = +inf when the gate is off); cached per config."""
+        return _params_of(self)
+
+
+@functools.lru_cache(maxsize=64)
+def _params_of(config: RewardConfig) -> RewardParams:
+    # Built once per (hashable, frozen) config: five host→device copies cost more than the kernel's math.
+    f32 = np.float32
+    return RewardParams(
+        theta_d=jnp.asarray(config.theta_d, f32),
+        theta_h=jnp.asarray(np.inf if config.theta_h is None else config.theta_h, f32),
+        lambdas=jnp.asarray(config.lambdas, f32),
+        sparse_radius=jnp.asarray(config.sparse_radius, f32),
+        relative_threshold=jnp.asarray(config.relative_threshold, f32),
+    )
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -336,7 +342,10 @@ def _rewards_multi_jit(pred, gt, params, thresholds, variant):
     field = VARIANTS[variant].threshold_field
 
     def at(threshold):
-        return _reward_grid(pred, gt, params._replace(**{field: threshold}), variant)
+        total, components = _reward_grid(pred, gt, params._replace(**{field: threshold}), variant)
+        # Only these depend on the threshold; broadcasting the other components K times would cost more
+        # memory traffic than the whole computation.
+        return total, {"grounding": components["grounding"]}
 
     return jax.vmap(at)(thresholds)
 
@@ -411,7 +420,8 @@ def compute_rewards_multi_threshold(
       theta_ds: (K,) thresholds, each > 0.
 
     Returns:
-      (total, components) with a leading K axis: (K, B, G).
+      (total, {"grounding": R_G}), both (K, B, G). The other components do not depend on the threshold:
+      take them from `compute_rewards`.
     """
     thresholds = np.asarray(theta_ds, dtype=np.float32)
     if thresholds.ndim != 1 or thresholds.size == 0 or not np.all(np.isfinite(thresholds) & (thresholds > 0)):

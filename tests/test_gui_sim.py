@@ -17,6 +17,7 @@ from navimaster_jax.envs.gui import (
     GuiSimulator,
     Task,
     generate_expert_trajectories,
+    replay,
     sample_task,
     swipe_direction,
 )
@@ -338,6 +339,15 @@ def test_bad_config_errors_name_the_field():
         )
     with pytest.raises(ValueError, match="kinds"):
         sample_task(np.random.default_rng(0), GuiSimulator(0, scale=0.25).world, kinds=("fly",))
+
+
+def test_replay_reproduces_the_episode(trajectories):
+    traj = trajectories[0]
+    sim, frames = replay(traj)
+    assert sim.task_success() and len(frames) == len(traj)
+    assert all(np.array_equal(f, s.image) for f, s in zip(frames[:-1], traj.steps[1:]))
+    with pytest.raises(ValueError, match="not a gui_sim trajectory"):
+        replay(dataclasses.replace(traj, meta={}))
 
 
 def test_task_round_trips_through_dict(trajectories):

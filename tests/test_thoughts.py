@@ -24,7 +24,7 @@ from navimaster_jax.actions import Action, ActionType, Domain
 from navimaster_jax.data import thoughts as th
 from navimaster_jax.data.annotate import draw_corner_label, draw_point_marker
 from navimaster_jax.data.trajectory import Step, Trajectory
-from navimaster_jax.envs.gui import generate_expert_trajectories
+from navimaster_jax.envs.gui import generate_expert_trajectories, replay
 
 KEY_ENV = "NAVIMASTER_TEST_CHAT_KEY"
 SECRET = "sk-test-0123456789abcdef-SECRET"
@@ -104,8 +104,9 @@ def test_gui_request_has_before_after_and_step_fields(gui_trajs):
     assert traj.meta["apps"][0] in req.text
     last = th.build_request(traj, len(traj) - 1)
     assert len(last.images) == 1 and last.text.endswith(th.NO_AFTER_NOTE)
-    final = np.zeros_like(traj.steps[0].image)
-    assert len(th.build_request(traj, len(traj) - 1, after_image=final).images) == 2
+    _, frames = replay(traj)  # the simulator rebuilds the final step's after-screenshot
+    final = th.build_request(traj, len(traj) - 1, after_image=frames[-1])
+    assert len(final.images) == 2 and np.array_equal(final.images[1], draw_corner_label(frames[-1], "after"))
     with pytest.raises(IndexError, match="step_index"):
         th.build_request(traj, len(traj))
 

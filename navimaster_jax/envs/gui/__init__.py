@@ -4,11 +4,12 @@ Public API:
   GuiSimulator(seed, resolution=(1080, 2400), scale=1.0, max_steps=30): reset(task) -> screenshot,
     step(action) -> StepOutput(screenshot, done, info), task_success(), screen (elements with boxes).
   Task, sample_task(rng, world, kinds=None), KINDS: what to do and when it is done.
-  ExpertSolver, solve(sim, task), generate_expert_trajectories(n, seed, ...) -> Iterator[Trajectory].
+  ExpertSolver, solve(sim, task), generate_expert_trajectories(n, seed, ...) -> Iterator[Trajectory],
+    replay(traj) -> (sim, frames after each step; the last one is the final step's "after" image).
   Geometry, RESOLUTIONS: the pixel frame (dp layout, scale factor).
 """
 
-from navimaster_jax.envs.gui.expert import Decision, ExpertSolver, generate_expert_trajectories, solve
+from navimaster_jax.envs.gui.expert import Decision, ExpertSolver, generate_expert_trajectories, replay, solve
 from navimaster_jax.envs.gui.layout import RESOLUTIONS, Element, Geometry, Route, Screen
 from navimaster_jax.envs.gui.simulator import GuiSimulator, StepOutput, swipe_direction
 from navimaster_jax.envs.gui.tasks import KINDS, Task, sample_task
@@ -29,6 +30,7 @@ __all__ = [
     "WorldState",
     "generate_expert_trajectories",
     "make_world",
+    "replay",
     "sample_task",
     "solve",
     "swipe_direction",

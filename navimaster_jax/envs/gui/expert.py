@@ -315,3 +315,26 @@ def generate_expert_trajectories(
             "use_open_app": use_open_app,
         }
         yield Trajectory(task.instruction, Domain.GUI, steps, "gui_sim", f"{seed}-{k}", meta)
+
+
+def replay(traj: Trajectory) -> tuple[GuiSimulator, list[np.ndarray]]:
+    """Rebuilds the simulator of a `gui_sim` trajectory and replays its actions.
+
+    Args:
+      traj: a trajectory from `generate_expert_trajectories` (its meta holds sim_seed, image_size, task).
+
+    Returns:
+      (the simulator after the last action, the screenshot after each step). The last frame is the
+      "after" image of the final step, which the trajectory itself does not store.
+    """
+    try:
+        w, h = traj.meta["image_size"]
+        sim = GuiSimulator(int(traj.meta["sim_seed"]), (int(w), int(h)))
+        task = Task.from_dict(traj.meta["task"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(
+            f"trajectory {traj.episode_id!r} is not a gui_sim trajectory: meta lacks {e}"
+        ) from None
+    sim.reset(task)
+    frames = [sim.step(s.action).screenshot for s in traj.steps]
+    return sim, frames

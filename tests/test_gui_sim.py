@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from navimaster_jax.actions import Action, ActionType, Direction, Domain
+from navimaster_jax.actions import Action, ActionType, Direction, Domain, direction_from_swipe
 from navimaster_jax.envs.gui import (
     KINDS,
     ExpertSolver,
@@ -19,7 +19,6 @@ from navimaster_jax.envs.gui import (
     generate_expert_trajectories,
     replay,
     sample_task,
-    swipe_direction,
 )
 from navimaster_jax.envs.gui.apps.calculator import evaluate
 
@@ -103,7 +102,7 @@ def test_boxes_points_and_meta(trajectories):
             else:
                 assert s.target_box is None
             if a.type == ActionType.SCROLL:
-                assert a.end_point is not None and a.direction == swipe_direction(a.point, a.end_point)
+                assert a.end_point is not None and a.direction == direction_from_swipe(a.point, a.end_point)
             if a.type in (ActionType.INPUT_TEXT, ActionType.OPEN_APP):
                 assert a.text
             assert s.meta["step_instruction"] and "screen_id" in s.meta
@@ -210,7 +209,7 @@ def test_scroll_follows_content_direction_convention():
     top_y = sim.screen.find(first).box[1]
     # finger moves up (start_y > end_y): content direction DOWN, the list moves up
     start, end = (x, region.box[3] - 5), (x, region.box[1] + 40)
-    assert swipe_direction(start, end) == Direction.DOWN
+    assert direction_from_swipe(start, end) == Direction.DOWN
     sim.step(Action(ActionType.SCROLL, point=start, end_point=end, direction=Direction.DOWN))
     assert sim.scroll_offset("files/main") == pytest.approx(min(start[1] - end[1], region.max_offset))
     moved = sim.screen.find(first)

@@ -11,7 +11,7 @@ Public API:
 
 from navimaster_jax.envs.gui.expert import Decision, ExpertSolver, generate_expert_trajectories, replay, solve
 from navimaster_jax.envs.gui.layout import RESOLUTIONS, Element, Geometry, Route, Screen
-from navimaster_jax.envs.gui.simulator import GuiSimulator, StepOutput, swipe_direction
+from navimaster_jax.envs.gui.simulator import GuiSimulator, StepOutput
 from navimaster_jax.envs.gui.tasks import KINDS, Task, sample_task
 from navimaster_jax.envs.gui.world import WorldState, make_world
 
@@ -33,5 +33,4 @@ __all__ = [
     "replay",
     "sample_task",
     "solve",
-    "swipe_direction",
 ]

@@ -25,7 +25,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from navimaster_jax.actions import Action, ActionType, Direction
+from navimaster_jax.actions import Action, ActionType, Direction, direction_from_swipe
 from navimaster_jax.envs.gui import tasks as tasks_lib
 from navimaster_jax.envs.gui.apps import build_screen
 from navimaster_jax.envs.gui.apps.common import keyboard_box
@@ -48,16 +48,6 @@ class StepOutput(NamedTuple):
     screenshot: np.ndarray
     done: bool
     info: dict[str, Any]
-
-
-def swipe_direction(start: tuple[float, float], end: tuple[float, float]) -> Direction:
-    """Content direction of a finger swipe: dominant axis; finger up → DOWN, finger left → RIGHT."""
-    dx, dy = end[0] - start[0], end[1] - start[1]
-    if dx == 0 and dy == 0:
-        return Direction.NONE
-    if abs(dy) >= abs(dx):
-        return Direction.DOWN if dy < 0 else Direction.UP
-    return Direction.RIGHT if dx < 0 else Direction.LEFT
 
 
 class GuiSimulator:
@@ -313,7 +303,7 @@ class GuiSimulator:
                 return None
             dx = action.end_point[0] - action.point[0]
             dy = action.end_point[1] - action.point[1]
-            direction = swipe_direction(action.point, action.end_point)
+            direction = direction_from_swipe(action.point, action.end_point)
             if max(abs(dx), abs(dy)) < self.geometry.dp(8):
                 return None  # a tap-length swipe scrolls nothing
         else:

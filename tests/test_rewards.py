@@ -615,3 +615,22 @@ def test_bad_inputs_raise_naming_the_field():
         compute_rewards(dict(inp._asdict()), RewardConfig())
     with pytest.raises(ValueError, match="theta_ds"):
         compute_rewards_multi_threshold(inp, RewardConfig(), np.array([100.0, 0.0]))
+
+
+def test_reward_metrics_average_live_slots_per_domain():
+    inp = click_batch([0.0, 100.0, 300.0, 0.0, 50.0, 50.0, 10.0])  # 7 live slots, 5 padding
+    inp = inp._replace(domain=np.array([0, 1, 1, 0], np.int32), pred_type=inp.pred_type.copy())
+    inp.pred_type[0, 2] = int(ActionType.STOP)  # wrong type: live but not measured
+    total, comp = compute_rewards(inp, RewardConfig())
+    m = rewards.reward_metrics(total, comp, inp)
+    live = inp.valid & inp.prompt_valid[:, None]
+    g = np.asarray(comp["grounding"])
+    assert m["reward/total"] == pytest.approx(float(np.asarray(total)[live].mean()))
+    assert m["reward/grounding"] == pytest.approx(float(g[live].mean()))
+    gui = live & (inp.domain[:, None] == 0)
+    assert m["reward/grounding/gui"] == pytest.approx(float(g[gui].mean()))
+    measured = live.copy()
+    measured[0, 2] = False
+    assert m["reward/distance"] == pytest.approx(float(np.asarray(comp["distance"])[measured].mean()))
+    assert m["reward/measured_fraction"] == pytest.approx(6 / 7)
+    assert m["reward/type"] == pytest.approx(6 / 7)

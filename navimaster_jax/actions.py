@@ -11,8 +11,9 @@ Three parts, one vocabulary:
   * `Action`, validated on construction, and its JSON: `to_dict` / `to_answer` (the prompts' answer
     element and `[...]` list), `from_dict` (trusted records; raises naming the field), `to_json` / `from_json`.
   * `parse_response`: model text → ParsedResponse(status, action, think, answer). Never raises: a malformed
-    response is a status, not an error. The hot path of the reward, so it is written for speed (str.find
-    for the tags, one C-scanner call for the JSON, no validation repeated in Action's constructor).
+    response is a status, not an error. The hot path of the reward, so it is written for speed: str.find
+    for the tags; answers printed exactly as the prompts' examples (integer points, argument-free actions)
+    skip JSON, others take one C-scanner call; Action's constructor checks are not repeated.
   * `encode_batch` / `encode_responses`: parsed rollouts + RewardTargets → RewardInputs, numpy [B, G].
 """
 
@@ -586,6 +587,22 @@ _tuple_new = tuple.__new__
 _ANSWER_OPEN = re.compile(r"\s*<answer>")  # matched at one position only; \s as in the public reward
 _NO_TAGS = ParsedResponse(ParseStatus.NO_TAGS, None, None, None)
 
+# Fast paths for the prompts' canonical answers, exactly as the examples print them; each gives the same
+# result as the JSON path (tested), at about half the cost. Argument-free answers are looked up whole.
+_BARE_ANSWERS: dict[str, Action] = {
+    f'[{{"action": "{n}"}}]': a for n, t in _NAME_TO_TYPE.items() if (a := _BARE_ACTIONS.get(t)) is not None
+}
+# click / long_press / moveto with integer pixels. No leading zeros and no "-0" (JSON's int 0 has no sign),
+# at most 15 digits, so float(digits) equals float(int(digits)) exactly.
+_CANONICAL_INT = r"(0|-?[1-9][0-9]{0,14})"
+_CANONICAL_POINT = re.compile(
+    r'\[\{"action": "(click|long_press|moveto)", "point": \['
+    + _CANONICAL_INT
+    + ", "
+    + _CANONICAL_INT
+    + r"\]\}\]"
+)
+
 
 def parse_response(text: str) -> ParsedResponse:
     """Parses `<think>…</think> <answer>[{JSON}]</answer>` into an Action. Never raises.
@@ -647,6 +664,20 @@ def parse_response(text: str) -> ParsedResponse:
     # A JSON list starts with "[" and ends with "]": reject the rest before json raises (~1.5 µs per raise).
     if answer[:1] != "[" or answer[-1:] != "]":
         return _tuple_new(ParsedResponse, (ParseStatus.BAD_JSON, None, think, answer))
+    bare = _BARE_ANSWERS.get(answer)
+    if bare is not None:
+        return _tuple_new(ParsedResponse, (_OK, bare, think, answer))
+    m = _CANONICAL_POINT.fullmatch(answer)
+    if m is not None:
+        name, x, y = m.groups()
+        act = _new(Action)
+        ad = act.__dict__
+        ad["type"] = _NAME_TO_TYPE[name]
+        ad["point"] = (float(x), float(y))
+        ad["end_point"] = None
+        ad["direction"] = _NONE
+        ad["text"] = None
+        return _tuple_new(ParsedResponse, (_OK, act, think, answer))
     try:
         obj, end = _scan_once(answer, 0)
     except (StopIteration, ValueError, RecursionError):  # ValueError includes _Constant, the digits limit

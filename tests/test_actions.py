@@ -293,6 +293,45 @@ def test_parse_values() -> None:
     assert parse_response(later).think == "a</think> b"  # as the public regex's lazy group
 
 
+def _json_path(answer: str) -> Action | None:
+    """The general decoder on the same answer (what parse_response does when no fast path applies)."""
+    from navimaster_jax.actions import _decode_element
+
+    out = _decode_element(json.loads(answer)[0], False)
+    return out if isinstance(out, Action) else None
+
+
+@fast(400)
+@given(
+    st.sampled_from(["click", "long_press", "moveto"]),
+    st.one_of(st.integers(-(10**17), 10**17), st.sampled_from([0, -1, 10**15 - 1, 10**15, -(10**15)])),
+    st.integers(-5000, 5000),
+    st.sampled_from(["{x}", "-0", "0{x}"]),
+)
+def test_canonical_fast_path_equals_json_path(name: str, x: int, y: int, xform: str) -> None:
+    xs = xform.format(x=abs(x)) if xform != "{x}" else str(x)
+    answer = f'[{{"action": "{name}", "point": [{xs}, {y}]}}]'
+    r = parse_response(wrap(answer))
+    try:
+        want = _json_path(answer)
+    except ValueError:  # "0123" is not JSON
+        assert r.status is BAD_JSON
+        return
+    assert r.status is OK and same(r.action, want)
+    assert all(type(v) is float for v in r.action.point)
+
+
+@pytest.mark.parametrize("name", [*ACTION_NAMES.values(), "turn_back"])
+def test_bare_fast_path_equals_json_path(name: str) -> None:
+    answer = f'[{{"action": "{name}"}}]'
+    r = parse_response(wrap(answer))
+    try:
+        want = _json_path(answer)
+    except Exception:
+        want = None
+    assert r.action == want and (r.status is OK) == (want is not None)
+
+
 @pytest.mark.parametrize("bad", [None, 5, b"<think>x</think><answer>[]</answer>", ["<think>"], 3.5])
 def test_non_str_input_is_no_tags(bad) -> None:
     assert parse_response(bad) == ParsedResponse(NO_TAGS, None, None, None)

@@ -24,7 +24,13 @@ from navimaster_jax.envs.embodied.camera import (
     project,
     world_to_camera,
 )
-from navimaster_jax.envs.embodied.scene import SceneConfig, generate_scene
+from navimaster_jax.envs.embodied.scene import (
+    Category,
+    SceneConfig,
+    generate_scene,
+    scene_from_boxes,
+    segment_clear,
+)
 from navimaster_jax.envs.embodied.simulator import ProceduralSimulator, SimConfig
 
 CAM = CameraConfig(width=64, height=48, hfov_deg=90.0, camera_height=1.25, base_pitch_deg=25.0)
@@ -136,3 +142,18 @@ def test_turns_bring_point_behind_into_view(sim):
     steps = collect_visual_target_steps(sim, np.stack([a, a]), look_at=np.array([a[0], 1.0, a[1] - 3.0]))
     assert [s.action.type for s in steps] == [ActionType.TURN_AROUND, ActionType.STOP]
     assert sim.step(Action(ActionType.STOP)) is not None and sim.done
+
+
+def test_hidden_waypoint_is_reached_through_a_visible_detour():
+    # A tall screen between the agent (facing +z) and its waypoint; the path has to go around it.
+    screen = {"lo": (0.4, 0.0, 2.0), "hi": (2.2, 2.0, 2.2), "category": Category.WALL}
+    scene = scene_from_boxes([screen], bounds=(0, 0, 4, 5))
+    sim = ProceduralSimulator(SimConfig(camera=CAM))
+    s0, s1 = np.array([1.0, 1.0]), np.array([1.0, 3.2])
+    eye = np.array([1.0, CAM.camera_height, 1.0])
+    assert not segment_clear(scene, eye, [1.0, 0.0, 3.2]) and segment_clear(scene, eye, [3.0, 0.0, 2.0])
+    sim.reset(scene, sim.base_pose(*s0, 0.0))
+    steps = collect_visual_target_steps(sim, np.stack([s0, s1]))
+    moves = [s for s in steps if s.action.type == ActionType.MOVETO]
+    assert len(moves) >= 2  # a detour first, then the waypoint
+    assert np.linalg.norm([sim.pose.x - s1[0], sim.pose.z - s1[1]]) < 0.3

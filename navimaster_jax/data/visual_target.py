@@ -12,8 +12,9 @@ For waypoint s_{k+1}, seen from the agent's current pose:
 Departures, each needed to make the recorded actions reproduce the path:
   * the agent's pose after each moveto comes from the simulator (not the ideal s_{k+1}), so projection
     errors do not accumulate and the trajectory replays exactly;
-  * a waypoint hidden behind an obstacle (the pixel's depth disagrees with w') is replaced by the farthest
-    visible point of the path toward it; waypoints closer than `min_move` are skipped;
+  * a waypoint hidden behind an obstacle (the pixel's depth disagrees with w') is first approached through
+    the farthest point of the path toward it that the camera can see (turning / looking down as needed);
+    waypoints closer than `min_move` are skipped;
   * with `look_at` (ObjectNav), before the stop the agent turns until that 3-D point is in view.
 """
 
@@ -28,7 +29,7 @@ from navimaster_jax.actions import Action, ActionType, Domain
 from navimaster_jax.data.trajectory import Step, Trajectory
 from navimaster_jax.envs.embodied.camera import CameraConfig, Pose, project, world_to_camera
 from navimaster_jax.envs.embodied.navgrid import path_length, resample_path
-from navimaster_jax.envs.embodied.scene import Category
+from navimaster_jax.envs.embodied.scene import Category, segment_clear
 from navimaster_jax.envs.embodied.simulator import Observation, Simulator
 
 
@@ -158,24 +159,23 @@ def collect_visual_target_steps(
     rec = _Recorder(sim)
     wps = np.asarray(waypoints, float)
     for k in range(1, len(wps)):
-        target = wps[k]
+        goal, detouring = wps[k], False
         for _detour in range(cfg.max_detours + 1):
             here = np.array([rec.obs.pose.x, rec.obs.pose.z])
-            if np.linalg.norm(target - here) < cfg.min_move:
-                break
-            px = rec.bring_into_view(_floor(target), k, cfg)
-            goal, final = target, True
-            if not rec.visible(_floor(target), px, cfg):
-                goal, px = _visible_point_toward(rec, here, target, cfg)
-                final = False
+            if np.linalg.norm(goal - here) < cfg.min_move:
+                if not detouring:
+                    break
+                goal, detouring = wps[k], False
+                continue
+            px = rec.bring_into_view(_floor(goal), k, cfg)
+            if not rec.visible(_floor(goal), px, cfg):
+                goal, detouring = _unoccluded_point_toward(rec, here, wps[k], cfg), True
+                continue
             point = (float(int(px[0])), float(int(px[1])))  # integer pixels, as the public data stores
-            rec.do(
-                Action(ActionType.MOVETO, point=point),
-                waypoint=k,
-                target_world=[float(goal[0]), float(goal[1])],
-            )
-            if final:
+            rec.do(Action(ActionType.MOVETO, point=point), waypoint=k, target_world=[float(goal[0]), float(goal[1])])
+            if not detouring:
                 break
+            goal, detouring = wps[k], False
         else:
             raise TrajectoryCollectionError(f"waypoint {k} stays hidden after {cfg.max_detours} detours")
     if look_at is not None:
@@ -187,20 +187,25 @@ def collect_visual_target_steps(
     return rec.steps
 
 
-def _visible_point_toward(rec: _Recorder, here, target, cfg: VisualTargetConfig):
-    """The farthest point of the navigable path here→target that is in the image and unoccluded."""
+def _unoccluded_point_toward(rec: _Recorder, here, target, cfg: VisualTargetConfig) -> np.ndarray:
+    """The farthest point of the navigable path here→target with a clear line of sight from the camera.
+
+    Occlusion is tested geometrically when the simulator exposes its `scene` (ProceduralSimulator);
+    otherwise the path's midpoint is used, and the depth check at moveto time decides again.
+    """
     path = rec.sim.shortest_path(here, target)
-    cam = rec.sim.camera
-    total = path_length(path)
     dense = resample_path(path, 0.1)
+    scene = getattr(rec.sim, "scene", None)
+    if scene is None:
+        return dense[len(dense) // 2]
+    eye = np.array([rec.obs.pose.x, rec.sim.camera.camera_height, rec.obs.pose.z])
     for p in dense[::-1]:
         if np.linalg.norm(p - here) < cfg.min_move:
             break
-        a, px = view_action(_floor(p), rec.obs.pose, cam)
-        if a is None and rec.visible(_floor(p), px, cfg):
-            return p, px
+        if segment_clear(scene, eye, _floor(p)):
+            return p
     raise TrajectoryCollectionError(
-        f"no visible point on the {total:.2f} m path toward {tuple(np.round(target, 2))}"
+        f"no unoccluded point on the {path_length(path):.2f} m path toward {tuple(np.round(target, 2))}"
     )
 
 

@@ -373,3 +373,25 @@ def scene_from_boxes(
         bounds=tuple(float(v) for v in bounds),
         ceiling_height=float(ceiling_height),
     )
+
+
+def segment_clear(scene: Scene, a, b, margin: float = 0.02) -> bool:
+    """Whether the 3-D segment a→b crosses no box (slab test in NumPy; the renderer's maths, one ray).
+
+    The last `margin` metres before b are not tested, so a floor point right next to furniture counts as
+    visible when nothing else is in the way.
+    """
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    length = float(np.linalg.norm(b - a))
+    if length <= margin:
+        return True
+    d = (b - a) / length
+    c, s = np.cos(scene.yaw), np.sin(scene.yaw)  # (N,)
+    rel = a[None, :] - scene.center  # (N, 3)
+    ol = np.stack([rel[:, 0] * c - rel[:, 2] * s, rel[:, 1], rel[:, 0] * s + rel[:, 2] * c], -1)
+    dl = np.stack([d[0] * c - d[2] * s, np.full_like(c, d[1]), d[0] * s + d[2] * c], -1)
+    dl = np.where(np.abs(dl) < 1e-9, 1e-9, dl)
+    t1, t2 = (-scene.half - ol) / dl, (scene.half - ol) / dl
+    tmin, tmax = np.max(np.minimum(t1, t2), -1), np.min(np.maximum(t1, t2), -1)
+    hit = (tmax >= np.maximum(tmin, 0.0)) & (tmin < length - margin)
+    return not bool(np.any(hit))

@@ -23,6 +23,7 @@ from PIL import Image
 from navimaster_jax.actions import Action, ActionType, Domain
 from navimaster_jax.data import thoughts as th
 from navimaster_jax.data.annotate import draw_corner_label, draw_point_marker
+from navimaster_jax.data.dataset import DatasetWriter, read_dataset
 from navimaster_jax.data.trajectory import Step, Trajectory
 from navimaster_jax.envs.gui import generate_expert_trajectories, replay
 
@@ -157,6 +158,12 @@ def test_policy_generator_calls_generate_fn_with_messages_and_images(gui_trajs):
     content = messages[0]["content"]
     assert [c["type"] for c in content] == ["image", "image", "text"] and len(images) == 2
     assert traj.instruction in content[-1]["text"]
+    gen.generate(traj, len(traj) - 1)
+    assert len(calls[-1][1]) == 1  # last step, no final frame: before only
+    th.PolicyThoughtGenerator(fake, final_frame_fn=th.gui_sim_final_frame).generate(traj, len(traj) - 1)
+    assert len(calls[-1][1]) == 2 and np.array_equal(
+        calls[-1][1][1], draw_corner_label(replay(traj)[1][-1], "after")
+    )
     with pytest.raises(TypeError, match="expected str"):
         th.PolicyThoughtGenerator(lambda m, i: 3).generate(traj, 0)
     with pytest.raises(TypeError, match="callable"):
@@ -264,8 +271,9 @@ def client_env(server, tmp_path, monkeypatch):
             backoff_base_s=0.01,
             backoff_max_s=2.0,
         )
+        final_frame_fn = kw.pop("final_frame_fn", None)
         cfg.update(kw)
-        return th.OpenAIChatThoughtGenerator(th.OpenAIChatConfig(**cfg))
+        return th.OpenAIChatThoughtGenerator(th.OpenAIChatConfig(**cfg), final_frame_fn=final_frame_fn)
 
     return make
 
@@ -380,3 +388,24 @@ def test_config_validation_names_the_field_and_never_echoes_a_key(tmp_path):
     body = {"model": "a", "messages": [], "max_tokens": 1, "temperature": 0.0}
     assert th.request_hash(body) == th.request_hash(dict(reversed(body.items())))
     assert th.request_hash(body) != th.request_hash({**body, "model": "b"})
+
+
+def test_annotate_dataset_is_resumable_and_uses_the_final_frame(server, client_env, gui_trajs, tmp_path):
+    src, dst = tmp_path / "src", tmp_path / "dst"
+    with DatasetWriter(src) as w:
+        for t in gui_trajs[:2]:
+            w.append(t)
+    counts = th.annotate_dataset(th.TemplateThoughtGenerator(), src, dst)
+    assert counts == {"written": 2, "skipped_existing": 0}
+    stored = list(read_dataset(dst))
+    assert all(s.thought for t in stored for s in t.steps)
+    assert th.annotate_dataset(th.TemplateThoughtGenerator(), src, dst) == {
+        "written": 0,
+        "skipped_existing": 2,
+    }
+    # the client, with the simulator's final frame as the last step's after-screenshot
+    gen = client_env(final_frame_fn=th.gui_sim_final_frame)
+    th.annotate_dataset(gen, src, tmp_path / "dst2", window=1)
+    n_steps = sum(len(t) for t in gui_trajs[:2])
+    assert len(server.requests) == n_steps
+    assert all(len(r["body"]["messages"][0]["content"]) == 3 for r in server.requests)  # text, before, after

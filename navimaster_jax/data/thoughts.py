@@ -14,8 +14,10 @@ moveto steps the target marked "Next point"), the action and, for GUI steps only
   the sampler), and `OpenAIChatThoughtGenerator` (an OpenAI-compatible chat-completions client on the
   standard library: bounded concurrency, retries with backoff, a request-hash disk cache, resumable runs).
 
-The GUI "after" image of the last step is the final screenshot, which a Trajectory does not store: pass
-it as `after_image` or the prompt says the step has no after screenshot.
+The GUI "after" image of the last step is the final screenshot, which a Trajectory does not store: give
+the generators a `final_frame_fn(trajectory) -> image | None` (for simulator data `gui_sim_final_frame`,
+which replays the episode), or the prompt says the step has no after screenshot. `annotate_dataset` runs
+a generator over a dataset directory into another one, resumably.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ from PIL import Image
 
 from navimaster_jax.actions import Action, ActionType, Domain
 from navimaster_jax.data.annotate import draw_corner_label, draw_point_marker
+from navimaster_jax.data.dataset import DatasetWriter, read_dataset
 from navimaster_jax.data.trajectory import Trajectory
 
 # Appendix A, "Embodied Thought Generation Prompt" (the action list and notices as the paper gives them).
@@ -223,6 +226,24 @@ class ThoughtGenerator(abc.ABC):
         return list(self.iter_annotate(trajectories))
 
 
+FinalFrameFn = Callable[[Trajectory], "np.ndarray | None"]
+
+
+def _final_frame(fn: FinalFrameFn | None, traj: Trajectory, step_index: int) -> np.ndarray | None:
+    if fn is None or traj.domain != Domain.GUI or step_index != len(traj.steps) - 1:
+        return None
+    return fn(traj)
+
+
+def gui_sim_final_frame(traj: Trajectory) -> np.ndarray | None:
+    """The final screenshot of a `gui_sim` trajectory (rebuilt by replaying it), None for other sources."""
+    if traj.source != "gui_sim":
+        return None
+    from navimaster_jax.envs.gui.expert import replay  # the simulator loads only when asked for
+
+    return replay(traj)[1][-1]
+
+
 def with_thoughts(traj: Trajectory, thoughts: Sequence[str]) -> Trajectory:
     """A copy of `traj` whose steps carry `thoughts` (images are shared, not copied)."""
     if len(thoughts) != len(traj.steps):
@@ -239,15 +260,21 @@ class PolicyThoughtGenerator(ThoughtGenerator):
     Args:
       generate_fn: receives `policy_messages(request)` and the list of annotated images (uint8 arrays, in
         the order of the image placeholders) and returns the generated text.
+      final_frame_fn: the GUI screenshot after a trajectory's last action, or None (see module docstring).
     """
 
-    def __init__(self, generate_fn: Callable[[list[dict[str, Any]], list[np.ndarray]], str]):
+    def __init__(
+        self,
+        generate_fn: Callable[[list[dict[str, Any]], list[np.ndarray]], str],
+        final_frame_fn: FinalFrameFn | None = None,
+    ):
         if not callable(generate_fn):
             raise TypeError("PolicyThoughtGenerator: generate_fn must be callable")
         self.generate_fn = generate_fn
+        self.final_frame_fn = final_frame_fn
 
     def generate(self, trajectory: Trajectory, step_index: int) -> str:
-        req = build_request(trajectory, step_index)
+        req = build_request(trajectory, step_index, _final_frame(self.final_frame_fn, trajectory, step_index))
         out = self.generate_fn(policy_messages(req), list(req.images))
         if not isinstance(out, str):
             raise TypeError(
@@ -480,10 +507,12 @@ class OpenAIChatThoughtGenerator(ThoughtGenerator):
 
     Args:
       config: the OpenAIChatConfig.
+      final_frame_fn: the GUI screenshot after a trajectory's last action, or None (see module docstring).
     """
 
-    def __init__(self, config: OpenAIChatConfig):
+    def __init__(self, config: OpenAIChatConfig, final_frame_fn: FinalFrameFn | None = None):
         self.config = config
+        self.final_frame_fn = final_frame_fn
         self._slots = threading.BoundedSemaphore(config.max_concurrency)
         self._lock = threading.Lock()
         self.stats = {"http_calls": 0, "retries": 0, "cache_hits": 0, "generated": 0}
@@ -509,8 +538,10 @@ class OpenAIChatThoughtGenerator(ThoughtGenerator):
             "temperature": c.temperature,
         }
 
-    def generate(self, trajectory: Trajectory, step_index: int, after_image: np.ndarray | None = None) -> str:
-        return self.complete(build_request(trajectory, step_index, after_image))
+    def generate(self, trajectory: Trajectory, step_index: int) -> str:
+        return self.complete(
+            build_request(trajectory, step_index, _final_frame(self.final_frame_fn, trajectory, step_index))
+        )
 
     def complete(self, request: ThoughtRequest) -> str:
         """The thought of one request: from the cache, else from the endpoint (then cached).
@@ -666,3 +697,37 @@ def _parse_reply(payload: bytes, url: str, key: str | None) -> str:
     if not thought:
         raise ThoughtGenerationError(f"chat completion at {url}: empty thought")
     return thought
+
+
+def annotate_dataset(
+    generator: ThoughtGenerator, in_dir: str | os.PathLike, out_dir: str | os.PathLike, **iter_kw: Any
+) -> dict[str, int]:
+    """Writes every trajectory of dataset `in_dir` with thoughts into dataset `out_dir`, resumably.
+
+    Trajectories already in `out_dir` are skipped, so a killed run continues where it stopped; with the
+    OpenAI generator the request cache also makes the steps of a half-finished trajectory free.
+
+    Args:
+      generator: any ThoughtGenerator.
+      in_dir: source dataset directory (data/dataset.py format).
+      out_dir: destination dataset directory (created if missing).
+      **iter_kw: passed to `generator.iter_annotate` (e.g. progress_path=, window= for the OpenAI client).
+
+    Returns:
+      {"written": n, "skipped_existing": m}.
+    """
+    counts = {"written": 0, "skipped_existing": 0}
+    with DatasetWriter(out_dir) as writer:
+        done = writer.keys()
+
+        def todo() -> Iterator[Trajectory]:
+            for traj in read_dataset(in_dir):
+                if (traj.source, traj.episode_id) in done:
+                    counts["skipped_existing"] += 1
+                    continue
+                yield traj
+
+        for traj in generator.iter_annotate(todo(), **iter_kw):
+            writer.append(traj)
+            counts["written"] += 1
+    return counts

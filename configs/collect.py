@@ -3,11 +3,12 @@ r"""Trajectory collection from the procedural embodied simulator (and, once regi
     python experiments/collect_trajectories.py --config=configs/collect.py --out=data/embodied
     python experiments/collect_trajectories.py --config=configs/collect.py:quick --out=/tmp/emb_quick
 
-The default collects 2000 ObjectNav, 500 waypoint-following and 2000 affordance episodes at 1280×720
-(the paper's θd = 200 px is defined on frames of at least 1280×720); expect roughly 0.3–0.5 s per frame on
-a 2-core CPU. `quick` collects 3 episodes per source at 320×180 in well under a minute. Rerunning the same
-command resumes: episodes already in --out are skipped, never duplicated. At the end a table of step counts
-per action type is printed.
+The default collects 1000 ObjectNav, 250 waypoint-following and 1000 affordance episodes at 1280×720
+(the paper's θd = 200 px is defined on frames of at least 1280×720). Measured on the 2-core CPU: 8 episodes
+(42 steps) in 24 s, i.e. ≈3 s per episode, ≈2 h for the default; the dataset stores float32 .npy depth,
+≈3.6 MB per step, so the default (≈12k steps) needs ≈45 GB of disk. `quick` collects 3 episodes per
+source at 320×180 in about 10 s. Rerunning the same command resumes: episodes already in --out are
+skipped, never duplicated. At the end a table of step counts per action type is printed.
 
 Overrides: `--config.sources.embodied_affordance=100`, `--config.embodied.camera.width=1920`,
 `--config.embodied.episode.step_length=1.0`, `--config.seed=1`.
@@ -26,9 +27,9 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     n = 3 if quick else None
     c.sources = ml_collections.ConfigDict(
         {
-            "embodied_objectnav": n or 2000,
-            "embodied_waypoints": n or 500,
-            "embodied_affordance": n or 2000,
+            "embodied_objectnav": n or 1000,
+            "embodied_waypoints": n or 250,
+            "embodied_affordance": n or 1000,
         }
     )
     c.embodied = ml_collections.ConfigDict()

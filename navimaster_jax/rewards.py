@@ -14,6 +14,10 @@ Departures from the public code (official_code.md §2.5), on purpose:
     not reproduced.
   * look_down earns grounding 1 when the type matches (the public code gives it 0, an omission).
   * The depth gate applies to every variant; `theta_h=None` turns it off (the public code has none).
+  * A predicted point must lie in [0, W) × [0, H) to earn grounding (the public code does not check).
+
+Type and grounding use only what the encoder parsed: a response that fails to parse has pred_type −1, so it
+scores 0 on every component (the public code can still give it type credit).
 """
 
 from __future__ import annotations

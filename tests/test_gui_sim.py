@@ -365,3 +365,27 @@ def test_calculator_matches_python_arithmetic(nums, ops):
     want = eval(expr.replace("x", "*"))  # trusted: digits and + - * only
     assert evaluate(expr) == str(want)
     assert evaluate(expr + "+") == "Error" and evaluate("") == "Error"
+
+
+def test_confirm_dialog_is_modal_and_back_cancels_it():
+    sim = GuiSimulator(6, "1080x2400", scale=0.25)
+    sim.reset(None)
+    sim.step(Action(ActionType.OPEN_APP, text="Files"))
+    row = next(e for e in sim.screen.elements if e.id.startswith("row:file:"))
+    name = row.id.removeprefix("row:file:")
+    sim.step(Action(ActionType.LONG_PRESS, point=row.center))
+    assert sim.screen_id == f"Files/select:{name}"
+    sim.step(_click(sim.screen.find("btn:delete").center))
+    assert sim.screen_id == f"Files/confirm:{name}" and sim.screen.modal
+    dialog = sim.screen.find("dialog").box
+    behind = next(e for e in sim.screen.elements if e.id.startswith("row:file:") and e.box[3] < dialog[1])
+    out = sim.step(_click(behind.center))  # a row under the scrim is not reachable
+    assert out.info["hit"] is None and sim.screen_id == f"Files/confirm:{name}"
+    sim.step(Action(ActionType.NAVIGATE_BACK))
+    assert sim.screen_id == f"Files/select:{name}"
+    sim.step(_click(sim.screen.find("btn:delete").center))
+    sim.step(_click(sim.screen.find("dialog:cancel").center))
+    assert sim.screen_id == f"Files/select:{name}" and name not in sim.world.deleted
+    sim.step(_click(sim.screen.find("btn:delete").center))
+    sim.step(_click(sim.screen.find("dialog:delete").center))
+    assert sim.screen_id == "Files/main" and name in sim.world.deleted and sim.screen.find(row.id) is None

@@ -409,3 +409,11 @@ def test_annotate_dataset_is_resumable_and_uses_the_final_frame(server, client_e
     n_steps = sum(len(t) for t in gui_trajs[:2])
     assert len(server.requests) == n_steps
     assert all(len(r["body"]["messages"][0]["content"]) == 3 for r in server.requests)  # text, before, after
+
+
+def test_retry_after_accepts_seconds_and_http_dates():
+    import email.utils
+
+    assert th._retry_after("2") == 2.0 and th._retry_after("0.25") == 0.25
+    assert 3.0 < th._retry_after(email.utils.formatdate(time.time() + 5, usegmt=True)) <= 5.0
+    assert th._retry_after(None) is None and th._retry_after("soon") is None

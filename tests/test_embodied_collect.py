@@ -7,6 +7,7 @@ import pytest
 
 from navimaster_jax.data import collect as col
 from navimaster_jax.data import dataset as ds
+from navimaster_jax.envs.embodied.scene import SceneConfig, generate_scene
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -36,6 +37,10 @@ def test_collect_runs_and_resumes(tmp_path, capsys):
         assert t.steps[-1].action.type.name in ("STOP", "MOVETO")
         assert all(s.depth is not None and "pose" in s.meta for s in t.steps)
         assert "scene_seed" in t.meta and "target_category" in t.meta
+    # The stored configs regenerate the very scene the episode was collected in.
+    on = next(t for t in trajs if t.meta["task"] == "objectnav")
+    regen = generate_scene(on.meta["scene_seed"], SceneConfig(**on.meta["scene_config"]))
+    assert regen.num_boxes > 0 and on.meta["instance_ids"][0] in regen.object_ids()
     aff = [t for t in trajs if t.source == "embodied_affordance"]
     assert all(t.steps[0].target_mask is not None for t in aff)
     steps_before = sum(len(t) for t in trajs)

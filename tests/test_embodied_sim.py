@@ -113,6 +113,11 @@ def test_objectnav_episode(sim):
     )
     assert np.all(near <= cfg.view_radius) and all(sim.grid.is_navigable(p) for p in ep.view_points)
     traj = emb.objectnav_trajectory(sim, ep, cfg, "on-0")
+    back = emb.episode_from_meta(traj.meta)
+    assert back.start == pytest.approx(ep.start, abs=1e-4) and back.category == ep.category
+    np.testing.assert_allclose(back.view_points, ep.view_points, atol=1e-3)
+    with pytest.raises(ValueError, match="'view_points'"):
+        emb.episode_from_meta({k: v for k, v in traj.meta.items() if k != "view_points"})
     assert traj.domain == Domain.EMBODIED and traj.source == "embodied_sim"
     assert traj.instruction == f"Find the {emb.CATEGORY_NAMES[ep.category]}."
     assert traj.meta["target_category"] == emb.CATEGORY_NAMES[ep.category] and traj.meta["scene_seed"] == 4

@@ -109,6 +109,15 @@ def _embodied_source(name: str, make: Callable) -> SourceFn:
     def gen(config: Any, seed: int, start_index: int) -> Iterator[Trajectory]:
         sim_cfg, ep_cfg, per_scene, attempts = embodied_settings(config)
         sim = ProceduralSimulator(sim_cfg)
+        settings_meta = {
+            "scene_config": dataclasses.asdict(sim_cfg.scene),
+            "camera": dataclasses.asdict(sim_cfg.camera),
+            "nav": {
+                "cell_size": sim_cfg.cell_size,
+                "agent_radius": sim_cfg.agent_radius,
+                "agent_height": sim_cfg.agent_height,
+            },
+        }
         scenes: dict[int, Any] = {}
         index = start_index
         while True:
@@ -123,7 +132,8 @@ def _embodied_source(name: str, make: Callable) -> SourceFn:
                 except _RECOVERABLE as err:
                     _log.info("%s episode %d attempt %d: %s", name, index, attempt, err)
                     continue
-                traj.meta = {**traj.meta, "collect_source": name, "attempt": attempt}
+                # The scene and camera configs let an evaluator regenerate the scene from meta["scene_seed"].
+                traj.meta = {**traj.meta, "collect_source": name, "attempt": attempt, **settings_meta}
                 yield traj
                 break
             else:

@@ -70,6 +70,32 @@ class ObjectNavEpisode:
         }
 
 
+def episode_from_meta(meta: dict) -> ObjectNavEpisode:
+    """Rebuilds the ObjectNavEpisode stored in a trajectory's meta (for closed-loop evaluation).
+
+    Raises:
+      ValueError: if a required key is missing (named).
+    """
+    for key in (
+        "scene_seed",
+        "start",
+        "target_category_id",
+        "instance_ids",
+        "view_points",
+        "geodesic_distance",
+    ):
+        if key not in meta:
+            raise ValueError(f"trajectory meta has no {key!r}; not an embodied ObjectNav episode")
+    return ObjectNavEpisode(
+        scene_seed=int(meta["scene_seed"]),
+        start=tuple(float(v) for v in meta["start"]),
+        category=Category(int(meta["target_category_id"])),
+        instance_ids=[int(i) for i in meta["instance_ids"]],
+        view_points=np.asarray(meta["view_points"], float).reshape(-1, 2),
+        geodesic_distance=float(meta["geodesic_distance"]),
+    )
+
+
 def view_points(sim: ProceduralSimulator, instance: int, radius: float) -> np.ndarray:
     """Free cells within `radius` of the instance footprint with line of sight to its centre. (K, 2)."""
     grid, scene = sim.grid, sim.scene

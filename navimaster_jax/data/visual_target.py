@@ -129,9 +129,9 @@ class _Recorder:
         col, row = int(px[0]), int(px[1])
         w = world_to_camera(np.asarray(point_world, float), self.obs.pose, cam)[2]
         d = float(self.obs.depth[row, col])
-        return (
-            int(self.obs.category[row, col]) == Category.FLOOR and abs(d - w) <= cfg.occlusion_tol + 0.03 * w
-        )
+        cat = int(self.obs.category[row, col])
+        # A simulator without a category map (−1, e.g. Habitat without a mapping) is judged by depth alone.
+        return cat in (Category.FLOOR, -1) and abs(d - w) <= cfg.occlusion_tol + 0.03 * w
 
 
 def collect_visual_target_steps(
@@ -172,7 +172,11 @@ def collect_visual_target_steps(
                 goal, detouring = _unoccluded_point_toward(rec, here, wps[k], cfg), True
                 continue
             point = (float(int(px[0])), float(int(px[1])))  # integer pixels, as the public data stores
-            rec.do(Action(ActionType.MOVETO, point=point), waypoint=k, target_world=[float(goal[0]), float(goal[1])])
+            rec.do(
+                Action(ActionType.MOVETO, point=point),
+                waypoint=k,
+                target_world=[float(goal[0]), float(goal[1])],
+            )
             if not detouring:
                 break
             goal, detouring = wps[k], False

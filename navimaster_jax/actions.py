@@ -418,13 +418,19 @@ _FMAX = 1.7976931348623157e308
 
 
 def _decode_element(d: Mapping[str, Any], strict: bool) -> Action | tuple[ParseStatus, str]:
-    """One answer element → Action, or (status, message). `strict` also rejects unknown/unused keys."""
+    """One answer element → Action, or (status, message).
+
+    `strict` (from_dict) also rejects unknown/unused keys; only then are messages quoting the bad value
+    built (a repr per failure would cost the parser ~1 µs, and it only needs the status).
+    """
     name = d.get("action")
     if name is None:
         return _MISSING, "field 'action' is missing"
     t = _NAME_TO_TYPE.get(name) if type(name) is str else None
     if t is None:
-        return ParseStatus.UNKNOWN_ACTION, f"field 'action': unknown action {_short(name)}"
+        return ParseStatus.UNKNOWN_ACTION, (
+            f"field 'action': unknown action {_short(name)}" if strict else ""
+        )
     if strict:
         extra = d.keys() - _ALLOWED_KEYS[t]
         if extra:
@@ -451,25 +457,33 @@ def _decode_element(d: Mapping[str, Any], strict: bool) -> Action | tuple[ParseS
                     return a
         p = _pair(v, strict)
         if p is None:
-            return _BADC, f"field 'point' must be [x, y] with finite numbers, got {_short(v)}"
+            return _BADC, (
+                f"field 'point' must be [x, y] with finite numbers, got {_short(v)}" if strict else ""
+            )
         return _fast_action(t, p, None, _NONE, None)
     if t is _INPUT_TEXT:
         text = d.get("text")
         if type(text) is not str:
-            return _MISSING, f"field 'text' of input_text must be a string, got {_short(text)}"
+            return _MISSING, (
+                f"field 'text' of input_text must be a string, got {_short(text)}" if strict else ""
+            )
         v = d.get("point")  # optional; null counts as absent
         p = None
         if v is not None:
             p = _pair(v, strict)
             if p is None:
-                return _BADC, f"field 'point' must be [x, y] with finite numbers, got {_short(v)}"
+                return _BADC, (
+                    f"field 'point' must be [x, y] with finite numbers, got {_short(v)}" if strict else ""
+                )
         return _fast_action(t, p, None, _NONE, text)
     if t is _SCROLL:
         return _decode_scroll(d, strict)
     if t is _OPEN_APP:
         app = d.get("app_name")
         if type(app) is not str:
-            return _MISSING, f"field 'app_name' of open_app must be a string, got {_short(app)}"
+            return _MISSING, (
+                f"field 'app_name' of open_app must be a string, got {_short(app)}" if strict else ""
+            )
         return _fast_action(t, None, None, _NONE, app)
     return _BARE_ACTIONS[t]
 
@@ -480,7 +494,9 @@ def _decode_scroll(d: Mapping[str, Any], strict: bool) -> Action | tuple[ParseSt
         v = d["direction"]
         direction = _NAME_TO_DIRECTION.get(v, _NONE) if type(v) is str else _NONE
         if direction is _NONE:
-            return _MISSING, f"field 'direction' must be one of up/down/left/right, got {_short(v)}"
+            return _MISSING, (
+                f"field 'direction' must be one of up/down/left/right, got {_short(v)}" if strict else ""
+            )
     s, e = d.get("start_point"), d.get("end_point")
     if s is None and e is None:
         if direction is _NONE:
@@ -491,7 +507,7 @@ def _decode_scroll(d: Mapping[str, Any], strict: bool) -> Action | tuple[ParseSt
     ps, pe = _pair(s, strict), _pair(e, strict)
     if ps is None or pe is None:
         bad, v = ("start_point", s) if ps is None else ("end_point", e)
-        return _BADC, f"field {bad!r} must be [x, y] with finite numbers, got {_short(v)}"
+        return _BADC, (f"field {bad!r} must be [x, y] with finite numbers, got {_short(v)}" if strict else "")
     if direction is _NONE:
         direction = direction_from_swipe(ps, pe)
     return _fast_action(_SCROLL, ps, pe, direction, None)
@@ -747,6 +763,7 @@ def encode_batch(
     if G < longest:
         raise ValueError(f"encode_batch: group_size={group_size} < longest group {longest}")
     # Flat C buffers filled by index, wrapped by numpy once at the end (no per-sample numpy objects).
+    # array "i" is a C int: 4 bytes (int32) on every platform numpy/JAX support; checked at import below.
     bg = B * G
     valid, fmt, php, phe, tmatch = (bytearray(bg) for _ in range(5))
     ptype = array.array("i", [-1]) * bg
@@ -761,11 +778,10 @@ def encode_batch(
     ones = b"\x01" * G
 
     for b in range(n):
-        tgt = targets[b]
-        gt, (W, H), depth = _check_target(tgt, b)
+        gt, W, H, domain, depth = _check_target(targets[b], b)
         pvalid[b] = 1
         gtype[b] = gt.type
-        dom[b] = tgt.domain
+        dom[b] = domain
         isize[2 * b], isize[2 * b + 1] = W, H
         gdir[b] = gt.direction
         if gt.type is _SCROLL and gt.direction is _NONE and gt.point is not None:
@@ -793,9 +809,11 @@ def encode_batch(
                 p = a.point
                 if p is not None:
                     php[i] = 1
-                    ppt[2 * i], ppt[2 * i + 1] = p
-                    if depth is not None:
-                        pdep[i] = _depth_at(depth, p, W, H)
+                    x, y = p
+                    ppt[2 * i] = x
+                    ppt[2 * i + 1] = y
+                    if depth is not None and 0.0 <= x < W and 0.0 <= y < H:  # _depth_at, inlined
+                        pdep[i] = depth.item(int(y), int(x))
                 if t is _SCROLL:
                     pdir[i] = a.direction
                     q = a.end_point
@@ -840,6 +858,10 @@ def encode_batch(
     )
 
 
+if array.array("i").itemsize != 4 or array.array("f").itemsize != 4:  # pragma: no cover
+    raise ImportError("navimaster_jax.actions needs 4-byte C int and float for its int32/float32 buffers")
+
+
 def encode_responses(
     texts: Sequence[Sequence[str]], targets: Sequence[RewardTarget], **kw: Any
 ) -> tuple[RewardInputs, list[list[ParsedResponse]]]:
@@ -857,32 +879,31 @@ def encode_responses(
     return encode_batch(parsed, targets, **kw), parsed
 
 
-def _check_target(tgt: Any, b: int) -> tuple[Action, tuple[int, int], np.ndarray | None]:
-    """Validates targets[b] once per prompt; returns (action, (W, H), depth or None)."""
+_DOMAINS = (Domain.GUI, Domain.EMBODIED)
+
+
+def _check_target(tgt: Any, b: int) -> tuple[Action, int, int, Domain, np.ndarray | None]:
+    """Validates targets[b] once per prompt; returns (action, W, H, domain, depth or None)."""
     if not isinstance(tgt, RewardTarget):
         raise ValueError(f"encode_batch: targets[{b}] must be a RewardTarget, got {type(tgt).__name__}")
-    if not isinstance(tgt.action, Action):
-        raise ValueError(
-            f"encode_batch: targets[{b}].action must be an Action, got {type(tgt.action).__name__}"
-        )
+    action, size, domain, depth = tgt
+    if type(action) is not Action:
+        raise ValueError(f"encode_batch: targets[{b}].action must be an Action, got {type(action).__name__}")
     try:
-        W, H = (int(v) for v in tgt.image_size)
+        W, H = size
+        W, H = int(W), int(H)
     except (TypeError, ValueError):
         raise ValueError(
-            f"encode_batch: targets[{b}].image_size must be (W, H), got {_short(tgt.image_size)}"
+            f"encode_batch: targets[{b}].image_size must be (W, H), got {_short(size)}"
         ) from None
     if W <= 0 or H <= 0:
         raise ValueError(f"encode_batch: targets[{b}].image_size must be positive, got {(W, H)}")
-    if tgt.domain not in (Domain.GUI, Domain.EMBODIED):
-        raise ValueError(f"encode_batch: targets[{b}].domain must be a Domain, got {_short(tgt.domain)}")
-    depth = tgt.depth
-    if depth is not None:
-        if not isinstance(depth, np.ndarray) or depth.shape != (H, W):
-            shape = getattr(depth, "shape", type(depth).__name__)
-            raise ValueError(
-                f"encode_batch: targets[{b}].depth must be an (H, W)=({H}, {W}) array, got {shape}"
-            )
-    return tgt.action, (W, H), depth
+    if domain not in _DOMAINS:
+        raise ValueError(f"encode_batch: targets[{b}].domain must be a Domain, got {_short(domain)}")
+    if depth is not None and (not isinstance(depth, np.ndarray) or depth.shape != (H, W)):
+        shape = getattr(depth, "shape", type(depth).__name__)
+        raise ValueError(f"encode_batch: targets[{b}].depth must be an (H, W)=({H}, {W}) array, got {shape}")
+    return action, W, H, domain, depth
 
 
 def _depth_at(depth: np.ndarray, p: tuple[float, float], W: int, H: int) -> float:

@@ -109,5 +109,5 @@ class QwenVL(nnx.Module):
         return self.logits(h), cache
 
     def init_cache(self, batch: int, max_len: int) -> KVCache:
-        """A zeroed KV cache (layers, batch, max_len, kv_heads, head_dim) in the model dtype."""
+        """A zeroed KV cache: per layer (batch, kv_heads, max_len, head_dim) keys and values, model dtype."""
         return init_cache(self.config.text, batch, max_len, self.dtype)

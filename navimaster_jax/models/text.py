@@ -4,6 +4,8 @@ Positions are always explicit: ``positions`` (3, B, L) int rows (temporal, heigh
 :func:`positions.get_rope_index` (prefill) or ``next + rope_delta`` (decode). Nothing is stored on the
 module between calls.
 
+Cache: :class:`KVCache`, per-layer (B, kv_heads, S, head_dim) arrays.
+
 Masks. Without a cache, ``attention_mask`` is (B, L) key validity and attention is causal over the L
 tokens. With a cache of S slots, this call writes its L tokens at slots [cache_index, cache_index + L) of
 every layer (``lax.dynamic_update_slice``) and ``attention_mask`` is (B, S) validity of *all* slots; query
@@ -24,16 +26,23 @@ from navimaster_jax.models.layers import Dense, RMSNorm, masked_softmax, rotate_
 
 
 class KVCache(NamedTuple):
-    """Per-layer keys and values, stacked: each (layers, B, S, kv_heads, head_dim). A pytree; donate it."""
+    """Keys and values: one (B, kv_heads, S, head_dim) array per layer in each tuple. A pytree; donate it.
 
-    k: jax.Array
-    v: jax.Array
+    Layout choices measured on XLA:CPU (tiny 4-layer decoder, B=5, S=328, 128-step decode loop):
+    slots on the second-to-last axis let both attention dots read the cache without a transpose (4x faster
+    attention than (B, S, KV, hd) in isolation), and separate per-layer arrays avoid the per-step copy XLA
+    makes when slicing one layer out of a stacked (layers, …) array (1.6 → 1.2 ms per step).
+    """
+
+    k: tuple[jax.Array, ...]
+    v: tuple[jax.Array, ...]
 
 
 def init_cache(cfg: TextConfig, batch: int, max_len: int, dtype: jnp.dtype = jnp.float32) -> KVCache:
     """A zeroed cache for ``batch`` rows of ``max_len`` slots."""
-    shape = (cfg.num_layers, batch, max_len, cfg.num_kv_heads, cfg.head_dim)
-    return KVCache(jnp.zeros(shape, dtype), jnp.zeros(shape, dtype))
+    shape = (batch, cfg.num_kv_heads, max_len, cfg.head_dim)
+    return KVCache(tuple(jnp.zeros(shape, dtype) for _ in range(cfg.num_layers)),
+                   tuple(jnp.zeros(shape, dtype) for _ in range(cfg.num_layers)))
 
 
 def mrope_cos_sin(cfg: TextConfig, positions: jax.Array, dtype: jnp.dtype) -> tuple[jax.Array, jax.Array]:
@@ -71,14 +80,18 @@ class Attention(nnx.Module):
         c, s = cos[:, :, None, :], sin[:, :, None, :]
         q = q * c[:, :, None] + rotate_half(q) * s[:, :, None]
         k = k * c + rotate_half(k) * s
+        k, v = k.transpose(0, 2, 1, 3), v.transpose(0, 2, 1, 3)  # (B, KV, L, hd): the cache layout
         if cache is not None:
-            start = (layer, 0, cache_index, 0, 0)
-            cache = KVCache(jax.lax.dynamic_update_slice(cache.k, k[None].astype(cache.k.dtype), start),
-                            jax.lax.dynamic_update_slice(cache.v, v[None].astype(cache.v.dtype), start))
-            k, v = cache.k[layer].astype(x.dtype), cache.v[layer].astype(x.dtype)  # (B, S, KV, hd)
-        scores = jnp.einsum("blkgd,bskd->bkgls", q, k, preferred_element_type=jnp.float32) * hd**-0.5
+            start = (0, 0, cache_index, 0)
+            ck = jax.lax.dynamic_update_slice(cache.k[layer], k.astype(cache.k[layer].dtype), start)
+            cv = jax.lax.dynamic_update_slice(cache.v[layer], v.astype(cache.v[layer].dtype), start)
+            cache = KVCache((*cache.k[:layer], ck, *cache.k[layer + 1:]),
+                            (*cache.v[:layer], cv, *cache.v[layer + 1:]))
+            k, v = ck.astype(x.dtype), cv.astype(x.dtype)  # (B, KV, S, hd)
+        q = q.transpose(0, 2, 3, 1, 4)  # (B, KV, G, L, hd)
+        scores = jnp.einsum("bkgld,bksd->bkgls", q, k, preferred_element_type=jnp.float32) * hd**-0.5
         p = masked_softmax(scores, mask).astype(x.dtype)  # mask (B, 1, 1, L, S)
-        out = jnp.einsum("bkgls,bskd->blkgd", p, v).reshape(b, n, self.heads * hd)
+        out = jnp.einsum("bkgls,bksd->blkgd", p, v).reshape(b, n, self.heads * hd)  # head j = kv*G + g
         return self.o_proj(out), cache
 
 

@@ -5,8 +5,10 @@ r"""Reward throughput: a per-sample Python reward vs parse + encode + the jitted
 Measures, on `--num` synthetic responses (mixed GUI / embodied, ~75% well-formed, ~300 characters with a
 think block; GUI frames ≥ 1280×720, embodied 1980×1080 with depth maps):
   (a) µs per response of a straightforward per-sample Python reward of the same dense formula (regex search
-      over the whole response with DOTALL, json.loads, math; the way GUI-R1 and the public NaviMaster code
-      compute it), written here as the baseline;
+      over the whole response with DOTALL, json.loads, math), written here as the baseline and structured the
+      way the public NaviMaster `agent.py` (and GUI-R1) compute it: separate format, type and grounding
+      functions, each of which searches and decodes the response itself. A leaner variant that decodes each
+      response once is timed alongside (`python_single_parse_us_per_response`, `speedup_vs_single_parse`);
   (b) µs per response of the library path from the same strings: parse_response + encode_batch +
       compute_rewards, including the device transfer and block_until_ready;
   (c) the kernel alone on pre-encoded host arrays (compute_rewards), total ms for all responses;
@@ -180,32 +182,53 @@ def _f1(a: str, b: str) -> float:
     return 2 * prec * rec / (prec + rec)
 
 
-def python_reward(text: str, gt: dict, theta_d=200.0, theta_h=1.0, lambdas=(0.1, 1.0, 1.0)) -> float:
-    """The dense reward of one response, the way per-sample reward functions are usually written."""
+def _parse(text: str):
+    """Regex over the whole response + json.loads: what each public reward component does first."""
     m = _PATTERN.search(text)
     if m is None:
-        return 0.0
+        return None
     try:
         el = json.loads(m.group(2).strip())[0]
         act = el["action"]
     except Exception:
-        return 0.0
+        return None
     if not isinstance(el, dict) or not isinstance(act, str):
-        return 0.0
+        return None
+    return el
+
+
+def _well_formed(el: dict) -> bool:
+    act = el["action"]
     if act in _POINTED:
-        ok = _is_pair(el.get("point"))
-    elif act == "input_text":
-        ok = isinstance(el.get("text"), str) and (el.get("point") is None or _is_pair(el["point"]))
-    elif act == "open_app":
-        ok = isinstance(el.get("app_name"), str)
-    elif act == "scroll":
-        ok = el.get("direction") in DIRS or (
-            _is_pair(el.get("start_point")) and _is_pair(el.get("end_point"))
-        )
-    else:
-        ok = act in _ARGLESS
-    if not ok:
+        return _is_pair(el.get("point"))
+    if act == "input_text":
+        return isinstance(el.get("text"), str) and (el.get("point") is None or _is_pair(el["point"]))
+    if act == "open_app":
+        return isinstance(el.get("app_name"), str)
+    if act == "scroll":
+        return el.get("direction") in DIRS or (_is_pair(el.get("start_point")) and _is_pair(el.get("end_point")))
+    return act in _ARGLESS
+
+
+def format_reward(text: str) -> float:
+    el = _parse(text)
+    return float(el is not None and _well_formed(el))
+
+
+def type_reward(text: str, gt: dict) -> float:
+    el = _parse(text)
+    return float(el is not None and _well_formed(el) and el["action"] == gt["action"])
+
+
+def grounding_reward(text: str, gt: dict, theta_d: float, theta_h: float) -> float:
+    el = _parse(text)
+    if el is None or not _well_formed(el) or el["action"] != gt["action"]:
         return 0.0
+    return _grounding(el, gt, theta_d, theta_h)
+
+
+def _grounding(el: dict, gt: dict, theta_d: float, theta_h: float) -> float:
+    act = el["action"]
     w, h = gt["size"]
     depth = gt["depth"]
 
@@ -222,27 +245,42 @@ def python_reward(text: str, gt: dict, theta_d=200.0, theta_h=1.0, lambdas=(0.1,
     def dense(d):
         return 0.0 if d is None or d >= theta_d else 1.0 - d / theta_d
 
-    r_type = float(act == gt["action"])
-    r_g = 0.0
-    if r_type:
-        if act in _POINTED:
-            r_g = dense(shaped(el["point"], gt["point"]))
-        elif act == "input_text":
-            text_ok = el["text"].strip() == gt["text"].strip() or _f1(el["text"], gt["text"]) > 0.5
-            if gt["point"] is None:
-                r_g = float(text_ok)
-            elif text_ok and el.get("point") is not None:
-                r_g = dense(shaped(el["point"], gt["point"]))
-        elif act == "scroll":
-            if gt["end"] is not None and "start_point" in el:
-                d1, d2 = shaped(el["start_point"], gt["point"]), shaped(el["end_point"], gt["end"])
-                r_g = 0.0 if d1 is None or d2 is None else dense(max(d1, d2))
-            else:
-                r_g = float(el.get("direction") == gt["direction"])
-        elif act == "open_app":
-            r_g = float(el["app_name"].strip().casefold() == gt["text"].strip().casefold())
-        else:
-            r_g = 1.0
+    if act in _POINTED:
+        return dense(shaped(el["point"], gt["point"]))
+    if act == "input_text":
+        text_ok = el["text"].strip() == gt["text"].strip() or _f1(el["text"], gt["text"]) > 0.5
+        if gt["point"] is None:
+            return float(text_ok)
+        if text_ok and el.get("point") is not None:
+            return dense(shaped(el["point"], gt["point"]))
+        return 0.0
+    if act == "scroll":
+        if gt["end"] is not None and "start_point" in el:
+            d1, d2 = shaped(el["start_point"], gt["point"]), shaped(el["end_point"], gt["end"])
+            return 0.0 if d1 is None or d2 is None else dense(max(d1, d2))
+        return float(el.get("direction") == gt["direction"])
+    if act == "open_app":
+        return float(el["app_name"].strip().casefold() == gt["text"].strip().casefold())
+    return 1.0
+
+
+def python_reward(text: str, gt: dict, theta_d=200.0, theta_h=1.0, lambdas=(0.1, 1.0, 1.0)) -> float:
+    """The dense reward of one response, structured as the public `agent.py`: three component functions
+    (format, type, grounding), each of which searches and decodes the response itself."""
+    return (
+        lambdas[0] * format_reward(text)
+        + lambdas[1] * type_reward(text, gt)
+        + lambdas[2] * grounding_reward(text, gt, theta_d, theta_h)
+    )
+
+
+def python_reward_single_parse(text: str, gt: dict, theta_d=200.0, theta_h=1.0, lambdas=(0.1, 1.0, 1.0)) -> float:
+    """The same reward with the response decoded once: a leaner per-sample baseline, reported alongside."""
+    el = _parse(text)
+    if el is None or not _well_formed(el):
+        return 0.0
+    r_type = float(el["action"] == gt["action"])
+    r_g = _grounding(el, gt, theta_d, theta_h) if r_type else 0.0
     return lambdas[0] + lambdas[1] * r_type + lambdas[2] * r_g
 
 
@@ -291,7 +329,12 @@ def main(argv):
     def baseline():
         return [python_reward(s, gts[i]) for s, i in flat]
 
+    def baseline_single():
+        return [python_reward_single_parse(s, gts[i]) for s, i in flat]
+
     base = np.array(baseline())
+    base1 = np.array(baseline_single())
+    assert float(np.max(np.abs(base - base1))) < 1e-9, "the two Python baselines disagree"
 
     # (b) the library path, compiled first.
     def library():
@@ -306,9 +349,10 @@ def main(argv):
     lib_flat = np.concatenate([lib[i, : len(grp)] for i, grp in enumerate(texts)])
     max_diff = float(np.max(np.abs(lib_flat - base)))
     assert max_diff < 1e-4, f"baseline and library disagree: max |Δ| = {max_diff}"
-    t_a, t_b, t_parse, t_encode = _median_times(
+    t_a, t_a1, t_b, t_parse, t_encode = _median_times(
         [
             baseline,
+            baseline_single,
             library,
             lambda: [[parse_response(s) for s in grp] for grp in texts],
             lambda: encode_batch(parsed, targets, batch_size=b, group_size=group),
@@ -338,6 +382,8 @@ def main(argv):
         "python_us_per_response": t_a / num * 1e6,
         "library_us_per_response": t_b / num * 1e6,
         "speedup": t_a / t_b,
+        "python_single_parse_us_per_response": t_a1 / num * 1e6,
+        "speedup_vs_single_parse": t_a1 / t_b,
         "parse_us_per_response": t_parse / num * 1e6,
         "encode_us_per_response": t_encode / num * 1e6,
         "kernel_ms_total": t_c * 1e3,

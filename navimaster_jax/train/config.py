@@ -43,7 +43,8 @@ def default_config() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.seed = 0  # every randomness (data order, sampling, init) derives from it
     c.model_path = ""  # HF-format directory of the initial policy (Qwen2.5-VL-7B, or a stand-in)
-    c.dtype = "bfloat16"  # parameter / compute dtype of policy and reference: float32 | bfloat16
+    c.dtype = "bfloat16"  # compute dtype of policy, sampler and reference: float32 | bfloat16
+    c.param_dtype = "float32"  # dtype of the trained (master) params and their Adam moments
     c.total_steps = 0  # optimizer steps to run; 0 = one pass over the data schedule (epochs × N / batch)
 
     c.data = d = ml_collections.ConfigDict()
@@ -223,6 +224,7 @@ class TrainConfig:
     seed: int
     model_path: str
     dtype: str
+    param_dtype: str
     total_steps: int
     data: DataConfig
     rollout: RolloutConfig
@@ -472,6 +474,7 @@ def validate(config: ml_collections.ConfigDict | Mapping[str, Any]) -> TrainConf
         seed=_int(cfg, "seed", lo=0),
         model_path=model_path,
         dtype=dtype,
+        param_dtype=_choice(cfg, "param_dtype", DTYPES),
         total_steps=_int(cfg, "total_steps", lo=0),
         data=data,
         rollout=rollout,

@@ -1,0 +1,149 @@
+"""The jitted GRPO update: micro-batch gradients with exact accumulation, then one donated optimizer step.
+
+One optimizer step over a batch of prompts × G responses:
+
+  for each micro-batch m:   acc ← acc + ∇θ Σ_m loss_m      (jit `_grad`, acc donated)
+  state ← apply(state, acc)                               (jit `_apply`, state and acc donated)
+
+`grpo_loss` receives the WHOLE batch's normalisers (valid tokens, live sequences, T), so the sum of the
+micro-batch losses is the full-batch loss and the accumulated gradient is exact, whatever the split.
+Micro-batches are whole prompts (micro_batch_size / G each), so a prompt's images are encoded in the same
+micro-batch as its responses; a host loop, not a scan, because image grids may differ between them.
+
+Non-finite loss or gradients: `_apply` keeps the old params and optimizer state (selected under jit, so
+donation stays possible) and reports `finite = 0`; the caller counts and logs the skip. Frozen leaves
+(state.trainable_mask) are always returned unchanged.
+"""
+
+from __future__ import annotations
+
+import collections
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import nnx
+
+from navimaster_jax.objective import ObjectiveConfig, grpo_loss
+from navimaster_jax.train.logprobs import ScoreInputs, response_logprobs
+from navimaster_jax.train.state import TrainState
+
+#: Loss metrics averaged over valid tokens across micro-batches.
+_TOKEN_METRICS = ("clip_fraction", "ratio_mean", "approx_kl", "kl_ref")
+
+
+def cast(params: Any, dtype: Any) -> Any:
+    """Floating leaves cast to `dtype` (a no-op for leaves already in it)."""
+    return jax.tree.map(lambda p: p.astype(dtype) if jnp.issubdtype(p.dtype, jnp.floating) else p, params)
+
+
+class UpdateBatch(NamedTuple):
+    """One micro-batch: the scorer inputs plus the per-token/per-rollout training targets.
+
+    score: ScoreInputs of P prompts × G responses.
+    old_logp: (P·G, T) float32 π_old log-probs.
+    ref_logp: (P·G, T) float32 π_ref log-probs, or None when β = 0.
+    advantages: (P·G,) float32.
+    """
+
+    score: ScoreInputs
+    old_logp: Any
+    ref_logp: Any
+    advantages: Any
+
+
+class Updater:
+    """Holds the jitted gradient, apply and scoring functions for one graph, optimizer and objective.
+
+    Args:
+      graphdef: `nnx.split(model)[0]` (set `model.language_model.remat` before splitting).
+      tx: the optimizer (state.make_optimizer).
+      objective: the objective block.
+      mask: trainable mask pytree (state.trainable_mask).
+      compute_dtype: params are cast to it inside the loss (master params stay in their dtype).
+      chunk: T-chunk of the vocabulary projection.
+    """
+
+    def __init__(self, graphdef: Any, tx: optax.GradientTransformation, objective: ObjectiveConfig, mask: Any,
+                 *, compute_dtype: Any = jnp.float32, chunk: int = 256):
+        self.graphdef, self.tx, self.objective, self.mask, self.chunk = graphdef, tx, objective, mask, chunk
+        self.compute_dtype = jnp.dtype(compute_dtype)
+        self.trace_counts: collections.Counter[str] = collections.Counter()
+        self._grad = jax.jit(self._grad_impl, donate_argnames=("acc",))
+        self._apply = jax.jit(self._apply_impl, donate_argnames=("state", "acc"))
+        self._score = jax.jit(self._score_impl)
+
+    # --- jitted bodies -------------------------------------------------------------------------------
+    def _loss(self, params, batch: UpdateBatch, norms):
+        model = nnx.merge(self.graphdef, cast(params, self.compute_dtype))
+        logp = response_logprobs(model, batch.score, chunk=self.chunk)  # (N, T)
+        mask = jnp.asarray(batch.score.mask).reshape(logp.shape)
+        loss, metrics = grpo_loss(logp, batch.old_logp, batch.ref_logp, batch.advantages, mask, self.objective,
+                                  num_tokens=norms[0], num_seqs=norms[1], max_len=norms[2])
+        return loss, metrics
+
+    def _grad_impl(self, params, acc, batch: UpdateBatch, norms):
+        self.trace_counts["grad"] += 1
+        (loss, metrics), grads = jax.value_and_grad(self._loss, has_aux=True)(params, batch, norms)
+        grads = jax.tree.map(lambda g, m: g if m else jnp.zeros_like(g), grads, self.mask)
+        w = metrics["num_tokens"]
+        sums = {k: metrics[k] * w for k in _TOKEN_METRICS}
+        sums.update(loss=loss, pg_loss=metrics["pg_loss"], kl_loss=metrics["kl_loss"], tokens=w)
+        new_grads = jax.tree.map(lambda a, g: a + g.astype(a.dtype), acc["grads"], grads)
+        new_sums = {k: acc["sums"][k] + v for k, v in sums.items()}
+        return {"grads": new_grads, "sums": new_sums}
+
+    def _apply_impl(self, state: TrainState, acc):
+        self.trace_counts["apply"] += 1
+        grads, sums = acc["grads"], acc["sums"]
+        grad_norm = optax.global_norm(grads)
+        finite = jnp.isfinite(sums["loss"]) & jnp.isfinite(grad_norm)
+        # Zero non-finite gradients before the optimizer so its arithmetic stays finite; the result is
+        # discarded by the selection below anyway.
+        safe = jax.tree.map(lambda g: jnp.where(finite, g, 0.0).astype(g.dtype), grads)
+        updates, opt_state = self.tx.update(safe, state.opt_state, state.params)
+        new = optax.apply_updates(state.params, updates)
+        params = jax.tree.map(lambda n, o, m: jnp.where(finite, n, o) if m else o, new, state.params, self.mask)
+        opt_state = jax.tree.map(lambda n, o: jnp.where(finite, n, o), opt_state, state.opt_state)
+        tokens = jnp.maximum(sums["tokens"], 1.0)
+        metrics = {k: sums[k] / tokens for k in _TOKEN_METRICS}
+        metrics.update(loss=sums["loss"], pg_loss=sums["pg_loss"], kl_loss=sums["kl_loss"], grad_norm=grad_norm,
+                       finite=finite.astype(jnp.int32))
+        return TrainState(state.step + 1, params, opt_state, state.rng), metrics
+
+    def _score_impl(self, params, score: ScoreInputs):
+        self.trace_counts["score"] += 1
+        return response_logprobs(nnx.merge(self.graphdef, cast(params, self.compute_dtype)), score, chunk=self.chunk)
+
+    # --- host entry points ---------------------------------------------------------------------------
+    def zeros_like_acc(self, params) -> dict[str, Any]:
+        """A fresh accumulator: float32 zero gradients like params and zero metric sums."""
+        names = (*_TOKEN_METRICS, "loss", "pg_loss", "kl_loss", "tokens")
+        return {"grads": jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), params),
+                "sums": {k: jnp.zeros((), jnp.float32) for k in names}}
+
+    def score(self, params: Any, score: ScoreInputs) -> jax.Array:
+        """(P·G, T) log-probs of the responses under `params` (π_old recomputation, π_ref)."""
+        return self._score(params, score)
+
+    def step(self, state: TrainState, batches: Sequence[UpdateBatch], norms: Any) -> tuple[TrainState, dict]:
+        """One optimizer step over micro-batches whose losses sum to the full-batch loss.
+
+        Args:
+          state: the train state (donated: do not reuse it after the call).
+          batches: the micro-batches of this optimizer step.
+          norms: (3,) float32 [valid tokens, live sequences, T] of the whole step's batch.
+
+        Returns:
+          (new state, metrics as device scalars: loss, pg_loss, kl_loss, clip_fraction, ratio_mean,
+          approx_kl, kl_ref, grad_norm, finite).
+        """
+        if not batches:
+            raise ValueError("Updater.step needs at least one micro-batch")
+        norms = jnp.asarray(norms, jnp.float32)
+        acc = self.zeros_like_acc(state.params)
+        for b in batches:
+            acc = self._grad(state.params, acc, b, norms)
+        return self._apply(state, acc)

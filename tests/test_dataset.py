@@ -78,7 +78,7 @@ def _assert_same(a: Trajectory, b: Trajectory) -> None:
 
 def test_round_trip_bit_exact(tmp_path):
     trajs = [_gui_traj(), _emb_traj(), _gui_traj("ep 2", n=5, seed=3)]
-    with ds.DatasetWriter(tmp_path) as w:
+    with ds.DatasetWriter(tmp_path, depth_format="npy") as w:
         for t in trajs:
             w.append(t)
         assert ("gui_test", "ep/1") in w and len(w) == 3
@@ -87,6 +87,28 @@ def test_round_trip_bit_exact(tmp_path):
     for a, b in zip(trajs, back):
         _assert_same(a, b)
     assert ds.dataset_keys(tmp_path) == {("gui_test", "ep/1"), ("emb_test", "e0"), ("gui_test", "ep 2")}
+
+
+def test_png16_depth_round_trip_to_the_millimetre(tmp_path):
+    t = _emb_traj()
+    t.steps[0].depth[0, :3] = [0.0, 65.535, 0.0004]  # range ends and a sub-millimetre value
+    with ds.DatasetWriter(tmp_path) as w:  # png16 is the default
+        w.append(t)
+    back = next(iter(ds.read_dataset(tmp_path)))
+    for sa, sb in zip(t.steps, back.steps):
+        assert sb.depth.dtype == np.float32 and sb.depth.shape == sa.depth.shape
+        np.testing.assert_allclose(sb.depth, sa.depth, atol=0.5e-3 + 1e-6, rtol=0)
+    assert back.steps[0].depth[0, 2] == 0.0  # rounds to the nearest millimetre
+    assert sorted(p.suffix for p in (tmp_path / "depth").rglob("*.*")) == [".png"] * len(t.steps)
+
+
+def test_bad_depth_values_and_format_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="depth_format"):
+        ds.DatasetWriter(tmp_path, depth_format="exr")
+    t = _emb_traj()
+    t.steps[1].depth[0, 0] = np.nan
+    with ds.DatasetWriter(tmp_path) as w, pytest.raises(ds.DatasetError, match=r"steps\[1\]\.depth"):
+        w.append(t)
 
 
 VALID_ACTIONS = [

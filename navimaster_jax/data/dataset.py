@@ -5,7 +5,9 @@ Layout of a dataset directory::
     DIR/
       trajectories.jsonl          one JSON record per trajectory, one line each
       images/<key>/<i>.png        observation o_i, 8-bit RGB PNG
-      depth/<key>/<i>.npy         depth h_i, float32 metres (H, W), numpy .npy (bit-exact)
+      depth/<key>/<i>.png         depth h_i, 16-bit grayscale PNG in millimetres (default `depth_format="png16"`:
+                                  1 mm steps, 0–65.535 m, read back as float32 metres; ~10× smaller)
+      depth/<key>/<i>.npy         ... or float32 metres (H, W), numpy .npy (`depth_format="npy"`, bit-exact)
       masks/<key>/<i>.png         target mask, 8-bit grayscale PNG, 255 = inside (read back as bool)
 
 `<key>` is the (source, episode_id) pair made filename-safe plus a short hash, so two ids that sanitise to
@@ -13,7 +15,7 @@ the same string never share files. A record (one line) looks like::
 
     {"format": 1, "source": "gui_odyssey", "episode_id": "123", "instruction": "...", "domain": "gui",
      "meta": {...},
-     "steps": [{"image": "images/<key>/0.png", "image_size": [W, H], "depth": null | "depth/<key>/0.npy",
+     "steps": [{"image": "images/<key>/0.png", "image_size": [W, H], "depth": null | "depth/<key>/0.png",
                 "mask": null | "masks/<key>/0.png", "action": {...}, "thought": "...",
                 "target_box": null | [x0, y0, x1, y1], "meta": {...}}, ...]}
 
@@ -107,10 +109,18 @@ class DatasetWriter:
     """
 
     def __init__(
-        self, root: str | os.PathLike, *, overwrite_duplicates: bool = False, png_compress_level: int = 1
+        self,
+        root: str | os.PathLike,
+        *,
+        overwrite_duplicates: bool = False,
+        png_compress_level: int = 1,
+        depth_format: Literal["png16", "npy"] = "png16",
     ):
         if not 0 <= png_compress_level <= 9:
             raise ValueError(f"png_compress_level must be in 0..9, got {png_compress_level}")
+        if depth_format not in ("png16", "npy"):
+            raise ValueError(f"depth_format must be 'png16' or 'npy', got {depth_format!r}")
+        self._depth_format = depth_format
         self._png = {"format": "PNG", "compress_level": png_compress_level}
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
@@ -202,9 +212,15 @@ class DatasetWriter:
                 raise DatasetError(
                     f"{where}.depth must be float (H, W)=({h}, {w}), got {depth.dtype} {depth.shape}"
                 )
-            rel_depth = f"depth/{ek}/{i}.npy"
+            if not np.all(np.isfinite(depth)) or depth.min(initial=0.0) < 0:
+                raise DatasetError(f"{where}.depth must be finite and >= 0 metres")
+            rel_depth = f"depth/{ek}/{i}.{'png' if self._depth_format == 'png16' else 'npy'}"
             (self.root / rel_depth).parent.mkdir(parents=True, exist_ok=True)
-            np.save(self.root / rel_depth, depth.astype(np.float32), allow_pickle=False)
+            if self._depth_format == "png16":
+                mm = np.clip(np.rint(depth.astype(np.float64) * 1000.0), 0, 65535).astype(np.uint16)
+                Image.fromarray(mm).save(self.root / rel_depth, **self._png)
+            else:
+                np.save(self.root / rel_depth, depth.astype(np.float32), allow_pickle=False)
         if s.target_mask is not None:
             mask = np.asarray(s.target_mask)
             if mask.shape != (h, w):
@@ -369,7 +385,7 @@ class DatasetReader:
             else:
                 w, h = size if size is not None else (0, 0)
                 image = np.broadcast_to(np.zeros((1, 1, 3), np.uint8), (h, w, 3))
-            depth = np.load(self._file(s["depth"]), allow_pickle=False) if s.get("depth") else None
+            depth = _read_depth(self._file(s["depth"])) if s.get("depth") else None
             mask = None
             if s.get("mask"):
                 with Image.open(self._file(s["mask"])) as im:
@@ -451,3 +467,14 @@ def summary(root: str | os.PathLike, *, on_error: Literal["raise", "skip"] = "ra
         by_action={d: dict(c) for d, c in by_action.items()},
         skipped=list(reader.skipped),
     )
+
+
+def _read_depth(path: Path) -> np.ndarray:
+    """Depth in float32 metres from a 16-bit millimetre PNG or a float32 .npy."""
+    if path.suffix == ".npy":
+        return np.load(path, allow_pickle=False)
+    with Image.open(path) as im:
+        mm = np.asarray(im)
+    if mm.dtype != np.uint16 or mm.ndim != 2:
+        raise DatasetError(f"{path}: depth PNG must be 16-bit grayscale, got {mm.dtype} {mm.shape}")
+    return (mm.astype(np.float32) / np.float32(1000.0)).astype(np.float32)

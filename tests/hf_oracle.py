@@ -11,7 +11,7 @@ import numpy as np
 
 IMG, VID, VSTART, VEND, PAD = 100, 101, 98, 99, 0
 
-TEXT = {"vocab_size": 128, "hidden_size": 64, "intermediate_size": 96, "num_hidden_layers": 3,
+TEXT = {"vocab_size": 128, "hidden_size": 64, "intermediate_size": 96, "num_hidden_layers": 2,
         "num_attention_heads": 4, "num_key_value_heads": 2, "hidden_act": "silu", "max_position_embeddings": 512,
         "rms_norm_eps": 1e-06,
         "rope_parameters": {"rope_type": "default", "mrope_section": [2, 3, 3], "rope_theta": 1000000.0},
@@ -19,7 +19,7 @@ TEXT = {"vocab_size": 128, "hidden_size": 64, "intermediate_size": 96, "num_hidd
 IDS = {"image_token_id": IMG, "video_token_id": VID, "vision_start_token_id": VSTART, "vision_end_token_id": VEND}
 
 QWEN25 = {"model_type": "qwen2_5_vl", "text_config": TEXT,
-          "vision_config": {"depth": 3, "hidden_size": 32, "intermediate_size": 48, "num_heads": 2, "in_channels": 3,
+          "vision_config": {"depth": 2, "hidden_size": 32, "intermediate_size": 48, "num_heads": 2, "in_channels": 3,
                             "patch_size": 14, "temporal_patch_size": 2, "spatial_merge_size": 2, "window_size": 56,
                             "out_hidden_size": 64, "fullatt_block_indexes": [1], "hidden_act": "silu",
                             "tokens_per_second": 2},

@@ -243,11 +243,11 @@ def test_missing_unexpected_and_misshaped_are_listed_together(saved, tmp_path):
 
 def test_config_not_matching_weights(saved, tmp_path):
     _, _, nested, tensors = saved
-    more_layers = dict(nested, text_config=dict(nested["text_config"], num_hidden_layers=4))
-    with pytest.raises(WeightLoadError, match=r"missing tensor model.layers.3.self_attn.q_proj.weight"):
+    more_layers = dict(nested, text_config=dict(nested["text_config"], num_hidden_layers=3))
+    with pytest.raises(WeightLoadError, match=r"missing tensor model.layers.2.self_attn.q_proj.weight"):
         load_pretrained(write_dir(tmp_path / "a", more_layers, tensors))
-    fewer = dict(nested, text_config=dict(nested["text_config"], num_hidden_layers=2))
-    with pytest.raises(WeightLoadError, match=r"unexpected tensor model.layers.2.mlp.up_proj.weight"):
+    fewer = dict(nested, text_config=dict(nested["text_config"], num_hidden_layers=1))
+    with pytest.raises(WeightLoadError, match=r"unexpected tensor model.layers.1.mlp.up_proj.weight"):
         load_pretrained(write_dir(tmp_path / "b", fewer, tensors))
     wider = dict(nested, text_config=dict(nested["text_config"], intermediate_size=64))
     with pytest.raises(WeightLoadError, match=r"gate_proj.weight has shape \[96, 64\], config.json expects \[64, 64\]"):

@@ -107,7 +107,8 @@ def test_one_image(request, fixture):
 @pytest.mark.parametrize("fixture", ["q25", "q2"])
 def test_several_images_left_padding(request, fixture):
     hf, model, cfg = request.getfixturevalue(fixture)
-    rows = [[2, (1, 4, 4), 3, (1, 6, 10), 2], [5, (1, 10, 4), 1], [4]]
+    # (2, 4, 6): two frames; full attention is per frame and windows never cross frames
+    rows = [[2, (1, 4, 4), 3, (1, 6, 10), 2], [5, (1, 10, 4), 1, (2, 4, 6)], [4]]
     ids, mask, grids, pv = O.build_batch(rows, seed=1)
     assert (mask[1:] == 0).any()  # rows 1 and 2 are left padded
     check_all(hf, model, cfg, ids, mask, grids, pv)
@@ -128,18 +129,6 @@ def test_tied_head(q25_tied):
     np.testing.assert_array_equal(model.lm_head_weight(), np.asarray(model.language_model.embed_tokens[...]).T)
     ids, mask, grids, pv = O.build_batch([[2, (1, 8, 8), 3]], seed=3)
     check_all(hf, model, cfg, ids, mask, grids, pv)
-
-
-def test_video_like_grid_t2(q25):
-    """t = 2 (two frames): full attention is per frame and windows never cross frames."""
-    hf, model, _ = q25
-    import torch
-
-    g = np.array([[2, 4, 6]])
-    pv = np.random.default_rng(4).standard_normal((48, 1176)).astype(np.float32)
-    with torch.no_grad():
-        ref = hf.model.get_image_features(torch.from_numpy(pv), torch.from_numpy(g)).pooler_output[0].numpy()
-    close(model.encode_images(jnp.asarray(pv), g), ref, what="vision tower, t=2")
 
 
 def test_jit_prefill_and_cached_decode_match_full_forward(q25):
@@ -186,11 +175,34 @@ def test_bf16_logits_within_tolerance_of_fp32(q25, tmp_path):
 
 
 def test_image_count_mismatch_is_an_error(q25):
-    _, model, _ = q25
+    _, model, cfg = q25
     ids, mask, grids, pv = O.build_batch([[3, (1, 4, 4), 4]])
-    emb = model.encode_images(jnp.asarray(pv), grids)
-    pos, _ = get_rope_index(ids, image_token_id=O.IMG, image_grid_thw=grids)
-    with pytest.raises(ValueError, match="image tokens"):
-        model(ids, pos, mask, emb[:-1])
+    emb = ours_forward(model, cfg, ids, mask, grids, pv)[3]
+    with pytest.raises(ValueError, match="4 image tokens in input_ids but 3 image embeddings"):
+        model.embed(ids, emb[:-1])
     with pytest.raises(ValueError, match="pixel_values shape"):
         model.encode_images(jnp.asarray(pv[:-4]), grids)
+    with pytest.raises(ValueError, match="grid_thw rows must be positive"):
+        model.encode_images(jnp.asarray(pv), np.array([[1, 3, 4]]))
+
+
+def test_remat_gives_identical_gradients(q25):
+    """set_remat(True) changes memory, not maths: loss and grads equal the plain model's."""
+    _, model, cfg = q25
+    ids, mask, grids, pv = O.build_batch([[2, (1, 4, 4), 3]], seed=7)
+    pos, _ = get_rope_index(ids, image_token_id=O.IMG, image_grid_thw=grids, attention_mask=mask)
+    vis = vision_inputs(grids, cfg.vision)
+
+    def loss(m):
+        logits, _ = m(ids, pos, mask, m.visual(jnp.asarray(pv), vis))
+        return jnp.mean(jax.nn.log_softmax(logits.astype(jnp.float32))[..., 0])
+
+    graphdef, state = nnx.split(model)
+    grads = []
+    for on in (False, True):
+        m = nnx.merge(graphdef, state)
+        m.set_remat(on)
+        gd, st = nnx.split(m)
+        grads.append(jax.jit(jax.grad(lambda st, gd=gd: loss(nnx.merge(gd, st))))(st))
+    for (p, a), (_, b) in zip(nnx.to_flat_state(grads[0]), nnx.to_flat_state(grads[1])):
+        close(b.get_value(), a.get_value(), rel=1e-4, what=f"grad {p}")  # fusion order differs: 1e-6 noise

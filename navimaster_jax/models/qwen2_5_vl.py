@@ -108,6 +108,11 @@ class QwenVL(nnx.Module):
         h, cache = self.hidden_states(input_ids, positions, attention_mask, image_embeds, cache, cache_index)
         return self.logits(h), cache
 
+    def set_remat(self, on: bool = True) -> None:
+        """Rematerialise every vision block and decoder layer in the backward pass (call before nnx.split)."""
+        self.visual.remat = on
+        self.language_model.remat = on
+
     def init_cache(self, batch: int, max_len: int) -> KVCache:
         """A zeroed KV cache: per layer (batch, kv_heads, max_len, head_dim) keys and values, model dtype."""
         return init_cache(self.config.text, batch, max_len, self.dtype)

@@ -131,12 +131,23 @@ def attention_mask_4d(attention_mask: jax.Array, n_query: int, cache_index) -> j
     return (causal[None] & attention_mask.astype(bool)[:, None, :])[:, None, None]
 
 
+@nnx.remat
+def _remat_layer(layer: DecoderLayer, x, cos, sin, mask):
+    """One decoder layer under rematerialisation (training: no cache)."""
+    return layer(x, cos, sin, mask, 0, None, 0)[0]
+
+
 class TextModel(nnx.Module):
-    """embed_tokens, decoder layers, final norm (the lm head lives on the full model)."""
+    """embed_tokens, decoder layers, final norm (the lm head lives on the full model).
+
+    ``remat`` (static, default False): recompute each layer's activations in the backward pass
+    (``nnx.remat`` per layer) when called without a cache; set it before ``nnx.split``.
+    """
 
     def __init__(self, cfg: TextConfig, *, dtype: jnp.dtype, rngs: nnx.Rngs):
         self.cfg = cfg
         self.dtype = dtype
+        self.remat = False
         emb = jax.random.normal(rngs.params(), (cfg.vocab_size, cfg.hidden_size), jnp.float32) * 0.02
         self.embed_tokens = nnx.Param(emb.astype(dtype))
         self.layers = nnx.List([DecoderLayer(cfg, dtype=dtype, rngs=rngs) for _ in range(cfg.num_layers)])
@@ -162,7 +173,10 @@ class TextModel(nnx.Module):
         mask = attention_mask_4d(attention_mask, x.shape[1], cache_index if cache is not None else 0)
         outs = []
         for i, layer in enumerate(self.layers):
-            x, cache = layer(x, cos, sin, mask, i, cache, cache_index)
+            if self.remat and cache is None:
+                x = _remat_layer(layer, x, cos, sin, mask)
+            else:
+                x, cache = layer(x, cos, sin, mask, i, cache, cache_index)
             if return_layers:
                 outs.append(x)
         h = self.norm(x)

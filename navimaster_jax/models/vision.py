@@ -101,11 +101,20 @@ class PatchMerger(nnx.Module):
         return self.mlp_2(jax.nn.gelu(self.mlp_0(y), approximate=False))
 
 
+@nnx.remat
+def _remat_block(blk: VisionBlock, x, cos, sin, seg):
+    return blk(x, cos, sin, seg)
+
+
 class VisionTower(nnx.Module):
-    """pixel_values (N, C·T·P·P) + host indices → merged image embeddings (N/4, out_dim), raster order."""
+    """pixel_values (N, C·T·P·P) + host indices → merged image embeddings (N/4, out_dim), raster order.
+
+    ``remat`` (static, default False): rematerialise each block in the backward pass.
+    """
 
     def __init__(self, cfg: ModelConfig, *, dtype: jnp.dtype, rngs: nnx.Rngs):
         v = cfg.vision
+        self.remat = False
         self.windowed = cfg.model_type == "qwen2_5_vl"
         self.fullatt = tuple(v.fullatt_block_indexes)
         self.unit = v.merge_size**2
@@ -138,7 +147,8 @@ class VisionTower(nnx.Module):
         cos, sin = jnp.cos(emb), jnp.sin(emb)
         for i, blk in enumerate(self.blocks):
             full = (not self.windowed) or i in self.fullatt
-            x = blk(x, cos, sin, inputs.full if full else inputs.window)
+            seg = inputs.full if full else inputs.window
+            x = _remat_block(blk, x, cos, sin, seg) if self.remat else blk(x, cos, sin, seg)
         merged = self.merger(x)  # (N/4, out)
         if self.windowed:
             merged = merged[inputs.reverse_index]

@@ -20,7 +20,12 @@ from navimaster_jax.models.config import ConfigError, from_hf_dict, to_hf_dict
 from navimaster_jax.models.loading import WeightLoadError, export_hf, load_pretrained
 from navimaster_jax.models.positions import get_rope_index
 
-jax.config.update("jax_default_matmul_precision", "highest")
+
+@pytest.fixture(autouse=True, scope="module")
+def _highest_precision():
+    """fp32 parity needs full-precision matmuls (TF32/bf16 passes on GPU/TPU); scoped to this module."""
+    with jax.default_matmul_precision("highest"):
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -158,6 +163,11 @@ def test_round_trip_and_dtype_on_load(saved, base, tmp_path):
     assert json.loads((tmp_path / "bf16/config.json").read_text())["dtype"] == "bfloat16"
     back, _ = load_pretrained(tmp_path / "bf16", dtype=jnp.bfloat16)
     assert_same_params(back, m16)
+    # a bf16 checkpoint loaded as float32 holds exactly the bf16 values
+    up, _ = load_pretrained(tmp_path / "bf16", dtype=jnp.float32)
+    for (k, a), (_, b) in zip(sorted(flat_params(up).items()), sorted(flat_params(m16).items())):
+        assert a.dtype == np.float32
+        np.testing.assert_array_equal(a, b.astype(np.float32), err_msg=str(k))
 
 
 @pytest.mark.parametrize("kind", ["qwen2_5_vl", "qwen2_vl"])

@@ -19,7 +19,12 @@ from navimaster_jax.models.loading import load_pretrained
 from navimaster_jax.models.positions import decode_positions, get_rope_index
 from navimaster_jax.models.vision_index import vision_inputs
 
-jax.config.update("jax_default_matmul_precision", "highest")
+
+@pytest.fixture(autouse=True, scope="module")
+def _highest_precision():
+    """fp32 parity needs full-precision matmuls (TF32/bf16 passes on GPU/TPU); scoped to this module."""
+    with jax.default_matmul_precision("highest"):
+        yield
 REL = 1e-4
 
 

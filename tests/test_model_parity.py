@@ -187,6 +187,11 @@ def test_image_count_mismatch_is_an_error(q25):
         model.embed(ids, emb[:-1])
     with pytest.raises(ValueError, match="pixel_values shape"):
         model.encode_images(jnp.asarray(pv[:-4]), grids)
+    pos = np.zeros((3, *ids.shape), np.int32)
+    with pytest.raises(ValueError, match=r"positions must be \(3, B, L\)"):
+        model(ids, pos[:, :, :-1], mask, emb)
+    with pytest.raises(ValueError, match="with a cache it covers every slot"):
+        model(ids, pos, mask, emb, model.init_cache(1, ids.shape[1] + 4), 0)
     with pytest.raises(ValueError, match="grid_thw rows must be positive"):
         model.encode_images(jnp.asarray(pv), np.array([[1, 3, 4]]))
 

@@ -88,9 +88,16 @@ class QwenVL(nnx.Module):
 
         With ``return_layers`` a third element lists every decoder layer's output (before the norm).
         """
+        b, n = input_ids.shape
+        positions, attention_mask = jnp.asarray(positions), jnp.asarray(attention_mask)
+        if positions.shape not in ((3, b, n), (b, n)):
+            raise ValueError(f"positions must be (3, B, L) = (3, {b}, {n}), got {positions.shape}")
+        slots = n if cache is None else cache.k[0].shape[2]
+        if attention_mask.shape != (b, slots):
+            raise ValueError(f"attention_mask must be (B, {'L' if cache is None else 'S'}) = ({b}, {slots}), "
+                             f"got {attention_mask.shape}" + ("" if cache is None else " (with a cache it covers every slot)"))
         x = self.embed(input_ids, image_embeds)
-        return self.language_model(x, jnp.asarray(positions), jnp.asarray(attention_mask), cache, cache_index,
-                                   return_layers)
+        return self.language_model(x, positions, attention_mask, cache, cache_index, return_layers)
 
     def lm_head_weight(self) -> jax.Array:
         """(D, V) output projection: the lm_head kernel, or the embedding table transposed when tied."""

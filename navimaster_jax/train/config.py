@@ -105,7 +105,7 @@ def default_config() -> ml_collections.ConfigDict:
 
     c.train = t = ml_collections.ConfigDict()
     t.prompts_per_update = 128  # global batch in prompts per optimizer step (paper: 128); × G sequences
-    t.micro_batch_size = 8  # sequences per micro-batch over all devices (exact gradient accumulation)
+    t.micro_batch_size = 10  # sequences per micro-batch over all devices, whole prompts (a multiple of G)
     t.remat = True  # rematerialise decoder layers in the backward pass (activation memory)
     t.max_consecutive_nonfinite = 3  # stop after this many skipped (non-finite) steps in a row
 
@@ -435,6 +435,9 @@ def validate(config: ml_collections.ConfigDict | Mapping[str, Any]) -> TrainConf
             f"a divisor of train.prompts_per_update × rollout.group_size = {seqs}",
             micro,
         )
+    if micro % rollout.group_size:
+        # Micro-batches hold whole prompts, so a prompt's images are encoded with its own responses.
+        raise _fail("train.micro_batch_size", f"a multiple of rollout.group_size={rollout.group_size}", micro)
     train = UpdateConfig(
         prompts_per_update=per_update,
         micro_batch_size=micro,
@@ -451,8 +454,12 @@ def validate(config: ml_collections.ConfigDict | Mapping[str, Any]) -> TrainConf
         fsdp=_int(cfg, "mesh.fsdp", lo=1),
         distributed=_choice(cfg, "mesh.distributed", ("auto", "on", "off")),
     )
-    if mesh.data > 0 and micro % mesh.data:
-        raise _fail("train.micro_batch_size", f"a multiple of mesh.data={mesh.data}", micro)
+    if mesh.data > 0 and (micro // rollout.group_size) % mesh.data:
+        raise _fail(
+            "train.micro_batch_size",
+            f"G × a multiple of mesh.data={mesh.data} (whole prompts per device)",
+            micro,
+        )
 
     checkpoint = CheckpointConfig(
         every_steps=_int(cfg, "checkpoint.every_steps", lo=0),

@@ -1,13 +1,313 @@
-"""The GRPO training loop: `train_and_evaluate(config, workdir)` (skeleton until the loop lands)."""
+"""The GRPO training loop: `train_and_evaluate(config, workdir)`.
+
+Per rollout step r (B = rollout.prompts_per_rollout prompts from the DataMixer):
+  1. rollout: G responses per prompt with the current params (sampler dtype), seed derived from (seed, r);
+  2. parse → original frame → reward kernel → advantages (rollout.RolloutEngine);
+  3. π_old log-probs: the sampler's, or recomputed by the scorer (config.recompute_old_logprobs);
+     π_ref log-probs from the frozen reference params (only when β > 0; otherwise never loaded);
+  4. updates_per_rollout optimizer steps over consecutive slices of train.prompts_per_update prompts,
+     each accumulated exactly over micro-batches of whole prompts (update.Updater).
+Non-finite rewards/advantages skip the rollout step's updates; a non-finite loss or gradient skips that
+optimizer step (params and optimizer state kept). Both are logged with the step and counted; after
+train.max_consecutive_nonfinite skips in a row the run stops with an error.
+
+Checkpoints (checkpoint.Checkpointer) at rollout boundaries every checkpoint.every_steps optimizer
+steps and at the end; a workdir with a checkpoint resumes from it (state, mixer position, counters,
+metrics.jsonl lines). The final policy is exported to workdir/export as an HF directory.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import time
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import ml_collections
+import numpy as np
+from absl import logging
+from flax import nnx
 
-from navimaster_jax.train.config import validate
+from navimaster_jax.data.mixing import DataMixer
+from navimaster_jax.models.loading import export_hf, load_pretrained
+from navimaster_jax.models.qwen2_5_vl import QwenVL
+from navimaster_jax.models.sampling import Sampler
+from navimaster_jax.models.tokenizer import PromptEncoder
+from navimaster_jax.models.vision_index import vision_inputs
+from navimaster_jax.train import sharding as shd
+from navimaster_jax.train.checkpoint import Checkpointer
+from navimaster_jax.train.config import TrainConfig, validate
+from navimaster_jax.train.logger import MetricsLogger, write_config
+from navimaster_jax.train.logprobs import ScoreInputs, split_prompts
+from navimaster_jax.train.rollout import DataError, RolloutEngine, Rollouts, load_pools
+from navimaster_jax.train.state import TrainState, create_state, make_optimizer, trainable_mask
+from navimaster_jax.train.update import UpdateBatch, Updater, cast
+
+DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+STAGES = {"mix": None, "gui_then_embodied": [["gui"], ["embodied"]], "embodied_then_gui": [["embodied"], ["gui"]]}
+
+
+class NonFiniteError(RuntimeError):
+    """Too many consecutive non-finite steps."""
+
+
+def rollout_seed(seed: int, rollout_step: int) -> int:
+    """The sampler seed of a rollout step: a pure function of (config.seed, step)."""
+    return int(np.random.SeedSequence([seed, 0x6E61, rollout_step]).generate_state(1)[0] & 0x7FFFFFFF)
+
+
+def make_mixer(cfg: TrainConfig, pools: dict[str, list]) -> DataMixer:
+    """The DataMixer of the run (ratios, N, stages, epochs, seed from config.data)."""
+    gui, emb = cfg.data.mix_ratio
+    ratios = {"gui": gui, "embodied": emb}
+    for name, w in ratios.items():
+        if w > 0 and not pools[name]:
+            raise DataError(
+                f"config.data.mix_ratio={gui:g}:{emb:g} asks for {name} samples but "
+                f"config.data.dataset_dirs={list(cfg.data.dataset_dirs)} has none"
+            )
+    try:
+        return DataMixer(pools, ratios, total=cfg.data.total_samples, stages=STAGES[cfg.data.stages],
+                         epochs=cfg.data.num_epochs, seed=cfg.seed)
+    except ValueError as e:
+        raise DataError(f"config.data: {e}") from None
+
+
+def build_graphdef(model_config: Any, dtype: Any, remat: bool) -> Any:
+    """The compute-dtype graph of the policy (no weights), with decoder remat set for training."""
+    abstract = nnx.eval_shape(lambda: QwenVL(model_config, dtype=dtype, rngs=nnx.Rngs(0)))
+    abstract.language_model.remat = remat
+    return nnx.split(abstract)[0]
+
+
+class _Run:
+    """Everything a run holds between steps (built once by train_and_evaluate)."""
+
+    def __init__(self, cfg: TrainConfig, workdir: str):
+        self.cfg, self.workdir = cfg, workdir
+        if not cfg.model_path or not os.path.isdir(cfg.model_path):
+            raise FileNotFoundError(f"config.model_path: model directory not found: {cfg.model_path!r}")
+        self.encoder = PromptEncoder.from_pretrained(cfg.model_path)
+        pools, self.data_counts = load_pools(cfg, self.encoder)
+        self.mixer = make_mixer(cfg, pools)
+        per_rollout = cfg.rollout.prompts_per_rollout
+        if len(self.mixer) < per_rollout:
+            raise DataError(f"config.rollout.prompts_per_rollout={per_rollout} > the {len(self.mixer)} samples "
+                            f"of the data schedule (config.data)")
+        self.total_steps = cfg.total_steps or (len(self.mixer) // per_rollout) * cfg.train.updates_per_rollout
+
+        model, self.model_config = load_pretrained(cfg.model_path, DTYPES[cfg.param_dtype])
+        compute = DTYPES[cfg.dtype]
+        self.graphdef = build_graphdef(self.model_config, compute, cfg.train.remat)
+        params = nnx.state(model)
+        del model
+        self.mesh = shd.make_mesh(cfg.mesh)
+        shards = shd.num_batch_shards(self.mesh)
+        self.prompts_per_micro = cfg.train.micro_batch_size // cfg.rollout.group_size
+        if self.prompts_per_micro % shards:
+            raise ValueError(f"config.train.micro_batch_size={cfg.train.micro_batch_size} holds "
+                             f"{self.prompts_per_micro} prompts, not a multiple of the {shards} batch shards "
+                             f"(config.mesh data × fsdp)")
+        self.mask = trainable_mask(params, cfg.optim.trainable)
+        self.tx, self.schedule = make_optimizer(cfg.optim, self.mask, self.total_steps)
+        state = create_state(params, self.tx, cfg.seed)
+        self.state_sharding = shd.state_shardings(state, self.mesh)
+        self.state: TrainState = jax.device_put(state, self.state_sharding)
+        # π_ref = the initial policy, frozen, in the compute dtype; not even built when β = 0.
+        # A real copy: the state's buffers are donated to the update, the reference must outlive them.
+        self.ref_params = (jax.device_put(jax.tree.map(lambda p: jnp.array(p, dtype=compute, copy=True), params),
+                                          self.state_sharding.params) if cfg.needs_reference else None)
+        del params, state
+        self.updater = Updater(self.graphdef, self.tx, cfg.objective, self.mask, compute_dtype=compute,
+                               state_sharding=self.state_sharding)
+        sampler = Sampler(self.graphdef, self.model_config, self.encoder.eos_token_ids, self.encoder.pad_token_id)
+        self.engine = RolloutEngine(sampler, self.encoder, cfg)
+        self.sampler_dtype = DTYPES[cfg.rollout.sampler_dtype]
+        self.ckpt = Checkpointer(workdir, cfg.checkpoint.keep)
+        self.meta: dict[str, Any] = {"rollout_step": 0, "nonfinite_total": 0, "nonfinite_consecutive": 0,
+                                     "metrics_lines": 0}
+        self.resumed_from = self.ckpt.latest_step()
+        if self.resumed_from is not None:
+            self.state, meta = self.ckpt.restore(self.state)
+            self.meta.update(meta)
+            self.mixer.load_state_dict(meta["mixer"])
+            logging.info("resumed from %s at step %d", self.ckpt.directory, self.resumed_from)
+        self.logger = MetricsLogger(workdir, keep_lines=self.meta["metrics_lines"] if self.resumed_from is not None
+                                    else None)
+
+    # --- one rollout step ----------------------------------------------------------------------------
+    def next_samples(self) -> list:
+        out = []
+        for _ in range(self.cfg.rollout.prompts_per_rollout):
+            if self.mixer.position >= len(self.mixer):
+                self.mixer.position = 0  # total_steps beyond one schedule: start the schedule again
+            out.append(next(self.mixer))
+        return out
+
+    def score_all(self, params: Any, ro: Rollouts) -> np.ndarray:
+        """(B, G, T) log-probs of the rollouts under params, scored in micro-batches."""
+        b, g, t = ro.out.tokens.shape
+        out = np.zeros((b, g, t), np.float32)
+        for idx in self.micro_indices(np.arange(b)):
+            lp = self.updater.score(params, self.put(make_score_inputs(ro, idx, self.model_config)))
+            out[idx] = np.asarray(lp).reshape(len(idx), g, t)
+        return out
+
+    def micro_indices(self, prompts: np.ndarray) -> list[np.ndarray]:
+        m = self.prompts_per_micro
+        return [prompts[i : i + m] for i in range(0, len(prompts), m)]
+
+    def put(self, tree: Any) -> Any:
+        """Batch arrays onto the mesh: leading prompt axis split over all devices (positions: axis 1)."""
+        if shd.num_batch_shards(self.mesh) == 1:
+            return tree
+        return put_batch(tree, self.mesh)
+
+    def rollout_step(self) -> dict[str, float]:
+        cfg, r = self.cfg, self.meta["rollout_step"]
+        samples = self.next_samples()
+        sampler_params = cast(self.state.params, self.sampler_dtype)
+        ro = self.engine.run(sampler_params, samples, rollout_seed(cfg.seed, r))
+        del sampler_params
+        metrics = dict(ro.metrics)
+        metrics.update({f"time/{k}": v for k, v in ro.timings.items()})
+        live = np.asarray(ro.reward_inputs.valid, bool)
+        if not (np.isfinite(ro.rewards[live]).all() and np.isfinite(ro.advantages[live]).all()):
+            step = int(self.state.step)
+            logging.warning("step %d (rollout %d): non-finite rewards or advantages; updates skipped", step, r)
+            self._count_nonfinite(step, skipped=cfg.train.updates_per_rollout)
+            metrics["nonfinite/skipped"] = float(cfg.train.updates_per_rollout)
+            # The skipped updates still count as steps, so schedule, checkpoints and the loop advance.
+            self.state = self.state._replace(step=self.state.step + cfg.train.updates_per_rollout)
+            return self._finish_rollout(metrics, ro)
+
+        t0 = time.perf_counter()
+        old = ro.out.logprobs if not cfg.recompute_old_logprobs else self.score_all(self.state.params, ro)
+        ref = self.score_all(self.ref_params, ro) if self.ref_params is not None else None
+        metrics["time/logprobs_s"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        per_update = cfg.train.prompts_per_update
+        update_metrics: list[dict[str, float]] = []
+        for u in range(cfg.train.updates_per_rollout):
+            prompts = np.arange(u * per_update, (u + 1) * per_update)
+            batches = [self.put(make_update_batch(ro, idx, old, ref, self.model_config))
+                       for idx in self.micro_indices(prompts)]
+            mask = ro.out.mask[prompts]  # (P, G, T)
+            norms = (max(float(mask.sum()), 1.0), max(float((mask.sum(-1) > 0).sum()), 1.0), float(mask.shape[-1]))
+            step = int(self.state.step)
+            lr = float(self.schedule(step))
+            self.state, m = self.updater.step(self.state, batches, norms)
+            m = {k: float(v) for k, v in jax.device_get(m).items()}
+            m["learning_rate"] = lr
+            if not m.pop("finite"):
+                logging.warning("step %d: non-finite loss or gradient (loss=%s, grad_norm=%s); step skipped",
+                                step, m["loss"], m["grad_norm"])
+                self._count_nonfinite(step, skipped=1)
+            else:
+                self.meta["nonfinite_consecutive"] = 0
+            update_metrics.append(m)
+        metrics["time/update_s"] = time.perf_counter() - t0
+        for k in update_metrics[0]:
+            vals = [m[k] for m in update_metrics]
+            key = {"kl_ref": "kl/ref", "approx_kl": "kl/old_vs_new", "clip_fraction": "loss/clip_fraction",
+                   "ratio_mean": "loss/ratio_mean", "grad_norm": "optim/grad_norm",
+                   "learning_rate": "optim/learning_rate"}.get(k, f"loss/{k}" if "loss" in k else k)
+            metrics[key] = float(np.mean(vals))
+        n_tok = float(ro.out.mask.sum())
+        metrics["perf/train_tokens_per_s"] = n_tok * cfg.train.updates_per_rollout / max(metrics["time/update_s"], 1e-9)
+        return self._finish_rollout(metrics, ro)
+
+    def _count_nonfinite(self, step: int, skipped: int) -> None:
+        self.meta["nonfinite_total"] += skipped
+        self.meta["nonfinite_consecutive"] += skipped
+        limit = self.cfg.train.max_consecutive_nonfinite
+        if self.meta["nonfinite_consecutive"] >= limit:
+            raise NonFiniteError(
+                f"step {step}: {self.meta['nonfinite_consecutive']} consecutive non-finite steps "
+                f"(config.train.max_consecutive_nonfinite={limit}); stopping"
+            )
+
+    def _finish_rollout(self, metrics: dict[str, float], ro: Rollouts) -> dict[str, float]:
+        self.meta["rollout_step"] += 1
+        metrics["nonfinite/total"] = float(self.meta["nonfinite_total"])
+        metrics["rollout_step"] = float(self.meta["rollout_step"])
+        metrics["data/position"] = float(self.mixer.position)
+        self._text(ro)
+        return metrics
+
+    def _text(self, ro: Rollouts) -> None:
+        lc = self.cfg.log
+        if not lc.text_every_steps or (self.meta["rollout_step"] - 1) % lc.text_every_steps:
+            return
+        for b in range(min(lc.num_text_samples, len(ro.samples))):
+            s = ro.samples[b]
+            lines = [f"**{s.source}/{s.episode_id} step {s.step_index}** ({s.task}) — {s.instruction}",
+                     f"ground truth: `{s.action.to_json()}`"]
+            for g, text in enumerate(ro.texts[b]):
+                lines.append(f"- R={ro.rewards[b, g]:.3f} A={ro.advantages[b, g]:+.3f} "
+                             f"[{ro.parsed[b][g].status.name}] `{text!r}`")
+            self.logger.text(int(self.state.step), f"samples/{b}", "\n".join(lines))
+
+    # --- checkpoints and export ------------------------------------------------------------------------
+    def save(self) -> None:
+        meta = dict(self.meta)
+        meta.update(mixer=self.mixer.state_dict(), metrics_lines=self.logger.lines)
+        self.ckpt.save(int(self.state.step), self.state, meta)
+
+    def export(self) -> str:
+        model = nnx.merge(self.graphdef, cast(self.state.params, DTYPES[self.cfg.dtype]))
+        out = os.path.join(self.workdir, "export")
+        return str(export_hf(model, self.model_config, out, source_dir=self.cfg.model_path))
+
+
+def put_batch(tree: Any, mesh: Any) -> Any:
+    """device_put of an UpdateBatch / ScoreInputs: prompt-major arrays split, images replicated."""
+    def split(x, axis=0):
+        return None if x is None else jax.device_put(x, shd.batch_sharding(mesh, np.ndim(x), axis))
+
+    def rep(x):
+        return None if x is None else jax.device_put(x, shd.replicated(mesh))
+
+    def score(s: ScoreInputs) -> ScoreInputs:
+        return ScoreInputs(split(s.prompt_ids), split(s.prompt_mask), split(s.positions, 1), split(s.start),
+                           rep(s.pixel_values), None if s.vision is None else jax.tree.map(rep, s.vision),
+                           split(s.tokens), split(s.mask))
+
+    if isinstance(tree, ScoreInputs):
+        return score(tree)
+    return UpdateBatch(score(tree.score), split(tree.old_logp), split(tree.ref_logp), split(tree.advantages))
+
+
+def make_score_inputs(ro: Rollouts, idx: np.ndarray, model_config: Any) -> ScoreInputs:
+    """The scorer inputs of prompts `idx` (sorted) of a rollout batch, with just their images."""
+    inp = ro.inputs
+    pv, grid = split_prompts(inp, idx)
+    return ScoreInputs(
+        prompt_ids=inp.input_ids[idx],
+        prompt_mask=inp.attention_mask[idx],
+        positions=inp.positions[:, idx],
+        start=(inp.n_valid + inp.rope_deltas)[idx].astype(np.int32),
+        pixel_values=pv,
+        vision=None if pv is None else vision_inputs(grid, model_config.vision),
+        tokens=ro.out.tokens[idx],
+        mask=ro.out.mask[idx],
+    )
+
+
+def make_update_batch(ro: Rollouts, idx: np.ndarray, old: np.ndarray, ref: np.ndarray | None,
+                      model_config: Any) -> UpdateBatch:
+    """The UpdateBatch of prompts `idx` of a rollout batch."""
+    g, t = ro.out.tokens.shape[1:]
+    n = len(idx) * g
+    return UpdateBatch(
+        score=make_score_inputs(ro, idx, model_config),
+        old_logp=np.asarray(old[idx], np.float32).reshape(n, t),
+        ref_logp=None if ref is None else np.asarray(ref[idx], np.float32).reshape(n, t),
+        advantages=np.asarray(ro.advantages[idx], np.float32).reshape(n),
+    )
 
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> dict[str, Any]:
@@ -15,10 +315,51 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
 
     Args:
       config: a ConfigDict shaped like `train.config.default_config()`.
-      workdir: run directory (config.json, metrics.jsonl, events, checkpoints, export).
+      workdir: run directory (config.json, metrics.jsonl, tensorboard/, checkpoints/, export/).
 
     Returns:
-      The last logged metrics, with "step".
+      The last rollout step's metrics with "step" (optimizer steps done) and "export_dir" when exported.
+
+    Raises:
+      ValueError: a bad config field (named); FileNotFoundError: the model directory;
+      DataError: the datasets; NonFiniteError: too many consecutive non-finite steps.
     """
-    validate(config)
-    raise NotImplementedError("train_and_evaluate: the GRPO loop is being written (T1)")
+    cfg = validate(config)
+    workdir = os.path.abspath(os.fspath(workdir))
+    os.makedirs(workdir, exist_ok=True)
+    shd.maybe_initialize_distributed(cfg.mesh.distributed)
+    write_config(workdir, cfg.raw)
+    run = _Run(cfg, workdir)
+    last: dict[str, Any] = {"step": int(run.state.step)}
+    every = cfg.checkpoint.every_steps
+    bar = None
+    if cfg.log.progress_bar and jax.process_index() == 0:
+        from tqdm import tqdm
+
+        bar = tqdm(total=run.total_steps, initial=int(run.state.step), desc="grpo", unit="step")
+    try:
+        while int(run.state.step) < run.total_steps:
+            before = int(run.state.step)
+            metrics = run.rollout_step()
+            step = int(run.state.step)
+            if (run.meta["rollout_step"] - 1) % cfg.log.every_steps == 0 or step >= run.total_steps:
+                run.logger.scalars(step, metrics)
+            last = {"step": step, **metrics}
+            if bar is not None:
+                bar.update(step - before)
+                bar.set_postfix(reward=f"{metrics.get('reward/total', float('nan')):.3f}",
+                                kl=f"{metrics.get('kl/ref', 0.0):.4f}")
+            if every and step // every > before // every and step < run.total_steps:
+                run.save()
+        if run.ckpt.latest_step() != int(run.state.step):
+            run.save()
+        run.logger.flush()
+        if cfg.checkpoint.export_hf and jax.process_index() == 0:
+            last["export_dir"] = run.export()
+    finally:
+        if bar is not None:
+            bar.close()
+        with contextlib.suppress(Exception):
+            run.logger.close()
+        run.ckpt.close()
+    return last

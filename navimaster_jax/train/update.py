@@ -3,7 +3,7 @@
 One optimizer step over a batch of prompts × G responses:
 
   for each micro-batch m:   acc ← acc + ∇θ Σ_m loss_m      (jit `_grad`, acc donated)
-  state ← apply(state, acc)                               (jit `_apply`, state and acc donated)
+  state ← apply(state, acc)                               (jit `_apply`, state donated)
 
 `grpo_loss` receives the WHOLE batch's normalisers (valid tokens, live sequences, T), so the sum of the
 micro-batch losses is the full-batch loss and the accumulated gradient is exact, whatever the split.
@@ -64,15 +64,25 @@ class Updater:
       mask: trainable mask pytree (state.trainable_mask).
       compute_dtype: params are cast to it inside the loss (master params stay in their dtype).
       chunk: T-chunk of the vocabulary projection.
+      state_sharding: optional TrainState of NamedShardings (sharding.state_shardings); pins the output
+        layout of the update so donated buffers keep their mesh layout step after step.
     """
 
     def __init__(self, graphdef: Any, tx: optax.GradientTransformation, objective: ObjectiveConfig, mask: Any,
-                 *, compute_dtype: Any = jnp.float32, chunk: int = 256):
+                 *, compute_dtype: Any = jnp.float32, chunk: int = 256, state_sharding: Any = None):
         self.graphdef, self.tx, self.objective, self.mask, self.chunk = graphdef, tx, objective, mask, chunk
         self.compute_dtype = jnp.dtype(compute_dtype)
         self.trace_counts: collections.Counter[str] = collections.Counter()
-        self._grad = jax.jit(self._grad_impl, donate_argnames=("acc",))
-        self._apply = jax.jit(self._apply_impl, donate_argnames=("state", "acc"))
+        grad_out = apply_out = None
+        if state_sharding is not None:
+            rep = jax.sharding.NamedSharding(state_sharding.step.mesh, jax.sharding.PartitionSpec())
+            grads = jax.tree.map(lambda s: s, state_sharding.params)
+            grad_out = {"grads": grads, "sums": rep}
+            apply_out = (state_sharding, rep)
+        self._grad = jax.jit(self._grad_impl, donate_argnames=("acc",), out_shardings=grad_out)
+        # acc is not donated to _apply: its buffers have no output to alias (the state's outputs take the
+        # state's own buffers), so donating it would only raise a warning.
+        self._apply = jax.jit(self._apply_impl, donate_argnames=("state",), out_shardings=apply_out)
         self._score = jax.jit(self._score_impl)
 
     # --- jitted bodies -------------------------------------------------------------------------------

@@ -1,0 +1,86 @@
+"""Orbax checkpoints of a GRPO run: atomic, last K kept, resumed automatically from the workdir.
+
+A checkpoint at optimizer step s holds
+  state: the TrainState pytree (step, params, optimizer state, RNG) as arrays, restored with the
+         shardings of a template state (so a resumed run lands on the same mesh layout);
+  meta:  JSON — the data-mixer position (DataMixer.state_dict), the rollout-step counter, the non-finite
+         counters, and the number of metrics.jsonl lines written up to this checkpoint (a resumed run
+         truncates the file there, so no line is lost or duplicated).
+Orbax writes into a temporary directory and renames it when complete, so a run killed mid-save leaves
+the previous checkpoint as the latest one.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import jax
+import orbax.checkpoint as ocp
+
+
+class Checkpointer:
+    """Save / restore of (state, meta) under workdir/checkpoints.
+
+    Args:
+      workdir: the run directory.
+      keep: last K checkpoints kept (config.checkpoint.keep).
+    """
+
+    def __init__(self, workdir: str | os.PathLike, keep: int):
+        self.directory = os.path.join(os.path.abspath(os.fspath(workdir)), "checkpoints")
+        options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False)
+        self.manager = ocp.CheckpointManager(self.directory, options=options, item_names=("state", "meta"))
+
+    def latest_step(self) -> int | None:
+        """The newest complete checkpoint's step, or None."""
+        return self.manager.latest_step()
+
+    def all_steps(self) -> list[int]:
+        """Steps of every kept checkpoint, oldest first."""
+        return sorted(self.manager.all_steps())
+
+    def save(self, step: int, state: Any, meta: dict[str, Any]) -> None:
+        """Writes a checkpoint (blocking until it is complete on disk).
+
+        Args:
+          step: optimizer step (the checkpoint's name).
+          state: TrainState.
+          meta: JSON-serialisable run metadata.
+        """
+        self.manager.save(
+            int(step),
+            args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
+            force=True,
+        )
+        self.manager.wait_until_finished()
+
+    def restore(self, template: Any, step: int | None = None) -> tuple[Any, dict[str, Any]]:
+        """Restores (state, meta) into the structure, dtypes and shardings of `template`.
+
+        Args:
+          template: a TrainState of the right shapes (e.g. the freshly initialised one).
+          step: which checkpoint; None = the latest.
+
+        Returns:
+          (state, meta).
+
+        Raises:
+          FileNotFoundError: no checkpoint in the directory.
+        """
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise FileNotFoundError(f"no checkpoint under {self.directory}")
+        abstract = jax.tree.map(
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)), template
+        )
+        out = self.manager.restore(
+            int(step),
+            args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()),
+        )
+        return out["state"], dict(out["meta"])
+
+    def close(self) -> None:
+        """Waits for pending writes and releases the manager."""
+        self.manager.wait_until_finished()
+        self.manager.close()

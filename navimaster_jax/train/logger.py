@@ -1,0 +1,104 @@
+"""Host-side run logging: metrics.jsonl, TensorBoard events (tensorboardX), text samples, config.json.
+
+metrics.jsonl holds one JSON object per logged rollout step (`{"step": s, "rollout_step": r, ...}`),
+appended and flushed line by line. On resume the loop passes the number of lines that belonged to the
+restored checkpoint; lines written after it (by the killed run, for steps that will be redone) are cut,
+so the file ends up with each step exactly once. TensorBoard events of the redone steps may appear twice
+(TensorBoard shows the newest); metrics.jsonl is the source of truth.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping
+from typing import Any
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)  # "nan" / "inf": strict JSON has no literal for them
+    return value
+
+
+def write_config(workdir: str, config: Mapping[str, Any]) -> str:
+    """Writes workdir/config.json (the ConfigDict as a plain dict); returns the path."""
+    path = os.path.join(workdir, "config.json")
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(config, f, indent=2, sort_keys=True, default=str)
+    os.replace(tmp, path)
+    return path
+
+
+def read_metrics(workdir: str) -> list[dict[str, Any]]:
+    """Every line of workdir/metrics.jsonl as a dict (a torn last line is ignored)."""
+    path = os.path.join(workdir, "metrics.jsonl")
+    if not os.path.exists(path):
+        return []
+    out = []
+    with open(path) as f:
+        for line in f:
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                break
+    return out
+
+
+class MetricsLogger:
+    """metrics.jsonl + TensorBoard scalars and text for one workdir.
+
+    Args:
+      workdir: run directory.
+      keep_lines: on resume, the number of metrics.jsonl lines to keep (those of the restored
+        checkpoint); None keeps the file as it is (fresh run: the file does not exist).
+      tensorboard: write TensorBoard events (tensorboardX).
+    """
+
+    def __init__(self, workdir: str, *, keep_lines: int | None = None, tensorboard: bool = True):
+        self.path = os.path.join(workdir, "metrics.jsonl")
+        if keep_lines is not None and os.path.exists(self.path):
+            with open(self.path, "rb") as f:
+                lines = f.read().split(b"\n")
+            kept = [ln for ln in lines if ln.strip()][:keep_lines]
+            with open(self.path, "wb") as f:
+                f.write(b"".join(ln + b"\n" for ln in kept))
+        elif keep_lines is None and os.path.exists(self.path):
+            os.remove(self.path)  # fresh run in a workdir without checkpoint: start the file again
+        self.lines = len(read_metrics(workdir))
+        self._file = open(self.path, "a")
+        self._tb = None
+        if tensorboard:
+            from tensorboardX import SummaryWriter  # deferred: pulls in protobuf
+
+            self._tb = SummaryWriter(os.path.join(workdir, "tensorboard"))
+
+    def scalars(self, step: int, metrics: Mapping[str, float]) -> None:
+        """One metrics.jsonl line and one TensorBoard scalar per key, at optimizer step `step`."""
+        row = {"step": int(step), **{k: _jsonable(float(v)) for k, v in metrics.items()}}
+        self._file.write(json.dumps(row, sort_keys=True) + "\n")
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self.lines += 1
+        if self._tb is not None:
+            for k, v in metrics.items():
+                if math.isfinite(float(v)):
+                    self._tb.add_scalar(k, float(v), int(step))
+
+    def text(self, step: int, tag: str, text: str) -> None:
+        """A TensorBoard text entry (sampled prompts and responses)."""
+        if self._tb is not None:
+            self._tb.add_text(tag, text, int(step))
+
+    def flush(self) -> None:
+        """Flushes TensorBoard events."""
+        if self._tb is not None:
+            self._tb.flush()
+
+    def close(self) -> None:
+        """Closes the files."""
+        self._file.close()
+        if self._tb is not None:
+            self._tb.close()

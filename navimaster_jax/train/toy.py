@@ -1,0 +1,77 @@
+"""A toy pointing dataset for smoke runs and tests: plain images with one coloured square.
+
+Each trajectory is one step: "point to the <colour> square" with the ground-truth point at the square's
+centre — embodied affordance samples (moveto, short prompt, no history) and GUI samples (click, the GUI
+prompt with a one-step history) — written in the data/dataset.py format so the GRPO loop reads them
+exactly like collected data.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from navimaster_jax.actions import Action, ActionType, Domain
+from navimaster_jax.data.dataset import INDEX_NAME, DatasetWriter
+from navimaster_jax.data.trajectory import Step, Trajectory
+
+COLOURS = {"red": (220, 30, 30), "green": (30, 180, 60), "blue": (40, 60, 220)}
+
+
+def square_image(rng: np.random.Generator, size: tuple[int, int], side: int) -> tuple[np.ndarray, str, tuple[int, int]]:
+    """(image uint8 (H, W, 3), colour name, centre (x, y)) of a random square on a grey background."""
+    h, w = size
+    img = np.full((h, w, 3), 128, np.uint8)
+    name = list(COLOURS)[int(rng.integers(len(COLOURS)))]
+    x0, y0 = int(rng.integers(0, w - side)), int(rng.integers(0, h - side))
+    img[y0 : y0 + side, x0 : x0 + side] = COLOURS[name]
+    return img, name, (x0 + side // 2, y0 + side // 2)
+
+
+def toy_trajectories(n_embodied: int, n_gui: int, *, size: tuple[int, int] = (56, 84), side: int = 14,
+                     seed: int = 0) -> list[Trajectory]:
+    """The toy trajectories (embodied first, then GUI).
+
+    Args:
+      n_embodied: affordance trajectories (one moveto step each).
+      n_gui: GUI trajectories (two click steps each, so the second sample has a history).
+      size: (H, W) of every image.
+      side: square side in pixels.
+      seed: RNG seed.
+
+    Returns:
+      Trajectories ready for DatasetWriter.
+    """
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n_embodied):
+        img, name, c = square_image(rng, size, side)
+        depth = np.full(size, 2.0, np.float32)
+        step = Step(image=img, action=Action(ActionType.MOVETO, point=c), thought=f"The {name} square is here.",
+                    depth=depth)
+        out.append(Trajectory(instruction=f"Point to the {name} square.", domain=Domain.EMBODIED, steps=[step],
+                              source="toy_squares", episode_id=f"emb{i}", meta={"task": "affordance"}))
+    for i in range(n_gui):
+        steps = []
+        for _ in range(2):
+            img, name, c = square_image(rng, size, side)
+            steps.append(Step(image=img, action=Action(ActionType.CLICK, point=c), thought=f"Tap the {name} one."))
+        out.append(Trajectory(instruction="Tap the coloured squares.", domain=Domain.GUI, steps=steps,
+                              source="toy_squares", episode_id=f"gui{i}"))
+    return out
+
+
+def write_toy_dataset(out_dir: str | os.PathLike, n_embodied: int = 4, n_gui: int = 2, **kwargs) -> str:
+    """Writes `toy_trajectories(...)` to a dataset directory (skipped if it already has an index).
+
+    Returns:
+      The directory path.
+    """
+    out = os.fspath(out_dir)
+    if os.path.exists(os.path.join(out, INDEX_NAME)):
+        return out
+    with DatasetWriter(out) as w:
+        for traj in toy_trajectories(n_embodied, n_gui, **kwargs):
+            w.append(traj)
+    return out

@@ -148,8 +148,11 @@ def test_jit_prefill_and_cached_decode_match_full_forward(q25):
 
     graphdef, state = nnx.split(model)
 
+    traces = []
+
     @jax.jit
     def step(state, cache, ids, pos, kv_mask, emb, index):
+        traces.append(ids.shape)  # runs only when jit traces
         return nnx.merge(graphdef, state)(ids, pos, kv_mask, emb, cache, index)
 
     b, n = ids.shape
@@ -164,6 +167,7 @@ def test_jit_prefill_and_cached_decode_match_full_forward(q25):
         p = decode_positions(mask.sum(1), deltas, t)
         logits, cache = step(state, cache, new[:, t:t + 1], p, kv_mask, None, n + t)
         close(logits[:, 0], ref[:, n + t], what=f"decode step {t}")
+    assert traces == [(b, n), (b, 1)]  # one trace for prefill, one for every decode step (index is traced)
 
 
 def test_bf16_logits_within_tolerance_of_fp32(q25, tmp_path):

@@ -142,7 +142,7 @@ def from_hf_dict(d: dict) -> ModelConfig:
         intermediate_size=_int(t, "intermediate_size", tw),
         num_layers=_int(t, "num_hidden_layers", tw),
         num_heads=heads,
-        num_kv_heads=_int(t, "num_key_value_heads", tw, heads) or heads,
+        num_kv_heads=heads if t.get("num_key_value_heads") is None else _int(t, "num_key_value_heads", tw),
         rms_norm_eps=float(_need(t, "rms_norm_eps", tw)),
         rope_theta=theta,
         mrope_section=section,
@@ -151,6 +151,8 @@ def from_hf_dict(d: dict) -> ModelConfig:
         eos_token_id=t.get("eos_token_id", d.get("eos_token_id")),
         pad_token_id=t.get("pad_token_id", d.get("pad_token_id")),
     )
+    if t.get("use_sliding_window", False):
+        raise ConfigError(f"config.json: {tw}use_sliding_window=true is not supported (every layer is full attention)")
     if t.get("hidden_act", "silu") != "silu":
         raise ConfigError(f"config.json: field {tw}hidden_act must be 'silu', got {t.get('hidden_act')!r}")
     v = d.get("vision_config")

@@ -1,0 +1,108 @@
+r"""The CPU stand-in main job (`make run`): stand-in model → simulator data → SFT → GRPO → held-out eval.
+
+    python experiments/grpo.py --config=configs/standin.py --workdir=runs/standin
+    python experiments/grpo.py --config=configs/standin.py:quick --workdir=/tmp/standin_quick
+    python experiments/sft.py --config=configs/standin.py --workdir=runs/standin   # stages 1-3 only
+
+From a fresh clone, no downloads: writes the `standin` preset (≈1.9 M parameters, random weights) into
+WORKDIR/standin, collects a small mixed dataset from the built-in simulators (GUI expert trajectories at
+0.2× of 1080×2400 = 216×480, embodied ObjectNav / waypoint / affordance episodes at 448×252, template
+thoughts), a held-out split from other seeds (other GUI worlds, other scenes), runs the SFT warm start
+and GRPO, and evaluates greedy decoding on held-out samples before (SFT model) and after GRPO.
+Expected: about 15-20 minutes on a 2-core CPU; WORKDIR/results.json with `after.mean_reward >
+before.mean_reward` (`improved: true`) and the before/after table printed. `quick` runs every stage
+for a few steps in a few minutes (a smoke run; its numbers mean nothing). `tiny` is the test setting.
+
+θd for small images. The paper's θd = 200 px is defined on frames of at least 1280×720 (diagonal
+1468.6 px), i.e. 13.6 % of the diagonal. The stand-in frames are 216×480 (GUI, diagonal 526 px) and
+448×252 (embodied, diagonal 514 px), chosen with nearly equal diagonals so one threshold fits both:
+θd = 200 · 520 / 1468.6 ≈ 70.8 → 70 px. θh (metres) does not depend on the image size and stays 1.0.
+
+Overrides: `--config.pipeline.train_sources.gui_sim=80`, `--config.sft.steps=200`, `--config.total_steps=50`,
+`--config.reward.theta_d=100`, `--config.pipeline.eval.random_init=True` (also evaluate the random init).
+"""
+
+import ml_collections
+
+from navimaster_jax.train.config import default_config
+
+GUI_SCALE = 0.2
+EMBODIED_WH = (448, 252)
+THETA_D = 70.0  # 200 px × (520 / 1468.6): see the module docstring
+
+
+def _embodied(width: int, height: int) -> dict:
+    return {
+        "camera": {"width": width, "height": height, "hfov_deg": 90.0, "camera_height": 1.25,
+                   "base_pitch_deg": 25.0, "pitch_step_deg": 30.0, "max_pitch_deg": 85.0},
+        "scene": {"rows": 1, "cols": 2, "room_size": (3.5, 5.0), "objects_per_room": (2, 4), "max_boxes": 48},
+        "nav": {"cell_size": 0.1, "agent_radius": 0.18, "agent_height": 1.5},
+        "episode": {"step_length": 1.5, "view_radius": 1.0, "min_geodesic": 1.5, "affordance_min_pixels": 0.004},
+        "visual_target": {"max_view_actions": 4, "min_move": 0.3},
+        "episodes_per_scene": 3,
+        "max_attempts": 8,
+    }
+
+
+def get_config(arg: str = "") -> ml_collections.ConfigDict:
+    """Args: "" (the main job), "quick" (smoke run, a few steps of every stage), "tiny" (tests)."""
+    if arg not in ("", "quick", "tiny"):
+        raise ValueError(f"configs/standin.py: unknown arg {arg!r}; use '', 'quick' or 'tiny'")
+    quick, tiny = arg == "quick", arg == "tiny"
+    c = default_config()
+    c.seed = 0
+    c.dtype = "float32"
+    c.param_dtype = "float32"
+    c.total_steps = 3 if tiny else 8 if quick else 150  # GRPO optimizer steps (1 prompt × G each)
+
+    c.pipeline = p = ml_collections.ConfigDict()
+    p.enabled = True  # experiments/grpo.py dispatches to train.pipeline.run_standin
+    p.preset = "tiny" if tiny else "standin"  # models/standin.py preset written into WORKDIR/standin
+    p.standin_seed = 0  # weight seed of the stand-in
+    p.gui = {"scale": GUI_SCALE, "resolutions": [(1080, 2400)]}  # read by the gui_sim source
+    p.embodied = _embodied(*EMBODIED_WH)  # read by the embodied_* sources (data/collect.py)
+    n = {"gui_sim": 40, "embodied_objectnav": 14, "embodied_waypoints": 6, "embodied_affordance": 24}
+    if quick or tiny:
+        n = {"gui_sim": 3, "embodied_objectnav": 1, "embodied_waypoints": 0, "embodied_affordance": 2}
+    p.train_sources = n  # episodes per source in the train split
+    p.heldout_sources = ({"gui_sim": 2, "embodied_objectnav": 1, "embodied_affordance": 1} if quick or tiny else
+                         {"gui_sim": 8, "embodied_objectnav": 3, "embodied_waypoints": 1,
+                          "embodied_affordance": 8})
+    p.heldout_seed_offset = 1000  # held-out seed = seed + offset: other GUI worlds, other scenes
+    p.eval = ml_collections.ConfigDict()
+    p.eval.num_samples = 4 if tiny else 8 if quick else 40  # held-out samples evaluated (0 = all)
+    p.eval.batch_size = 4 if tiny else 8  # prompts per greedy sampler call
+    p.eval.max_new_tokens = 24 if tiny else 96  # greedy response budget (targets are ≈70 tokens)
+    p.eval.random_init = False  # also evaluate the random stand-in ("init" column)
+
+    c.data.mix_ratio = "5:5"
+    c.data.num_epochs = 3
+    c.data.max_prompt_length = 1024  # the GUI / navigation templates alone are ≈630 text + 136 image tokens
+
+    c.rollout.group_size = 5  # G as in the paper
+    c.rollout.prompts_per_rollout = 1  # one prompt per step keeps ONE compiled shape per prompt kind
+    c.rollout.temperature = 1.0
+    c.rollout.max_new_tokens = 16 if tiny else 96
+
+    c.reward.theta_d = THETA_D
+    c.objective.beta = 0.0  # no reference forward on CPU; the SFT policy is the only anchor (clip ε = 0.2)
+
+    c.optim.learning_rate = 1e-4  # the 1.9 M stand-in needs far more than the 7B's 1e-6
+    c.optim.schedule = "constant"
+    c.optim.weight_decay = 0.0
+    c.train.prompts_per_update = 1
+    c.train.micro_batch_size = 5
+    c.train.remat = False  # tiny activations; remat would only cost time
+
+    c.checkpoint.every_steps = 0 if tiny else 50
+    c.log.text_every_steps = 0 if tiny else 25
+    c.log.progress_bar = not tiny
+
+    c.sft.enabled = True  # warm start: answer format + coarse grounding before GRPO
+    c.sft.steps = 4 if tiny else 10 if quick else 100
+    c.sft.batch_size = 2 if tiny else 4
+    c.sft.learning_rate = 2e-3
+    c.sft.warmup_steps = 1 if tiny else 10
+    c.sft.max_target_length = 128
+    c.sft.log_every = 1 if tiny else 10
+    return c

@@ -1,0 +1,319 @@
+"""The CPU stand-in main job: stand-in model → data → split → SFT warm start → GRPO → held-out before/after.
+
+``run_standin(config, workdir)`` (what ``experiments/grpo.py`` runs when ``config.pipeline.enabled``):
+
+1. **model**: ``write_standin(preset)`` into ``workdir/standin`` unless a complete one is there;
+2. **data**: ``collect`` the ``config.pipeline.train_sources`` (GUI simulator expert trajectories through
+   the ``gui_sim`` source registered here, plus the embodied sources) into ``workdir/data/raw_train``, and
+   the held-out sources with ``seed + heldout_seed_offset`` (so other GUI worlds and other embodied scenes)
+   into ``workdir/data/raw_heldout``; template thoughts are added into ``workdir/data/{train,heldout}``.
+   Collection and annotation resume: episodes already on disk are skipped;
+3. **SFT** (``config.sft.enabled``) into ``workdir/sft`` unless ``workdir/sft/model/config.json`` exists;
+4. **GRPO**: ``train.loop.train_and_evaluate`` in ``workdir/grpo`` starting from the SFT model (it resumes
+   from its own checkpoints and exports to ``workdir/grpo/export``);
+5. **held-out eval** (heldout.py, greedy) of the SFT model ("before"), the GRPO export ("after") and
+   optionally the random stand-in ("init"); each is cached in ``workdir/eval/<name>.json``;
+6. ``workdir/results.json``: ``{"before": {...}, "after": {...}, "init": {...}, "improvement": {...},
+   "paths": {...}, "seconds": {...}}`` and a printed before/after table.
+
+Every stage is skipped when its output exists, so a rerun after a crash continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+import zlib
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import ml_collections
+import numpy as np
+
+from navimaster_jax.data import collect as collect_mod
+from navimaster_jax.data.dataset import DatasetWriter, read_dataset
+from navimaster_jax.data.samples import Sample
+from navimaster_jax.data.thoughts import TemplateThoughtGenerator
+from navimaster_jax.data.trajectory import Trajectory
+from navimaster_jax.rewards import RewardConfig
+
+# ---- the gui_sim collection source ---------------------------------------------------------------------
+
+
+def gui_sim_source(config: Any, seed: int, start_index: int) -> Iterator[Trajectory]:
+    """Collection source over the GUI simulator: episode i is expert trajectory 0 of seed (seed, i).
+
+    Reads ``config.gui`` (scale, resolutions, kinds; all optional). Episode ids follow
+    ``collect.episode_id("gui_sim", i)`` so ``collect`` can resume.
+    """
+    from navimaster_jax.envs.gui import generate_expert_trajectories
+
+    c = collect_mod._as_dict(config).get("gui") or {}
+    unknown = sorted(set(c) - {"scale", "resolutions", "kinds"})
+    if unknown:
+        raise ValueError(f"config.gui: unknown key(s) {unknown}; allowed ['kinds', 'resolutions', 'scale']")
+    resolutions = [tuple(r) if not isinstance(r, str) else r for r in c.get("resolutions") or [(1080, 2400)]]
+    kinds = c.get("kinds") or None
+    index = start_index
+    while True:
+        # One generator call per episode with its own seed: episode i never depends on episodes < i.
+        episode_seed = int(np.random.SeedSequence([seed, 0x6755, index]).generate_state(1)[0] & 0x7FFFFFFF)
+        traj = next(generate_expert_trajectories(1, episode_seed, resolutions=resolutions,
+                                                 scale=float(c.get("scale", 1.0)), kinds=kinds))
+        traj.episode_id = collect_mod.episode_id("gui_sim", index)
+        traj.meta = {**traj.meta, "collect_source": "gui_sim", "episode_seed": episode_seed}
+        yield traj
+        index += 1
+
+
+if "gui_sim" not in collect_mod.SOURCES:
+    collect_mod.register_source("gui_sim")(gui_sim_source)
+
+
+class PipelineThoughts(TemplateThoughtGenerator):
+    """Template thoughts, plus the prompt-template kind of embodied episodes in ``meta["task"]``.
+
+    The embodied sources label episodes "objectnav" / "waypoints" while samples.task_kind accepts only
+    "navigation" / "affordance"; the episode's own label is kept in ``meta["episode_task"]``.
+    """
+
+    def iter_annotate(self, trajectories):
+        for traj in super().iter_annotate(trajectories):
+            task = traj.meta.get("task")
+            if traj.domain.name == "EMBODIED" and task not in ("navigation", "affordance"):
+                traj.meta = {**traj.meta, "episode_task": task, "task": "navigation"}
+            yield traj
+
+
+# ---- paths and stages ----------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Paths:
+    """Where each stage writes, under one workdir."""
+
+    workdir: str
+
+    def __getattr__(self, name: str) -> str:
+        rel = {"standin": "standin", "raw_train": "data/raw_train", "raw_heldout": "data/raw_heldout",
+               "train": "data/train", "heldout": "data/heldout", "sft": "sft", "warm": "sft/model",
+               "grpo": "grpo", "export": "grpo/export", "eval": "eval", "results": "results.json"}
+        if name not in rel:
+            raise AttributeError(name)
+        return os.path.join(self.workdir, rel[name])
+
+
+def _complete_model(path: str) -> bool:
+    return os.path.isfile(os.path.join(path, "config.json")) and os.path.isfile(os.path.join(path, "model.safetensors"))
+
+
+def ensure_standin(paths: Paths, preset: str, seed: int, log: Callable[[str], None] = print) -> str:
+    """Writes the stand-in model unless a complete one exists; returns its directory."""
+    from navimaster_jax.models.standin import write_standin
+
+    if _complete_model(paths.standin):
+        log(f"[model] reusing stand-in {paths.standin}")
+        return paths.standin
+    tmp = paths.standin + ".tmp"
+    write_standin(tmp, preset=preset, seed=seed)
+    os.replace(tmp, paths.standin)
+    log(f"[model] wrote stand-in preset {preset!r} to {paths.standin}")
+    return paths.standin
+
+
+def _collect_config(pc: Any, sources: Any, seed: int) -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.seed = seed
+    c.sources = dict(sources)
+    c.embodied = pc.embodied.to_dict() if hasattr(pc.embodied, "to_dict") else dict(pc.embodied)
+    c.gui = pc.gui.to_dict() if hasattr(pc.gui, "to_dict") else dict(pc.gui)
+    return c
+
+
+def _annotate(raw: str, out: str, seed: int) -> int:
+    """Raw trajectories → trajectories with template thoughts, skipping those already written."""
+    gen = PipelineThoughts(seed)
+    n = 0
+    with DatasetWriter(out) as writer:
+        done = writer.keys()
+        todo = (t for t in read_dataset(raw) if (t.source, t.episode_id) not in done)
+        for traj in gen.iter_annotate(todo):
+            writer.append(traj)
+            n += 1
+    return n
+
+
+def ensure_datasets(config: Any, paths: Paths, log: Callable[[str], None] = print) -> dict[str, int]:
+    """Collects and annotates the train and held-out datasets (resumable); returns trajectories written."""
+    pc = config.pipeline
+    out = {}
+    for split, sources, seed in (("train", pc.train_sources, config.seed),
+                                 ("heldout", pc.heldout_sources, config.seed + pc.heldout_seed_offset)):
+        raw, final = getattr(paths, f"raw_{split}"), getattr(paths, split)
+        t0 = time.time()
+        collect_mod.collect(_collect_config(pc, sources, seed), raw, progress=False)
+        out[split] = _annotate(raw, final, config.seed)
+        log(f"[data] {split}: {out[split]} new annotated trajectories in {time.time() - t0:.1f}s -> {final}")
+    return out
+
+
+def grpo_config(config: Any, model_path: str, train_dir: str) -> ml_collections.ConfigDict:
+    """The GRPO loop's config: this one with the model and dataset set and the pipeline block removed."""
+    c = ml_collections.ConfigDict(config.to_dict())
+    c.model_path = model_path
+    c.data.dataset_dirs = train_dir
+    del c["pipeline"]
+    return c
+
+
+def load_samples(config: Any, model_path: str, dataset_dir: str) -> list[Sample]:
+    """The samples of a dataset exactly as the GRPO loop builds them (history truncated), GUI first."""
+    from navimaster_jax.models.tokenizer import PromptEncoder
+    from navimaster_jax.train.config import validate
+    from navimaster_jax.train.rollout import load_pools
+
+    cfg = validate(grpo_config(config, model_path, dataset_dir))
+    pools, _ = load_pools(cfg, PromptEncoder.from_pretrained(model_path))
+    return pools["gui"] + pools["embodied"]
+
+
+def heldout_subset(samples: list[Sample], n: int, seed: int) -> list[Sample]:
+    """n held-out samples, the domains in proportion (fixed by seed), in a stable order."""
+    if n <= 0 or n >= len(samples):
+        return list(samples)
+    rng = np.random.default_rng([seed, zlib.crc32(b"heldout")])
+    idx = sorted(rng.choice(len(samples), n, replace=False).tolist())
+    return [samples[i] for i in idx]
+
+
+def reward_config(config: Any) -> RewardConfig:
+    """The validated reward block (θd in original-frame pixels)."""
+    from navimaster_jax.train.config import validate
+
+    return validate(grpo_config(config, "", "")).reward
+
+
+def ensure_sft(config: Any, paths: Paths, model_path: str, train: list[Sample],
+               log: Callable[[str], None] = print) -> str:
+    """SFT from ``model_path`` into ``paths.warm`` unless it exists; returns the model to start GRPO from."""
+    from navimaster_jax.models.loading import load_pretrained
+    from navimaster_jax.models.tokenizer import PromptEncoder
+    from navimaster_jax.train.sft import SFTConfig, train_sft
+
+    if not config.sft.enabled:
+        log("[sft] disabled (config.sft.enabled=False): GRPO starts from the stand-in")
+        return model_path
+    if _complete_model(paths.warm):
+        log(f"[sft] reusing warm start {paths.warm}")
+        return paths.warm
+    cfg = SFTConfig.from_config(config.sft)
+    model, mcfg = load_pretrained(model_path)
+    encoder = PromptEncoder.from_pretrained(model_path)
+    log(f"[sft] {cfg.steps} steps × {cfg.batch_size} sequences on {len(train)} samples")
+    train_sft(model, mcfg, encoder, train, cfg, out_dir=paths.sft, source_dir=model_path, log=log)
+    return paths.warm
+
+
+def evaluate_model(config: Any, model_path: str, samples: list[Sample], cache: str | None,
+                   log: Callable[[str], None] = print) -> dict[str, float]:
+    """Greedy held-out metrics of one model directory (cached as JSON when ``cache`` is given)."""
+    from navimaster_jax.models.loading import load_pretrained
+    from navimaster_jax.models.tokenizer import PromptEncoder
+    from navimaster_jax.train.heldout import evaluate, sampler_generate_fn
+
+    if cache and os.path.isfile(cache):
+        with open(cache) as f:
+            stored = json.load(f)
+        if stored.get("model_path") == model_path and stored.get("n") == len(samples):
+            log(f"[eval] reusing {cache}")
+            return stored["metrics"]
+    ec = config.pipeline.eval
+    t0 = time.time()
+    model, mcfg = load_pretrained(model_path)
+    encoder = PromptEncoder.from_pretrained(model_path)
+    gen = sampler_generate_fn(model, mcfg, encoder, max_new_tokens=ec.max_new_tokens, batch_size=ec.batch_size)
+    metrics, records = evaluate(samples, gen, reward_config(config), batch_size=ec.batch_size)
+    metrics["seconds"] = time.time() - t0
+    if cache:
+        os.makedirs(os.path.dirname(cache), exist_ok=True)
+        examples = [{"key": list(r.key), "text": r.text, "reward": r.reward} for r in records[:8]]
+        with open(cache + ".tmp", "w") as f:
+            json.dump({"model_path": model_path, "n": len(samples), "metrics": metrics, "examples": examples},
+                      f, indent=2)
+        os.replace(cache + ".tmp", cache)
+    log(f"[eval] {model_path}: mean_reward {metrics['mean_reward']:.4f}  format {metrics['format_rate']:.3f}  "
+        f"({metrics['seconds']:.0f}s)")
+    return metrics
+
+
+def run_grpo(config: Any, paths: Paths, model_path: str, log: Callable[[str], None] = print) -> str:
+    """T1's GRPO loop from ``model_path`` on the train split; returns the exported policy directory."""
+    from navimaster_jax.train.loop import train_and_evaluate
+
+    t0 = time.time()
+    last = train_and_evaluate(grpo_config(config, model_path, paths.train), paths.grpo)
+    log(f"[grpo] step {last.get('step')} in {time.time() - t0:.0f}s -> {paths.grpo}")
+    return last.get("export_dir") or paths.export
+
+
+def prepare(config: Any, workdir: str, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Stand-in model, datasets and the SFT warm start (each skipped when present).
+
+    Returns:
+      {"paths": Paths, "standin": dir, "warm": dir GRPO starts from, "train": samples, "heldout": samples}.
+    """
+    pc = config.pipeline
+    paths = Paths(os.path.abspath(os.fspath(workdir)))
+    os.makedirs(paths.workdir, exist_ok=True)
+    standin = ensure_standin(paths, pc.preset, pc.standin_seed, log)
+    ensure_datasets(config, paths, log)
+    train = load_samples(config, standin, paths.train)
+    heldout = heldout_subset(load_samples(config, standin, paths.heldout), pc.eval.num_samples, config.seed)
+    log(f"[data] {len(train)} train samples, {len(heldout)} held-out samples")
+    warm = ensure_sft(config, paths, standin, train, log)
+    return {"paths": paths, "standin": standin, "warm": warm, "train": train, "heldout": heldout}
+
+
+def _improvement(before: dict[str, float], after: dict[str, float]) -> dict[str, float]:
+    return {k: after[k] - before[k] for k in before
+            if k in after and isinstance(before[k], float) and not k.startswith(("seconds", "n"))}
+
+
+def run_standin(config: Any, workdir: str, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """The whole stand-in job (module docstring); writes and returns results.json's content."""
+    from navimaster_jax.train.heldout import table
+
+    t0 = time.time()
+    prep = prepare(config, workdir, log)
+    paths, heldout = prep["paths"], prep["heldout"]
+    t_prep = time.time() - t0
+    init = (evaluate_model(config, prep["standin"], heldout, os.path.join(paths.eval, "init.json"), log)
+            if config.pipeline.eval.random_init else None)
+    before = evaluate_model(config, prep["warm"], heldout, os.path.join(paths.eval, "before.json"), log)
+    t1 = time.time()
+    export = run_grpo(config, paths, prep["warm"], log)
+    t_grpo = time.time() - t1
+    after = evaluate_model(config, export, heldout, os.path.join(paths.eval, "after.json"), log)
+    results: dict[str, Any] = {
+        "before": before,
+        "after": after,
+        "improvement": _improvement(before, after),
+        "improved": bool(after["mean_reward"] > before["mean_reward"]),
+        "theta_d": reward_config(config).theta_d,
+        "paths": {"workdir": paths.workdir, "standin": prep["standin"], "sft": paths.sft, "grpo": paths.grpo,
+                  "export": export, "train_data": paths.train, "heldout_data": paths.heldout,
+                  "tensorboard": paths.grpo, "metrics": os.path.join(paths.grpo, "metrics.jsonl")},
+        "seconds": {"prepare": t_prep, "grpo": t_grpo, "total": time.time() - t0},
+        "num_train_samples": len(prep["train"]),
+    }
+    if init is not None:
+        results["init"] = init
+    with open(paths.results + ".tmp", "w") as f:
+        json.dump(results, f, indent=2, sort_keys=True)
+    os.replace(paths.results + ".tmp", paths.results)
+    extra = {"init": init} if init is not None else None
+    log("\nheld-out (greedy), before = SFT warm start, after = GRPO:\n" + table(before, after, extra=extra))
+    log(f"\nresults: {paths.results}\nlogs: {paths.grpo} (metrics.jsonl, TensorBoard events), SFT: {paths.sft}")
+    return results

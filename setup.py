@@ -15,6 +15,7 @@ setup(
         "optax>=0.2.8,<0.3",
         "orbax-checkpoint>=0.12.8,<0.13",
         "numpy>=2.0,<3",
+        "ml_dtypes>=0.5",
         "transformers>=5.0,<6",
         "tokenizers>=0.22,<0.24",
         "safetensors>=0.5,<0.9",

@@ -142,11 +142,11 @@ class Rollouts(NamedTuple):
     timings: dict[str, float]
 
 
-def encode_prompts(encoder: PromptEncoder, samples: Sequence[Sample], config: Any) -> tuple[Any, list[CoordinateMap]]:
-    """Left-padded PromptBatch of the samples' prompts (with images) and their coordinate maps."""
+def encode_prompts(encoder: PromptEncoder, samples: Sequence[Sample]) -> tuple[list[Any], list[CoordinateMap]]:
+    """The samples' encoded prompts (images processed, image tokens expanded) and coordinate maps."""
     cmaps = [coordinate_map(encoder, s.image) for s in samples]
     encoded = [encoder.encode(sample_messages(s, c), [s.image]) for s, c in zip(samples, cmaps)]
-    return encoder.batch(encoded), cmaps
+    return encoded, cmaps
 
 
 def parse_metrics(parsed: Sequence[Sequence[ParsedResponse]]) -> dict[str, float]:
@@ -181,10 +181,21 @@ class RolloutEngine:
         """
         rc = self.config.rollout
         t0 = time.perf_counter()
-        batch, cmaps = encode_prompts(self.encoder, samples, self.config)
+        encoded, cmaps = encode_prompts(self.encoder, samples)
+        batch = self.encoder.batch(encoded)
+        length = batch.input_ids.shape[1]
         inputs = prepare_prompts(batch, self.sampler.config)
-        out = self.sampler.generate(params, inputs, group_size=rc.group_size, max_new_tokens=rc.max_new_tokens,
-                                    temperature=rc.temperature, top_p=rc.top_p, seed=seed)
+        chunk = rc.micro_batch_prompts or len(samples)
+        outs = []
+        for i in range(0, len(samples), chunk):
+            # Sampler calls over chunks of prompts (same padded length L) bound the KV cache; each chunk
+            # draws from its own seed so the result does not depend on chunk order.
+            sub = inputs if chunk >= len(samples) else prepare_prompts(
+                self.encoder.batch(encoded[i : i + chunk], length), self.sampler.config)
+            outs.append(self.sampler.generate(params, sub, group_size=rc.group_size,
+                                              max_new_tokens=rc.max_new_tokens, temperature=rc.temperature,
+                                              top_p=rc.top_p, seed=seed + i))
+        out = SampleOutput(*(np.concatenate(parts, 0) for parts in zip(*outs)))
         texts = [[self._decode(out.tokens[b, g], out.mask[b, g]) for g in range(rc.group_size)]
                  for b in range(len(samples))]
         t1 = time.perf_counter()

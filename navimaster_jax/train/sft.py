@@ -261,7 +261,9 @@ class SFTTrainer:
     """
 
     def __init__(self, model: nnx.Module, cfg: SFTConfig):
-        self.graphdef, self.params, self.rest = nnx.split(model, nnx.Param, ...)
+        self.graphdef, params, self.rest = nnx.split(model, nnx.Param, ...)
+        # Own copies: the step donates its params, which must not delete the caller's model arrays.
+        self.params = jax.tree.map(jnp.copy, params)
         self.tx = make_optimizer(cfg)
         self.opt_state = self.tx.init(self.params)
         self.step_count = 0

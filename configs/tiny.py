@@ -6,8 +6,9 @@ Command (CPU, ~1 min including compilation):
   python experiments/grpo.py --config=configs/tiny.py --workdir=/tmp/grpo_tiny \
       --config.model_path=/tmp/tiny_model --config.data.dataset_dirs=/tmp/toy
 Expected: 2 optimizer steps, metrics.jsonl with 2 lines, checkpoints/2, export/ loadable by load_pretrained.
-A random stand-in rarely emits the answer format, so rewards are mostly 0: this checks plumbing, not
-learning (tests/test_train_learning.py covers learning).
+A random stand-in never writes the answer format, so the config uses the toy_hash parser (train/toy.py)
+to give rewards that vary within a group: this checks plumbing, not learning
+(tests/test_train_learning.py covers learning).
 """
 
 import ml_collections
@@ -24,10 +25,12 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     c.total_steps = 2
     c.data.mix_ratio = "1:1"
     c.data.num_epochs = 1
-    c.data.max_prompt_length = 2048
+    c.data.max_prompt_length = 1024
+    c.data.prompt_buckets = (1024,)  # one padded length: every jitted function compiles once
     c.rollout.group_size = 2
     c.rollout.prompts_per_rollout = 2
     c.rollout.max_new_tokens = 8
+    c.rollout.parser = "toy_hash"  # an untrained stand-in never writes the answer format (train/toy.py)
     c.train.prompts_per_update = 2
     c.train.micro_batch_size = 2  # one prompt per micro-batch: exercises the exact accumulation
     c.train.remat = False

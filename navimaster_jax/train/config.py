@@ -32,6 +32,7 @@ TRAINABLE = ("full", "language_only", "frozen_vision_tower")
 SCHEDULES = ("linear", "constant", "cosine")
 OLD_LOGPROBS = ("auto", "sampler", "recompute")
 STAGES = ("mix", "gui_then_embodied", "embodied_then_gui")
+PARSERS = ("answer", "toy_hash")
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -55,6 +56,9 @@ def default_config() -> ml_collections.ConfigDict:
     d.stages = "mix"  # mix | gui_then_embodied | embodied_then_gui (appendix E "Data Usage")
     d.max_prompt_length = 7000  # tokens; oldest history steps are dropped until the prompt fits
     d.with_image = True  # put the current observation o_i in the prompt
+    # Padded prompt lengths: a batch is padded to the smallest bucket ≥ its longest prompt, and every
+    # jitted function compiles once per bucket. The largest must be ≥ max_prompt_length.
+    d.prompt_buckets = (256, 512, 1024, 2048, 4096, 8192)
     d.instruction_mode = ""  # samples_from_trajectory's instruction_mode; "" = the dataset's default
 
     c.rollout = r = ml_collections.ConfigDict()
@@ -69,6 +73,7 @@ def default_config() -> ml_collections.ConfigDict:
     # but π_old must be one fixed policy) or when the sampler runs at another precision than the scorer.
     r.old_logprobs = "auto"
     r.sampler_dtype = ""  # "" = same as config.dtype
+    r.parser = "answer"  # answer (<think>/<answer> JSON, the real one) | toy_hash (plumbing runs only, train/toy.py)
 
     c.reward = w = ml_collections.ConfigDict()
     w.variant = "dense"  # dense (paper eq. 7) | sparse | stepped (public code) | relative (appendix H)
@@ -146,6 +151,7 @@ class DataConfig:
     max_prompt_length: int
     with_image: bool
     instruction_mode: str | None
+    prompt_buckets: tuple[int, ...]
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -160,6 +166,7 @@ class RolloutConfig:
     micro_batch_prompts: int
     old_logprobs: str
     sampler_dtype: str
+    parser: str
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -324,6 +331,18 @@ def _ratio(value: Any) -> tuple[float, float]:
     return gui, emb
 
 
+def _buckets(value: Any) -> tuple[int, ...]:
+    if isinstance(value, str):
+        value = [v for v in value.split(",") if v.strip()]
+    try:
+        out = tuple(sorted(int(v) for v in value))
+    except (TypeError, ValueError):
+        raise _fail("data.prompt_buckets", "a list of positive token counts", value) from None
+    if not out or out[0] <= 0:
+        raise _fail("data.prompt_buckets", "a non-empty list of positive token counts", value)
+    return out
+
+
 def _dirs(value: Any) -> tuple[str, ...]:
     if isinstance(value, str):
         value = [v for v in value.split(",") if v]
@@ -356,7 +375,11 @@ def validate(config: ml_collections.ConfigDict | Mapping[str, Any]) -> TrainConf
         max_prompt_length=_int(cfg, "data.max_prompt_length", lo=1),
         with_image=_bool(cfg, "data.with_image"),
         instruction_mode=str(_get(cfg, "data.instruction_mode") or "") or None,
+        prompt_buckets=_buckets(_get(cfg, "data.prompt_buckets")),
     )
+    if max(data.prompt_buckets) < data.max_prompt_length:
+        raise _fail("data.prompt_buckets", f"a largest bucket ≥ data.max_prompt_length={data.max_prompt_length}",
+                    data.prompt_buckets)
     sampler_dtype = _get(cfg, "rollout.sampler_dtype") or dtype
     if sampler_dtype not in DTYPES:
         raise _fail("rollout.sampler_dtype", f"'' or one of {list(DTYPES)}", sampler_dtype)
@@ -369,6 +392,7 @@ def validate(config: ml_collections.ConfigDict | Mapping[str, Any]) -> TrainConf
         micro_batch_prompts=_int(cfg, "rollout.micro_batch_prompts", lo=0),
         old_logprobs=_choice(cfg, "rollout.old_logprobs", OLD_LOGPROBS),
         sampler_dtype=sampler_dtype,
+        parser=_choice(cfg, "rollout.parser", PARSERS),
     )
     if rollout.micro_batch_prompts and rollout.prompts_per_rollout % rollout.micro_batch_prompts:
         raise _fail(

@@ -89,7 +89,7 @@ class _Run:
         self.cfg, self.workdir = cfg, workdir
         if not cfg.model_path or not os.path.isdir(cfg.model_path):
             raise FileNotFoundError(f"config.model_path: model directory not found: {cfg.model_path!r}")
-        self.encoder = PromptEncoder.from_pretrained(cfg.model_path)
+        self.encoder = PromptEncoder.from_pretrained(cfg.model_path, buckets=cfg.data.prompt_buckets)
         pools, self.data_counts = load_pools(cfg, self.encoder)
         self.mixer = make_mixer(cfg, pools)
         per_rollout = cfg.rollout.prompts_per_rollout
@@ -356,6 +356,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         run.logger.flush()
         if cfg.checkpoint.export_hf and jax.process_index() == 0:
             last["export_dir"] = run.export()
+        # Traces per jitted function (one per shape bucket is the budget; more means a retrace).
+        last["trace_counts"] = {**{f"update/{k}": v for k, v in run.updater.trace_counts.items()},
+                                **{f"sampler/{k}": v for k, v in run.engine.sampler.trace_counts.items()}}
     finally:
         if bar is not None:
             bar.close()

@@ -16,7 +16,7 @@ import dataclasses
 import functools
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -40,8 +40,11 @@ from navimaster_jax.models.sampling import PrefillInputs, SampleOutput, Sampler,
 from navimaster_jax.models.tokenizer import PromptEncoder
 from navimaster_jax.rewards import compute_rewards, reward_metrics
 from navimaster_jax.train.config import TrainConfig
+from navimaster_jax.train.toy import toy_parse_response
 
 POOL_NAMES = {Domain.GUI: "gui", Domain.EMBODIED: "embodied"}
+#: config.rollout.parser → text parser. "toy_hash" is for plumbing runs with untrained stand-ins only.
+PARSERS: dict[str, Callable[[str], ParsedResponse]] = {"answer": parse_response, "toy_hash": toy_parse_response}
 
 
 class DataError(ValueError):
@@ -167,6 +170,7 @@ class RolloutEngine:
 
     def __init__(self, sampler: Sampler, encoder: PromptEncoder, config: TrainConfig):
         self.sampler, self.encoder, self.config = sampler, encoder, config
+        self.parse = PARSERS[config.rollout.parser]
 
     def run(self, params: Any, samples: Sequence[Sample], seed: int) -> Rollouts:
         """Samples G responses per prompt with `params`, rewards and advantages.
@@ -199,7 +203,7 @@ class RolloutEngine:
         texts = [[self._decode(out.tokens[b, g], out.mask[b, g]) for g in range(rc.group_size)]
                  for b in range(len(samples))]
         t1 = time.perf_counter()
-        parsed = [[to_original_frame(parse_response(t), c) for t in group] for group, c in zip(texts, cmaps)]
+        parsed = [[to_original_frame(self.parse(t), c) for t in group] for group, c in zip(texts, cmaps)]
         targets = [reward_target(s) for s in samples]
         inputs_r = encode_batch(parsed, targets, batch_size=len(samples), group_size=rc.group_size)
         total, comps = compute_rewards(inputs_r, self.config.reward)

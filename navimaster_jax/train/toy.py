@@ -4,15 +4,22 @@ Each trajectory is one step: "point to the <colour> square" with the ground-trut
 centre — embodied affordance samples (moveto, short prompt, no history) and GUI samples (click, the GUI
 prompt with a one-step history) — written in the data/dataset.py format so the GRPO loop reads them
 exactly like collected data.
+
+`toy_parse_response` is a stand-in parser for plumbing runs (config.rollout.parser = "toy_hash"): an
+untrained stand-in never writes `<think>…</think><answer>…</answer>`, so every reward would be 0 and every
+advantage 0. It maps any text deterministically (crc32) to a click or moveto at a point in [0, 96) × [0, 64)
+of the model frame, so rewards differ within a group and the update has a signal. Never use it for a real
+run.
 """
 
 from __future__ import annotations
 
 import os
+import zlib
 
 import numpy as np
 
-from navimaster_jax.actions import Action, ActionType, Domain
+from navimaster_jax.actions import Action, ActionType, Domain, ParsedResponse, ParseStatus
 from navimaster_jax.data.dataset import INDEX_NAME, DatasetWriter
 from navimaster_jax.data.trajectory import Step, Trajectory
 
@@ -75,3 +82,11 @@ def write_toy_dataset(out_dir: str | os.PathLike, n_embodied: int = 4, n_gui: in
         for traj in toy_trajectories(n_embodied, n_gui, **kwargs):
             w.append(traj)
     return out
+
+
+def toy_parse_response(text: str) -> ParsedResponse:
+    """A deterministic pseudo-parse of any text into a click / moveto (module docstring)."""
+    h = zlib.crc32(text.encode("utf-8", "replace"))
+    kind = ActionType.CLICK if h & 1 else ActionType.MOVETO
+    point = (float((h >> 1) % 96), float((h >> 8) % 64))
+    return ParsedResponse(ParseStatus.OK, Action(kind, point=point), "", "")

@@ -80,6 +80,7 @@ class Updater:
             grad_out = {"grads": grads, "sums": rep}
             apply_out = (state_sharding, rep)
         self._grad = jax.jit(self._grad_impl, donate_argnames=("acc",), out_shardings=grad_out)
+        self._zeros = jax.jit(self._zeros_impl, out_shardings=grad_out)
         # acc is not donated to _apply: its buffers have no output to alias (the state's outputs take the
         # state's own buffers), so donating it would only raise a warning.
         self._apply = jax.jit(self._apply_impl, donate_argnames=("state",), out_shardings=apply_out)
@@ -128,11 +129,15 @@ class Updater:
         return response_logprobs(nnx.merge(self.graphdef, cast(params, self.compute_dtype)), score, chunk=self.chunk)
 
     # --- host entry points ---------------------------------------------------------------------------
-    def zeros_like_acc(self, params) -> dict[str, Any]:
-        """A fresh accumulator: float32 zero gradients like params and zero metric sums."""
+    def _zeros_impl(self, params):
         names = (*_TOKEN_METRICS, "loss", "pg_loss", "kl_loss", "tokens")
         return {"grads": jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), params),
                 "sums": {k: jnp.zeros((), jnp.float32) for k in names}}
+
+    def zeros_like_acc(self, params) -> dict[str, Any]:
+        """A fresh accumulator: float32 zero gradients like params and zero metric sums, laid out exactly
+        like `_grad`'s output (same shardings), so the second micro-batch does not recompile."""
+        return self._zeros(params)
 
     def score(self, params: Any, score: ScoreInputs) -> jax.Array:
         """(P·G, T) log-probs of the responses under `params` (π_old recomputation, π_ref)."""

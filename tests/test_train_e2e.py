@@ -1,0 +1,171 @@
+"""GRPO end to end on the tiny preset: train_and_evaluate, workdir contents, SIGKILL + resume, non-finite.
+
+One uninterrupted in-process run (the reference) is shared by the tests; the fault test runs the CLI in a
+subprocess, SIGKILLs it right after its first checkpoint, resumes in-process and compares. A persistent
+compilation cache (scoped to this module) lets the subprocess reuse the in-process compilations.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import pytest
+from safetensors.numpy import load_file
+
+from navimaster_jax.models.loading import load_pretrained
+from navimaster_jax.models.standin import write_standin
+from navimaster_jax.train import loop as loop_mod
+from navimaster_jax.train import rollout as rollout_mod
+from navimaster_jax.train.logger import read_metrics
+from navimaster_jax.train.loop import NonFiniteError, train_and_evaluate
+from navimaster_jax.train.toy import write_toy_dataset
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+STEPS = 4
+_TIMING = ("time/", "perf/")
+
+
+def _tiny(arg: str = ""):
+    spec = importlib.util.spec_from_file_location("tiny_cfg", os.path.join(ROOT, "configs", "tiny.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.get_config(arg)
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    from jax._src import compilation_cache as cc
+
+    d = str(tmp_path_factory.mktemp("jaxcache"))
+    old = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs,
+           jax.config.jax_persistent_cache_min_entry_size_bytes)
+    jax.config.update("jax_compilation_cache_dir", d)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    cc.reset_cache()
+    yield d
+    jax.config.update("jax_compilation_cache_dir", old[0])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", old[1])
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", old[2])
+    cc.reset_cache()
+
+
+@pytest.fixture(scope="module")
+def assets(tmp_path_factory):
+    root = tmp_path_factory.mktemp("grpo_assets")
+    model = write_standin(str(root / "model"), preset="tiny", seed=0)
+    data = write_toy_dataset(str(root / "data"), n_embodied=4, n_gui=2)
+    return model, data
+
+
+def _config(assets, **over):
+    c = _tiny()
+    c.model_path, c.data.dataset_dirs = assets
+    c.total_steps = STEPS
+    for k, v in over.items():
+        node = c
+        *parents, leaf = k.split(".")
+        for p in parents:
+            node = node[p]
+        node[leaf] = v
+    return c
+
+
+@pytest.fixture(scope="module")
+def reference_run(assets, cache_dir, tmp_path_factory):
+    workdir = str(tmp_path_factory.mktemp("run_a"))
+    out = train_and_evaluate(_config(assets), workdir)
+    return workdir, out
+
+
+def _strip(rows):
+    return [{k: v for k, v in r.items() if not k.startswith(_TIMING)} for r in rows]
+
+
+def test_end_to_end_workdir(reference_run, assets):
+    workdir, out = reference_run
+    assert out["step"] == STEPS
+    rows = read_metrics(workdir)
+    assert [r["step"] for r in rows] == list(range(1, STEPS + 1))
+    for key in ("reward/total", "reward/total/gui", "reward/total/embodied", "reward/format/gui",
+                "reward/grounding/embodied", "parse/ok", "parse/no_tags", "advantage/std", "loss/loss",
+                "loss/pg_loss", "kl/ref", "loss/clip_fraction", "entropy/sampled", "response/length_mean",
+                "optim/learning_rate", "optim/grad_norm", "time/rollout_s", "time/reward_s", "time/logprobs_s",
+                "time/update_s", "perf/train_tokens_per_s", "nonfinite/total"):
+        assert any(key in r for r in rows), key
+    # The toy parser gives rewards that differ inside groups: there is a learning signal.
+    assert any(r["advantage/std"] > 0 for r in rows)
+    assert all(r["reward/format"] == pytest.approx(1.0) for r in rows)
+    cfg = json.load(open(os.path.join(workdir, "config.json")))
+    assert cfg["model_path"] == assets[0] and cfg["rollout"]["group_size"] == 2
+    assert any(f.startswith("events") for f in os.listdir(os.path.join(workdir, "tensorboard")))
+    assert sorted(int(s) for s in os.listdir(os.path.join(workdir, "checkpoints")) if s.isdigit()) == [3, 4]
+    # The export loads through the same loader and differs from the initial weights (params moved).
+    model, _ = load_pretrained(out["export_dir"])
+    assert model is not None
+    new, old = load_file(os.path.join(out["export_dir"], "model.safetensors")), load_file(
+        os.path.join(assets[0], "model.safetensors"))
+    assert set(new) == set(old)
+    assert max(float(np.abs(new[k] - old[k]).max()) for k in new) > 1e-4
+
+
+def test_resume_after_sigkill(reference_run, assets, cache_dir, tmp_path):
+    ref_dir, ref_out = reference_run
+    workdir = str(tmp_path / "run_b")
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache_dir, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", JAX_PLATFORMS="cpu")
+    cmd = [sys.executable, os.path.join(ROOT, "experiments", "grpo.py"),
+           f"--config={os.path.join(ROOT, 'configs', 'tiny.py')}", f"--workdir={workdir}",
+           f"--config.model_path={assets[0]}", f"--config.data.dataset_dirs={assets[1]}",
+           f"--config.total_steps={STEPS}"]
+    proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    first = os.path.join(workdir, "checkpoints", "1")
+    deadline = time.time() + 240
+    while not os.path.isdir(first) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    _, err = proc.communicate()
+    assert proc.returncode == -signal.SIGKILL, f"run ended before the kill (rc={proc.returncode}): {err[-2000:]}"
+    done = [int(s) for s in os.listdir(os.path.join(workdir, "checkpoints")) if s.isdigit()]
+    assert 1 <= max(done) < STEPS
+
+    out = train_and_evaluate(_config(assets), workdir)
+    assert out["step"] == STEPS
+    rows, ref_rows = read_metrics(workdir), read_metrics(ref_dir)
+    assert [r["step"] for r in rows] == list(range(1, STEPS + 1))  # nothing lost, nothing duplicated
+    for got, want in zip(_strip(rows), _strip(ref_rows)):
+        assert got.keys() == want.keys()
+        for k in got:
+            assert got[k] == pytest.approx(want[k], rel=1e-5, abs=1e-6), k
+    a = load_file(os.path.join(ref_out["export_dir"], "model.safetensors"))
+    b = load_file(os.path.join(out["export_dir"], "model.safetensors"))
+    for k in a:
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=1e-6, err_msg=k)
+
+
+def test_nonfinite_rewards_skip_then_stop(assets, cache_dir, tmp_path, monkeypatch):
+    real = rollout_mod.compute_rewards
+    calls = []
+
+    def poisoned(inputs, config):
+        total, comps = real(inputs, config)
+        calls.append(1)
+        return total * np.nan if len(calls) >= 2 else total, comps  # rollout step 2 onward: NaN
+
+    monkeypatch.setattr(rollout_mod, "compute_rewards", poisoned)
+    c = _config(assets, **{"train.max_consecutive_nonfinite": 2, "total_steps": 6, "checkpoint.every_steps": 0})
+    with pytest.raises(NonFiniteError, match=r"step 2: 2 consecutive non-finite steps"):
+        train_and_evaluate(c, str(tmp_path / "nan"))
+    rows = read_metrics(str(tmp_path / "nan"))
+    # Step 1 trained; step 2 (rollout 2) was skipped, logged and counted before step 3 stopped the run.
+    assert [r["step"] for r in rows] == [1, 2]
+    assert rows[1]["nonfinite/skipped"] == 1 and rows[1]["nonfinite/total"] == 1
+    assert loop_mod.NonFiniteError is NonFiniteError

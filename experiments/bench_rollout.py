@@ -1,0 +1,167 @@
+r"""Rollout throughput: our jitted sampler vs transformers' PyTorch ``generate`` on the same stand-in weights.
+
+  python experiments/bench_rollout.py --json=runs/bench_rollout.json
+
+Setting (the GRPO rollout shape): the ``standin`` preset written to a temp dir, one image (224×224, then
+448×448) and a ~200-token text prompt, G = 5 rollouts, 128 new tokens forced (no early EOS), temperature
+1.0. Each side runs in its OWN subprocess (``--side=ours|hf --size=224|448``) so its peak RSS
+(``ru_maxrss``) is its own. Tokens/s = 5·128 / median wall time of a full generate call (vision + prefill
++ decode), after one warm-up call; ours also reports the first call's extra time as compile time.
+transformers: ``generate(do_sample=True, num_return_sequences=5, min_new_tokens=128, max_new_tokens=128,
+temperature=1.0)`` with ``torch.set_num_threads(2)`` (its generation defaults, e.g. top_k=50, apply).
+
+The main invocation writes one flat JSON object: ours_tokens_per_s, hf_tokens_per_s, speedup,
+ours_peak_rss_mb, hf_peak_rss_mb, ours_compile_s (224) and the same keys suffixed _448.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+from absl import app, flags
+
+_JSON = flags.DEFINE_string("json", None, "Write the flat result object here.")
+_SIDE = flags.DEFINE_enum("side", "both", ["both", "ours", "hf"], "Which side to run (subprocess use).")
+_SIZE = flags.DEFINE_integer("size", 224, "Image side in pixels (subprocess use).")
+_MODEL = flags.DEFINE_string("model_dir", None, "Stand-in directory (default: write one to a temp dir).")
+_RESULT = flags.DEFINE_string("result", None, "Subprocess: write this side's JSON result here.")
+_REPS = flags.DEFINE_integer("reps", 3, "Timed repetitions per side (after one warm-up).")
+_GROUP = flags.DEFINE_integer("group", 5, "Rollouts per prompt (G).")
+_NEW = flags.DEFINE_integer("new_tokens", 128, "Forced new tokens.")
+_THREADS = flags.DEFINE_integer("threads", 2, "torch threads of the hf side (the spec: 2).")
+
+_TEXT = ("You are a GUI agent. The screenshot shows the settings app of a phone. Task: turn on Wi-Fi, then "
+         "open the network list and connect to the network named home, entering the password when asked. "
+         "Previous actions: opened settings; scrolled down. Think step by step inside <think></think> and "
+         "answer with one action as JSON inside <answer></answer>, for example click with a point, "
+         "scroll with a direction, input_text with the text, navigate_back, navigate_home or wait.")
+
+
+def _image(size: int):
+    import numpy as np
+
+    return np.random.default_rng(0).integers(0, 256, (size, size, 3), dtype=np.uint8)
+
+
+def _messages():
+    return [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": _TEXT}]}]
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def run_ours(model_dir: str, size: int, reps: int, group: int, new: int) -> dict:
+    """Our Policy.generate: returns tokens/s, compile seconds, prompt length."""
+    from navimaster_jax.models.policy import Policy
+
+    policy = Policy.from_pretrained(model_dir)
+    batch = policy.encode([_messages()], [[_image(size)]])
+    kw = dict(group_size=group, max_new_tokens=new, temperature=1.0, force_length=True, prompts=batch)
+    t0 = time.perf_counter()
+    policy.generate(None, seed=0, **kw)
+    first = time.perf_counter() - t0
+    times = []
+    for r in range(reps):
+        t0 = time.perf_counter()
+        ro = policy.generate(None, seed=r + 1, **kw)
+        times.append(time.perf_counter() - t0)
+    assert ro.mask.sum() == group * new, "force_length must yield every token"
+    med = statistics.median(times)
+    return {"tokens_per_s": group * new / med, "compile_s": max(0.0, first - med),
+            "prompt_tokens": int(batch.lengths[0]), "bucket": int(batch.input_ids.shape[1])}
+
+
+def run_hf(model_dir: str, size: int, reps: int, group: int, new: int, threads: int = 2) -> dict:
+    """transformers generate on the same directory, inputs built by transformers' own tokenizer/processor."""
+    import torch
+    from transformers import AutoTokenizer, Qwen2_5_VLForConditionalGeneration
+    from transformers.models.qwen2_vl import image_processing_pil_qwen2_vl as ip
+
+    torch.set_num_threads(threads)
+    tok = AutoTokenizer.from_pretrained(model_dir)
+    proc = ip.Qwen2VLImageProcessorPil.from_pretrained(model_dir)
+    with open(os.path.join(model_dir, "chat_template.jinja")) as f:
+        template = f.read()
+    text = tok.apply_chat_template(_messages(), chat_template=template, tokenize=False, add_generation_prompt=True)
+    img = proc(images=[_image(size)], return_tensors="pt")
+    n_img = int(img["image_grid_thw"].prod()) // proc.merge_size**2
+    text = text.replace("<|image_pad|>", "<|image_pad|>" * n_img)
+    enc = tok(text, return_tensors="pt", add_special_tokens=False)
+    image_id = tok.convert_tokens_to_ids("<|image_pad|>")
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(model_dir, dtype=torch.float32).eval()
+    kw = dict(input_ids=enc["input_ids"], attention_mask=enc["attention_mask"],
+              pixel_values=img["pixel_values"], image_grid_thw=img["image_grid_thw"],
+              mm_token_type_ids=(enc["input_ids"] == image_id).long(),
+              do_sample=True, num_return_sequences=group, min_new_tokens=new, max_new_tokens=new,
+              temperature=1.0, pad_token_id=tok.pad_token_id)
+    with torch.no_grad():
+        model.generate(**kw)
+        times = []
+        for r in range(reps):
+            torch.manual_seed(r)
+            t0 = time.perf_counter()
+            out = model.generate(**kw)
+            times.append(time.perf_counter() - t0)
+    assert out.shape == (group, enc["input_ids"].shape[1] + new), out.shape
+    return {"tokens_per_s": group * new / statistics.median(times), "prompt_tokens": int(enc["input_ids"].shape[1])}
+
+
+def _subprocess(side: str, size: int, model_dir: str, threads: int = 2) -> dict:
+    with tempfile.NamedTemporaryFile("r", suffix=".json") as f:
+        cmd = [sys.executable, os.path.abspath(__file__), f"--side={side}", f"--size={size}",
+               f"--model_dir={model_dir}", f"--result={f.name}", f"--reps={_REPS.value}",
+               f"--group={_GROUP.value}", f"--new_tokens={_NEW.value}", f"--threads={threads}"]
+        subprocess.run(cmd, check=True)
+        return json.load(open(f.name))
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    if _SIDE.value != "both":
+        args = (_MODEL.value, _SIZE.value, _REPS.value, _GROUP.value, _NEW.value)
+        res = run_ours(*args) if _SIDE.value == "ours" else run_hf(*args, threads=_THREADS.value)
+        res["peak_rss_mb"] = _peak_rss_mb()
+        print(json.dumps({"side": _SIDE.value, "size": _SIZE.value, **res}))
+        if _RESULT.value:
+            with open(_RESULT.value, "w") as f:
+                json.dump(res, f)
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        model_dir = _MODEL.value
+        if model_dir is None:
+            from navimaster_jax.models.standin import write_standin
+
+            model_dir = write_standin(os.path.join(tmp, "standin"), "standin", 0)
+        out = {}
+        for size in (224, 448):
+            sfx = "" if size == 224 else f"_{size}"
+            ours, hf = _subprocess("ours", size, model_dir), _subprocess("hf", size, model_dir)
+            hf1 = _subprocess("hf", size, model_dir, threads=1)
+            out |= {f"ours_tokens_per_s{sfx}": ours["tokens_per_s"], f"hf_tokens_per_s{sfx}": hf["tokens_per_s"],
+                    f"speedup{sfx}": ours["tokens_per_s"] / hf["tokens_per_s"],
+                    f"ours_peak_rss_mb{sfx}": ours["peak_rss_mb"], f"hf_peak_rss_mb{sfx}": hf["peak_rss_mb"],
+                    f"ours_compile_s{sfx}": ours["compile_s"], f"prompt_tokens{sfx}": ours["prompt_tokens"],
+                    f"hf_prompt_tokens{sfx}": hf["prompt_tokens"], f"bucket{sfx}": ours["bucket"],
+                    # On a shared 2-core VM torch's 2-thread OpenMP barriers can stall badly; the 1-thread
+                    # run shows the strongest transformers figure, and the speedup over it.
+                    f"hf_1thread_tokens_per_s{sfx}": hf1["tokens_per_s"],
+                    f"hf_1thread_peak_rss_mb{sfx}": hf1["peak_rss_mb"],
+                    f"speedup_vs_best_hf{sfx}": ours["tokens_per_s"] / max(hf["tokens_per_s"], hf1["tokens_per_s"])}
+    print(json.dumps(out, indent=2))
+    if _JSON.value:
+        os.makedirs(os.path.dirname(os.path.abspath(_JSON.value)), exist_ok=True)
+        with open(_JSON.value, "w") as f:
+            json.dump(out, f, indent=2)
+
+
+if __name__ == "__main__":
+    app.run(main)

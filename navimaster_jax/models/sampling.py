@@ -1,0 +1,463 @@
+"""Batched KV-cache sampler: G rollouts per prompt from ONE prefill per prompt, jitted end to end.
+
+Flow of :meth:`Sampler.generate` (B prompts, G rollouts each, N = B·G sequences, T = max_new_tokens):
+
+1. Host: :func:`prepare_prompts` turns a left-padded :class:`~navimaster_jax.models.tokenizer.PromptBatch`
+   (bucketed length L) into M-RoPE positions (3, B, L), rope deltas, valid counts and vision index arrays.
+2. ``prefill`` (jit, one compile per (B, L, image grids)): the vision tower and the decoder run ONCE per
+   prompt over the B prompts, writing a (layers, B, L, KV, hd) cache; it is re-laid out once as a
+   per-layer (B, KV, L, hd) *prefix* cache. The last prompt position's logits give step 0's distribution.
+3. ``decode`` (jit, one compile per (B, G, L, T, static options)): step 0's token is drawn G times from the
+   B prefill distributions; then a ``lax.while_loop`` feeds token s-1 and draws token s. The loop exits
+   early once every row has emitted an EOS (unless ``force_length``).
+
+How the G rollouts share the prompt (``shared_prefix=True``, the default). The prompt part of the KV cache
+is identical for the G rollouts of a prompt, so it is NOT repeated: each decode step attends to the
+shared (B, KV, L, hd) prefix cache and to a per-rollout (B, KV, G, T, hd) suffix cache (preallocated,
+donated to the decode jit, written one slot per step), and the two softmax parts are combined exactly
+(common max, summed exponentials and values). Query rows of all G rollouts of a prompt hit the prefix in
+one batched matmul (G·heads_per_kv rows per KV head). This reads the prompt cache once per prompt instead
+of G times and keeps the cache at L + T slots. With ``shared_prefix=False`` the reference path runs
+instead: the prompts are repeated G times before the prefill and decoding uses the model's own cached
+forward over a full (N, L + T) cache — G× the prefill work and memory; kept for tests and benchmarks.
+
+Log-probs. ``logprobs[b, g, s]`` is log π(token | context) under the UNTEMPERED model distribution
+(log_softmax of the raw float32 logits), whatever temperature / top-p was used to draw the token: that is
+the policy probability the GRPO ratio needs, and what :mod:`scoring` recomputes by teacher forcing.
+Temperature and top-p only shape the sampling distribution.
+
+Outputs (B, G, T): ``tokens`` (pad id after a row's EOS), ``logprobs`` (0 where masked) and ``mask``
+(1 for every generated token up to and including the first EOS). Randomness: the key of step s is
+``fold_in(PRNGKey(seed), s)`` and each row draws from its own split, so a seed fixes the whole batch.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from navimaster_jax.models.config import ModelConfig
+from navimaster_jax.models.positions import get_rope_index
+from navimaster_jax.models.text import KVCache, init_cache, mrope_cos_sin
+from navimaster_jax.models.tokenizer import PromptBatch
+from navimaster_jax.models.vision_index import VisionInputs, vision_inputs
+
+
+class PrefillInputs(NamedTuple):
+    """Host-side model inputs for B left-padded prompts of bucketed length L."""
+
+    input_ids: np.ndarray  # (B, L) int32
+    positions: np.ndarray  # (3, B, L) int32
+    attention_mask: np.ndarray  # (B, L) int32
+    n_valid: np.ndarray  # (B,) int32 real prompt tokens
+    rope_deltas: np.ndarray  # (B,) int32
+    pixel_values: np.ndarray | None  # (P, C·T·P·P) float32, or None without images
+    vision: VisionInputs | None  # index arrays for the vision tower
+    grid_thw: np.ndarray  # (n_images, 3) int64, prompt 0's images first
+    images_per_prompt: np.ndarray  # (B,) int
+    image_rows: np.ndarray  # (B,) int: image-embedding rows (merged tokens) belonging to each prompt
+
+
+class SampleOutput(NamedTuple):
+    """Generated continuations, (B, G, T) each."""
+
+    tokens: np.ndarray  # int32, pad id after EOS
+    logprobs: np.ndarray  # float32, untempered log π(token), 0 where masked
+    mask: np.ndarray  # int32, 1 up to and including the first EOS
+    steps: int  # decode steps run (< T when every row stopped early)
+
+    @property
+    def lengths(self) -> np.ndarray:
+        """(B, G) number of generated tokens (EOS included)."""
+        return self.mask.sum(-1)
+
+
+def prepare_prompts(batch: PromptBatch, config: ModelConfig) -> PrefillInputs:
+    """M-RoPE positions, deltas and vision indices for a PromptBatch.
+
+    Args:
+      batch: left-padded prompts from ``PromptEncoder.batch`` (or ``PromptEncoder(...)``).
+      config: the model config (image token id, merge size).
+
+    Returns:
+      PrefillInputs.
+    """
+    ids = np.asarray(batch.input_ids, np.int32)
+    mask = np.asarray(batch.attention_mask, np.int32)
+    if ids.ndim != 2 or mask.shape != ids.shape:
+        raise ValueError(f"input_ids {ids.shape} and attention_mask {mask.shape} must be equal (B, L) shapes")
+    if not (mask[:, -1] == 1).all():
+        raise ValueError("prompts must be LEFT padded: attention_mask[:, -1] must be 1 for every row")
+    grid = np.asarray(batch.grid_thw, np.int64).reshape(-1, 3)
+    merge = config.vision.merge_size
+    pos, deltas = get_rope_index(ids, image_token_id=config.image_token_id, video_token_id=config.video_token_id,
+                                 image_grid_thw=grid, attention_mask=mask, spatial_merge_size=merge)
+    per_image = (grid[:, 0] * grid[:, 1] * grid[:, 2]) // merge**2
+    counts = [len(c) for c in batch.coords] if batch.coords else [0] * len(ids)
+    if sum(counts) != len(grid):
+        raise ValueError(f"batch.coords lists {sum(counts)} images but grid_thw has {len(grid)} rows")
+    bounds = np.concatenate([[0], np.cumsum(counts)]).astype(int)
+    image_rows = np.array([per_image[bounds[i]:bounds[i + 1]].sum() for i in range(len(ids))], np.int64)
+    has_images = len(grid) > 0
+    return PrefillInputs(ids, pos, mask, mask.sum(1).astype(np.int32), deltas,
+                         np.asarray(batch.pixel_values, np.float32) if has_images else None,
+                         vision_inputs(grid, config.vision) if has_images else None, grid,
+                         np.asarray(counts, np.int64), image_rows)
+
+
+def top_p_filter(logits: jax.Array, top_p: jax.Array) -> jax.Array:
+    """Nucleus filter: keep the most probable tokens while the probability mass BEFORE each is < top_p.
+
+    The top token is always kept; the rest get -inf. logits (N, V) float32, top_p scalar in (0, 1].
+    """
+    order = jnp.sort(logits, axis=-1)[:, ::-1]  # (N, V) descending
+    probs = jax.nn.softmax(order, axis=-1)
+    before = jnp.cumsum(probs, axis=-1) - probs  # mass strictly above each sorted token
+    kept = jnp.sum(before < top_p, axis=-1, keepdims=True)  # (N, 1) >= 1
+    threshold = jnp.take_along_axis(order, kept - 1, axis=-1)
+    return jnp.where(logits >= threshold, logits, -jnp.inf)
+
+
+def sample_tokens(logits: jax.Array, key: jax.Array, temperature: jax.Array, top_p: jax.Array, *,
+                  greedy: bool, use_top_p: bool) -> tuple[jax.Array, jax.Array]:
+    """Draw one token per row and return it with its UNTEMPERED log-prob.
+
+    Args:
+      logits: (N, V) float32 raw model logits.
+      key: PRNG key for this step.
+      temperature: scalar > 0 (ignored when greedy).
+      top_p: scalar in (0, 1] (used only when ``use_top_p``).
+      greedy: argmax instead of sampling.
+      use_top_p: apply the nucleus filter (static, so top_p = 1 costs no sort).
+
+    Returns:
+      tokens (N,) int32 and log π(token) (N,) float32 under softmax(logits).
+    """
+    logp = jax.nn.log_softmax(logits, axis=-1)  # (N, V)
+    if greedy:
+        tok = jnp.argmax(logits, axis=-1)
+    else:
+        z = logits / temperature
+        if use_top_p:
+            z = top_p_filter(z, top_p)
+        # Inverse-CDF draw: one uniform per row instead of V Gumbels (threefry for (N, V) bits costs
+        # ~4x the rest of the sampling on CPU). Zero-probability tokens have flat CDF steps, never chosen.
+        cdf = jnp.cumsum(jax.nn.softmax(z, axis=-1), axis=-1)  # (N, V)
+        u = jax.random.uniform(key, (z.shape[0], 1), minval=jnp.finfo(jnp.float32).tiny, maxval=1.0)
+        tok = jnp.minimum(jnp.sum(cdf < u * cdf[:, -1:], axis=-1), z.shape[-1] - 1)
+    tok = tok.astype(jnp.int32)
+    return tok, jnp.take_along_axis(logp, tok[:, None], axis=-1)[:, 0]
+
+
+class _LayerWeights(NamedTuple):
+    ln1: jax.Array  # (D,)
+    w_in: jax.Array  # (D, P) fused [q | k | v] (+ [rot(q) | rot(k)] when fused)
+    b_in: jax.Array  # (P,)
+    wo: jax.Array  # (H·hd, D)
+    ln2: jax.Array  # (D,)
+    w_gate_up: jax.Array  # (D, 2F)
+    w_down: jax.Array  # (F, D)
+
+
+class _DecodeWeights(NamedTuple):
+    embed: jax.Array  # (V, D)
+    layers: tuple[_LayerWeights, ...]
+    norm: jax.Array  # (D,)
+    head: jax.Array  # (D, V)
+
+
+def _rotate_columns(w: jax.Array, heads: int) -> jax.Array:
+    """Columns of a (…, heads·hd) projection permuted/negated so x @ result == rotate_half(x @ w) exactly."""
+    h = w.reshape(*w.shape[:-1], heads, -1)
+    half = h.shape[-1] // 2
+    return jnp.concatenate([-h[..., half:], h[..., :half]], -1).reshape(w.shape)
+
+
+def _decode_weights(model: Any) -> _DecodeWeights:
+    """Loop-invariant fused weights, built once per decode call (outside the while_loop).
+
+    q/k/v and the rotate_half images of q and k become ONE (D, (2H + 3KV)·hd) matmul, so RoPE is a single
+    elementwise fusion (q·cos + rot(q)·sin) instead of slices and a concatenate; gate and up become one
+    (D, 2F) matmul. On CPU the decode step is bound by per-kernel overhead, not FLOPs, so fewer, wider
+    kernels are what counts. The rotation is a column permutation with sign flips, hence exact.
+    """
+    lm = model.language_model
+    cfg = lm.cfg
+    layers = []
+    for layer in lm.layers:
+        att = layer.self_attn
+        wq, wk, wv = att.q_proj.kernel[...], att.k_proj.kernel[...], att.v_proj.kernel[...]
+        bq, bk, bv = att.q_proj.bias[...], att.k_proj.bias[...], att.v_proj.bias[...]
+        h, kvh = cfg.num_heads, cfg.num_kv_heads
+        w_in = jnp.concatenate([wq, wk, wv, _rotate_columns(wq, h), _rotate_columns(wk, kvh)], -1)
+        b_in = jnp.concatenate([bq, bk, bv, _rotate_columns(bq, h), _rotate_columns(bk, kvh)], -1)
+        mlp = layer.mlp
+        layers.append(_LayerWeights(
+            layer.input_layernorm.weight[...], w_in, b_in, att.o_proj.kernel[...],
+            layer.post_attention_layernorm.weight[...],
+            jnp.concatenate([mlp.gate_proj.kernel[...], mlp.up_proj.kernel[...]], -1), mlp.down_proj.kernel[...]))
+    return _DecodeWeights(lm.embed_tokens[...], tuple(layers), lm.norm.weight[...], model.lm_head_weight())
+
+
+def _rms_norm(x: jax.Array, weight: jax.Array, eps: float) -> jax.Array:
+    """Same arithmetic as layers.RMSNorm (float32 statistics, cast back, then scale)."""
+    xf = x.astype(jnp.float32)
+    y = xf * jax.lax.rsqrt(jnp.mean(xf * xf, axis=-1, keepdims=True) + eps)
+    return weight * y.astype(x.dtype)
+
+
+def group_slot_tables(prompt_len: int, group: int, n_new: int) -> tuple[np.ndarray, np.ndarray]:
+    """Owner rollout and step of every slot of a group cache (-1 on the L prompt slots).
+
+    Slot ``L + s·G + g`` holds rollout g's token s, so the G keys of one step are contiguous.
+    """
+    j = np.arange(prompt_len + group * n_new) - prompt_len
+    owner = np.where(j >= 0, j % group, -1).astype(np.int32)
+    step = np.where(j >= 0, j // group, -1).astype(np.int32)
+    return owner, step
+
+
+def _group_step(w: _DecodeWeights, cfg: Any, cache: KVCache, allowed: jax.Array, tok, cos, sin, slot):
+    """One decode step of the G rollouts of B prompts over their group caches.
+
+    Args:
+      w: from _decode_weights.
+      cfg: the TextConfig.
+      cache: per-layer tuples of (B, KV, S, hd), S = L + G·T: the prompt once, then the rollouts'
+        tokens interleaved step-major (see group_slot_tables).
+      allowed: (B, 1, G, 1, S) bool, which slots each rollout's queries may see at this step.
+      tok: (N,) tokens to feed, N = B·G, rollout-major within a prompt.
+      cos, sin: (N, 1, hd) rotary tables of their positions.
+      slot: first slot of this step's G keys (L + s·G).
+
+    Returns:
+      (logits (N, V) float32, updated cache).
+    """
+    b, kvh, n_slots, hd = cache.k[0].shape
+    nh = cfg.num_heads
+    qn, eps = nh // kvh, cfg.rms_norm_eps
+    g = tok.shape[0] // b
+    x = jnp.take(w.embed, tok, axis=0)  # (N, D)
+    scale = hd**-0.5
+    new_k, new_v = [], []
+    for i, lw in enumerate(w.layers):
+        hx = _rms_norm(x, lw.ln1, eps)
+        proj = (hx @ lw.w_in + lw.b_in).reshape(-1, 2 * nh + 3 * kvh, hd)  # (N, 2H + 3KV, hd)
+        qk, v, qk_rot = proj[:, :nh + kvh], proj[:, nh + kvh:nh + 2 * kvh], proj[:, nh + 2 * kvh:]
+        qk = qk * cos + qk_rot * sin  # RoPE on q and k at once
+        q, k = qk[:, :nh], qk[:, nh:]
+        # Rows (B, G, KV, ·) -> (B, KV, G, ·): per KV head, the G rollouts' queries / keys sit together.
+        q = q.reshape(b, g, kvh, qn, hd).transpose(0, 2, 1, 3, 4).reshape(b, kvh, g * qn, hd)
+        k_new = k.reshape(b, g, kvh, hd).transpose(0, 2, 1, 3).astype(cache.k[i].dtype)  # (B, KV, G, hd)
+        v_new = v.reshape(b, g, kvh, hd).transpose(0, 2, 1, 3).astype(cache.v[i].dtype)
+        ck = jax.lax.dynamic_update_slice(cache.k[i], k_new, (0, 0, slot, 0))  # (B, KV, S, hd)
+        cv = jax.lax.dynamic_update_slice(cache.v[i], v_new, (0, 0, slot, 0))
+        new_k.append(ck)
+        new_v.append(cv)
+        # All G rollouts of a prompt in ONE (G·Q, hd) x (hd, S) matmul per KV head; the mask keeps each
+        # rollout on the shared prompt slots plus its own earlier tokens.
+        sc = jnp.einsum("bkqd,bksd->bkqs", q, ck.astype(q.dtype), preferred_element_type=jnp.float32) * scale
+        sc = jnp.where(allowed, sc.reshape(b, kvh, g, qn, n_slots), -jnp.inf)  # (B, KV, G, Q, S)
+        e = jnp.exp(sc - sc.max(-1, keepdims=True))
+        # Normalise after the value product: (G·Q, hd) divisions instead of (G·Q, S).
+        o = jnp.einsum("bkqs,bksd->bkqd", e.reshape(b, kvh, g * qn, n_slots).astype(x.dtype), cv.astype(x.dtype))
+        o = o.reshape(b, kvh, g, qn, hd) / e.sum(-1, keepdims=True).astype(x.dtype)
+        o = o.transpose(0, 2, 1, 3, 4).reshape(-1, nh * hd)  # (N, H·hd)
+        x = x + o @ lw.wo
+        gate, up = jnp.split(_rms_norm(x, lw.ln2, eps) @ lw.w_gate_up, 2, axis=-1)
+        x = x + (jax.nn.silu(gate) * up) @ lw.w_down
+    h = _rms_norm(x, w.norm, eps)
+    logits = jnp.einsum("nd,dv->nv", h, w.head, preferred_element_type=jnp.float32)
+    return logits, KVCache(tuple(new_k), tuple(new_v))
+
+
+def _cache_layout(config: ModelConfig) -> tuple[bool, int]:
+    """(stacked, slot axis of one layer's (B, ·, ·, hd) array) of text.init_cache, found by probing.
+
+    Keeps the sampler independent of whether the model's cache is one stacked (layers, …) array or a
+    tuple of per-layer arrays, and of whether slots come before or after the KV-head axis.
+    """
+    probe = jax.eval_shape(lambda: init_cache(config.text, 1, config.text.num_kv_heads + 1))
+    stacked = not isinstance(probe.k, tuple | list)
+    shape = probe.k.shape[1:] if stacked else probe.k[0].shape
+    return stacked, shape.index(config.text.num_kv_heads + 1)
+
+
+def _per_layer_bksd(part: Any, config: ModelConfig) -> tuple[jax.Array, ...]:
+    """One cache part (keys or values) of the model's layout -> per layer (B, KV, S, hd)."""
+    stacked, slot_axis = _cache_layout(config)
+    layers = [part[i] for i in range(part.shape[0])] if stacked else list(part)
+    return tuple(a.transpose(0, 2, 1, 3) if slot_axis == 1 else a for a in layers)
+
+
+class Sampler:
+    """Jitted prefill + while_loop decode for one model graph; params are passed in (never closed over).
+
+    Args:
+      graphdef: ``nnx.split(model)[0]`` of a QwenVL.
+      config: its ModelConfig.
+      eos_ids: token ids that end a response.
+      pad_id: id written after a row's EOS.
+
+    ``trace_counts`` counts traces of each jitted function (a retrace shows up as a count > 1 per shape);
+    ``prefill_rows`` lists the batch size of every prefill run (B with a shared prefix, B·G without).
+    """
+
+    def __init__(self, graphdef: Any, config: ModelConfig, eos_ids: Sequence[int], pad_id: int):
+        if not eos_ids:
+            raise ValueError("eos_ids must not be empty")
+        self.graphdef = graphdef
+        self.config = config
+        self.eos_ids = np.asarray(list(eos_ids), np.int32)
+        self.pad_id = int(pad_id)
+        self.trace_counts: Counter = Counter()
+        self.prefill_rows: list[int] = []
+        self._prefill = jax.jit(self._prefill_impl, static_argnames=("cache_len",))
+        statics = ("group", "n_new", "shared", "greedy", "force_length", "use_top_p")
+        # The prefill's cache is donated: the while_loop carries it and returns it, so XLA updates it in place.
+        self._decode = jax.jit(self._decode_impl, donate_argnames=("cache",), static_argnames=statics)
+
+    # --- jitted bodies -------------------------------------------------------------------------------
+    def _prefill_impl(self, state, pixel_values, vision, ids, positions, mask, *, cache_len: int):
+        self.trace_counts["prefill"] += 1
+        model = nnx.merge(self.graphdef, state)
+        emb = None if pixel_values is None else model.visual(pixel_values, vision)
+        b, n = ids.shape
+        cache = model.init_cache(b, cache_len)
+        kv_mask = jnp.pad(mask, ((0, 0), (0, cache_len - n)))
+        h, cache = model.hidden_states(ids, positions, kv_mask, emb, cache, 0)
+        logits = jnp.einsum("bd,dv->bv", h[:, -1], model.lm_head_weight(), preferred_element_type=jnp.float32)
+        return logits, cache
+
+    def _decode_impl(self, state, cache, mask, first_logits, start_pos, rng, temperature, top_p, eos, *,
+                     group: int, n_new: int, shared: bool, greedy: bool, force_length: bool, use_top_p: bool):
+        self.trace_counts["decode"] += 1
+        model = nnx.merge(self.graphdef, state)
+        n_rows = start_pos.shape[0]  # N = B·G
+        prompt_len = mask.shape[1]
+        if shared:
+            caches = KVCache(_per_layer_bksd(cache.k, self.config), _per_layer_bksd(cache.v, self.config))
+            weights = _decode_weights(model)
+            # Rotary tables of every step, once per call: the three M-RoPE axes are equal while decoding.
+            steps = start_pos[:, None] + jnp.arange(n_new)[None]  # (N, T) position of token s
+            cos_all, sin_all = mrope_cos_sin(self.config.text, jnp.broadcast_to(steps[None], (3, *steps.shape)),
+                                             weights.embed.dtype)  # (N, T, hd)
+            owner, step_of = (jnp.asarray(a) for a in group_slot_tables(prompt_len, group, n_new))
+            prompt_ok = jnp.pad(mask.astype(bool), ((0, 0), (0, group * n_new)))  # (B, S)
+        else:
+            caches = cache
+
+        def draw(logits, s):
+            return sample_tokens(logits, jax.random.fold_in(rng, s), temperature, top_p, greedy=greedy,
+                                 use_top_p=use_top_p)
+
+        logits0 = jnp.repeat(first_logits, group, axis=0) if shared else first_logits  # (N, V)
+        tok, lp = draw(logits0, 0)
+        done = jnp.zeros((n_rows,), bool) if force_length else jnp.isin(tok, eos)
+        out_tok = jnp.full((n_rows, n_new), self.pad_id, jnp.int32).at[:, 0].set(tok)
+        out_lp = jnp.zeros((n_rows, n_new), jnp.float32).at[:, 0].set(lp)
+        out_mask = jnp.zeros((n_rows, n_new), jnp.int32).at[:, 0].set(1)
+
+        def cond(carry):
+            s, _, done, *_ = carry
+            return (s < n_new) & ~jnp.all(done)
+
+        def body(carry):
+            s, tok, done, caches, out_tok, out_lp, out_mask = carry
+            pos = start_pos + s - 1  # token s-1 sits at n_valid + delta + s - 1
+            if shared:
+                own = (owner[None] == jnp.arange(group)[:, None]) & (step_of[None] <= s - 1)  # (G, S)
+                allowed = (prompt_ok[:, None] | own[None])[:, None, :, None, :]  # (B, 1, G, 1, S)
+                cos = jax.lax.dynamic_slice_in_dim(cos_all, s - 1, 1, axis=1)  # (N, 1, hd)
+                sin = jax.lax.dynamic_slice_in_dim(sin_all, s - 1, 1, axis=1)
+                logits, caches = _group_step(weights, self.config.text, caches, allowed, tok, cos, sin,
+                                             prompt_len + (s - 1) * group)
+            else:
+                slots = jnp.arange(prompt_len + n_new)
+                kv_mask = jnp.concatenate([mask, jnp.zeros((n_rows, n_new), mask.dtype)], 1)
+                kv_mask = jnp.where(slots < prompt_len, kv_mask, slots < prompt_len + s)
+                p3 = jnp.broadcast_to(pos[None, :, None], (3, n_rows, 1))
+                logits, caches = model(tok[:, None], p3, kv_mask, None, caches, prompt_len + s - 1)
+                logits = logits[:, 0].astype(jnp.float32)
+            new, lp = draw(logits, s)
+            live = ~done
+            out_tok = out_tok.at[:, s].set(jnp.where(live, new, self.pad_id))
+            out_lp = out_lp.at[:, s].set(jnp.where(live, lp, 0.0))
+            out_mask = out_mask.at[:, s].set(live.astype(jnp.int32))
+            if not force_length:
+                done = done | jnp.isin(new, eos)
+            return s + 1, new, done, caches, out_tok, out_lp, out_mask
+
+        carry = (jnp.int32(1), tok, done, caches, out_tok, out_lp, out_mask)
+        steps, _, _, caches, out_tok, out_lp, out_mask = jax.lax.while_loop(cond, body, carry)
+        # The final caches are returned only so the donated input buffers can alias them (no copy).
+        return out_tok, out_lp, out_mask, steps, caches
+
+    # --- host entry point ----------------------------------------------------------------------------
+    def generate(self, state: Any, inputs: PrefillInputs, *, group_size: int = 1, max_new_tokens: int = 128,
+                 temperature: float = 1.0, top_p: float = 1.0, greedy: bool = False, force_length: bool = False,
+                 seed: int = 0, shared_prefix: bool = True, eos_ids: Sequence[int] | None = None) -> SampleOutput:
+        """Generate ``group_size`` continuations of each prompt.
+
+        Args:
+          state: ``nnx.split(model)[1]`` (or any state with the same structure, e.g. updated params).
+          inputs: from :func:`prepare_prompts`.
+          group_size: G rollouts per prompt.
+          max_new_tokens: T, the static response length.
+          temperature: sampling temperature (> 0) unless greedy.
+          top_p: nucleus mass in (0, 1]; 1 disables the filter.
+          greedy: argmax decoding (temperature / top_p ignored).
+          force_length: never stop at EOS (all T tokens are valid); for benchmarks.
+          seed: PRNG seed; the same seed and inputs give the same batch.
+          shared_prefix: share the prompt cache across the G rollouts (see the module docstring).
+          eos_ids: stop tokens for this call instead of the sampler's (their count is part of the
+            compiled shape).
+
+        Returns:
+          SampleOutput with (B, G, T) arrays.
+        """
+        if group_size < 1 or max_new_tokens < 1:
+            raise ValueError(f"group_size ({group_size}) and max_new_tokens ({max_new_tokens}) must be >= 1")
+        if not greedy and not temperature > 0:
+            raise ValueError(f"temperature must be > 0 when sampling, got {temperature}")
+        if not 0 < top_p <= 1:
+            raise ValueError(f"top_p must be in (0, 1], got {top_p}")
+        eos = self.eos_ids if eos_ids is None else np.asarray(list(eos_ids), np.int32)
+        if eos.size == 0:
+            raise ValueError("eos_ids must not be empty")
+        b, n = inputs.input_ids.shape
+        g, t_new = group_size, max_new_tokens
+        ids, pos, mask = inputs.input_ids, inputs.positions, inputs.attention_mask
+        pv, vis = inputs.pixel_values, inputs.vision
+        if not shared_prefix and g > 1:
+            ids, mask, pos = np.repeat(ids, g, 0), np.repeat(mask, g, 0), np.repeat(pos, g, 1)
+            if pv is not None:
+                pv, vis = self._repeat_images(inputs, g)
+        self.prefill_rows.append(int(ids.shape[0]))
+        # Shared: B rows, room for the prompt plus G·T interleaved rollout slots. Reference: N rows of L + T.
+        cache_len = n + g * t_new if shared_prefix else n + t_new
+        logits, cache = self._prefill(state, pv, vis, ids, pos, mask, cache_len=cache_len)
+        start = np.repeat(inputs.n_valid + inputs.rope_deltas, g).astype(np.int32)  # (N,) position of step 0
+        out = self._decode(state, cache, jnp.asarray(mask), logits, jnp.asarray(start), jax.random.PRNGKey(seed),
+                           jnp.float32(temperature), jnp.float32(top_p), jnp.asarray(eos), group=g, n_new=t_new,
+                           shared=shared_prefix, greedy=greedy, force_length=force_length, use_top_p=top_p < 1)
+        tok, lp, m = (np.asarray(a).reshape(b, g, t_new) for a in out[:3])
+        return SampleOutput(tok, lp, m, int(out[3]))
+
+    def _repeat_images(self, inputs: PrefillInputs, g: int) -> tuple[np.ndarray, VisionInputs]:
+        """pixel_values and vision indices with every prompt's images repeated g times (reference path)."""
+        merge2 = self.config.vision.merge_size**2
+        patch_bounds = np.concatenate([[0], np.cumsum(inputs.image_rows * merge2)]).astype(int)
+        grid_bounds = np.concatenate([[0], np.cumsum(inputs.images_per_prompt)]).astype(int)
+        pv, grid = [], []
+        for i in range(len(inputs.image_rows)):
+            pv += [inputs.pixel_values[patch_bounds[i]:patch_bounds[i + 1]]] * g
+            grid += [inputs.grid_thw[grid_bounds[i]:grid_bounds[i + 1]]] * g
+        grid = np.concatenate(grid, 0)
+        return np.concatenate(pv, 0), vision_inputs(grid, self.config.vision)

@@ -19,6 +19,7 @@ It is an estimate for planning (which knobs make 7B fit 80 GB), not a measuremen
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -60,6 +61,12 @@ def _per_device_bytes(tree: Any, specs: Any, mesh_shape: dict[str, int], itemsiz
     return total
 
 
+@functools.lru_cache(maxsize=4)
+def _abstract_params(mc: ModelConfig) -> Any:
+    """ShapeDtypeStructs of the model's params (eval_shape: nothing allocated); cached per architecture."""
+    return nnx.state(nnx.eval_shape(lambda: QwenVL(mc, dtype=jnp.float32, rngs=nnx.Rngs(0))))
+
+
 def memory_plan(config: TrainConfig, num_devices: int, model_config: ModelConfig | None = None, *,
                 fused_attention: bool = False) -> dict[str, float]:
     """GiB per device of each memory item (module docstring) and their sum.
@@ -80,8 +87,7 @@ def memory_plan(config: TrainConfig, num_devices: int, model_config: ModelConfig
     data = num_devices // fsdp if config.mesh.data == -1 else config.mesh.data
     if data * fsdp != num_devices:
         raise ValueError(f"config.mesh data×fsdp = {data}×{fsdp} ≠ {num_devices} devices")
-    abstract = nnx.eval_shape(lambda: QwenVL(mc, dtype=jnp.float32, rngs=nnx.Rngs(0)))
-    params = nnx.state(abstract)
+    params = _abstract_params(mc)
     specs = jax.tree_util.tree_map_with_path(
         lambda p, x: shd.param_spec(shd.path_str(p), tuple(x.shape), fsdp), params)
     mesh_shape = {shd.DATA: data, shd.FSDP: fsdp}

@@ -1,0 +1,131 @@
+"""Config validation (dotted-field errors), the shipped configs, the memory plan, and input errors."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import subprocess
+import sys
+
+import pytest
+
+from navimaster_jax.train import memory_plan as mp
+from navimaster_jax.train.config import default_config, validate
+from navimaster_jax.train.loop import train_and_evaluate
+from navimaster_jax.train.rollout import DataError
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def load_config(name: str, arg: str = ""):
+    spec = importlib.util.spec_from_file_location(name, os.path.join(ROOT, "configs", f"{name}.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.get_config(arg)
+
+
+def test_defaults_validate_and_derive():
+    t = validate(default_config())
+    assert t.rollout.group_size == 5 and t.reward.theta_d == 200.0 and t.reward.lambdas == (0.1, 1.0, 1.0)
+    assert t.train.updates_per_rollout == 1 and t.needs_reference and not t.recompute_old_logprobs
+    assert t.objective.kl_clamp == 10.0 and t.data.mix_ratio == (5.0, 5.0)
+
+
+@pytest.mark.parametrize(
+    "field,value,message",
+    [
+        ("rollout.group_size", 1, "config.rollout.group_size must be ≥ 2, got 1"),
+        ("rollout.temperature", 0.0, "config.rollout.temperature must be > 0.0"),
+        ("rollout.top_p", 1.5, "config.rollout.top_p must be ≤ 1.0"),
+        ("rollout.old_logprobs", "guess", "config.rollout.old_logprobs must be one of"),
+        ("reward.theta_d", 0.0, "config.reward: RewardConfig.theta_d must be a finite number > 0"),
+        ("reward.variant", "linear", "config.reward: RewardConfig.variant='linear' is unknown"),
+        ("advantage.mode", "batch", "config.advantage: AdvantageConfig.mode='batch' is unknown"),
+        ("objective.kl_estimator", "k4", "config.objective: ObjectiveConfig.kl_estimator='k4' is unknown"),
+        ("objective.beta", -0.1, "config.objective: ObjectiveConfig.beta must be finite and ≥ 0"),
+        ("optim.trainable", "vision", "config.optim.trainable must be one of"),
+        ("optim.learning_rate", float("nan"), "config.optim.learning_rate must be a finite number"),
+        ("train.micro_batch_size", 7, "config.train.micro_batch_size must be a divisor of"),
+        ("train.micro_batch_size", 128, "config.train.micro_batch_size must be a multiple of rollout.group_size=5"),
+        ("rollout.prompts_per_rollout", 100, "config.rollout.prompts_per_rollout must be a multiple of"),
+        ("data.mix_ratio", "5-5", "config.data.mix_ratio must be 'GUI:embodied' weights"),
+        ("data.stages", "random", "config.data.stages must be one of"),
+        ("data.prompt_buckets", (256, 512), "config.data.prompt_buckets must be a largest bucket ≥"),
+        ("mesh.data", 0, "config.mesh.data must be -1 (all devices) or ≥ 1"),
+        ("dtype", "float16", "config.dtype must be one of"),
+    ],
+)
+def test_bad_fields_are_named(field, value, message):
+    c = default_config()
+    node = c
+    *parents, leaf = field.split(".")
+    for p in parents:
+        node = node[p]
+    with node.unlocked():
+        node[leaf] = value
+    with pytest.raises(ValueError) as e:
+        validate(c)
+    assert message in str(e.value)
+
+
+def test_mesh_data_must_hold_whole_prompts():
+    c = default_config()
+    c.mesh.data = 4
+    c.train.micro_batch_size = 10  # 2 prompts over 4 data shards
+    with pytest.raises(ValueError, match=r"config.train.micro_batch_size must be G × a multiple of mesh.data=4"):
+        validate(c)
+
+
+def test_shipped_configs():
+    t = validate(load_config("navimaster_7b"))
+    assert (t.rollout.group_size, t.rollout.temperature, t.optim.learning_rate) == (5, 1.0, 1e-6)
+    assert t.optim.schedule == "linear" and t.optim.end_learning_rate == 0.0 and t.optim.weight_decay == 0.01
+    assert t.objective.beta == 0.01 and t.objective.clip_eps_low == 0.2 and t.train.prompts_per_update == 128
+    assert (t.data.max_prompt_length, t.rollout.max_new_tokens, t.data.total_samples) == (7000, 1024, 20000)
+    assert t.dtype == "bfloat16" and not t.sft.get("enabled") and t.train.updates_per_rollout == 1
+    pub = validate(load_config("navimaster_7b", "public_layout"))
+    assert pub.rollout.prompts_per_rollout == 512 and pub.train.updates_per_rollout == 4
+    assert pub.recompute_old_logprobs
+    tiny = validate(load_config("tiny"))
+    assert tiny.rollout.parser == "toy_hash" and tiny.data.prompt_buckets == (1024,)
+    with pytest.raises(ValueError, match="unknown arg"):
+        load_config("navimaster_7b", "fast")
+
+
+def test_memory_plan_7b_from_shapes_only():
+    t = validate(load_config("navimaster_7b"))
+    plan = mp.memory_plan(t, 8, fused_attention=True)
+    assert 8.2e9 < plan["num_params"] < 8.4e9  # Qwen2.5-VL-7B: 7.6 B text + 0.67 B vision
+    # float32 master params over 8 devices, Adam moments twice that, gradient accumulator like params.
+    assert plan["params"] == pytest.approx(plan["num_params"] * 4 / 8 / mp.GIB, rel=0.02)
+    assert plan["optimizer"] == pytest.approx(2 * plan["params"], rel=1e-6)
+    assert plan["total"] < 80
+    no_kl = t.__class__(**{**t.__dict__, "objective": t.objective.__class__(beta=0.0)})
+    assert mp.memory_plan(no_kl, 8, fused_attention=True)["reference"] == 0
+    assert mp.memory_plan(t, 8)["activations"] > plan["activations"]  # materialised attention scores
+
+
+def test_missing_model_dir_and_dataset(tmp_path):
+    c = load_config("tiny")
+    c.model_path = str(tmp_path / "nope")
+    c.data.dataset_dirs = str(tmp_path / "data")
+    with pytest.raises(FileNotFoundError, match=r"config.model_path: model directory not found: .*nope"):
+        train_and_evaluate(c, str(tmp_path / "wd"))
+    from navimaster_jax.models.standin import write_standin
+
+    c.model_path = write_standin(str(tmp_path / "m"), preset="tiny")
+    with pytest.raises(DataError, match=r"config.data.dataset_dirs: dataset directory not found: .*data"):
+        train_and_evaluate(c, str(tmp_path / "wd"))
+    c.data.dataset_dirs = ""
+    with pytest.raises(DataError, match=r"config\.data\.dataset_dirs is empty"):
+        train_and_evaluate(c, str(tmp_path / "wd"))
+
+
+def test_cli_prints_one_line(tmp_path):
+    cmd = [sys.executable, os.path.join(ROOT, "experiments", "grpo.py"),
+           f"--config={os.path.join(ROOT, 'configs', 'tiny.py')}", f"--workdir={tmp_path / 'wd'}",
+           f"--config.model_path={tmp_path / 'missing'}", "--config.rollout.group_size=2"]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    assert r.returncode == 1
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: config.model_path: model directory not found") and "Traceback" not in r.stderr

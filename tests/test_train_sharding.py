@@ -1,0 +1,105 @@
+"""Sharding rules, and one update step on an 8-device CPU mesh equal to the same step on one device."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from jax.sharding import PartitionSpec as P
+
+from navimaster_jax.train import sharding as shd
+from navimaster_jax.train.config import MeshConfig
+
+TESTS = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(TESTS)
+
+
+def test_param_spec_rules():
+    big = shd.MIN_SHARD_ELEMENTS
+    assert shd.param_spec("language_model/embed_tokens", (152064, 3584), 8) == P("fsdp", None)
+    assert shd.param_spec("lm_head/kernel", (3584, 152064), 8) == P(None, "fsdp")
+    # Largest divisible dim; ties go to the first.
+    assert shd.param_spec("x/kernel", (3584, 18944), 8) == P(None, "fsdp")
+    assert shd.param_spec("x/kernel", (18944, 3584), 8) == P("fsdp", None)
+    assert shd.param_spec("x/kernel", (1176, 1280), 8) == P(None, "fsdp")
+    # 5 × big: only the second dim divides by 4.
+    assert shd.param_spec("x/kernel", (5, big), 4) == P(None, "fsdp")
+    assert shd.param_spec("x/kernel", (big + 1, 3), 2) == P()  # nothing divides
+    assert shd.param_spec("norm/weight", (3584,), 8) == P()  # small tensors are replicated
+    assert shd.param_spec("x/kernel", (4096, 4096), 1) == P()
+
+
+def test_make_mesh_errors():
+    import jax
+
+    n = len(jax.devices())
+    mesh = shd.make_mesh(MeshConfig(data=-1, fsdp=1, distributed="off"))
+    assert mesh.shape == {"data": n, "fsdp": 1}
+    with pytest.raises(ValueError, match=r"config.mesh.data × config.mesh.fsdp"):
+        shd.make_mesh(MeshConfig(data=n + 1, fsdp=1, distributed="off"))
+    assert not shd.maybe_initialize_distributed("off")
+
+
+SCRIPT = r"""
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+from flax import nnx
+sys.path.insert(0, TESTS)
+from test_train_update import make_batch, norms_of, optim
+from navimaster_jax.models import load_pretrained
+from navimaster_jax.models.standin import write_standin
+from navimaster_jax.objective import ObjectiveConfig
+from navimaster_jax.train import sharding as shd
+from navimaster_jax.train.config import MeshConfig
+from navimaster_jax.train.loop import put_batch
+from navimaster_jax.train.state import create_state, make_optimizer, trainable_mask
+from navimaster_jax.train.update import Updater
+
+assert len(jax.devices()) == 8
+shd.MIN_SHARD_ELEMENTS = 512  # shard the tiny model's matrices too
+m, cfg = load_pretrained(write_standin(OUT + "/m", preset="tiny", seed=2))
+graphdef, params = nnx.split(m)
+mask = trainable_mask(params, "full")
+tx, _ = make_optimizer(optim(), mask, 10)
+# Two micro-batches of 8 prompts (one per device on the 8-device mesh), each prompt with an image.
+batches = [make_batch(cfg, list(range(8)), seed=3), make_batch(cfg, list(range(8)), seed=4)]
+results = {}
+for name, devices, mesh_cfg in [("one", jax.devices()[:1], MeshConfig(data=1, fsdp=1, distributed="off")),
+                                ("eight", jax.devices(), MeshConfig(data=2, fsdp=4, distributed="off"))]:
+    mesh = shd.make_mesh(mesh_cfg, devices)
+    state = create_state(jax.tree.map(jnp.array, params), tx, seed=0)
+    sharding = shd.state_shardings(state, mesh)
+    state = jax.device_put(state, sharding)
+    up = Updater(graphdef, tx, ObjectiveConfig(beta=0.01), mask, state_sharding=sharding)
+    state, metrics = up.step(state, [put_batch(b, mesh) for b in batches], norms_of(batches))
+    results[name] = dict(
+        loss=float(metrics["loss"]), grad_norm=float(metrics["grad_norm"]),
+        sharded=sum(1 for x in jax.tree.leaves(state.params) if x.sharding.spec != jax.sharding.PartitionSpec()),
+        devices=len({d for x in jax.tree.leaves(state.params) for d in x.devices()}),
+        params=[np.asarray(x).tolist() for x in jax.tree.leaves(state.params)])
+json.dump(results, open(OUT + "/result.json", "w"))
+"""
+
+
+def test_eight_device_step_equals_one_device(tmp_path):
+    script = f"TESTS = {TESTS!r}\nOUT = {str(tmp_path)!r}\n" + SCRIPT
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT, env=env,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.load(open(tmp_path / "result.json"))
+    one, eight = res["one"], res["eight"]
+    # The params really are sharded (and the state keeps its layout through the donated update).
+    assert eight["sharded"] > 10 and one["sharded"] == 0 and eight["devices"] == 8
+    assert eight["loss"] == pytest.approx(one["loss"], rel=1e-5, abs=1e-7)
+    assert eight["grad_norm"] == pytest.approx(one["grad_norm"], rel=1e-4)
+    # Adam's first step moves each weight by ≈ lr·g/|g| (lr = 1e-2): a gradient near 0 turns reduction-order
+    # float noise into a visible difference, so the bound is 0.5 % of lr on the rare near-zero gradients.
+    for a, b in zip(eight["params"], one["params"]):
+        a, b = np.asarray(a), np.asarray(b)
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=5e-5)
+        assert np.mean(np.abs(a - b) > 1e-6) < 1e-3

@@ -1,0 +1,149 @@
+"""The update step on fixed inputs: exact micro-batch accumulation, frozen subsets, non-finite skip, masks."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from navimaster_jax.models import load_pretrained
+from navimaster_jax.models.positions import get_rope_index
+from navimaster_jax.models.standin import write_standin
+from navimaster_jax.models.vision_index import vision_inputs
+from navimaster_jax.objective import ObjectiveConfig
+from navimaster_jax.train.config import OptimConfig
+from navimaster_jax.train.logprobs import ScoreInputs, chunked_token_logprobs
+from navimaster_jax.train.state import create_state, make_optimizer, path_str, trainable_mask
+from navimaster_jax.train.update import UpdateBatch, Updater
+
+L, T, G = 24, 4, 2
+GRID = np.array([[1, 4, 4]])  # 16 patches → 4 merged image tokens per prompt
+
+
+def optim(**kw) -> OptimConfig:
+    base = dict(learning_rate=1e-2, schedule="constant", warmup_steps=0, end_learning_rate=0.0, weight_decay=0.01,
+                b1=0.9, b2=0.999, eps=1e-8, max_grad_norm=1.0, trainable="full")
+    return OptimConfig(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    m, cfg = load_pretrained(write_standin(str(tmp_path_factory.mktemp("m")), preset="tiny", seed=1))
+    return nnx.split(m), cfg
+
+
+def make_batch(cfg, prompts: list[int], seed: int = 0) -> UpdateBatch:
+    """Prompts with one image each, G random responses, fixed advantages; `prompts` picks rows of a pool."""
+    rng = np.random.default_rng(seed)
+    pool = max(4, max(prompts) + 1)
+    ids = rng.integers(10, 900, (pool, L)).astype(np.int32)
+    ids[:, 8:12] = cfg.image_token_id
+    mask = np.ones((pool, L), np.int32)
+    mask[1, :5] = 0  # a left-padded row
+    ids[1, :5] = 0
+    grid = np.repeat(GRID, pool, 0)
+    pos, deltas = get_rope_index(ids, image_token_id=cfg.image_token_id, video_token_id=cfg.video_token_id,
+                                 image_grid_thw=grid, attention_mask=mask, spatial_merge_size=2)
+    pv = rng.normal(size=(pool, 16, cfg.vision.patch_dim)).astype(np.float32)
+    tokens = rng.integers(10, 900, (pool, G, T)).astype(np.int32)
+    rmask = np.ones((pool, G, T), np.int32)
+    rmask[0, 1, 2:] = 0
+    old = rng.normal(-6.5, 0.1, (pool, G, T)).astype(np.float32)
+    adv = np.concatenate([np.array([[1.0, -1.0], [0.5, -0.5], [0.7, -0.7], [-1.0, 1.0]], np.float32),
+                          rng.normal(size=(pool - 4, G)).astype(np.float32)])
+    idx = np.asarray(prompts)
+    n = len(idx) * G
+    score = ScoreInputs(ids[idx], mask[idx], pos[:, idx], (mask.sum(1) + deltas)[idx].astype(np.int32),
+                        pv[idx].reshape(-1, cfg.vision.patch_dim), vision_inputs(grid[idx], cfg.vision),
+                        tokens[idx], rmask[idx])
+    return UpdateBatch(score, old[idx].reshape(n, T), old[idx].reshape(n, T) + 0.05, adv[idx].reshape(n))
+
+
+def norms_of(batches):
+    m = np.concatenate([np.asarray(b.score.mask) for b in batches])
+    return np.array([m.sum(), (m.sum(-1) > 0).sum(), T], np.float32)
+
+
+def test_chunked_logprobs_match_full_log_softmax():
+    rng = np.random.default_rng(0)
+    h = jnp.asarray(rng.normal(size=(3, 7, 8)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(8, 11)), jnp.float32)
+    tok = jnp.asarray(rng.integers(0, 11, (3, 7)))
+    want = jnp.take_along_axis(jax.nn.log_softmax(h @ w, -1), tok[..., None], -1)[..., 0]
+    for chunk in (1, 3, 7, 100):
+        np.testing.assert_allclose(chunked_token_logprobs(h, w, tok, chunk), want, rtol=1e-5, atol=1e-5)
+
+
+def test_trainable_masks_by_path(model):
+    (_, params), _ = model
+    for mode, frozen_prefixes in [("full", ()), ("language_only", ("visual/",)),
+                                  ("frozen_vision_tower", ("visual/patch_embed/", "visual/blocks/"))]:
+        mask = trainable_mask(params, mode)
+        for p, m in jax.tree_util.tree_flatten_with_path(mask)[0]:
+            s = path_str(p)
+            assert m == (not s.startswith(frozen_prefixes)), (mode, s)
+    assert any(not m for m in jax.tree.leaves(trainable_mask(params, "frozen_vision_tower")))
+    assert trainable_mask(params, "frozen_vision_tower") != trainable_mask(params, "language_only")
+    with pytest.raises(ValueError, match=r"config\.optim\.trainable"):
+        trainable_mask(params, "vision_only")
+
+
+@pytest.fixture(scope="module")
+def frozen_updater(model):
+    (graphdef, params), _ = model
+    mask = trainable_mask(params, "frozen_vision_tower")
+    tx, _ = make_optimizer(optim(trainable="frozen_vision_tower"), mask, 10)
+    return Updater(graphdef, tx, ObjectiveConfig(beta=0.01), mask), tx, mask
+
+
+def test_microbatch_accumulation_is_exact(model, frozen_updater):
+    (_, params), cfg = model
+    up, _, _ = frozen_updater
+    whole = [make_batch(cfg, [0, 1])]
+    split = [make_batch(cfg, [0]), make_batch(cfg, [1])]
+    norms = norms_of(whole)
+    acc_w = up._grad(params, up.zeros_like_acc(params), whole[0], norms)
+    acc_s = up.zeros_like_acc(params)
+    for b in split:
+        acc_s = up._grad(params, acc_s, b, norms)
+    np.testing.assert_allclose(acc_s["sums"]["loss"], acc_w["sums"]["loss"], rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(acc_s["grads"]), jax.tree.leaves(acc_w["grads"])):
+        np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-7)
+    assert float(optax_norm(acc_w["grads"])) > 0
+
+
+def optax_norm(tree):
+    return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(tree)))
+
+
+def test_frozen_subset_bit_identical_and_nonfinite_skip(model, frozen_updater):
+    (_, params), cfg = model
+    up, tx, mask = frozen_updater
+    before = jax.tree.map(np.asarray, params)
+    state = create_state(jax.tree.map(jnp.array, params), tx, seed=0)
+    batches = [make_batch(cfg, [0]), make_batch(cfg, [1])]
+    for _ in range(2):
+        state, m = up.step(state, batches, norms_of(batches))
+        assert int(m["finite"]) == 1
+    after = jax.tree.map(np.asarray, state.params)
+    moved = 0
+    for (p, a), b, keep in zip(jax.tree_util.tree_flatten_with_path(after)[0], jax.tree.leaves(before),
+                               jax.tree.leaves(mask)):
+        if keep:
+            moved += int(not np.array_equal(a, b))
+        else:
+            assert a.tobytes() == b.tobytes(), f"frozen {path_str(p)} changed"
+    assert moved > 0 and int(state.step) == 2
+
+    # A NaN advantage makes the loss non-finite: the step is skipped, params and moments kept, step counted.
+    bad = [b._replace(advantages=np.full_like(b.advantages, np.nan)) for b in batches]
+    opt_before = jax.tree.map(np.asarray, state.opt_state)
+    state2, m = up.step(state, bad, norms_of(bad))
+    assert int(m["finite"]) == 0 and int(state2.step) == 3
+    for a, b in zip(jax.tree.leaves(state2.params), jax.tree.leaves(after)):
+        assert np.asarray(a).tobytes() == b.tobytes()
+    for a, b in zip(jax.tree.leaves(state2.opt_state), jax.tree.leaves(opt_before)):
+        np.testing.assert_array_equal(np.asarray(a), b)
+    assert up.trace_counts["apply"] == 1  # the skip path does not retrace

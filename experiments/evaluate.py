@@ -1,0 +1,41 @@
+r"""Evaluate a policy or a reference agent on the configured suites.
+
+python experiments/evaluate.py --config=configs/eval_standin.py --policy=runs/standin/export --out=runs/eval
+python experiments/evaluate.py --config=configs/eval_standin.py:quick --policy=oracle --out=/tmp/eval_oracle
+python experiments/evaluate.py --config=configs/eval_standin.py --policy=random --out=/tmp/r \
+    --predictions=runs/eval/predictions   # rescore saved id-keyed predictions where present
+
+--policy: "random", "centre", "oracle", an HF-format model directory, or a run directory holding export/.
+Writes OUT/results.json, OUT/results.md, OUT/case_study.html and OUT/predictions/<suite>.jsonl.
+"""
+
+from __future__ import annotations
+
+from absl import app, flags
+from ml_collections import config_flags
+
+from navimaster_jax.eval.agents import make_agent
+from navimaster_jax.eval.runner import evaluate
+
+_CONFIG = config_flags.DEFINE_config_file("config", "configs/eval_standin.py", "Eval config file.")
+_POLICY = flags.DEFINE_string("policy", None, "random | centre | oracle | model or run directory.", required=True)
+_OUT = flags.DEFINE_string("out", None, "Output directory.", required=True)
+_PREDICTIONS = flags.DEFINE_string("predictions", None, "Directory of <suite>.jsonl predictions to rescore.")
+_PROGRESS = flags.DEFINE_bool("progress", True, "Show progress bars.")
+
+
+def main(argv: list[str]) -> None:
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    c = _CONFIG.value
+    p = c.policy
+    agent = make_agent(_POLICY.value, seed=int(c.seed), dtype=str(p.dtype),
+                       policy_kwargs={"batch_size": int(p.batch_size), "max_new_tokens": int(p.max_new_tokens),
+                                      "greedy": bool(p.greedy), "temperature": float(p.temperature),
+                                      "top_p": float(p.top_p)})
+    evaluate(c, agent, _OUT.value, predictions_dir=_PREDICTIONS.value, progress=_PROGRESS.value)
+    print(f"wrote {_OUT.value}/results.json and results.md")
+
+
+if __name__ == "__main__":
+    app.run(main)

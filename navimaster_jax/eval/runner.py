@@ -1,0 +1,255 @@
+"""The evaluation runner: the selected suites for one agent → results.json, results.md, case_study.html.
+
+Suites (config.suites, comma-separated):
+  gui_sim                step metrics on held-out GUI-simulator tasks (expert ground truth)
+  gui_sim_loop           closed-loop task success on the same held-out tasks
+  android_control_high   AndroidControl export (config.android_control.path), goal-only prompts
+  android_control_low    the same steps with the step instruction
+  gui_odyssey            GUI-Odyssey (config.gui_odyssey.root, optional split "random:test")
+  affordance_sim         the simulator's affordance samples on held-out scenes
+  where2place / robospatial / refspatial / roborefit   dataset roots in config.affordance.<name>
+  objectnav              closed-loop ObjectNav on held-out scenes
+A suite whose data path is empty is skipped and listed under results["skipped"] with the reason.
+
+Step-wise suites write out_dir/predictions/<suite>.jsonl (id-keyed). With `predictions_dir`, a suite
+whose file exists there is scored from it instead of asking the agent (missing / extra ids are reported
+in the suite's "alignment").
+
+results.json: {"agent", "protocols", "suites", "skipped", "timing_s", <suite>: metrics}, with GUI step
+suites as {"navimaster": {...}, "os_atlas": {...}, "n"} so `results["gui_sim"]["navimaster"]["SR"]` works.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+
+from navimaster_jax.data.loaders import load_android_control, load_gui_odyssey
+from navimaster_jax.eval import affordance as aff
+from navimaster_jax.eval import gui, gui_suites, objectnav, report
+from navimaster_jax.eval.agents import Agent, Response
+from navimaster_jax.eval.heldout import heldout_affordance_trajectories
+from navimaster_jax.eval.predictions import collect, load_predictions, parse_prediction, save_predictions
+
+__all__ = ["SUITES", "evaluate"]
+
+
+class _Ctx:
+    def __init__(self, config: Any, agent: Agent, out_dir: str, predictions_dir: str | None, progress: bool):
+        self.config, self.agent, self.out_dir = config, agent, out_dir
+        self.predictions_dir, self.progress = predictions_dir, progress
+        self.batch_size = int(config.policy.batch_size)
+        self.cases_per_suite = int(config.report.case_study_per_suite)
+        self.protocols = [p.strip() for p in str(config.protocols).split(",") if p.strip()]
+        bad = [p for p in self.protocols if p not in gui.PROTOCOLS]
+        if bad:
+            raise ValueError(f"config.protocols: unknown {bad}; choose from {gui.PROTOCOLS}")
+
+    def predictions(self, suite: str, queries, total: int) -> dict[str, Response]:
+        if self.predictions_dir:
+            path = os.path.join(self.predictions_dir, f"{suite}.jsonl")
+            if os.path.isfile(path):
+                return load_predictions(path)
+        preds = collect(queries, self.agent, self.batch_size, progress=self.progress,
+                        desc=f"{suite} ({self.agent.name})", total=total)
+        os.makedirs(os.path.join(self.out_dir, "predictions"), exist_ok=True)
+        save_predictions(os.path.join(self.out_dir, "predictions", f"{suite}.jsonl"), preds)
+        return preds
+
+
+def _limit(v: Any) -> int | None:
+    return int(v) if v and int(v) > 0 else None
+
+
+def _point(a) -> list[float] | None:
+    return None if a is None or a.point is None else [float(a.point[0]), float(a.point[1])]
+
+
+def _gui_step_suite(ctx: _Ctx, suite: str, trajs, mode: str | None) -> tuple[dict, list[dict]]:
+    records, queries = gui_suites.step_suite(trajs, suite, instruction_mode=mode)
+    if not records:
+        raise ValueError(f"{suite}: no steps were loaded")
+    preds = ctx.predictions(suite, queries, len(queries))
+    out: dict[str, Any] = {p: gui.step_metrics(records, preds, p) for p in ctx.protocols}
+    out["n"] = len(records)
+    cases = []
+    for q, r in list(zip(queries, records))[: ctx.cases_per_suite]:
+        resp = preds.get(r.record_id)
+        _, act = parse_prediction(resp)
+        cases.append({"suite": suite, "record_id": r.record_id, "image": q.sample.image, "gt": _point(r.gt),
+                      "pred": _point(act), "truth": r.gt.to_answer(), "text": resp.text if resp else "(missing)"})
+    return out, cases
+
+
+def _gui_sim_tasks(ctx: _Ctx):
+    c = ctx.config.gui_sim
+    return gui_suites.heldout_gui_tasks(int(c.num_tasks), seed=int(ctx.config.seed), resolution=tuple(c.resolution),
+                                        scale=float(c.scale))
+
+
+def _suite_gui_sim(ctx: _Ctx):
+    c = ctx.config.gui_sim
+    trajs = gui_suites.heldout_gui_trajectories(_gui_sim_tasks(ctx), resolution=tuple(c.resolution),
+                                                scale=float(c.scale))
+    return _gui_step_suite(ctx, "gui_sim", trajs, None)
+
+
+def _suite_gui_sim_loop(ctx: _Ctx):
+    c = ctx.config.gui_sim
+    metrics, logs = gui_suites.run_closed_loop(ctx.agent, _gui_sim_tasks(ctx), max_steps=int(c.max_steps),
+                                               resolution=tuple(c.resolution), scale=float(c.scale),
+                                               batch_size=ctx.batch_size, progress=ctx.progress,
+                                               keep_frames=ctx.cases_per_suite)
+    cases = [{"suite": "gui_sim_loop", "record_id": str(g["index"]), "image": g["first_frame"],
+              "truth": g["task"], "score": f"success={g['success']} steps={g['steps']}",
+              "text": "\n".join(g["actions"][:6])} for g in logs if "first_frame" in g]
+    return metrics, cases
+
+
+def _needs(path: Any, what: str) -> str:
+    if not path:
+        raise _Skip(f"no {what} configured")
+    return str(path)
+
+
+class _Skip(Exception):
+    """A suite without data: skipped and reported."""
+
+
+def _android_control(mode: str) -> Callable[[_Ctx], tuple[dict, list[dict]]]:
+    def run(ctx: _Ctx):
+        c = ctx.config.android_control
+        path = _needs(c.path, "config.android_control.path")
+        trajs = list(load_android_control(path, mode, limit=_limit(c.limit_episodes)))
+        return _gui_step_suite(ctx, f"android_control_{mode}", trajs, mode)
+
+    return run
+
+
+def _suite_gui_odyssey(ctx: _Ctx):
+    c = ctx.config.gui_odyssey
+    root = _needs(c.root, "config.gui_odyssey.root")
+    trajs = list(load_gui_odyssey(root, c.split or None, limit=_limit(c.limit_episodes)))
+    return _gui_step_suite(ctx, "gui_odyssey", trajs, None)
+
+
+def _affordance_suite(ctx: _Ctx, suite: str, records: list[aff.AffordanceRecord]):
+    if not records:
+        raise ValueError(f"{suite}: no records were loaded")
+    preds = ctx.predictions(suite, aff.queries(records), len(records))
+    metrics, scores = aff.affordance_metrics(records, preds)
+    cases = []
+    for r in records[: ctx.cases_per_suite]:
+        pts, _ = aff.predicted_points(preds.get(r.record_id))
+        resp = preds.get(r.record_id)
+        cases.append({"suite": suite, "record_id": r.record_id, "image": r.load_image(), "mask": r.load_mask(),
+                      "pred": list(pts[0]) if pts else None, "truth": r.question, "score": scores[r.record_id],
+                      "text": resp.text if resp else "(missing)"})
+    return metrics, cases
+
+
+def _suite_affordance_sim(ctx: _Ctx):
+    n = int(ctx.config.affordance.sim_samples)
+    trajs = heldout_affordance_trajectories(n, ctx.config.embodied.to_dict(), int(ctx.config.seed))
+    records = [aff.AffordanceRecord(t.episode_id, "affordance_sim", t.instruction, t.steps[0].image,
+                                    t.steps[0].target_mask.astype(np.float32), "binary") for t in trajs]
+    return _affordance_suite(ctx, "affordance_sim", records)
+
+
+def _affordance_dataset(name: str, loader: Callable[..., list]) -> Callable[[_Ctx], tuple[dict, list[dict]]]:
+    def run(ctx: _Ctx):
+        c = ctx.config.affordance
+        root = _needs(c.get(name, ""), f"config.affordance.{name}")
+        skipped: list[str] = []
+        kw = {"skipped": skipped} if name == "robospatial" else {}
+        metrics, cases = _affordance_suite(ctx, name, loader(root, limit=_limit(c.limit), **kw))
+        if name == "robospatial":
+            metrics["skipped_null_mask"] = len(skipped)
+        return metrics, cases
+
+    return run
+
+
+def _suite_objectnav(ctx: _Ctx):
+    c = ctx.config.objectnav
+    sim_cfg, eps = objectnav.heldout_objectnav_episodes(int(c.num_episodes), ctx.config.embodied.to_dict(),
+                                                        int(ctx.config.seed))
+    metrics, logs = objectnav.run_objectnav(ctx.agent, sim_cfg, eps, max_steps=int(c.max_steps),
+                                            batch_size=ctx.batch_size, progress=ctx.progress,
+                                            keep_frames=ctx.cases_per_suite)
+    cases = [{"suite": "objectnav", "record_id": str(g["index"]), "image": g["first_frame"], "truth": g["instruction"],
+              "score": f"d_final={g['d_final']:.2f} m stopped={g['stopped']} steps={g['steps']}",
+              "text": "\n".join(g["actions"][:6])} for g in logs if "first_frame" in g]
+    return metrics, cases
+
+
+SUITES: dict[str, Callable[[_Ctx], tuple[dict, list[dict]]]] = {
+    "gui_sim": _suite_gui_sim,
+    "gui_sim_loop": _suite_gui_sim_loop,
+    "android_control_high": _android_control("high"),
+    "android_control_low": _android_control("low"),
+    "gui_odyssey": _suite_gui_odyssey,
+    "affordance_sim": _suite_affordance_sim,
+    "where2place": _affordance_dataset("where2place", aff.load_where2place),
+    "robospatial": _affordance_dataset("robospatial", aff.load_robospatial),
+    "refspatial": _affordance_dataset("refspatial", aff.load_refspatial),
+    "roborefit": _affordance_dataset("roborefit", aff.load_roborefit),
+    "objectnav": _suite_objectnav,
+}
+
+
+def evaluate(config: Any, agent: Agent, out_dir: str, *, predictions_dir: str | None = None,
+             progress: bool = True, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Runs the configured suites and writes results.json, results.md and case_study.html into `out_dir`.
+
+    Args:
+      config: the eval config (configs/eval_standin.py).
+      agent: the agent to evaluate.
+      out_dir: output directory.
+      predictions_dir: score existing `<suite>.jsonl` prediction files from here where present.
+      progress: progress bars.
+      log: where one line per finished suite goes.
+
+    Returns:
+      The results dict (as written to results.json, arrays dropped).
+    """
+    suites = [s.strip() for s in str(config.suites).split(",") if s.strip()]
+    unknown = [s for s in suites if s not in SUITES]
+    if unknown:
+        raise ValueError(f"config.suites: unknown suite(s) {unknown}; choose from {sorted(SUITES)}")
+    os.makedirs(out_dir, exist_ok=True)
+    ctx = _Ctx(config, agent, out_dir, predictions_dir, progress)
+    results: dict[str, Any] = {"agent": agent.name, "protocols": ctx.protocols, "suites": suites, "skipped": {},
+                               "timing_s": {}}
+    cases: list[Mapping[str, Any]] = []
+    for s in suites:
+        t0 = time.perf_counter()
+        try:
+            metrics, suite_cases = SUITES[s](ctx)
+        except _Skip as e:
+            results["skipped"][s] = str(e)
+            log(f"[eval] {s}: skipped ({e})")
+            continue
+        results[s] = metrics
+        results["timing_s"][s] = round(time.perf_counter() - t0, 2)
+        cases += suite_cases
+        log(f"[eval] {s}: {_summary(metrics)} ({results['timing_s'][s]} s)")
+    report.write_results(out_dir, results)
+    if cases:
+        report.write_case_study(out_dir, cases)
+    return results
+
+
+def _summary(m: Mapping[str, Any]) -> str:
+    if "navimaster" in m or "os_atlas" in m:
+        return "; ".join(f"{p}: SR {_f(m[p]['SR'])} GR {_f(m[p]['GR'])}" for p in gui.PROTOCOLS if p in m)
+    keys = [k for k in ("SR", "SPL", "SR_habitat", "mean_steps") if k in m]
+    return ", ".join(f"{k} {_f(m[k])}" for k in keys) + f", n {m.get('n')}"
+
+
+def _f(v: Any) -> str:
+    return "-" if v is None else f"{v:.1f}"

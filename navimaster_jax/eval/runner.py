@@ -146,7 +146,9 @@ def _affordance_suite(ctx: _Ctx, suite: str, records: list[aff.AffordanceRecord]
     for r in records[: ctx.cases_per_suite]:
         pts, _ = aff.predicted_points(preds.get(r.record_id))
         resp = preds.get(r.record_id)
-        cases.append({"suite": suite, "record_id": r.record_id, "image": r.load_image(), "mask": r.load_mask(),
+        img, mask = r.load_image(), r.load_mask()
+        gt = aff.oracle_point(mask, (img.shape[1], img.shape[0]))
+        cases.append({"suite": suite, "record_id": r.record_id, "image": img, "mask": mask, "gt": list(gt),
                       "pred": list(pts[0]) if pts else None, "truth": r.question, "score": scores[r.record_id],
                       "text": resp.text if resp else "(missing)"})
     return metrics, cases

@@ -4,31 +4,36 @@ Flow of :meth:`Sampler.generate` (B prompts, G rollouts each, N = B·G sequences
 
 1. Host: :func:`prepare_prompts` turns a left-padded :class:`~navimaster_jax.models.tokenizer.PromptBatch`
    (bucketed length L) into M-RoPE positions (3, B, L), rope deltas, valid counts and vision index arrays.
-2. ``prefill`` (jit, one compile per (B, L, image grids)): the vision tower and the decoder run ONCE per
-   prompt over the B prompts, writing a (layers, B, L, KV, hd) cache; it is re-laid out once as a
-   per-layer (B, KV, L, hd) *prefix* cache. The last prompt position's logits give step 0's distribution.
-3. ``decode`` (jit, one compile per (B, G, L, T, static options)): step 0's token is drawn G times from the
-   B prefill distributions; then a ``lax.while_loop`` feeds token s-1 and draws token s. The loop exits
-   early once every row has emitted an EOS (unless ``force_length``).
+2. ``prefill`` (jit; one compile per (B, L, image grids, cache length)): the vision tower and the decoder
+   run ONCE per prompt over the B prompts, writing the prompt into slots [0, L) of a per-prompt *group
+   cache* of S = L + G·T slots. The last prompt position's logits give step 0's distribution.
+3. ``decode`` (jit; one compile per (B, G, L, T, static flags); the cache is donated): step 0's token is
+   drawn G times from the B prefill distributions; then a ``lax.while_loop`` feeds token s-1 and draws
+   token s. The loop exits early once every row has emitted an EOS (unless ``force_length``).
 
-How the G rollouts share the prompt (``shared_prefix=True``, the default). The prompt part of the KV cache
-is identical for the G rollouts of a prompt, so it is NOT repeated: each decode step attends to the
-shared (B, KV, L, hd) prefix cache and to a per-rollout (B, KV, G, T, hd) suffix cache (preallocated,
-donated to the decode jit, written one slot per step), and the two softmax parts are combined exactly
-(common max, summed exponentials and values). Query rows of all G rollouts of a prompt hit the prefix in
-one batched matmul (G·heads_per_kv rows per KV head). This reads the prompt cache once per prompt instead
-of G times and keeps the cache at L + T slots. With ``shared_prefix=False`` the reference path runs
-instead: the prompts are repeated G times before the prefill and decoding uses the model's own cached
-forward over a full (N, L + T) cache — G× the prefill work and memory; kept for tests and benchmarks.
+How the G rollouts share the prompt (``shared_prefix=True``, the default). The prompt's keys/values are
+identical for the G rollouts, so they are stored once: the group cache of prompt b is (KV, S, hd) with
+the prompt in slots [0, L) and rollout g's token s in slot ``L + s·G + g`` (step-major, so one step writes
+ONE contiguous (KV, G, hd) slice). Each decode step runs all G rollouts' queries of a KV head as one
+(G·heads_per_kv, hd) × (hd, S) matmul against that cache; a (G, S) mask lets rollout g see the valid
+prompt slots and its own earlier slots only. Cache memory is B·(L + G·T) slots instead of
+B·G·(L + T), the prompt part is read once per prompt instead of G times, and a step is a handful of
+larger kernels (on CPU, decode is bound by per-kernel overhead, not FLOPs). q/k/v (with rotate_half
+folded into permuted weight columns) and gate/up are fused into single matmuls once per call.
+With ``shared_prefix=False`` the reference path runs instead: prompts (and their images) are repeated G
+times before the prefill and decoding uses the model's own cached forward over an (N, L + T) cache —
+G× the vision, prefill work and prompt memory; kept for tests and as the benchmark's baseline.
 
 Log-probs. ``logprobs[b, g, s]`` is log π(token | context) under the UNTEMPERED model distribution
 (log_softmax of the raw float32 logits), whatever temperature / top-p was used to draw the token: that is
 the policy probability the GRPO ratio needs, and what :mod:`scoring` recomputes by teacher forcing.
-Temperature and top-p only shape the sampling distribution.
+Temperature and top-p only shape the sampling distribution (inverse-CDF draw from
+softmax(top_p_filter(logits / temperature))).
 
 Outputs (B, G, T): ``tokens`` (pad id after a row's EOS), ``logprobs`` (0 where masked) and ``mask``
 (1 for every generated token up to and including the first EOS). Randomness: the key of step s is
-``fold_in(PRNGKey(seed), s)`` and each row draws from its own split, so a seed fixes the whole batch.
+``fold_in(PRNGKey(seed), s)`` and each row draws its own uniform from it, so a seed fixes the whole batch
+(and a row's tokens do not depend on when the other rows stop).
 """
 
 from __future__ import annotations

@@ -150,14 +150,14 @@ def test_tiny_top_p_is_greedy(policy, mixed):
 
 def test_no_retrace_within_a_bucket(policy, mixed, text_only):
     _, inputs = mixed
-    _gen(policy, inputs, seed=0)
+    _gen(policy, inputs, seed=0, temperature=0.9)  # temperature 1 is its own (static) fast path
     before = dict(policy.sampler.trace_counts)
     for seed, temp in ((1, 0.7), (2, 1.3)):
         _gen(policy, inputs, seed=seed, temperature=temp)
     msgs = [[{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": "open maps"}]}],
             [{"role": "user", "content": "wait"}]]
     other = policy.encode(msgs, [[_image(56, 84, 1)], []])  # same bucket, same image grid
-    _gen(policy, prepare_prompts(other, policy.config), seed=4)
+    _gen(policy, prepare_prompts(other, policy.config), seed=4, temperature=0.8)
     assert dict(policy.sampler.trace_counts) == before
 
 

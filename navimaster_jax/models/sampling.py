@@ -130,7 +130,7 @@ def top_p_filter(logits: jax.Array, top_p: jax.Array) -> jax.Array:
 
 
 def sample_tokens(logits: jax.Array, key: jax.Array, temperature: jax.Array, top_p: jax.Array, *,
-                  greedy: bool, use_top_p: bool) -> tuple[jax.Array, jax.Array]:
+                  greedy: bool, use_top_p: bool, unit_temperature: bool = False) -> tuple[jax.Array, jax.Array]:
     """Draw one token per row and return it with its UNTEMPERED log-prob.
 
     Args:
@@ -140,24 +140,32 @@ def sample_tokens(logits: jax.Array, key: jax.Array, temperature: jax.Array, top
       top_p: scalar in (0, 1] (used only when ``use_top_p``).
       greedy: argmax instead of sampling.
       use_top_p: apply the nucleus filter (static, so top_p = 1 costs no sort).
+      unit_temperature: static promise that temperature == 1, so the sampling distribution's
+        exponentials are the log-prob's (one pass over V instead of two).
 
     Returns:
       tokens (N,) int32 and log π(token) (N,) float32 under softmax(logits).
     """
-    logp = jax.nn.log_softmax(logits, axis=-1)  # (N, V)
+    m = jnp.max(logits, axis=-1, keepdims=True)  # (N, 1)
+    e = jnp.exp(logits - m)  # (N, V)
     if greedy:
         tok = jnp.argmax(logits, axis=-1)
     else:
-        z = logits / temperature
-        if use_top_p:
-            z = top_p_filter(z, top_p)
+        if unit_temperature and not use_top_p:
+            weights = e
+        else:
+            z = logits / temperature
+            if use_top_p:
+                z = top_p_filter(z, top_p)
+            weights = jnp.exp(z - jnp.max(z, axis=-1, keepdims=True))
         # Inverse-CDF draw: one uniform per row instead of V Gumbels (threefry for (N, V) bits costs
         # ~4x the rest of the sampling on CPU). Zero-probability tokens have flat CDF steps, never chosen.
-        cdf = jnp.cumsum(jax.nn.softmax(z, axis=-1), axis=-1)  # (N, V)
-        u = jax.random.uniform(key, (z.shape[0], 1), minval=jnp.finfo(jnp.float32).tiny, maxval=1.0)
-        tok = jnp.minimum(jnp.sum(cdf < u * cdf[:, -1:], axis=-1), z.shape[-1] - 1)
+        cdf = jnp.cumsum(weights, axis=-1)  # (N, V), unnormalised
+        u = jax.random.uniform(key, (logits.shape[0], 1), minval=jnp.finfo(jnp.float32).tiny, maxval=1.0)
+        tok = jnp.minimum(jnp.sum(cdf < u * cdf[:, -1:], axis=-1), logits.shape[-1] - 1)
     tok = tok.astype(jnp.int32)
-    return tok, jnp.take_along_axis(logp, tok[:, None], axis=-1)[:, 0]
+    lse = m[:, 0] + jnp.log(jnp.sum(e, axis=-1))  # (N,)
+    return tok, jnp.take_along_axis(logits, tok[:, None], axis=-1)[:, 0] - lse
 
 
 class _LayerWeights(NamedTuple):
@@ -324,7 +332,7 @@ class Sampler:
         self.trace_counts: Counter = Counter()
         self.prefill_rows: list[int] = []
         self._prefill = jax.jit(self._prefill_impl, static_argnames=("cache_len",))
-        statics = ("group", "n_new", "shared", "greedy", "force_length", "use_top_p")
+        statics = ("group", "n_new", "shared", "greedy", "force_length", "use_top_p", "unit_temperature")
         # The prefill's cache is donated: the while_loop carries it and returns it, so XLA updates it in place.
         self._decode = jax.jit(self._decode_impl, donate_argnames=("cache",), static_argnames=statics)
 
@@ -341,7 +349,8 @@ class Sampler:
         return logits, cache
 
     def _decode_impl(self, state, cache, mask, first_logits, start_pos, rng, temperature, top_p, eos, *,
-                     group: int, n_new: int, shared: bool, greedy: bool, force_length: bool, use_top_p: bool):
+                     group: int, n_new: int, shared: bool, greedy: bool, force_length: bool, use_top_p: bool,
+                     unit_temperature: bool):
         self.trace_counts["decode"] += 1
         model = nnx.merge(self.graphdef, state)
         n_rows = start_pos.shape[0]  # N = B·G
@@ -360,7 +369,7 @@ class Sampler:
 
         def draw(logits, s):
             return sample_tokens(logits, jax.random.fold_in(rng, s), temperature, top_p, greedy=greedy,
-                                 use_top_p=use_top_p)
+                                 use_top_p=use_top_p, unit_temperature=unit_temperature)
 
         logits0 = jnp.repeat(first_logits, group, axis=0) if shared else first_logits  # (N, V)
         tok, lp = draw(logits0, 0)
@@ -451,7 +460,8 @@ class Sampler:
         start = np.repeat(inputs.n_valid + inputs.rope_deltas, g).astype(np.int32)  # (N,) position of step 0
         out = self._decode(state, cache, jnp.asarray(mask), logits, jnp.asarray(start), jax.random.PRNGKey(seed),
                            jnp.float32(temperature), jnp.float32(top_p), jnp.asarray(eos), group=g, n_new=t_new,
-                           shared=shared_prefix, greedy=greedy, force_length=force_length, use_top_p=top_p < 1)
+                           shared=shared_prefix, greedy=greedy, force_length=force_length, use_top_p=top_p < 1,
+                           unit_temperature=temperature == 1.0 and not greedy)
         tok, lp, m = (np.asarray(a).reshape(b, g, t_new) for a in out[:3])
         return SampleOutput(tok, lp, m, int(out[3]))
 

@@ -50,10 +50,13 @@ class Query:
       record_id: the unique id predictions are keyed by (never a position in a list).
       sample: the prompt inputs (instruction, history, observation, task kind, source); `sample.action`
         is the ground truth (step-wise) or the oracle's action (closed loop). Only the oracle reads it.
+      info: simulator state for scripted / diagnostic agents (ObjectNav: {"pose": Pose}); never shown to
+        the model.
     """
 
     record_id: str
     sample: Sample
+    info: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
 class Response(NamedTuple):

@@ -33,7 +33,7 @@ from tqdm import tqdm
 from navimaster_jax.actions import EMBODIED_ACTIONS, Action, ActionType, Domain
 from navimaster_jax.data import embodied_episodes as emb
 from navimaster_jax.data.samples import Sample
-from navimaster_jax.envs.embodied.scene import CATEGORY_NAMES, generate_scene
+from navimaster_jax.envs.embodied.scene import CATEGORY_NAMES, Scene, generate_scene
 from navimaster_jax.envs.embodied.simulator import ProceduralSimulator, SimConfig
 from navimaster_jax.eval.agents import Agent, Query
 from navimaster_jax.eval.heldout import RECOVERABLE, embodied_setup, eval_seed
@@ -61,6 +61,7 @@ class NavEpisode:
     index: int
     episode: emb.ObjectNavEpisode
     plan: list[Action]  # Algorithm 1's actions from the start pose, ending with stop
+    scene: Scene | None = None  # a given scene (tests, hand-made layouts); None: generate from the seed
 
     @property
     def instruction(self) -> str:
@@ -157,7 +158,8 @@ def run_objectnav(agent: Agent, sim_cfg: SimConfig, episodes: Sequence[NavEpisod
         sims = [ProceduralSimulator(sim_cfg) for _ in part]
         for s, e in zip(sims, part):
             x, z, yaw = e.episode.start
-            s.reset(generate_scene(e.episode.scene_seed, sim_cfg.scene), s.base_pose(x, z, yaw))
+            scene = e.scene if e.scene is not None else generate_scene(e.episode.scene_seed, sim_cfg.scene)
+            s.reset(scene, s.base_pose(x, z, yaw))
         hist: list[list] = [[] for _ in part]
         logs_part = [{"index": e.index, "instruction": e.instruction, "scene_seed": e.episode.scene_seed,
                       "actions": [], "stopped": False, "steps": 0, "unparsed": 0, "invalid": 0} for e in part]
@@ -172,7 +174,7 @@ def run_objectnav(agent: Agent, sim_cfg: SimConfig, episodes: Sequence[NavEpisod
                 oracle = plan[t] if t < len(plan) else Action(ActionType.STOP)
                 sample = Sample(part[i].instruction, list(hist[i]), obs.rgb, oracle, Domain.EMBODIED, "navigation",
                                 "objectnav_eval", f"eval-{part[i].index}", t, depth=obs.depth)
-                queries.append(Query(f"objectnav/{part[i].index}/{t}", sample))
+                queries.append(Query(f"objectnav/{part[i].index}/{t}", sample, {"pose": obs.pose}))
             still = []
             for i, resp in zip(active, agent.act(queries)):
                 log = logs_part[i]

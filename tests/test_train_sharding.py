@@ -46,17 +46,17 @@ def test_make_mesh_errors():
 
 SCRIPT = r"""
 import json, sys
-import jax, jax.numpy as jnp, numpy as np
+import jax, jax.numpy as jnp, numpy as np, optax
 from flax import nnx
 sys.path.insert(0, TESTS)
-from test_train_update import make_batch, norms_of, optim
+from test_train_update import make_batch, norms_of
 from navimaster_jax.models import load_pretrained
 from navimaster_jax.models.standin import write_standin
 from navimaster_jax.objective import ObjectiveConfig
 from navimaster_jax.train import sharding as shd
 from navimaster_jax.train.config import MeshConfig
 from navimaster_jax.train.loop import put_batch
-from navimaster_jax.train.state import create_state, make_optimizer, trainable_mask
+from navimaster_jax.train.state import create_state, trainable_mask
 from navimaster_jax.train.update import Updater
 
 assert len(jax.devices()) == 8
@@ -64,7 +64,9 @@ shd.MIN_SHARD_ELEMENTS = 512  # shard the tiny model's matrices too
 m, cfg = load_pretrained(write_standin(OUT + "/m", preset="tiny", seed=2))
 graphdef, params = nnx.split(m)
 mask = trainable_mask(params, "full")
-tx, _ = make_optimizer(optim(), mask, 10)
+# Plain SGD: Adam's first step (≈ lr·g/|g|) would blow reduction-order noise of near-zero gradients up to
+# lr-sized differences; with SGD the updated params compare the gradients themselves.
+tx = optax.sgd(1.0)
 # Two micro-batches of 8 prompts (one per device on the 8-device mesh), each prompt with an image.
 batches = [make_batch(cfg, list(range(8)), seed=3), make_batch(cfg, list(range(8)), seed=4)]
 results = {}
@@ -97,9 +99,5 @@ def test_eight_device_step_equals_one_device(tmp_path):
     assert eight["sharded"] > 10 and one["sharded"] == 0 and eight["devices"] == 8
     assert eight["loss"] == pytest.approx(one["loss"], rel=1e-5, abs=1e-7)
     assert eight["grad_norm"] == pytest.approx(one["grad_norm"], rel=1e-4)
-    # Adam's first step moves each weight by ≈ lr·g/|g| (lr = 1e-2): a gradient near 0 turns reduction-order
-    # float noise into a visible difference, so the bound is 0.5 % of lr on the rare near-zero gradients.
     for a, b in zip(eight["params"], one["params"]):
-        a, b = np.asarray(a), np.asarray(b)
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=5e-5)
-        assert np.mean(np.abs(a - b) > 1e-6) < 1e-3
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)

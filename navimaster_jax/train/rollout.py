@@ -199,7 +199,9 @@ class RolloutEngine:
             outs.append(self.sampler.generate(params, sub, group_size=rc.group_size,
                                               max_new_tokens=rc.max_new_tokens, temperature=rc.temperature,
                                               top_p=rc.top_p, seed=seed + i))
-        out = SampleOutput(*(np.concatenate(parts, 0) for parts in zip(*outs)))
+        out = outs[0] if len(outs) == 1 else SampleOutput(
+            tokens=np.concatenate([o.tokens for o in outs]), logprobs=np.concatenate([o.logprobs for o in outs]),
+            mask=np.concatenate([o.mask for o in outs]), steps=max(o.steps for o in outs))
         texts = [[self._decode(out.tokens[b, g], out.mask[b, g]) for g in range(rc.group_size)]
                  for b in range(len(samples))]
         t1 = time.perf_counter()

@@ -68,7 +68,7 @@ def results_markdown(results: Mapping[str, Any]) -> str:
                 m = results[s].get(proto, {})
                 cells += [_fmt(m.get("GR")), _fmt(m.get("SR")), _fmt(m.get("Type"))]
             lines.append(f"| {proto} | " + " | ".join(cells) + " |")
-        lines.append("| n (steps) | " + " | ".join(f"{results[s].get('n', '-')} | | " for s in gui).rstrip(" |") + " | | |")
+        lines.append("| n (steps) | " + " | ".join(f"{results[s].get('n', '-')} | |" for s in gui) + " |")
         lines.append("")
     if "gui_sim_loop" in results:
         m = results["gui_sim_loop"]

@@ -273,3 +273,26 @@ def test_android_control_suite_high_low(tmp_path):
         preds = collect(queries, OracleAgent())
         assert step_metrics(recs, preds, "navimaster")["SR"] == 100.0
         assert step_metrics(recs, collect(queries, CentreAgent()), "os_atlas")["SR"] == 0.0
+
+
+def test_gui_odyssey_suite_scroll_convention(tmp_path):
+    (tmp_path / "annotations").mkdir()
+    (tmp_path / "screenshots").mkdir()
+    for k in range(3):
+        _png(tmp_path / "screenshots" / f"42_{k}.png", 100, 200)
+    ep = {"episode_id": "42", "task_info": {"instruction": "Find the news"}, "step_length": 3, "steps": [
+        {"step": 0, "screenshot": "42_0.png", "action": "CLICK", "info": [[500, 250]]},
+        {"step": 1, "screenshot": "42_1.png", "action": "SCROLL", "info": [[500, 800], [510, 300]]},  # finger up
+        {"step": 2, "screenshot": "42_2.png", "action": "COMPLETE", "info": ""}]}
+    (tmp_path / "annotations" / "42.json").write_text(json.dumps(ep))
+    from navimaster_jax.data.loaders import load_gui_odyssey
+
+    recs, queries = gui_suites.step_suite(load_gui_odyssey(tmp_path), "gui_odyssey")
+    assert [r.record_id for r in recs] == ["gui_odyssey/42/0", "gui_odyssey/42/1"]  # COMPLETE dropped
+    assert recs[0].gt.point == (50.0, 50.0) and recs[1].gt.direction is Direction.DOWN
+    content = Response(format_response(Action(A.SCROLL, direction=Direction.DOWN)))
+    finger = Response(format_response(Action(A.SCROLL, direction=Direction.UP)))
+    for proto in gui.PROTOCOLS:
+        assert step_metrics(recs[1:], {recs[1].record_id: content}, proto)["SR"] == 100.0
+        assert step_metrics(recs[1:], {recs[1].record_id: finger}, proto)["SR"] == 0.0
+        assert step_metrics(recs, collect(queries, OracleAgent()), proto)["SR"] == 100.0

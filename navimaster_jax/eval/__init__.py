@@ -1,1 +1,41 @@
-"""eval"""
+"""Evaluation: GUI step metrics (navimaster / os_atlas protocols), spatial-affordance pointing, closed-loop
+GUI task success and ObjectNav SR/SPL, the Agent protocol with reference agents and the model policy, and
+the runner that writes results.json / results.md / case_study.html (experiments/evaluate.py)."""
+
+from navimaster_jax.eval.agents import (
+    Agent,
+    CentreAgent,
+    OracleAgent,
+    PolicyAgent,
+    Query,
+    RandomAgent,
+    Response,
+    format_response,
+    make_agent,
+)
+from navimaster_jax.eval.gui import PROTOCOLS, GuiRecord, score_step, step_metrics
+from navimaster_jax.eval.heldout import EVAL_SEED_BASE, check_training_seed, eval_seed
+from navimaster_jax.eval.predictions import align, collect, load_predictions, save_predictions
+
+__all__ = [
+    "EVAL_SEED_BASE",
+    "PROTOCOLS",
+    "Agent",
+    "CentreAgent",
+    "GuiRecord",
+    "OracleAgent",
+    "PolicyAgent",
+    "Query",
+    "RandomAgent",
+    "Response",
+    "align",
+    "check_training_seed",
+    "collect",
+    "eval_seed",
+    "format_response",
+    "load_predictions",
+    "make_agent",
+    "save_predictions",
+    "score_step",
+    "step_metrics",
+]

@@ -16,7 +16,7 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from navimaster_jax.actions import Domain
+from navimaster_jax.actions import Action, ActionType, Domain
 from navimaster_jax.data.samples import Sample, samples_from_trajectory
 from navimaster_jax.data.trajectory import Trajectory
 from navimaster_jax.envs.gui import ExpertSolver, GuiSimulator, Task, sample_task, solve
@@ -111,6 +111,15 @@ def step_suite(trajs: Iterable[Trajectory], benchmark: str, *, instruction_mode:
     return records, queries
 
 
+def _expert_action(expert: ExpertSolver, sim: GuiSimulator) -> Action:
+    """The expert's next action; on a state its script does not cover (another agent drove the phone
+    somewhere odd) it backs out. Only the oracle agent reads this action."""
+    try:
+        return expert.next(sim).action
+    except RuntimeError:
+        return Action(ActionType.NAVIGATE_BACK)
+
+
 def run_closed_loop(agent: Agent, tasks: Sequence[HeldoutTask], *, max_steps: int = 20, resolution=(1080, 2400),
                     scale: float = 0.2, batch_size: int = 8, progress: bool = False,
                     keep_frames: int = 0) -> tuple[dict, list[dict]]:
@@ -149,7 +158,7 @@ def run_closed_loop(agent: Agent, tasks: Sequence[HeldoutTask], *, max_steps: in
         while active:
             queries = []
             for i in active:
-                sample = Sample(part[i].task.instruction, list(hist[i]), obs[i], experts[i].next(sims[i]).action,
+                sample = Sample(part[i].task.instruction, list(hist[i]), obs[i], _expert_action(experts[i], sims[i]),
                                 Domain.GUI, "gui", "gui_sim", f"eval-{part[i].index}", len(hist[i]))
                 queries.append(Query(f"gui_sim_loop/{part[i].index}/{len(hist[i])}", sample))
             responses = agent.act(queries)

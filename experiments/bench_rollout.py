@@ -6,7 +6,8 @@ Setting (the GRPO rollout shape): the ``standin`` preset written to a temp dir, 
 448×448) and a ~200-token text prompt, G = 5 rollouts, 128 new tokens forced (no early EOS), temperature
 1.0. Each side runs in its OWN subprocess (``--side=ours|hf --size=224|448``) so its peak RSS
 (``ru_maxrss``) is its own. Tokens/s = 5·128 / median wall time of a full generate call (vision + prefill
-+ decode), after one warm-up call; ours also reports the first call's extra time as compile time.
++ decode), after one warm-up call (median of --reps; ``*_best_*`` keys use the fastest call, the least
+load-disturbed figure on a shared VM); ours also reports the first call's extra time as compile time.
 transformers: ``generate(do_sample=True, num_return_sequences=5, min_new_tokens=128, max_new_tokens=128,
 temperature=1.0)`` with ``torch.set_num_threads(2)`` (its generation defaults, e.g. top_k=50, apply).
 
@@ -32,7 +33,7 @@ _SIDE = flags.DEFINE_enum("side", "both", ["both", "ours", "hf"], "Which side to
 _SIZE = flags.DEFINE_integer("size", 224, "Image side in pixels (subprocess use).")
 _MODEL = flags.DEFINE_string("model_dir", None, "Stand-in directory (default: write one to a temp dir).")
 _RESULT = flags.DEFINE_string("result", None, "Subprocess: write this side's JSON result here.")
-_REPS = flags.DEFINE_integer("reps", 3, "Timed repetitions per side (after one warm-up).")
+_REPS = flags.DEFINE_integer("reps", 5, "Timed repetitions per side (after one warm-up).")
 _GROUP = flags.DEFINE_integer("group", 5, "Rollouts per prompt (G).")
 _NEW = flags.DEFINE_integer("new_tokens", 128, "Forced new tokens.")
 _THREADS = flags.DEFINE_integer("threads", 2, "torch threads of the hf side (the spec: 2).")
@@ -75,8 +76,9 @@ def run_ours(model_dir: str, size: int, reps: int, group: int, new: int) -> dict
         times.append(time.perf_counter() - t0)
     assert ro.mask.sum() == group * new, "force_length must yield every token"
     med = statistics.median(times)
-    return {"tokens_per_s": group * new / med, "compile_s": max(0.0, first - med),
-            "prompt_tokens": int(batch.lengths[0]), "bucket": int(batch.input_ids.shape[1])}
+    return {"tokens_per_s": group * new / med, "best_tokens_per_s": group * new / min(times),
+            "compile_s": max(0.0, first - med), "prompt_tokens": int(batch.lengths[0]),
+            "bucket": int(batch.input_ids.shape[1])}
 
 
 def run_hf(model_dir: str, size: int, reps: int, group: int, new: int, threads: int = 2) -> dict:
@@ -111,7 +113,8 @@ def run_hf(model_dir: str, size: int, reps: int, group: int, new: int, threads: 
             out = model.generate(**kw)
             times.append(time.perf_counter() - t0)
     assert out.shape == (group, enc["input_ids"].shape[1] + new), out.shape
-    return {"tokens_per_s": group * new / statistics.median(times), "prompt_tokens": int(enc["input_ids"].shape[1])}
+    return {"tokens_per_s": group * new / statistics.median(times), "best_tokens_per_s": group * new / min(times),
+            "prompt_tokens": int(enc["input_ids"].shape[1])}
 
 
 def _subprocess(side: str, size: int, model_dir: str, threads: int = 2) -> dict:
@@ -155,7 +158,12 @@ def main(argv):
                     # run shows the strongest transformers figure, and the speedup over it.
                     f"hf_1thread_tokens_per_s{sfx}": hf1["tokens_per_s"],
                     f"hf_1thread_peak_rss_mb{sfx}": hf1["peak_rss_mb"],
-                    f"speedup_vs_best_hf{sfx}": ours["tokens_per_s"] / max(hf["tokens_per_s"], hf1["tokens_per_s"])}
+                    f"speedup_vs_best_hf{sfx}": ours["tokens_per_s"] / max(hf["tokens_per_s"], hf1["tokens_per_s"]),
+                    # Fastest single call of each side: the least load-disturbed figure on a shared VM.
+                    f"ours_best_tokens_per_s{sfx}": ours["best_tokens_per_s"],
+                    f"hf_best_tokens_per_s{sfx}": max(hf["best_tokens_per_s"], hf1["best_tokens_per_s"]),
+                    f"speedup_best{sfx}": ours["best_tokens_per_s"]
+                    / max(hf["best_tokens_per_s"], hf1["best_tokens_per_s"])}
     print(json.dumps(out, indent=2))
     if _JSON.value:
         os.makedirs(os.path.dirname(os.path.abspath(_JSON.value)), exist_ok=True)

@@ -29,7 +29,7 @@ from navimaster_jax.train.loop import NonFiniteError, train_and_evaluate
 from navimaster_jax.train.toy import write_toy_dataset
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-STEPS = 4
+STEPS = 3
 _TIMING = ("time/", "perf/")
 
 
@@ -107,7 +107,9 @@ def test_end_to_end_workdir(reference_run, assets):
     cfg = json.load(open(os.path.join(workdir, "config.json")))
     assert cfg["model_path"] == assets[0] and cfg["rollout"]["group_size"] == 2
     assert any(f.startswith("events") for f in os.listdir(os.path.join(workdir, "tensorboard")))
-    assert sorted(int(s) for s in os.listdir(os.path.join(workdir, "checkpoints")) if s.isdigit()) == [3, 4]
+    assert sorted(int(s) for s in os.listdir(os.path.join(workdir, "checkpoints")) if s.isdigit()) == [2, 3]
+    # π_old = the sampler's log-probs here; the scorer reproduces them, so the first update starts at ρ = 1.
+    assert rows[0]["kl/old_vs_new"] < 1e-8 and rows[0]["loss/ratio_mean"] == pytest.approx(1.0, abs=1e-5)
     # The export loads through the same loader and differs from the initial weights (params moved).
     model, _ = load_pretrained(out["export_dir"])
     assert model is not None
@@ -161,11 +163,14 @@ def test_nonfinite_rewards_skip_then_stop(assets, cache_dir, tmp_path, monkeypat
         return total * np.nan if len(calls) >= 2 else total, comps  # rollout step 2 onward: NaN
 
     monkeypatch.setattr(rollout_mod, "compute_rewards", poisoned)
-    c = _config(assets, **{"train.max_consecutive_nonfinite": 2, "total_steps": 6, "checkpoint.every_steps": 0})
-    with pytest.raises(NonFiniteError, match=r"step 2: 2 consecutive non-finite steps"):
+    # Two updates of one prompt per rollout step (π_old recomputed by the scorer, as "auto" decides).
+    c = _config(assets, **{"train.max_consecutive_nonfinite": 3, "total_steps": 8, "checkpoint.every_steps": 0,
+                           "train.prompts_per_update": 1})
+    with pytest.raises(NonFiniteError, match=r"step 4: 4 consecutive non-finite steps"):
         train_and_evaluate(c, str(tmp_path / "nan"))
     rows = read_metrics(str(tmp_path / "nan"))
-    # Step 1 trained; step 2 (rollout 2) was skipped, logged and counted before step 3 stopped the run.
-    assert [r["step"] for r in rows] == [1, 2]
-    assert rows[1]["nonfinite/skipped"] == 1 and rows[1]["nonfinite/total"] == 1
+    # Rollout 1 trained steps 1-2; rollout 2 (steps 3-4) was skipped, logged and counted; rollout 3 stopped.
+    assert [r["step"] for r in rows] == [2, 4]
+    assert rows[0]["nonfinite/total"] == 0 and np.isfinite(rows[0]["loss/loss"])
+    assert rows[1]["nonfinite/skipped"] == 2 and rows[1]["nonfinite/total"] == 2
     assert loop_mod.NonFiniteError is NonFiniteError

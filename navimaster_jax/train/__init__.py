@@ -1,1 +1,40 @@
-"""train"""
+"""The GRPO training system (DESIGN.md layer `train/`).
+
+Public surface:
+
+* ``default_config()`` / ``validate(config) -> TrainConfig`` (config.py): the ConfigDict tree and its
+  validated, frozen dataclass form (errors name the dotted field).
+* ``train_and_evaluate(config, workdir) -> dict`` (loop.py): rollout → reward → advantages → update, with
+  resume, checkpoints, logging and HF export.
+* Building blocks for other drivers and benchmarks: ``TrainState`` / ``make_optimizer`` /
+  ``trainable_mask`` (state.py), ``Updater`` / ``UpdateBatch`` (update.py), ``ScoreInputs`` /
+  ``response_logprobs`` (logprobs.py), ``RolloutEngine`` / ``load_pools`` (rollout.py), ``make_mesh`` /
+  ``state_shardings`` (sharding.py), ``Checkpointer`` (checkpoint.py), ``MetricsLogger`` (logger.py),
+  ``memory_plan`` (memory_plan.py), ``write_toy_dataset`` (toy.py).
+
+Imports are lazy so `import navimaster_jax.train` stays cheap for the config files.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "default_config": "config", "validate": "config", "TrainConfig": "config",
+    "train_and_evaluate": "loop", "NonFiniteError": "loop",
+    "TrainState": "state", "make_optimizer": "state", "trainable_mask": "state", "create_state": "state",
+    "Updater": "update", "UpdateBatch": "update",
+    "ScoreInputs": "logprobs", "response_logprobs": "logprobs",
+    "RolloutEngine": "rollout", "Rollouts": "rollout", "load_pools": "rollout", "DataError": "rollout",
+    "make_mesh": "sharding", "state_shardings": "sharding",
+    "Checkpointer": "checkpoint", "MetricsLogger": "logger", "read_metrics": "logger",
+    "memory_plan": "memory_plan", "write_toy_dataset": "toy",
+}  # fmt: skip
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f"navimaster_jax.train.{_EXPORTS[name]}"), name)
+    raise AttributeError(f"module 'navimaster_jax.train' has no attribute {name!r}")

@@ -129,3 +129,29 @@ def test_cli_prints_one_line(tmp_path):
     assert r.returncode == 1
     last = r.stderr.strip().splitlines()[-1]
     assert last.startswith("error: config.model_path: model directory not found") and "Traceback" not in r.stderr
+
+
+def test_reference_only_with_kl(tmp_path):
+    """β = 0: the reference policy is never built; β > 0: it is a separate copy (the state is donated)."""
+    import jax
+
+    from navimaster_jax.models.standin import write_standin
+    from navimaster_jax.train.config import validate as _validate
+    from navimaster_jax.train.loop import _Run
+    from navimaster_jax.train.toy import write_toy_dataset
+
+    model = write_standin(str(tmp_path / "m"), preset="tiny")
+    data = write_toy_dataset(str(tmp_path / "d"), n_embodied=2, n_gui=1)
+    for arg, has_ref in (("nokl", False), ("", True)):
+        c = load_config("tiny", arg)
+        c.model_path, c.data.dataset_dirs = model, data
+        run = _Run(_validate(c), str(tmp_path / f"wd_{arg}"))
+        try:
+            assert (run.ref_params is not None) == has_ref
+            if has_ref:
+                for a, b in zip(jax.tree.leaves(run.ref_params), jax.tree.leaves(run.state.params)):
+                    assert a.unsafe_buffer_pointer() != b.unsafe_buffer_pointer()
+            assert run.total_steps == 2 and len(run.mixer) == 4  # 2 embodied + 1 GUI trajectory × 2 steps
+        finally:
+            run.logger.close()
+            run.ckpt.close()

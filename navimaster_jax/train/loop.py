@@ -1,7 +1,7 @@
 """The GRPO training loop: `train_and_evaluate(config, workdir)`.
 
 Per rollout step r (B = rollout.prompts_per_rollout prompts from the DataMixer):
-  1. rollout: G responses per prompt with the current params (sampler dtype), seed derived from (seed, r);
+  1. rollout: G responses per prompt with the current params (sampler dtype), seed from fold_in(rng, r);
   2. parse → original frame → reward kernel → advantages (rollout.RolloutEngine);
   3. π_old log-probs: the sampler's, or recomputed by the scorer (config.recompute_old_logprobs);
      π_ref log-probs from the frozen reference params (only when β > 0; otherwise never loaded);
@@ -53,9 +53,11 @@ class NonFiniteError(RuntimeError):
     """Too many consecutive non-finite steps."""
 
 
-def rollout_seed(seed: int, rollout_step: int) -> int:
-    """The sampler seed of a rollout step: a pure function of (config.seed, step)."""
-    return int(np.random.SeedSequence([seed, 0x6E61, rollout_step]).generate_state(1)[0] & 0x7FFFFFFF)
+def rollout_seed(rng: jax.Array, rollout_step: int) -> int:
+    """The sampler seed of a rollout step: drawn from fold_in(state.rng, step), so it is a pure function
+    of (config.seed, step) and a resumed run draws the same rollouts."""
+    key = jax.random.fold_in(jnp.asarray(rng), rollout_step)
+    return int(jax.random.randint(key, (), 0, np.iinfo(np.int32).max))
 
 
 def make_mixer(cfg: TrainConfig, pools: dict[str, list]) -> DataMixer:
@@ -169,7 +171,7 @@ class _Run:
         cfg, r = self.cfg, self.meta["rollout_step"]
         samples = self.next_samples()
         sampler_params = cast(self.state.params, self.sampler_dtype)
-        ro = self.engine.run(sampler_params, samples, rollout_seed(cfg.seed, r))
+        ro = self.engine.run(sampler_params, samples, rollout_seed(self.state.rng, r))
         del sampler_params
         metrics = dict(ro.metrics)
         metrics.update({f"time/{k}": v for k, v in ro.timings.items()})

@@ -309,6 +309,30 @@ def _per_layer_bksd(part: Any, config: ModelConfig) -> tuple[jax.Array, ...]:
     return tuple(a.transpose(0, 2, 1, 3) if slot_axis == 1 else a for a in layers)
 
 
+def _libc_malloc_trim() -> Any:
+    """glibc's malloc_trim, or None where it does not exist (macOS, musl)."""
+    try:
+        import ctypes
+
+        return ctypes.CDLL("libc.so.6").malloc_trim
+    except (OSError, AttributeError):
+        return None
+
+
+_MALLOC_TRIM = _libc_malloc_trim()
+
+
+def release_host_memory() -> None:
+    """Return freed heap pages to the OS (glibc ``malloc_trim(0)``; a no-op elsewhere).
+
+    XLA:CPU runs each execution's temporaries on pool threads, so they land in per-thread malloc arenas;
+    freed but not returned, they add up to one copy per arena: without this a rollout worker's RSS grew
+    by ~140 MB over six 448² generate calls on the stand-in (423 → 567 MB), with it it stays at ~440 MB.
+    """
+    if _MALLOC_TRIM is not None:
+        _MALLOC_TRIM(0)
+
+
 class Sampler:
     """Jitted prefill + while_loop decode for one model graph; params are passed in (never closed over).
 
@@ -317,30 +341,39 @@ class Sampler:
       config: its ModelConfig.
       eos_ids: token ids that end a response.
       pad_id: id written after a row's EOS.
+      trim_memory: call :func:`release_host_memory` after every generate (a few ms).
 
     ``trace_counts`` counts traces of each jitted function (a retrace shows up as a count > 1 per shape);
     ``prefill_rows`` lists the batch size of every prefill run (B with a shared prefix, B·G without).
     """
 
-    def __init__(self, graphdef: Any, config: ModelConfig, eos_ids: Sequence[int], pad_id: int):
+    def __init__(self, graphdef: Any, config: ModelConfig, eos_ids: Sequence[int], pad_id: int,
+                 trim_memory: bool = True):
         if not eos_ids:
             raise ValueError("eos_ids must not be empty")
         self.graphdef = graphdef
         self.config = config
         self.eos_ids = np.asarray(list(eos_ids), np.int32)
         self.pad_id = int(pad_id)
+        self.trim_memory = trim_memory
         self.trace_counts: Counter = Counter()
         self.prefill_rows: list[int] = []
+        # Vision and prompt prefill are two jits: each compiles (and holds its temporaries) separately,
+        # which lowers the peak RSS of a rollout worker; images are never re-encoded either way.
+        self._vision = jax.jit(self._vision_impl)
         self._prefill = jax.jit(self._prefill_impl, static_argnames=("cache_len",))
         statics = ("group", "n_new", "shared", "greedy", "force_length", "use_top_p", "unit_temperature")
         # The prefill's cache is donated: the while_loop carries it and returns it, so XLA updates it in place.
         self._decode = jax.jit(self._decode_impl, donate_argnames=("cache",), static_argnames=statics)
 
     # --- jitted bodies -------------------------------------------------------------------------------
-    def _prefill_impl(self, state, pixel_values, vision, ids, positions, mask, *, cache_len: int):
+    def _vision_impl(self, state, pixel_values, vision):
+        self.trace_counts["vision"] += 1
+        return nnx.merge(self.graphdef, state).visual(pixel_values, vision)
+
+    def _prefill_impl(self, state, emb, ids, positions, mask, *, cache_len: int):
         self.trace_counts["prefill"] += 1
         model = nnx.merge(self.graphdef, state)
-        emb = None if pixel_values is None else model.visual(pixel_values, vision)
         b, n = ids.shape
         cache = model.init_cache(b, cache_len)
         kv_mask = jnp.pad(mask, ((0, 0), (0, cache_len - n)))
@@ -456,14 +489,19 @@ class Sampler:
         self.prefill_rows.append(int(ids.shape[0]))
         # Shared: B rows, room for the prompt plus G·T interleaved rollout slots. Reference: N rows of L + T.
         cache_len = n + g * t_new if shared_prefix else n + t_new
-        logits, cache = self._prefill(state, pv, vis, ids, pos, mask, cache_len=cache_len)
+        emb = None if pv is None else self._vision(state, pv, vis)
+        logits, cache = self._prefill(state, emb, ids, pos, mask, cache_len=cache_len)
         start = np.repeat(inputs.n_valid + inputs.rope_deltas, g).astype(np.int32)  # (N,) position of step 0
         out = self._decode(state, cache, jnp.asarray(mask), logits, jnp.asarray(start), jax.random.PRNGKey(seed),
                            jnp.float32(temperature), jnp.float32(top_p), jnp.asarray(eos), group=g, n_new=t_new,
                            shared=shared_prefix, greedy=greedy, force_length=force_length, use_top_p=top_p < 1,
                            unit_temperature=temperature == 1.0 and not greedy)
         tok, lp, m = (np.asarray(a).reshape(b, g, t_new) for a in out[:3])
-        return SampleOutput(tok, lp, m, int(out[3]))
+        steps = int(out[3])
+        del out, cache, logits, emb
+        if self.trim_memory:
+            release_host_memory()
+        return SampleOutput(tok, lp, m, steps)
 
     def _repeat_images(self, inputs: PrefillInputs, g: int) -> tuple[np.ndarray, VisionInputs]:
         """pixel_values and vision indices with every prompt's images repeated g times (reference path)."""

@@ -98,20 +98,34 @@ def frozen_updater(model):
     return Updater(graphdef, tx, ObjectiveConfig(beta=0.01), mask), tx, mask
 
 
+def only(batch: UpdateBatch, keep: int) -> UpdateBatch:
+    """The batch with every prompt's responses masked out except prompt `keep` (same shapes: one compile)."""
+    m = np.zeros_like(np.asarray(batch.score.mask))
+    m[keep] = np.asarray(batch.score.mask)[keep]
+    return batch._replace(score=batch.score._replace(mask=m))
+
+
 def test_microbatch_accumulation_is_exact(model, frozen_updater):
+    """Σ over micro-batches (each holding part of the tokens) with global normalisers = the whole batch."""
     (_, params), cfg = model
     up, _, _ = frozen_updater
-    whole = [make_batch(cfg, [0, 1])]
-    split = [make_batch(cfg, [0]), make_batch(cfg, [1])]
-    norms = norms_of(whole)
-    acc_w = up._grad(params, up.zeros_like_acc(params), whole[0], norms)
+    whole = make_batch(cfg, [0, 1])
+    norms = norms_of([whole])
+    acc_w = up._grad(params, up.zeros_like_acc(params), whole, norms)
     acc_s = up.zeros_like_acc(params)
-    for b in split:
+    for b in (only(whole, 0), only(whole, 1)):
         acc_s = up._grad(params, acc_s, b, norms)
     np.testing.assert_allclose(acc_s["sums"]["loss"], acc_w["sums"]["loss"], rtol=1e-5)
+    np.testing.assert_allclose(acc_s["sums"]["tokens"], acc_w["sums"]["tokens"])
     for a, b in zip(jax.tree.leaves(acc_s["grads"]), jax.tree.leaves(acc_w["grads"])):
         np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-7)
     assert float(optax_norm(acc_w["grads"])) > 0
+    # With each micro-batch's OWN normaliser the sum would be wrong: the global one is what makes it exact.
+    wrong = up.zeros_like_acc(params)
+    for b in (only(whole, 0), only(whole, 1)):
+        wrong = up._grad(params, wrong, b, norms_of([b]))
+    assert abs(float(wrong["sums"]["loss"]) - float(acc_w["sums"]["loss"])) > 1e-3 * abs(float(acc_w["sums"]["loss"]))
+    assert up.trace_counts["grad"] == 1
 
 
 def optax_norm(tree):
@@ -123,7 +137,8 @@ def test_frozen_subset_bit_identical_and_nonfinite_skip(model, frozen_updater):
     up, tx, mask = frozen_updater
     before = jax.tree.map(np.asarray, params)
     state = create_state(jax.tree.map(jnp.array, params), tx, seed=0)
-    batches = [make_batch(cfg, [0]), make_batch(cfg, [1])]
+    whole = make_batch(cfg, [0, 1])
+    batches = [only(whole, 0), only(whole, 1)]
     for _ in range(2):
         state, m = up.step(state, batches, norms_of(batches))
         assert int(m["finite"]) == 1
@@ -138,7 +153,7 @@ def test_frozen_subset_bit_identical_and_nonfinite_skip(model, frozen_updater):
     assert moved > 0 and int(state.step) == 2
 
     # A NaN advantage makes the loss non-finite: the step is skipped, params and moments kept, step counted.
-    bad = [b._replace(advantages=np.full_like(b.advantages, np.nan)) for b in batches]
+    bad = [b._replace(advantages=np.full_like(b.advantages, np.nan)) for b in batches]  # same shapes
     opt_before = jax.tree.map(np.asarray, state.opt_state)
     state2, m = up.step(state, bad, norms_of(bad))
     assert int(m["finite"]) == 0 and int(state2.step) == 3

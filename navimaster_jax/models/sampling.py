@@ -4,12 +4,12 @@ Flow of :meth:`Sampler.generate` (B prompts, G rollouts each, N = B·G sequences
 
 1. Host: :func:`prepare_prompts` turns a left-padded :class:`~navimaster_jax.models.tokenizer.PromptBatch`
    (bucketed length L) into M-RoPE positions (3, B, L), rope deltas, valid counts and vision index arrays.
-2. ``prefill`` (jit; one compile per (B, L, image grids, cache length)): the vision tower and the decoder
-   run ONCE per prompt over the B prompts, writing the prompt into slots [0, L) of a per-prompt *group
-   cache* of S = L + G·T slots. The last prompt position's logits give step 0's distribution.
-3. ``decode`` (jit; one compile per (B, G, L, T, static flags); the cache is donated): step 0's token is
-   drawn G times from the B prefill distributions; then a ``lax.while_loop`` feeds token s-1 and draws
-   token s. The loop exits early once every row has emitted an EOS (unless ``force_length``).
+2. ``vision`` and ``prefill`` (jits; one compile per image grids / per (B, L)): the vision tower and the
+   decoder run ONCE per prompt over the B prompts, writing an L-slot prompt cache. The last prompt
+   position's logits give step 0's distribution.
+3. ``decode`` (jit; one compile per (B, G, L, T, static flags)): the prompt cache is copied once into a
+   per-prompt *group cache* of S = L + G·T slots; step 0's token is drawn G times from the B prefill
+   distributions; then a ``lax.while_loop`` feeds token s-1 and draws token s. The loop exits early once every row has emitted an EOS (unless ``force_length``).
 
 How the G rollouts share the prompt (``shared_prefix=True``, the default). The prompt's keys/values are
 identical for the G rollouts, so they are stored once: the group cache of prompt b is (KV, S, hd) with
@@ -363,8 +363,11 @@ class Sampler:
         self._vision = jax.jit(self._vision_impl)
         self._prefill = jax.jit(self._prefill_impl, static_argnames=("cache_len",))
         statics = ("group", "n_new", "shared", "greedy", "force_length", "use_top_p", "unit_temperature")
-        # The prefill's cache is donated: the while_loop carries it and returns it, so XLA updates it in place.
-        self._decode = jax.jit(self._decode_impl, donate_argnames=("cache",), static_argnames=statics)
+        # Shared path: the (B, KV, L, hd) prompt cache is copied once into the larger group cache inside the
+        # decode jit (so the prefill attends over L slots, not L + G·T). Reference path: the prefill's full
+        # cache is donated, carried and returned by the while_loop, so XLA updates it in place.
+        self._decode_shared = jax.jit(self._decode_impl, static_argnames=statics)
+        self._decode_full = jax.jit(self._decode_impl, donate_argnames=("cache",), static_argnames=statics)
 
     # --- jitted bodies -------------------------------------------------------------------------------
     def _vision_impl(self, state, pixel_values, vision):
@@ -389,7 +392,9 @@ class Sampler:
         n_rows = start_pos.shape[0]  # N = B·G
         prompt_len = mask.shape[1]
         if shared:
-            caches = KVCache(_per_layer_bksd(cache.k, self.config), _per_layer_bksd(cache.v, self.config))
+            grow = ((0, 0), (0, 0), (0, group * n_new), (0, 0))  # (B, KV, L, hd) -> (B, KV, L + G·T, hd)
+            caches = KVCache(tuple(jnp.pad(a, grow) for a in _per_layer_bksd(cache.k, self.config)),
+                             tuple(jnp.pad(a, grow) for a in _per_layer_bksd(cache.v, self.config)))
             weights = _decode_weights(model)
             # Rotary tables of every step, once per call: the three M-RoPE axes are equal while decoding.
             steps = start_pos[:, None] + jnp.arange(n_new)[None]  # (N, T) position of token s
@@ -487,12 +492,13 @@ class Sampler:
             if pv is not None:
                 pv, vis = self._repeat_images(inputs, g)
         self.prefill_rows.append(int(ids.shape[0]))
-        # Shared: B rows, room for the prompt plus G·T interleaved rollout slots. Reference: N rows of L + T.
-        cache_len = n + g * t_new if shared_prefix else n + t_new
+        # Shared: B rows of L slots (grown to L + G·T inside decode). Reference: N rows of L + T.
+        cache_len = n if shared_prefix else n + t_new
         emb = None if pv is None else self._vision(state, pv, vis)
         logits, cache = self._prefill(state, emb, ids, pos, mask, cache_len=cache_len)
         start = np.repeat(inputs.n_valid + inputs.rope_deltas, g).astype(np.int32)  # (N,) position of step 0
-        out = self._decode(state, cache, jnp.asarray(mask), logits, jnp.asarray(start), jax.random.PRNGKey(seed),
+        decode = self._decode_shared if shared_prefix else self._decode_full
+        out = decode(state, cache, jnp.asarray(mask), logits, jnp.asarray(start), jax.random.PRNGKey(seed),
                            jnp.float32(temperature), jnp.float32(top_p), jnp.asarray(eos), group=g, n_new=t_new,
                            shared=shared_prefix, greedy=greedy, force_length=force_length, use_top_p=top_p < 1,
                            unit_temperature=temperature == 1.0 and not greedy)

@@ -102,6 +102,20 @@ def test_shared_prefix_equals_repeated_prompts(policy, mixed):
     assert len(set(map(tuple, shared.tokens.reshape(-1, T)))) > 1, "sampled rollouts should differ"
 
 
+def test_unfused_weights_path_equals_fused(policy, mixed):
+    """Large models skip the fused q/k/v(+rotate_half)/gate-up copies; both layouts give one answer."""
+    from navimaster_jax.models.sampling import Sampler, fused_weight_bytes
+
+    assert policy.sampler.fuse_weights  # the stand-ins are small enough to fuse
+    assert fused_weight_bytes(policy.config.text, 4) < 2**20
+    plain = Sampler(policy.graphdef, policy.config, policy.eos_ids, policy.encoder.pad_token_id, fuse_weights=False)
+    _, inputs = mixed
+    a = _gen(policy, inputs, seed=21, temperature=0.9)
+    b = plain.generate(policy.state, inputs, group_size=G, max_new_tokens=T, seed=21, temperature=0.9)
+    np.testing.assert_array_equal(a.tokens, b.tokens)
+    np.testing.assert_allclose(a.logprobs, b.logprobs, atol=1e-5)
+
+
 def test_seed_reproducible_and_seeds_differ(policy, mixed):
     _, inputs = mixed
     a, b, c = (_gen(policy, inputs, seed=s, force_length=True) for s in (5, 5, 6))

@@ -48,6 +48,7 @@ import numpy as np
 from flax import nnx
 
 from navimaster_jax.models.config import ModelConfig
+from navimaster_jax.models.layers import rotate_half
 from navimaster_jax.models.positions import get_rope_index
 from navimaster_jax.models.text import KVCache, init_cache, mrope_cos_sin
 from navimaster_jax.models.tokenizer import PromptBatch
@@ -170,11 +171,11 @@ def sample_tokens(logits: jax.Array, key: jax.Array, temperature: jax.Array, top
 
 class _LayerWeights(NamedTuple):
     ln1: jax.Array  # (D,)
-    w_in: jax.Array  # (D, P) fused [q | k | v] (+ [rot(q) | rot(k)] when fused)
-    b_in: jax.Array  # (P,)
+    w_in: Any  # fused (D, (2H + 3KV)·hd) [q | k | v | rot q | rot k], or the (wq, wk, wv) kernels
+    b_in: Any  # fused ((2H + 3KV)·hd,), or (bq, bk, bv)
     wo: jax.Array  # (H·hd, D)
     ln2: jax.Array  # (D,)
-    w_gate_up: jax.Array  # (D, 2F)
+    w_gate_up: Any  # fused (D, 2F), or (w_gate, w_up)
     w_down: jax.Array  # (F, D)
 
 
@@ -192,29 +193,44 @@ def _rotate_columns(w: jax.Array, heads: int) -> jax.Array:
     return jnp.concatenate([-h[..., half:], h[..., :half]], -1).reshape(w.shape)
 
 
-def _decode_weights(model: Any) -> _DecodeWeights:
-    """Loop-invariant fused weights, built once per decode call (outside the while_loop).
+#: Fuse weights when the per-call fused copies stay below this many bytes (stand-ins yes, 7B no).
+FUSE_MAX_BYTES = 64 * 2**20
 
-    q/k/v and the rotate_half images of q and k become ONE (D, (2H + 3KV)·hd) matmul, so RoPE is a single
-    elementwise fusion (q·cos + rot(q)·sin) instead of slices and a concatenate; gate and up become one
-    (D, 2F) matmul. On CPU the decode step is bound by per-kernel overhead, not FLOPs, so fewer, wider
-    kernels are what counts. The rotation is a column permutation with sign flips, hence exact.
+
+def fused_weight_bytes(cfg: Any, itemsize: int) -> int:
+    """Bytes of the fused q/k/v/rot and gate/up copies :func:`_decode_weights` would build."""
+    d, hd = cfg.hidden_size, cfg.head_dim
+    per_layer = d * (2 * cfg.num_heads + 3 * cfg.num_kv_heads) * hd + 2 * d * cfg.intermediate_size
+    return per_layer * cfg.num_layers * itemsize
+
+
+def _decode_weights(model: Any, fuse: bool) -> _DecodeWeights:
+    """Loop-invariant decode weights, gathered once per decode call (outside the while_loop).
+
+    With ``fuse``, q/k/v and the rotate_half images of q and k become ONE (D, (2H + 3KV)·hd) matmul, so
+    RoPE is a single elementwise fusion (q·cos + rot(q)·sin) instead of slices and a concatenate, and
+    gate and up become one (D, 2F) matmul. On CPU a small model's decode step is bound by per-kernel
+    overhead, not FLOPs, so fewer, wider kernels are what counts. The rotation is a column permutation
+    with sign flips, hence exact. The fused arrays are copies, so large models keep separate kernels.
     """
     lm = model.language_model
     cfg = lm.cfg
     layers = []
     for layer in lm.layers:
-        att = layer.self_attn
+        att, mlp = layer.self_attn, layer.mlp
         wq, wk, wv = att.q_proj.kernel[...], att.k_proj.kernel[...], att.v_proj.kernel[...]
         bq, bk, bv = att.q_proj.bias[...], att.k_proj.bias[...], att.v_proj.bias[...]
-        h, kvh = cfg.num_heads, cfg.num_kv_heads
-        w_in = jnp.concatenate([wq, wk, wv, _rotate_columns(wq, h), _rotate_columns(wk, kvh)], -1)
-        b_in = jnp.concatenate([bq, bk, bv, _rotate_columns(bq, h), _rotate_columns(bk, kvh)], -1)
-        mlp = layer.mlp
-        layers.append(_LayerWeights(
-            layer.input_layernorm.weight[...], w_in, b_in, att.o_proj.kernel[...],
-            layer.post_attention_layernorm.weight[...],
-            jnp.concatenate([mlp.gate_proj.kernel[...], mlp.up_proj.kernel[...]], -1), mlp.down_proj.kernel[...]))
+        wg, wu = mlp.gate_proj.kernel[...], mlp.up_proj.kernel[...]
+        if fuse:
+            h, kvh = cfg.num_heads, cfg.num_kv_heads
+            w_in = jnp.concatenate([wq, wk, wv, _rotate_columns(wq, h), _rotate_columns(wk, kvh)], -1)
+            b_in = jnp.concatenate([bq, bk, bv, _rotate_columns(bq, h), _rotate_columns(bk, kvh)], -1)
+            w_gate_up = jnp.concatenate([wg, wu], -1)
+        else:
+            w_in, b_in, w_gate_up = (wq, wk, wv), (bq, bk, bv), (wg, wu)
+        layers.append(_LayerWeights(layer.input_layernorm.weight[...], w_in, b_in, att.o_proj.kernel[...],
+                                    layer.post_attention_layernorm.weight[...], w_gate_up,
+                                    mlp.down_proj.kernel[...]))
     return _DecodeWeights(lm.embed_tokens[...], tuple(layers), lm.norm.weight[...], model.lm_head_weight())
 
 
@@ -261,9 +277,15 @@ def _group_step(w: _DecodeWeights, cfg: Any, cache: KVCache, allowed: jax.Array,
     new_k, new_v = [], []
     for i, lw in enumerate(w.layers):
         hx = _rms_norm(x, lw.ln1, eps)
-        proj = (hx @ lw.w_in + lw.b_in).reshape(-1, 2 * nh + 3 * kvh, hd)  # (N, 2H + 3KV, hd)
-        qk, v, qk_rot = proj[:, :nh + kvh], proj[:, nh + kvh:nh + 2 * kvh], proj[:, nh + 2 * kvh:]
-        qk = qk * cos + qk_rot * sin  # RoPE on q and k at once
+        if isinstance(lw.w_in, tuple):
+            (wq, wk, wv), (bq, bk, bv) = lw.w_in, lw.b_in
+            qk = jnp.concatenate([(hx @ wq + bq).reshape(-1, nh, hd), (hx @ wk + bk).reshape(-1, kvh, hd)], 1)
+            v = (hx @ wv + bv).reshape(-1, kvh, hd)
+            qk = qk * cos + rotate_half(qk) * sin
+        else:
+            proj = (hx @ lw.w_in + lw.b_in).reshape(-1, 2 * nh + 3 * kvh, hd)  # (N, 2H + 3KV, hd)
+            qk, v, qk_rot = proj[:, :nh + kvh], proj[:, nh + kvh:nh + 2 * kvh], proj[:, nh + 2 * kvh:]
+            qk = qk * cos + qk_rot * sin  # RoPE on q and k at once
         q, k = qk[:, :nh], qk[:, nh:]
         # Rows (B, G, KV, ·) -> (B, KV, G, ·): per KV head, the G rollouts' queries / keys sit together.
         q = q.reshape(b, g, kvh, qn, hd).transpose(0, 2, 1, 3, 4).reshape(b, kvh, g * qn, hd)
@@ -283,7 +305,11 @@ def _group_step(w: _DecodeWeights, cfg: Any, cache: KVCache, allowed: jax.Array,
         o = o.reshape(b, kvh, g, qn, hd) / e.sum(-1, keepdims=True).astype(x.dtype)
         o = o.transpose(0, 2, 1, 3, 4).reshape(-1, nh * hd)  # (N, H·hd)
         x = x + o @ lw.wo
-        gate, up = jnp.split(_rms_norm(x, lw.ln2, eps) @ lw.w_gate_up, 2, axis=-1)
+        h2 = _rms_norm(x, lw.ln2, eps)
+        if isinstance(lw.w_gate_up, tuple):
+            gate, up = h2 @ lw.w_gate_up[0], h2 @ lw.w_gate_up[1]
+        else:
+            gate, up = jnp.split(h2 @ lw.w_gate_up, 2, axis=-1)
         x = x + (jax.nn.silu(gate) * up) @ lw.w_down
     h = _rms_norm(x, w.norm, eps)
     logits = jnp.einsum("nd,dv->nv", h, w.head, preferred_element_type=jnp.float32)
@@ -342,13 +368,15 @@ class Sampler:
       eos_ids: token ids that end a response.
       pad_id: id written after a row's EOS.
       trim_memory: call :func:`release_host_memory` after every generate (a few ms).
+      fuse_weights: fuse q/k/v(+RoPE) and gate/up into single matmuls per decode call; None = only when
+        the fused copies are under FUSE_MAX_BYTES (the CPU stand-ins), never for 3B/7B.
 
     ``trace_counts`` counts traces of each jitted function (a retrace shows up as a count > 1 per shape);
     ``prefill_rows`` lists the batch size of every prefill run (B with a shared prefix, B·G without).
     """
 
     def __init__(self, graphdef: Any, config: ModelConfig, eos_ids: Sequence[int], pad_id: int,
-                 trim_memory: bool = True):
+                 trim_memory: bool = True, fuse_weights: bool | None = None):
         if not eos_ids:
             raise ValueError("eos_ids must not be empty")
         self.graphdef = graphdef
@@ -356,6 +384,9 @@ class Sampler:
         self.eos_ids = np.asarray(list(eos_ids), np.int32)
         self.pad_id = int(pad_id)
         self.trim_memory = trim_memory
+        if fuse_weights is None:
+            fuse_weights = fused_weight_bytes(config.text, 4) <= FUSE_MAX_BYTES
+        self.fuse_weights = bool(fuse_weights)
         self.trace_counts: Counter = Counter()
         self.prefill_rows: list[int] = []
         # Vision and prompt prefill are two jits: each compiles (and holds its temporaries) separately,
@@ -395,7 +426,7 @@ class Sampler:
             grow = ((0, 0), (0, 0), (0, group * n_new), (0, 0))  # (B, KV, L, hd) -> (B, KV, L + G·T, hd)
             caches = KVCache(tuple(jnp.pad(a, grow) for a in _per_layer_bksd(cache.k, self.config)),
                              tuple(jnp.pad(a, grow) for a in _per_layer_bksd(cache.v, self.config)))
-            weights = _decode_weights(model)
+            weights = _decode_weights(model, self.fuse_weights)
             # Rotary tables of every step, once per call: the three M-RoPE axes are equal while decoding.
             steps = start_pos[:, None] + jnp.arange(n_new)[None]  # (N, T) position of token s
             cos_all, sin_all = mrope_cos_sin(self.config.text, jnp.broadcast_to(steps[None], (3, *steps.shape)),

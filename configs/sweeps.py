@@ -1,0 +1,165 @@
+r"""The paper's ablations (§4.4, appendices H–I) as sweeps: one `sweep_<name>(add, arg)` per family.
+
+    python experiments/sweep.py --config=configs/sweeps.py --sweep=theta_d --root=runs/sweeps --seeds=3
+    python experiments/sweep.py --config=configs/sweeps.py:quick --sweep=reward_mode --root=/tmp/sw --jobs=2
+    python experiments/sweep_report.py --root=runs/sweeps          # tables + plots of every sweep there
+    python experiments/sweep.py --config=configs/sweeps.py:tiny --sweep=smoke --root=/tmp/sw \
+        --set=model_path=/tmp/tiny_model --set=data.dataset_dirs=/tmp/toy   # two variants, two steps each
+
+Config args (the base run every variant starts from):
+  ""       the stand-in pipeline (configs/standin.py): shared stand-in model, data and SFT warm start per
+           seed (ROOT/<sweep>/_prep/), then one GRPO run per variant; eval = configs/eval_standin.py on the
+           simulator suites, plus the pipeline's held-out greedy reward. Hours of CPU for a whole family.
+  "quick"  the same at configs/standin.py:quick sizes with configs/eval_standin.py:quick (numbers mean
+           nothing; the plumbing runs in minutes per variant).
+  "tiny"   configs/tiny.py (2 steps; give model_path and data.dataset_dirs with --set); tiny eval.
+  "paper"  configs/navimaster_7b.py (give model_path / dataset_dirs); eval on the paper's analysis
+           benchmarks AC-High/Low, Where2Place, RefSpatial (give their paths with --eval_set).
+
+θd on small images. The paper's θd values (100–400 px) are defined on frames ≥ 1280×720; the stand-in
+frames have a ≈520 px diagonal and use θd = 70 px for the paper's 200 (configs/standin.py). Every pixel
+threshold of a sweep is mapped with the SAME RATIO to the default: θ = paper_px × (base θd / 200), so on
+the stand-in 100/200/300/400 px → 35/70/105/140 px and the sparse θ̂d = 20 px → 7 px; with "paper" the
+ratio is 1. θh is in metres and the relative threshold (140 on 0–1000 coordinates) is size-free: both are
+used as in the paper. A sweep's variant names keep the paper's values (theta_d_100 is θd = 35 px here).
+"""
+
+import importlib.util
+import os
+
+import ml_collections
+
+PAPER_THETA_D = 200.0  # the paper's default θd, pixels of ≥1280×720 frames
+ARGS = ("", "quick", "tiny", "paper")
+_HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _load(name: str):
+    # Sibling configs by path: config files are loaded by path, so `configs` need not be importable.
+    spec = importlib.util.spec_from_file_location(f"_sweeps_{name}", os.path.join(_HERE, f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _check(arg: str) -> None:
+    if arg not in ARGS:
+        raise ValueError(f"configs/sweeps.py: unknown arg {arg!r}; use one of {list(ARGS)}")
+
+
+def get_config(arg: str = "") -> ml_collections.ConfigDict:
+    """The base run config of every variant (see the module docstring for the args)."""
+    _check(arg)
+    if arg in ("", "quick"):
+        return _load("standin").get_config(arg)
+    if arg == "tiny":
+        c = _load("tiny").get_config("nokl")
+        c.checkpoint.every_steps = 0  # end only: a 2-step run needs no intermediate checkpoint
+        c.log.text_every_steps = 0
+        return c
+    return _load("navimaster_7b").get_config("")
+
+
+def get_eval_config(arg: str = "") -> ml_collections.ConfigDict:
+    """The evaluator's config for each run's export."""
+    _check(arg)
+    ev = _load("eval_standin")
+    if arg == "":
+        c = ev.get_config("")
+        c.suites = "gui_sim,gui_sim_loop,affordance_sim,objectnav"  # the suites that need no dataset
+        return c
+    if arg == "quick":
+        c = ev.get_config("quick")
+        c.suites = "gui_sim,affordance_sim,objectnav"
+        return c
+    if arg == "tiny":
+        c = ev.get_config("quick")
+        c.suites = "gui_sim,affordance_sim"
+        c.gui_sim.num_tasks = 1
+        c.affordance.sim_samples = 1
+        c.policy.batch_size = 1
+        c.policy.max_new_tokens = 4
+        c.report.case_study_per_suite = 1
+        return c
+    c = ev.get_config("")
+    c.suites = "android_control_high,android_control_low,where2place,refspatial"  # paper §4.4
+    c.policy.dtype = "bfloat16"
+    c.policy.max_new_tokens = 1024
+    return c
+
+
+def theta_scale(arg: str = "") -> float:
+    """Base θd / the paper's 200 px: the factor mapping the paper's pixel thresholds to the base config."""
+    return float(get_config(arg).reward.theta_d) / PAPER_THETA_D
+
+
+def _px(value: float, arg: str) -> float:
+    return round(value * theta_scale(arg), 3)
+
+
+# ---- the sweeps -----------------------------------------------------------------------------------------
+
+
+def sweep_smoke(add, arg=""):
+    """Two θd variants: the end-to-end check of the machinery (tests, `:tiny`)."""
+    for px in (100, 200):
+        add(name=f"theta_d_{px}", **{"reward.theta_d": _px(px, arg)})
+
+
+def sweep_theta_d(add, arg=""):
+    """Table 11: θd ∈ {100, 200, 300, 400} px (scaled to the base frames)."""
+    for px in (100, 200, 300, 400):
+        add(name=f"theta_d_{px}", **{"reward.theta_d": _px(px, arg)})
+
+
+def sweep_theta_h(add, arg=""):
+    """Table 12: θh off, 0.1, 1, 10 m (off = a negative θh, the trainer's switch for the depth gate)."""
+    add(name="theta_h_off", **{"reward.theta_h": -1.0})
+    for m in (0.1, 1.0, 10.0):
+        add(name=f"theta_h_{m:g}", **{"reward.theta_h": m})
+
+
+def sweep_lambdas(add, arg=""):
+    """Table 8 (hyperparameters): (λ1, λ2, λ3) ∈ {(0.1,1,1), (1,1,1), (0.1,1,2), (0.1,2,1)}."""
+    for lam in ((0.1, 1.0, 1.0), (1.0, 1.0, 1.0), (0.1, 1.0, 2.0), (0.1, 2.0, 1.0)):
+        add(name="lambda_" + "_".join(f"{x:g}" for x in lam), **{"reward.lambdas": lam})
+
+
+def sweep_reward_mode(add, arg=""):
+    """Fig. 4(c, d): dense (θd) vs sparse (θ̂d = 20 px, scaled) vs stepped (the public code's steps)."""
+    add(name="dense", **{"reward.variant": "dense"})
+    add(name="sparse", **{"reward.variant": "sparse", "reward.sparse_radius": _px(20.0, arg)})
+    add(name="stepped", **{"reward.variant": "stepped"})
+
+
+def sweep_threshold(add, arg=""):
+    """Table 10: absolute θd vs a relative threshold (140 on 0–1000 normalised coordinates)."""
+    add(name="absolute", **{"reward.variant": "dense"})
+    add(name="relative", **{"reward.variant": "relative", "reward.relative_threshold": 140.0})
+
+
+def sweep_data_ratio(add, arg=""):
+    """Fig. 5(a): GUI:embodied ∈ {0:10, 1:9, 3:7, 5:5}."""
+    for gui, emb in ((0, 10), (1, 9), (3, 7), (5, 5)):
+        add(name=f"ratio_{gui}_{emb}", **{"data.mix_ratio": f"{gui}:{emb}"})
+
+
+def sweep_data_usage(add, arg=""):
+    """Fig. 7 / Table 8: one mixed stage vs GUI → embodied vs embodied → GUI."""
+    add(name="mix", **{"data.stages": "mix"})
+    add(name="gui_then_embodied", **{"data.stages": "gui_then_embodied"})
+    add(name="embodied_then_gui", **{"data.stages": "embodied_then_gui"})
+
+
+def sweep_domains(add, arg=""):
+    """Table 8: mixed data vs without GUI vs without embodied data."""
+    add(name="mixed", **{"data.mix_ratio": "5:5"})
+    add(name="wo_gui", **{"data.mix_ratio": "0:10"})
+    add(name="wo_embodied", **{"data.mix_ratio": "10:0"})
+
+
+def sweep_reward_components(add, arg=""):
+    """Table 9: the full reward vs without the format (λ1 = 0) or type (λ2 = 0) reward."""
+    add(name="full", **{"reward.lambdas": (0.1, 1.0, 1.0)})
+    add(name="wo_format", **{"reward.lambdas": (0.0, 1.0, 1.0)})
+    add(name="wo_type", **{"reward.lambdas": (0.1, 0.0, 1.0)})

@@ -1,0 +1,41 @@
+"""Ablation sweeps as code: definitions (`sweep_<name>(add)` in a config file), the resumable runner,
+and the report (tables and plots). Entry points: experiments/sweep.py, experiments/sweep_report.py."""
+
+from navimaster_jax.sweeps.report import aggregate, build_report, collect, flatten_results
+from navimaster_jax.sweeps.runner import (
+    RunSpec,
+    SweepRunError,
+    build_config,
+    plan,
+    read_results,
+    run_one,
+    run_sweep,
+)
+from navimaster_jax.sweeps.spec import (
+    SweepError,
+    Variant,
+    apply_overrides,
+    expand,
+    load_module,
+    parse_assignment,
+)
+
+__all__ = [
+    "RunSpec",
+    "SweepError",
+    "SweepRunError",
+    "Variant",
+    "aggregate",
+    "apply_overrides",
+    "build_config",
+    "build_report",
+    "collect",
+    "expand",
+    "flatten_results",
+    "load_module",
+    "parse_assignment",
+    "plan",
+    "read_results",
+    "run_one",
+    "run_sweep",
+]

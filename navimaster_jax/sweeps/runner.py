@@ -1,0 +1,396 @@
+"""The resumable sweep runner: one GRPO run per variant × seed, then the evaluator on its export.
+
+Layout under ROOT::
+
+    ROOT/<sweep>/sweep.json                     the expansion (config, variants and overrides, seeds)
+    ROOT/<sweep>/<variant>/seed_<k>/            the trainer's workdir (config.json, metrics.jsonl,
+                                                tensorboard/, checkpoints/, export/)
+    ROOT/<sweep>/<variant>/seed_<k>/eval/       the evaluator's results.json, results.md, predictions/
+    ROOT/<sweep>/<variant>/seed_<k>/results.json  written LAST: the run is finished (the DONE marker)
+    ROOT/<sweep>/_prep/<fingerprint>/           stand-in pipeline only: model, data, SFT warm start,
+                                                shared by every variant with the same data settings
+
+A run whose results.json exists is skipped; an interrupted one is simply run again, and the trainer
+resumes from its checkpoints in the workdir. Seed k sets `config.seed = base seed + k`.
+Every variant's config is built and validated (train.config.validate) before the first run starts, so
+an unknown field or a bad value fails at once, naming the sweep and the variant.
+With `jobs > 1` runs go to that many subprocesses (`python -m navimaster_jax.sweeps.runner SPEC.json`),
+each logging to its workdir's sweep.log; with `jobs = 1` they run in this process.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import time
+import traceback
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import ml_collections
+
+from navimaster_jax.sweeps import spec as spec_mod
+from navimaster_jax.sweeps.spec import SweepError
+
+RESULTS = "results.json"
+# Fields the shared stand-in preparation (model, data, SFT) depends on; a variant that overrides one of
+# them gets its own preparation directory.
+PREP_FIELDS = ("seed", "pipeline", "sft", "data.max_prompt_length", "data.prompt_buckets", "data.instruction_mode",
+               "data.with_image")
+# Last-row training metrics copied into results.json["train"].
+TRAIN_KEYS = ("step", "reward/total", "reward/total/gui", "reward/total/embodied", "reward/format", "reward/type",
+              "reward/grounding", "parse/ok", "kl/ref", "loss/loss")
+
+
+class SweepRunError(RuntimeError):
+    """One or more runs of a sweep failed (each is named with its log)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """Everything one run needs; JSON-serialisable so a subprocess can rebuild it."""
+
+    config: str  # "configs/x.py[:arg]"
+    sweep: str
+    variant: str
+    seed: int  # k of seed_<k>
+    overrides: Mapping[str, Any]
+    set_overrides: Mapping[str, Any]  # --set, applied to every variant before its own overrides
+    workdir: str
+    eval_config: str = ""  # "" = the config module's get_eval_config(arg); "none" = no evaluation
+    eval_set: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    prep: Mapping[str, str] | None = None  # stand-in pipeline: {"standin", "warm", "train", "heldout"}
+
+    @property
+    def where(self) -> str:
+        return f"sweep {self.sweep!r}, variant {self.variant!r}"
+
+
+def is_pipeline(config: ml_collections.ConfigDict) -> bool:
+    """Whether a config is the stand-in pipeline's (configs/standin.py), not a plain trainer config."""
+    return "pipeline" in config and bool(config.pipeline.get("enabled", False))
+
+
+def build_config(run: RunSpec) -> ml_collections.ConfigDict:
+    """The run's config: base get_config(arg), --set, the variant's overrides, the seed; validated.
+
+    Raises:
+      SweepError: unknown field or invalid value (naming the sweep, variant and field).
+    """
+    path, arg = spec_mod.split_config_arg(run.config)
+    module = spec_mod.load_module(path)
+    config = module.get_config(arg)
+    config = spec_mod.apply_overrides(config, run.set_overrides, where="--set")
+    config = spec_mod.apply_overrides(config, run.overrides, where=run.where)
+    if "seed" not in config:
+        raise SweepError(f"{run.config}: the config has no 'seed' field")
+    config.seed = int(config.seed) + int(run.seed)
+    from navimaster_jax.train.config import validate
+
+    try:
+        if is_pipeline(config):
+            from navimaster_jax.train.pipeline import grpo_config
+
+            validate(grpo_config(config, "", ""))
+        else:
+            validate(config)
+    except ValueError as e:
+        raise SweepError(f"{run.where}: {e}") from None
+    return config
+
+
+def build_eval_config(run: RunSpec) -> ml_collections.ConfigDict | None:
+    """The evaluator's config for a run (None = evaluation off)."""
+    if run.eval_config == "none":
+        return None
+    if run.eval_config:
+        path, arg = spec_mod.split_config_arg(run.eval_config)
+        config = spec_mod.load_module(path).get_config(arg)
+    else:
+        path, arg = spec_mod.split_config_arg(run.config)
+        fn = getattr(spec_mod.load_module(path), "get_eval_config", None)
+        if fn is None:
+            return None
+        config = fn(arg)
+    return spec_mod.apply_overrides(config, run.eval_set, where="--eval_set")
+
+
+def prep_fingerprint(config: ml_collections.ConfigDict) -> str:
+    """A short hash of the fields the shared stand-in preparation depends on."""
+    flat = config.to_dict()
+    picked = {}
+    for field in PREP_FIELDS:
+        node: Any = flat
+        for part in field.split("."):
+            node = node.get(part) if isinstance(node, Mapping) else None
+        if field == "pipeline" and isinstance(node, Mapping):
+            node = {k: v for k, v in node.items() if k != "eval"}  # evaluation size: not preparation
+        picked[field] = node
+    blob = json.dumps(spec_mod.jsonable(picked), sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def plan(config: str, sweep: str, root: str, *, seeds: int = 1, set_overrides: Mapping[str, Any] | None = None,
+         eval_config: str = "", eval_set: Mapping[str, Any] | None = None) -> list[RunSpec]:
+    """Expands a sweep into run specs and validates every config (and the eval config) before any run.
+
+    Args:
+      config: "configs/x.py[:arg]".
+      sweep: the sweep name (`sweep_<name>` in the config file).
+      root: the sweep root directory.
+      seeds: seeds per variant (seed_0 .. seed_{seeds-1}).
+      set_overrides: dotted-field overrides for every variant.
+      eval_config: see RunSpec.eval_config.
+      eval_set: dotted-field overrides of the eval config.
+
+    Returns:
+      The runs, variant-major.
+
+    Raises:
+      SweepError: naming the sweep / variant / field at fault.
+    """
+    if seeds < 1:
+        raise SweepError(f"--seeds must be ≥ 1, got {seeds}")
+    path, arg = spec_mod.split_config_arg(config)
+    variants = spec_mod.expand(spec_mod.load_module(path), sweep, arg)
+    runs = [RunSpec(config=config, sweep=sweep, variant=v.name, seed=k, overrides=dict(v.overrides),
+                    set_overrides=dict(set_overrides or {}), eval_config=eval_config, eval_set=dict(eval_set or {}),
+                    workdir=os.path.join(os.path.abspath(root), sweep, v.name, f"seed_{k}"))
+            for v in variants for k in range(seeds)]
+    for run in runs:
+        build_config(run)
+    if runs:
+        build_eval_config(runs[0])
+    for run in runs:  # a finished run of a changed definition must not pass for the new one
+        done = read_results(run.workdir)
+        if done is not None and spec_mod.jsonable(done.get("overrides")) != spec_mod.jsonable(dict(run.overrides)):
+            raise SweepError(f"{run.where}: {run.workdir} holds a finished run with overrides "
+                             f"{done.get('overrides')}, not {dict(run.overrides)}; remove it or rename the variant")
+    return runs
+
+
+def read_results(workdir: str) -> dict[str, Any] | None:
+    """The run's results.json, or None when the run has not finished."""
+    path = os.path.join(workdir, RESULTS)
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
+def _write_json(path: str, obj: Any) -> None:
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path + ".tmp", "w") as f:
+        json.dump(obj, f, indent=2, sort_keys=True, default=str)
+    os.replace(path + ".tmp", path)
+
+
+def prepare_shared(run: RunSpec, log: Callable[[str], None] = print) -> RunSpec:
+    """Stand-in pipeline: model, datasets and SFT in ROOT/<sweep>/_prep/<fingerprint> (resumable).
+
+    Returns:
+      The run with `prep` filled in (unchanged for a plain trainer config).
+    """
+    config = build_config(run)
+    if not is_pipeline(config):
+        return run
+    from navimaster_jax.train.pipeline import prepare
+
+    prep_dir = os.path.join(os.path.dirname(os.path.dirname(run.workdir)), "_prep", prep_fingerprint(config))
+    out = prepare(config, prep_dir, log)
+    paths = out["paths"]
+    return dataclasses.replace(run, prep={"standin": out["standin"], "warm": out["warm"], "train": paths.train,
+                                          "heldout": paths.heldout, "dir": prep_dir})
+
+
+def _train_summary(workdir: str) -> dict[str, float]:
+    from navimaster_jax.train.logger import read_metrics
+
+    rows = read_metrics(workdir)
+    if not rows:
+        return {}
+    last = rows[-1]
+    out = {k: last[k] for k in TRAIN_KEYS if isinstance(last.get(k), int | float)}
+    rewards = [r["reward/total"] for r in rows if isinstance(r.get("reward/total"), int | float)]
+    if rewards:
+        out["reward/total_mean"] = sum(rewards) / len(rewards)
+    out["logged_steps"] = len(rows)
+    return out
+
+
+def run_one(run: RunSpec, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Trains (or resumes) one variant × seed, evaluates its export, writes results.json last.
+
+    Args:
+      run: the run (with `prep` for the stand-in pipeline: see prepare_shared).
+      log: progress lines.
+
+    Returns:
+      The results.json content (read back when the run had already finished).
+    """
+    done = read_results(run.workdir)
+    if done is not None:
+        log(f"[sweep] {run.variant}/seed_{run.seed}: finished earlier, skipped")
+        return done
+    from navimaster_jax.train.loop import train_and_evaluate
+
+    config = build_config(run)
+    t0 = time.time()
+    train_config = config
+    if is_pipeline(config):
+        if not run.prep:
+            run = prepare_shared(run, log)
+        from navimaster_jax.train.pipeline import grpo_config
+
+        train_config = grpo_config(config, run.prep["warm"], run.prep["train"])
+    log(f"[sweep] {run.variant}/seed_{run.seed}: training in {run.workdir}")
+    last = train_and_evaluate(train_config, run.workdir)
+    t_train = time.time() - t0
+    export = last.get("export_dir") or os.path.join(run.workdir, "export")
+    results: dict[str, Any] = {"sweep": run.sweep, "variant": run.variant, "seed": run.seed,
+                               "config_seed": int(config.seed), "config": run.config,
+                               "overrides": spec_mod.jsonable(dict(run.overrides)),
+                               "train": _train_summary(run.workdir), "export": export}
+    t1 = time.time()
+    eval_config = build_eval_config(run)
+    if eval_config is not None:
+        results["eval"] = _evaluate(eval_config, export, os.path.join(run.workdir, "eval"), log)
+    if run.prep:
+        from navimaster_jax.train.pipeline import evaluate_model, heldout_subset, load_samples
+
+        samples = heldout_subset(load_samples(config, run.prep["standin"], run.prep["heldout"]),
+                                 config.pipeline.eval.num_samples, config.seed)
+        results["heldout"] = evaluate_model(config, export, samples, os.path.join(run.workdir, "eval", "heldout.json"),
+                                            log)
+    results["seconds"] = {"train": round(t_train, 2), "eval": round(time.time() - t1, 2)}
+    _write_json(os.path.join(run.workdir, RESULTS), results)
+    log(f"[sweep] {run.variant}/seed_{run.seed}: done ({t_train:.0f}s train, {time.time() - t1:.0f}s eval)")
+    return results
+
+
+def _evaluate(eval_config: ml_collections.ConfigDict, export: str, out_dir: str,
+              log: Callable[[str], None]) -> dict[str, Any]:
+    from navimaster_jax.eval.agents import make_agent
+    from navimaster_jax.eval.runner import evaluate
+
+    p = eval_config.policy
+    agent = make_agent(export, seed=int(eval_config.seed), dtype=str(p.dtype),
+                       policy_kwargs={"batch_size": int(p.batch_size), "max_new_tokens": int(p.max_new_tokens),
+                                      "greedy": bool(p.greedy), "temperature": float(p.temperature),
+                                      "top_p": float(p.top_p)})
+    return evaluate(eval_config, agent, out_dir, progress=False, log=log)
+
+
+def _spawn(run: RunSpec, env: Mapping[str, str]) -> tuple[subprocess.Popen, Any]:
+    os.makedirs(run.workdir, exist_ok=True)
+    spec_path = os.path.join(run.workdir, "sweep_run.json")
+    _write_json(spec_path, dataclasses.asdict(run))
+    logf = open(os.path.join(run.workdir, "sweep.log"), "a")
+    proc = subprocess.Popen([sys.executable, "-m", "navimaster_jax.sweeps.runner", spec_path],
+                            stdout=logf, stderr=subprocess.STDOUT, env=dict(env))
+    return proc, logf
+
+
+def enable_compile_cache(path: str) -> None:
+    """Persistent XLA compilation cache, so variants with the same shapes compile once."""
+    import jax
+
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def run_sweep(runs: Sequence[RunSpec], *, jobs: int = 1, compile_cache: str | None = None,
+              log: Callable[[str], None] = print) -> dict[str, list[str]]:
+    """Runs the planned runs, skipping finished ones; N at a time in subprocesses when jobs > 1.
+
+    Args:
+      runs: from `plan`.
+      jobs: parallel runs (1 = in this process).
+      compile_cache: persistent XLA compilation cache directory (None = off).
+      log: progress lines.
+
+    Returns:
+      {"skipped": [...], "ran": [...]} as "variant/seed_k".
+
+    Raises:
+      SweepRunError: after every run was tried, naming the runs that failed and their logs.
+    """
+    if jobs < 1:
+        raise SweepError(f"--jobs must be ≥ 1, got {jobs}")
+    if runs:
+        os.makedirs(os.path.dirname(os.path.dirname(runs[0].workdir)), exist_ok=True)
+        sweep_dir = os.path.dirname(os.path.dirname(runs[0].workdir))
+        variants = {r.variant: spec_mod.jsonable(dict(r.overrides)) for r in runs}
+        _write_json(os.path.join(sweep_dir, "sweep.json"),
+                    {"sweep": runs[0].sweep, "config": runs[0].config, "seeds": sorted({r.seed for r in runs}),
+                     "set": spec_mod.jsonable(dict(runs[0].set_overrides)),
+                     "variants": [{"name": n, "overrides": o} for n, o in variants.items()]})
+    skipped = [_label(r) for r in runs if read_results(r.workdir) is not None]
+    pending = [r for r in runs if read_results(r.workdir) is None]
+    for name in skipped:
+        log(f"[sweep] {name}: finished earlier, skipped")
+    if compile_cache:
+        enable_compile_cache(compile_cache)
+    # Shared preparation first and serially: parallel runs must not write the same directories.
+    prepared = []
+    for r in pending:
+        prepared.append(prepare_shared(r, log))
+    failed: list[str] = []
+    if jobs == 1:
+        for r in prepared:
+            try:
+                run_one(r, log)
+            except Exception:  # one broken variant must not cost the others: report at the end
+                log(f"[sweep] {_label(r)}: FAILED\n{traceback.format_exc()}")
+                failed.append(f"{_label(r)} (see the traceback above)")
+    else:
+        env = dict(os.environ)
+        if compile_cache:
+            env.update(JAX_COMPILATION_CACHE_DIR=compile_cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+                       JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+        queue, active = list(prepared), []
+        while queue or active:
+            while queue and len(active) < jobs:
+                r = queue.pop(0)
+                log(f"[sweep] {_label(r)}: started (log {os.path.join(r.workdir, 'sweep.log')})")
+                active.append((r, *_spawn(r, env)))
+            time.sleep(0.5)
+            for item in list(active):
+                r, proc, logf = item
+                if proc.poll() is None:
+                    continue
+                logf.close()
+                active.remove(item)
+                if proc.returncode != 0 or read_results(r.workdir) is None:
+                    failed.append(f"{_label(r)} (exit {proc.returncode}, log {os.path.join(r.workdir, 'sweep.log')})")
+                    log(f"[sweep] {_label(r)}: FAILED (exit {proc.returncode})")
+                else:
+                    log(f"[sweep] {_label(r)}: done")
+    if failed:
+        raise SweepRunError("runs failed: " + "; ".join(failed))
+    return {"skipped": skipped, "ran": [_label(r) for r in prepared]}
+
+
+def _label(run: RunSpec) -> str:
+    return f"{run.variant}/seed_{run.seed}"
+
+
+def _main(argv: Sequence[str]) -> int:
+    """Subprocess entry: run the RunSpec stored in argv[1]."""
+    if len(argv) != 2:
+        print("usage: python -m navimaster_jax.sweeps.runner SPEC.json", file=sys.stderr)
+        return 2
+    with open(argv[1]) as f:
+        run = RunSpec(**json.load(f))
+    run_one(run)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main(sys.argv))

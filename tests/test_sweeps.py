@@ -1,0 +1,303 @@
+"""Sweeps: definitions → overrides, a two-variant sweep end to end on the tiny preset (train, eval, skip on
+rerun, resume of an unfinished run, report tables and PNGs), clear errors before any run, subprocess jobs.
+
+One in-process sweep (two variants × two GRPO steps, tiny eval) is shared by the end-to-end tests; a
+persistent compilation cache scoped to this module lets the second variant reuse the first's compilations.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import ml_collections
+import pytest
+
+from navimaster_jax.models.standin import write_standin
+from navimaster_jax.sweeps import (
+    SweepError,
+    SweepRunError,
+    aggregate,
+    apply_overrides,
+    build_report,
+    expand,
+    flatten_results,
+    load_module,
+    parse_assignment,
+    plan,
+    run_sweep,
+)
+from navimaster_jax.sweeps import report as report_mod
+from navimaster_jax.sweeps import runner as runner_mod
+from navimaster_jax.sweeps.spec import split_config_arg
+from navimaster_jax.train.logger import read_metrics
+from navimaster_jax.train.toy import write_toy_dataset
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SWEEPS = os.path.join(ROOT, "configs", "sweeps.py")
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+EVAL_SET = {"suites": "affordance_sim"}
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    from jax._src import compilation_cache as cc
+
+    d = str(tmp_path_factory.mktemp("jaxcache"))
+    old = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs,
+           jax.config.jax_persistent_cache_min_entry_size_bytes)
+    runner_mod.enable_compile_cache(d)
+    cc.reset_cache()
+    yield d
+    jax.config.update("jax_compilation_cache_dir", old[0])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", old[1])
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", old[2])
+    cc.reset_cache()
+
+
+@pytest.fixture(scope="module")
+def assets(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sweep_assets")
+    model = write_standin(str(root / "model"), preset="tiny", seed=0)
+    data = write_toy_dataset(str(root / "data"), n_embodied=4, n_gui=2)
+    return {"model_path": model, "data.dataset_dirs": data}
+
+
+@pytest.fixture(scope="module")
+def tiny_sweep(assets, cache_dir, tmp_path_factory):
+    root = str(tmp_path_factory.mktemp("sweep_root"))
+    # One eval suite (one image shape to compile) keeps the module inside its time budget.
+    runs = plan(f"{SWEEPS}:tiny", "smoke", root, set_overrides=assets, eval_set=EVAL_SET)
+    out = run_sweep(runs, jobs=1)
+    return root, runs, out
+
+
+# ---- definitions and overrides --------------------------------------------------------------------------
+
+
+def test_sweep_definitions_expand_to_paper_values_scaled():
+    module = load_module(SWEEPS)
+    # Stand-in: the paper's pixel thresholds at the stand-in's ratio 70 / 200.
+    got = {v.name: dict(v.overrides) for v in expand(module, "theta_d", "")}
+    assert got == {f"theta_d_{px}": {"reward.theta_d": px * 0.35} for px in (100, 200, 300, 400)}
+    assert [dict(v.overrides) for v in expand(module, "theta_d", "paper")] == [
+        {"reward.theta_d": float(px)} for px in (100, 200, 300, 400)]
+    sparse = {v.name: dict(v.overrides) for v in expand(module, "reward_mode", "")}["sparse"]
+    assert sparse == {"reward.variant": "sparse", "reward.sparse_radius": 7.0}
+    assert [dict(v.overrides) for v in expand(module, "theta_h")] == [
+        {"reward.theta_h": -1.0}, {"reward.theta_h": 0.1}, {"reward.theta_h": 1.0}, {"reward.theta_h": 10.0}]
+    assert [v.overrides["data.mix_ratio"] for v in expand(module, "data_ratio")] == ["0:10", "1:9", "3:7", "5:5"]
+    assert [v.overrides["reward.lambdas"] for v in expand(module, "reward_components")] == [
+        (0.1, 1.0, 1.0), (0.0, 1.0, 1.0), (0.1, 0.0, 1.0)]
+    assert {v.name: v.overrides["data.stages"] for v in expand(module, "data_usage")} == {
+        "mix": "mix", "gui_then_embodied": "gui_then_embodied", "embodied_then_gui": "embodied_then_gui"}
+
+
+@pytest.mark.parametrize("sweep", ["theta_d", "theta_h", "lambdas", "reward_mode", "threshold", "data_ratio",
+                                   "data_usage", "domains", "reward_components"])
+def test_every_shipped_sweep_validates_on_the_standin(sweep, tmp_path):
+    runs = plan(SWEEPS, sweep, str(tmp_path), seeds=2)
+    assert len({r.workdir for r in runs}) == len(runs) and {r.seed for r in runs} == {0, 1}
+    for r in runs:  # each variant's built config carries exactly its overrides
+        cfg = runner_mod.build_config(r)
+        for key, value in r.overrides.items():
+            node = cfg
+            for part in key.split("."):
+                node = node[part]
+            assert node == value, (r.variant, key)
+        assert cfg.seed == r.seed  # base seed 0 + k
+    assert not os.listdir(tmp_path)  # planning runs nothing
+
+
+def test_apply_overrides_copies_and_refuses_unknown_fields():
+    base = ml_collections.ConfigDict({"reward": {"theta_d": 200.0, "lambdas": (0.1, 1.0, 1.0)}, "seed": 0})
+    out = apply_overrides(base, {"reward.theta_d": 70.0, "reward.lambdas": [0.0, 1.0, 1.0]})
+    assert out.reward.theta_d == 70.0 and out.reward.lambdas == (0.0, 1.0, 1.0)
+    assert base.reward.theta_d == 200.0  # the input is untouched
+    with pytest.raises(SweepError, match=r"variant 'v': unknown config field 'reward.theta_dd'.*theta_d"):
+        apply_overrides(base, {"reward.theta_dd": 1.0}, where="variant 'v'")
+    with pytest.raises(SweepError, match=r"unknown config field 'rewards.theta_d' \(no block 'rewards'"):
+        apply_overrides(base, {"rewards.theta_d": 1.0})
+    with pytest.raises(SweepError, match=r"config field 'reward\.theta_d'"):
+        apply_overrides(base, {"reward.theta_d": "far"})  # ConfigDict keeps field types
+
+
+def test_expand_rejects_bad_definitions(tmp_path):
+    path = tmp_path / "defs.py"
+    path.write_text(
+        "def get_config(arg=''):\n    return None\n"
+        "def sweep_dup(add):\n    add(name='a', x=1)\n    add(name='a', x=2)\n"
+        "def sweep_slash(add):\n    add(name='a/b', x=1)\n"
+        "def sweep_empty(add):\n    pass\n"
+        "def sweep_key(add):\n    add(name='a', **{'x..y': 1})\n")
+    module = load_module(str(path))
+    for sweep, msg in (("dup", "duplicate variant name 'a'"), ("slash", "directory-safe"),
+                       ("empty", "added no variant"), ("key", "not a dotted field name"),
+                       ("nope", r"no sweep_nope\(add\).*'dup', 'empty', 'key', 'slash'")):
+        with pytest.raises(SweepError, match=msg):
+            expand(module, sweep)
+    with pytest.raises(SweepError, match="config file not found"):
+        load_module(str(tmp_path / "missing.py"))
+
+
+def test_cli_helpers():
+    assert parse_assignment("reward.theta_d=100") == ("reward.theta_d", 100)
+    assert parse_assignment("reward.lambdas=(0, 1, 1)") == ("reward.lambdas", (0, 1, 1))
+    assert parse_assignment("model_path=/tmp/m") == ("model_path", "/tmp/m")
+    with pytest.raises(SweepError, match="FIELD=VALUE"):
+        parse_assignment("model_path")
+    assert split_config_arg("configs/sweeps.py:tiny") == ("configs/sweeps.py", "tiny")
+    assert split_config_arg("configs/sweeps.py") == ("configs/sweeps.py", "")
+
+
+def test_unknown_field_fails_before_any_run(tmp_path, monkeypatch):
+    path = tmp_path / "bad.py"
+    path.write_text(
+        f"import importlib.util\n"
+        f"spec = importlib.util.spec_from_file_location('tiny', {os.path.join(ROOT, 'configs', 'tiny.py')!r})\n"
+        f"tiny = importlib.util.module_from_spec(spec)\nspec.loader.exec_module(tiny)\n"
+        f"def get_config(arg=''):\n    return tiny.get_config()\n"
+        f"def sweep_bad(add):\n    add(name='ok', **{{'reward.theta_d': 100.0}})\n"
+        f"    add(name='typo', **{{'reward.theta_dd': 100.0}})\n"
+        f"def sweep_badvalue(add):\n    add(name='zero_h', **{{'reward.theta_h': 0.0}})\n")
+    called = []
+    monkeypatch.setattr("navimaster_jax.train.loop.train_and_evaluate", lambda *a: called.append(a))
+    root = tmp_path / "root"
+    with pytest.raises(SweepError, match=r"sweep 'bad', variant 'typo': unknown config field 'reward.theta_dd'"):
+        plan(str(path), "bad", str(root))
+    with pytest.raises(SweepError, match=r"variant 'zero_h': config.reward: .*theta_h"):
+        plan(str(path), "badvalue", str(root))
+    assert not called and not root.exists()
+    # The CLI: one line naming the field, non-zero exit, nothing created.
+    proc = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "sweep.py"), f"--config={path}",
+                           "--sweep=bad", f"--root={root}"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert "error: sweep 'bad', variant 'typo': unknown config field 'reward.theta_dd'" in proc.stderr
+    assert not root.exists()
+
+
+# ---- report pieces ---------------------------------------------------------------------------------------
+
+
+def test_flatten_and_aggregate_by_hand():
+    res = {"train": {"reward/total": 0.5, "step": 2, "logged_steps": 2},
+           "eval": {"agent": "x", "suites": ["gui_sim"], "timing_s": {"gui_sim": 1.0},
+                    "gui_sim": {"n": 8, "navimaster": {"SR": 25.0, "GR": None, "n": 8, "alignment": {"missing": 0}},
+                                "ok": True}},
+           "heldout": {"mean_reward": 0.25, "seconds": 3.0}}
+    assert flatten_results(res) == {"train/reward/total": 0.5, "train/step": 2.0,
+                                    "eval/gui_sim/navimaster/SR": 25.0, "heldout/mean_reward": 0.25}
+    rows = [{"variant": "a", "metrics": {"m": 1.0}}, {"variant": "a", "metrics": {"m": 3.0}},
+            {"variant": "b", "metrics": {"m": 2.0}}]
+    variants, metrics, table = aggregate(rows)
+    assert variants == ["a", "b"] and metrics == ["m"]
+    assert table["a"]["m"] == {"mean": 2.0, "std": pytest.approx(2 ** 0.5), "min": 1.0, "max": 3.0, "n": 2}
+    assert table["b"]["m"]["std"] == 0.0 and table["b"]["m"]["n"] == 1
+
+
+def test_plot_axis_of_sweeps():
+    ratio = {f"r{g}": {"data.mix_ratio": f"{g}:{10 - g}"} for g in (0, 1, 3, 5)}
+    assert report_mod.axis_of(ratio, list(ratio)) == ("data.mix_ratio", [0.0, 0.1, 0.3, 0.5])
+    theta = {"a": {"reward.theta_d": 35.0}, "b": {"reward.theta_d": 70.0}}
+    assert report_mod.axis_of(theta, ["a", "b"]) == ("reward.theta_d", [35.0, 70.0])
+    gate = {"off": {"reward.theta_h": -1.0}, "on": {"reward.theta_h": 1.0}}
+    assert report_mod.axis_of(gate, ["off", "on"]) is None  # "off" is no point on a metre axis
+    modes = {"dense": {"reward.variant": "dense"}, "sparse": {"reward.variant": "sparse"}}
+    assert report_mod.axis_of(modes, ["dense", "sparse"]) is None
+
+
+# ---- end to end on the tiny preset ----------------------------------------------------------------------
+
+
+def test_tiny_sweep_end_to_end(tiny_sweep):
+    root, runs, out = tiny_sweep
+    assert out == {"skipped": [], "ran": ["theta_d_100/seed_0", "theta_d_200/seed_0"]}
+    for run, theta in zip(runs, (100.0, 200.0)):  # configs/tiny.py keeps θd = 200: scale 1
+        assert run.workdir == os.path.join(root, "smoke", run.variant, "seed_0")
+        cfg = json.load(open(os.path.join(run.workdir, "config.json")))
+        assert cfg["reward"]["theta_d"] == theta and cfg["model_path"] == runs[0].set_overrides["model_path"]
+        res = json.load(open(os.path.join(run.workdir, "results.json")))
+        assert res["overrides"] == {"reward.theta_d": theta} and res["variant"] == run.variant
+        assert [r["step"] for r in read_metrics(run.workdir)] == [1, 2] and res["train"]["step"] == 2
+        assert res["eval"]["suites"] == ["affordance_sim"] and "SR" in res["eval"]["affordance_sim"]
+        assert os.path.isfile(os.path.join(run.workdir, "eval", "results.json"))
+        assert os.path.isfile(os.path.join(run.workdir, "export", "config.json"))
+    meta = json.load(open(os.path.join(root, "smoke", "sweep.json")))
+    assert [v["name"] for v in meta["variants"]] == ["theta_d_100", "theta_d_200"]
+
+
+def test_rerun_skips_finished_and_resumes_unfinished(tiny_sweep, assets, monkeypatch):
+    root, runs, _ = tiny_sweep
+    calls = []
+    real = runner_mod.run_one
+
+    def counting(run, log=print):
+        calls.append(run.variant)
+        return real(run, log)
+
+    monkeypatch.setattr(runner_mod, "run_one", counting)
+    again = plan(f"{SWEEPS}:tiny", "smoke", root, set_overrides=assets, eval_set=EVAL_SET)
+    assert run_sweep(again, jobs=1) == {"skipped": ["theta_d_100/seed_0", "theta_d_200/seed_0"], "ran": []}
+    assert calls == []
+    # An unfinished run (no results.json: killed during eval) runs again; the trainer resumes from its
+    # final checkpoint, so no step is redone and metrics.jsonl keeps one line per step.
+    target = runs[1].workdir
+    before = read_metrics(target)
+    os.remove(os.path.join(target, "results.json"))
+    assert run_sweep(again, jobs=1) == {"skipped": ["theta_d_100/seed_0"], "ran": ["theta_d_200/seed_0"]}
+    assert calls == ["theta_d_200"]
+    # Rows equal to the timing fields: no step was trained again (a redone step has other timings).
+    assert read_metrics(target) == before and [r["step"] for r in before] == [1, 2]
+    assert json.load(open(os.path.join(target, "results.json")))["train"]["step"] == 2
+    # A changed definition must not reuse the finished run of the old one.
+    with open(os.path.join(target, "results.json")) as f:
+        res = json.load(f)
+    res["overrides"] = {"reward.theta_d": 123.0}
+    with open(os.path.join(target, "results.json"), "w") as f:
+        json.dump(res, f)
+    with pytest.raises(SweepError, match="holds a finished run with overrides"):
+        plan(f"{SWEEPS}:tiny", "smoke", root, set_overrides=assets)
+    res["overrides"] = {"reward.theta_d": 200.0}
+    with open(os.path.join(target, "results.json"), "w") as f:
+        json.dump(res, f)
+
+
+def test_report_lists_both_variants(tiny_sweep, tmp_path):
+    root, _, _ = tiny_sweep
+    out = build_report(root, str(tmp_path / "report"))
+    s = out["sweeps"]["smoke"]
+    assert s["variants"] == ["theta_d_100", "theta_d_200"]
+    with open(s["csv"]) as f:
+        rows = list(csv.DictReader(f))
+    assert [r["variant"] for r in rows] == ["theta_d_100", "theta_d_200"]
+    assert all(r["train/step_mean"] == "2" and r["train/step_n"] == "1" for r in rows)
+    assert "eval/affordance_sim/SR_mean" in rows[0]
+    md = open(s["md"]).read()
+    assert "| theta_d_100 | reward.theta_d=100 |" in md and "| theta_d_200 | reward.theta_d=200 |" in md
+    assert "eval/affordance_sim/SR" in md and "train/reward/total" in md and "mean ± std" in md
+    names = sorted(os.path.basename(p) for p in s["png"])
+    assert names == ["smoke_reward_curves.png", "smoke_vs_theta_d.png"]
+    for p in s["png"]:
+        with open(p, "rb") as f:
+            head = f.read(8)
+        assert head == PNG_MAGIC and os.path.getsize(p) > 1000
+    assert "## smoke" in open(out["report_md"]).read()
+    with pytest.raises(ValueError, match="no finished run"):
+        build_report(str(tmp_path / "report"))
+
+
+def test_parallel_jobs_report_failed_runs_with_their_logs(assets, tmp_path):
+    # Two subprocess runs whose model directory does not exist: both are started, both fail, and the
+    # error names each run and its log (which holds the trainer's message).
+    bad = dict(assets, model_path=str(tmp_path / "no_model"))
+    runs = plan(f"{SWEEPS}:tiny", "smoke", str(tmp_path / "root"), set_overrides=bad, eval_config="none")
+    with pytest.raises(SweepRunError) as err:
+        run_sweep(runs, jobs=2)
+    for r in runs:
+        assert f"{r.variant}/seed_0 (exit 1, log {r.workdir}/sweep.log)" in str(err.value)
+        assert "model directory not found" in open(os.path.join(r.workdir, "sweep.log")).read()
+        assert not os.path.exists(os.path.join(r.workdir, "results.json"))

@@ -14,8 +14,8 @@ A run whose results.json exists is skipped; an interrupted one is simply run aga
 resumes from its checkpoints in the workdir. Seed k sets `config.seed = base seed + k`.
 Every variant's config is built and validated (train.config.validate) before the first run starts, so
 an unknown field or a bad value fails at once, naming the sweep and the variant.
-With `jobs > 1` runs go to that many subprocesses (`python -m navimaster_jax.sweeps.runner SPEC.json`),
-each logging to its workdir's sweep.log; with `jobs = 1` they run in this process.
+With `jobs > 1` runs go to that many subprocesses (sweeps/worker.py), each logging to its workdir's
+sweep.log; with `jobs = 1` they run in this process.
 """
 
 from __future__ import annotations
@@ -24,8 +24,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import subprocess
-import sys
 import time
 import traceback
 from collections.abc import Callable, Mapping, Sequence
@@ -157,6 +155,10 @@ def plan(config: str, sweep: str, root: str, *, seeds: int = 1, set_overrides: M
         raise SweepError(f"--seeds must be ≥ 1, got {seeds}")
     path, arg = spec_mod.split_config_arg(config)
     variants = spec_mod.expand(spec_mod.load_module(path), sweep, arg)
+    # Absolute paths: subprocess runs and later resumes need not start in the same directory.
+    config = _absolute(config)
+    if eval_config and eval_config != "none":
+        eval_config = _absolute(eval_config)
     runs = [RunSpec(config=config, sweep=sweep, variant=v.name, seed=k, overrides=dict(v.overrides),
                     set_overrides=dict(set_overrides or {}), eval_config=eval_config, eval_set=dict(eval_set or {}),
                     workdir=os.path.join(os.path.abspath(root), sweep, v.name, f"seed_{k}"))
@@ -173,6 +175,11 @@ def plan(config: str, sweep: str, root: str, *, seeds: int = 1, set_overrides: M
     return runs
 
 
+def _absolute(config: str) -> str:
+    path, arg = spec_mod.split_config_arg(config)
+    return os.path.abspath(path) + (f":{arg}" if arg else "")
+
+
 def read_results(workdir: str) -> dict[str, Any] | None:
     """The run's results.json, or None when the run has not finished."""
     path = os.path.join(workdir, RESULTS)
@@ -182,7 +189,8 @@ def read_results(workdir: str) -> dict[str, Any] | None:
         return json.load(f)
 
 
-def _write_json(path: str, obj: Any) -> None:
+def write_json(path: str, obj: Any) -> None:
+    """Writes JSON atomically (temp file + rename)."""
     os.makedirs(os.path.dirname(path), exist_ok=True)
     with open(path + ".tmp", "w") as f:
         json.dump(obj, f, indent=2, sort_keys=True, default=str)
@@ -267,7 +275,7 @@ def run_one(run: RunSpec, log: Callable[[str], None] = print) -> dict[str, Any]:
         results["heldout"] = evaluate_model(config, export, samples, os.path.join(run.workdir, "eval", "heldout.json"),
                                             log)
     results["seconds"] = {"train": round(t_train, 2), "eval": round(time.time() - t1, 2)}
-    _write_json(os.path.join(run.workdir, RESULTS), results)
+    write_json(os.path.join(run.workdir, RESULTS), results)
     log(f"[sweep] {run.variant}/seed_{run.seed}: done ({t_train:.0f}s train, {time.time() - t1:.0f}s eval)")
     return results
 
@@ -283,16 +291,6 @@ def _evaluate(eval_config: ml_collections.ConfigDict, export: str, out_dir: str,
                                       "greedy": bool(p.greedy), "temperature": float(p.temperature),
                                       "top_p": float(p.top_p)})
     return evaluate(eval_config, agent, out_dir, progress=False, log=log)
-
-
-def _spawn(run: RunSpec, env: Mapping[str, str]) -> tuple[subprocess.Popen, Any]:
-    os.makedirs(run.workdir, exist_ok=True)
-    spec_path = os.path.join(run.workdir, "sweep_run.json")
-    _write_json(spec_path, dataclasses.asdict(run))
-    logf = open(os.path.join(run.workdir, "sweep.log"), "a")
-    proc = subprocess.Popen([sys.executable, "-m", "navimaster_jax.sweeps.runner", spec_path],
-                            stdout=logf, stderr=subprocess.STDOUT, env=dict(env))
-    return proc, logf
 
 
 def enable_compile_cache(path: str) -> None:
@@ -327,11 +325,11 @@ def run_sweep(runs: Sequence[RunSpec], *, jobs: int = 1, compile_cache: str | No
         os.makedirs(os.path.dirname(os.path.dirname(runs[0].workdir)), exist_ok=True)
         sweep_dir = os.path.dirname(os.path.dirname(runs[0].workdir))
         variants = {r.variant: spec_mod.jsonable(dict(r.overrides)) for r in runs}
-        _write_json(os.path.join(sweep_dir, "sweep.json"),
+        write_json(os.path.join(sweep_dir, "sweep.json"),
                     {"sweep": runs[0].sweep, "config": runs[0].config, "seeds": sorted({r.seed for r in runs}),
                      "set": spec_mod.jsonable(dict(runs[0].set_overrides)),
                      "variants": [{"name": n, "overrides": o} for n, o in variants.items()]})
-    skipped = [_label(r) for r in runs if read_results(r.workdir) is not None]
+    skipped = [label(r) for r in runs if read_results(r.workdir) is not None]
     pending = [r for r in runs if read_results(r.workdir) is None]
     for name in skipped:
         log(f"[sweep] {name}: finished earlier, skipped")
@@ -347,50 +345,17 @@ def run_sweep(runs: Sequence[RunSpec], *, jobs: int = 1, compile_cache: str | No
             try:
                 run_one(r, log)
             except Exception:  # one broken variant must not cost the others: report at the end
-                log(f"[sweep] {_label(r)}: FAILED\n{traceback.format_exc()}")
-                failed.append(f"{_label(r)} (see the traceback above)")
+                log(f"[sweep] {label(r)}: FAILED\n{traceback.format_exc()}")
+                failed.append(f"{label(r)} (see the traceback above)")
     else:
-        env = dict(os.environ)
-        if compile_cache:
-            env.update(JAX_COMPILATION_CACHE_DIR=compile_cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-                       JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
-        queue, active = list(prepared), []
-        while queue or active:
-            while queue and len(active) < jobs:
-                r = queue.pop(0)
-                log(f"[sweep] {_label(r)}: started (log {os.path.join(r.workdir, 'sweep.log')})")
-                active.append((r, *_spawn(r, env)))
-            time.sleep(0.5)
-            for item in list(active):
-                r, proc, logf = item
-                if proc.poll() is None:
-                    continue
-                logf.close()
-                active.remove(item)
-                if proc.returncode != 0 or read_results(r.workdir) is None:
-                    failed.append(f"{_label(r)} (exit {proc.returncode}, log {os.path.join(r.workdir, 'sweep.log')})")
-                    log(f"[sweep] {_label(r)}: FAILED (exit {proc.returncode})")
-                else:
-                    log(f"[sweep] {_label(r)}: done")
+        from navimaster_jax.sweeps.worker import run_parallel
+
+        failed = run_parallel(prepared, jobs, compile_cache=compile_cache, log=log)
     if failed:
         raise SweepRunError("runs failed: " + "; ".join(failed))
-    return {"skipped": skipped, "ran": [_label(r) for r in prepared]}
+    return {"skipped": skipped, "ran": [label(r) for r in prepared]}
 
 
-def _label(run: RunSpec) -> str:
+def label(run: RunSpec) -> str:
+    """The run's name in logs and summaries: "variant/seed_k"."""
     return f"{run.variant}/seed_{run.seed}"
-
-
-def _main(argv: Sequence[str]) -> int:
-    """Subprocess entry: run the RunSpec stored in argv[1]."""
-    if len(argv) != 2:
-        print("usage: python -m navimaster_jax.sweeps.runner SPEC.json", file=sys.stderr)
-        return 2
-    with open(argv[1]) as f:
-        run = RunSpec(**json.load(f))
-    run_one(run)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(_main(sys.argv))

@@ -53,7 +53,7 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     c.seed = 0
     c.dtype = "float32"
     c.param_dtype = "float32"
-    c.total_steps = 3 if tiny else 8 if quick else 150  # GRPO optimizer steps (1 prompt × G each)
+    c.total_steps = 3 if tiny else 8 if quick else 120  # GRPO optimizer steps (1 prompt × G each)
 
     c.pipeline = p = ml_collections.ConfigDict()
     p.enabled = True  # experiments/grpo.py dispatches to train.pipeline.run_standin
@@ -69,20 +69,24 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
                          {"gui_sim": 8, "embodied_objectnav": 3, "embodied_waypoints": 1,
                           "embodied_affordance": 8})
     p.heldout_seed_offset = 1000  # held-out seed = seed + offset: other GUI worlds, other scenes
+    p.thought_words = 3  # template thoughts cut to 3 words (0 = whole): short free text, learnable on CPU
     p.eval = ml_collections.ConfigDict()
     p.eval.num_samples = 4 if tiny else 8 if quick else 40  # held-out samples evaluated (0 = all)
     p.eval.batch_size = 4 if tiny else 8  # prompts per greedy sampler call
-    p.eval.max_new_tokens = 24 if tiny else 96  # greedy response budget (targets are ≈70 tokens)
+    p.eval.max_new_tokens = 24 if tiny else 48  # greedy response budget (answers are ≈30-40 tokens)
     p.eval.random_init = False  # also evaluate the random stand-in ("init" column)
 
     c.data.mix_ratio = "5:5"
     c.data.num_epochs = 3
-    c.data.max_prompt_length = 1024  # the GUI / navigation templates alone are ≈630 text + 136 image tokens
+    # The GUI / navigation templates alone are ≈630 text + ≈140 image tokens (≈770): 896 leaves room for
+    # one or two history steps (older ones are dropped, appendix E); affordance prompts (≈320) pad to 384.
+    c.data.max_prompt_length = 896
+    c.data.prompt_buckets = (384, 896)
 
     c.rollout.group_size = 5  # G as in the paper
     c.rollout.prompts_per_rollout = 1  # one prompt per step keeps ONE compiled shape per prompt kind
     c.rollout.temperature = 1.0
-    c.rollout.max_new_tokens = 16 if tiny else 96
+    c.rollout.max_new_tokens = 16 if tiny else 48  # SFT answers are ≈30-40 tokens
 
     c.reward.theta_d = THETA_D
     c.objective.beta = 0.0  # no reference forward on CPU; the SFT policy is the only anchor (clip ε = 0.2)
@@ -99,10 +103,13 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     c.log.progress_bar = not tiny
 
     c.sft.enabled = True  # warm start: answer format + coarse grounding before GRPO
-    c.sft.steps = 4 if tiny else 10 if quick else 100
-    c.sft.batch_size = 2 if tiny else 4
-    c.sft.learning_rate = 2e-3
-    c.sft.warmup_steps = 1 if tiny else 10
-    c.sft.max_target_length = 128
-    c.sft.log_every = 1 if tiny else 10
+    c.sft.steps = 4 if tiny else 10 if quick else 250
+    c.sft.batch_size = 2 if tiny else 8
+    c.sft.learning_rate = 3e-3
+    c.sft.warmup_steps = 1 if tiny else 5
+    c.sft.max_target_length = 128 if tiny else 80  # 3-word thought + answer + eos is ≤ ≈65 tokens
+    c.sft.log_every = 1 if tiny else 25
+    # The prompt runs as a stop-gradient prefill and only the ≈40 response slots are trained: ≈2.5× cheaper
+    # per step on ≈900-token prompts; measured 300 steps × 8 → held-out format 100 %, reward 0.38.
+    c.sft.prompt_gradient = False
     return c

@@ -97,6 +97,8 @@ def test_response_logprobs_equal_full_forward(tiny):
         return sft.response_logprobs(m, b), logits
 
     got, logits = (np.asarray(x) for x in both(state, tuple(b)))
+    frozen = jax.jit(lambda st, b: sft.response_logprobs(nnx.merge(graphdef, st), b, prompt_gradient=False))
+    np.testing.assert_allclose(np.asarray(frozen(state, tuple(b))), got, atol=2e-5)
     L = b.input_ids.shape[1] - 48
     logp = jax.nn.log_softmax(np.asarray(logits, np.float32)[:, L - 1:-1], -1)
     ref = np.take_along_axis(np.asarray(logp), b.responses[..., None], -1)[..., 0] * b.response_mask
@@ -105,7 +107,7 @@ def test_response_logprobs_equal_full_forward(tiny):
 
 
 def test_sft_lowers_loss_and_raises_target_logprob(tiny):
-    path, model, cfg, enc = tiny
+    _, model, cfg, enc = tiny
     samples = [_sample(i, point=(20.0 + 5 * i, 30.0)) for i in range(4)]
     c = sft.SFTConfig(steps=6, batch_size=4, learning_rate=3e-3, warmup_steps=1, max_target_length=48)
     ex = sft.encode_examples(enc, samples, 48)
@@ -169,3 +171,18 @@ def test_empty_training_set(tiny):
     _, model, cfg, enc = tiny
     with pytest.raises(ValueError, match="no training samples"):
         sft.train_sft(model, cfg, enc, [], sft.SFTConfig())
+
+
+def test_prompt_frozen_sft_leaves_vision_tower_untouched(tiny):
+    _, model, cfg, enc = tiny
+    c = sft.SFTConfig(steps=2, batch_size=2, warmup_steps=1, max_target_length=48, prompt_gradient=False)
+    ex = sft.encode_examples(enc, [_sample(0), _sample(1)], 48)
+    batch = sft.make_batch(enc, cfg, ex, range(2), 48)
+    trainer = sft.SFTTrainer(model, c)
+    before = trainer.evaluate(batch)["loss"]
+    for _ in range(2):
+        trainer.step(batch)
+    assert trainer.evaluate(batch)["loss"] < before
+    vis0 = jax.tree.leaves(nnx.state(model.visual, nnx.Param))
+    vis1 = jax.tree.leaves(nnx.state(trainer.model().visual, nnx.Param))
+    assert all(np.array_equal(a, b) for a, b in zip(vis0, vis1))  # no gradient reaches the image path

@@ -22,6 +22,7 @@ Every stage is skipped when its output exists, so a rerun after a crash continue
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -73,11 +74,28 @@ if "gui_sim" not in collect_mod.SOURCES:
 
 
 class PipelineThoughts(TemplateThoughtGenerator):
-    """Template thoughts, plus the prompt-template kind of embodied episodes in ``meta["task"]``.
+    """Template thoughts (optionally cut to their first ``max_words`` words), plus the prompt-template kind
+    of embodied episodes in ``meta["task"]``.
 
     The embodied sources label episodes "objectnav" / "waypoints" while samples.task_kind accepts only
-    "navigation" / "affordance"; the episode's own label is kept in ``meta["episode_task"]``.
+    "navigation" / "affordance"; the episode's own label is kept in ``meta["episode_task"]``. Short thoughts
+    are a CPU stand-in choice: a 1.9 M-parameter model learns the answer format within minutes only when
+    the free text before it is short.
+
+    Args:
+      seed: phrasing seed of the template generator.
+      max_words: keep the first N words of each thought; 0 keeps them whole.
     """
+
+    def __init__(self, seed: int = 0, max_words: int = 0):
+        super().__init__(seed)
+        if max_words < 0:
+            raise ValueError(f"config.pipeline.thought_words must be >= 0, got {max_words}")
+        self.max_words = int(max_words)
+
+    def generate(self, trajectory: Trajectory, step_index: int) -> str:
+        text = super().generate(trajectory, step_index)
+        return " ".join(text.split()[:self.max_words]) if self.max_words else text
 
     def iter_annotate(self, trajectories):
         for traj in super().iter_annotate(trajectories):
@@ -132,9 +150,9 @@ def _collect_config(pc: Any, sources: Any, seed: int) -> ml_collections.ConfigDi
     return c
 
 
-def _annotate(raw: str, out: str, seed: int) -> int:
+def _annotate(raw: str, out: str, seed: int, max_words: int) -> int:
     """Raw trajectories → trajectories with template thoughts, skipping those already written."""
-    gen = PipelineThoughts(seed)
+    gen = PipelineThoughts(seed, max_words)
     n = 0
     with DatasetWriter(out) as writer:
         done = writer.keys()
@@ -154,7 +172,7 @@ def ensure_datasets(config: Any, paths: Paths, log: Callable[[str], None] = prin
         raw, final = getattr(paths, f"raw_{split}"), getattr(paths, split)
         t0 = time.time()
         collect_mod.collect(_collect_config(pc, sources, seed), raw, progress=False)
-        out[split] = _annotate(raw, final, config.seed)
+        out[split] = _annotate(raw, final, config.seed, pc.thought_words)
         log(f"[data] {split}: {out[split]} new annotated trajectories in {time.time() - t0:.1f}s -> {final}")
     return out
 
@@ -168,14 +186,25 @@ def grpo_config(config: Any, model_path: str, train_dir: str) -> ml_collections.
     return c
 
 
+@functools.lru_cache(maxsize=4)
+def _encoder(model_path: str, buckets: tuple[int, ...]):
+    from navimaster_jax.models.tokenizer import PromptEncoder
+
+    return PromptEncoder.from_pretrained(model_path, buckets=buckets)
+
+
+def encoder_for(config: Any, model_path: str):
+    """The PromptEncoder of a model directory with the run's prompt buckets (cached)."""
+    return _encoder(model_path, tuple(int(b) for b in config.data.prompt_buckets))
+
+
 def load_samples(config: Any, model_path: str, dataset_dir: str) -> list[Sample]:
     """The samples of a dataset exactly as the GRPO loop builds them (history truncated), GUI first."""
-    from navimaster_jax.models.tokenizer import PromptEncoder
     from navimaster_jax.train.config import validate
     from navimaster_jax.train.rollout import load_pools
 
     cfg = validate(grpo_config(config, model_path, dataset_dir))
-    pools, _ = load_pools(cfg, PromptEncoder.from_pretrained(model_path))
+    pools, _ = load_pools(cfg, encoder_for(config, model_path))
     return pools["gui"] + pools["embodied"]
 
 
@@ -199,7 +228,6 @@ def ensure_sft(config: Any, paths: Paths, model_path: str, train: list[Sample],
                log: Callable[[str], None] = print) -> str:
     """SFT from ``model_path`` into ``paths.warm`` unless it exists; returns the model to start GRPO from."""
     from navimaster_jax.models.loading import load_pretrained
-    from navimaster_jax.models.tokenizer import PromptEncoder
     from navimaster_jax.train.sft import SFTConfig, train_sft
 
     if not config.sft.enabled:
@@ -210,7 +238,7 @@ def ensure_sft(config: Any, paths: Paths, model_path: str, train: list[Sample],
         return paths.warm
     cfg = SFTConfig.from_config(config.sft)
     model, mcfg = load_pretrained(model_path)
-    encoder = PromptEncoder.from_pretrained(model_path)
+    encoder = encoder_for(config, model_path)
     log(f"[sft] {cfg.steps} steps × {cfg.batch_size} sequences on {len(train)} samples")
     train_sft(model, mcfg, encoder, train, cfg, out_dir=paths.sft, source_dir=model_path, log=log)
     return paths.warm
@@ -220,7 +248,6 @@ def evaluate_model(config: Any, model_path: str, samples: list[Sample], cache: s
                    log: Callable[[str], None] = print) -> dict[str, float]:
     """Greedy held-out metrics of one model directory (cached as JSON when ``cache`` is given)."""
     from navimaster_jax.models.loading import load_pretrained
-    from navimaster_jax.models.tokenizer import PromptEncoder
     from navimaster_jax.train.heldout import evaluate, sampler_generate_fn
 
     if cache and os.path.isfile(cache):
@@ -232,7 +259,7 @@ def evaluate_model(config: Any, model_path: str, samples: list[Sample], cache: s
     ec = config.pipeline.eval
     t0 = time.time()
     model, mcfg = load_pretrained(model_path)
-    encoder = PromptEncoder.from_pretrained(model_path)
+    encoder = encoder_for(config, model_path)
     gen = sampler_generate_fn(model, mcfg, encoder, max_new_tokens=ec.max_new_tokens, batch_size=ec.batch_size)
     metrics, records = evaluate(samples, gen, reward_config(config), batch_size=ec.batch_size)
     metrics["seconds"] = time.time() - t0

@@ -158,18 +158,32 @@ def teacher_forced_batch(encoder: PromptEncoder, config: ModelConfig, prompts_: 
                               vision_inputs(grid, config.vision) if has_img else None, resp, rmask)
 
 
-def response_logprobs(model: nnx.Module, batch: TeacherForcedBatch | tuple) -> jax.Array:
+def response_logprobs(model: nnx.Module, batch: TeacherForcedBatch | tuple, *,
+                      prompt_gradient: bool = True) -> jax.Array:
     """log π(response token s | prompt, tokens < s), (B, T) float32, 0 where the response mask is 0.
 
     Differentiable. The lm head runs on chunks of LOGIT_CHUNK response positions under jax.checkpoint,
     so neither the forward nor the backward pass holds more than one (B, chunk, V) logits block.
+
+    With ``prompt_gradient=False`` the prompt (vision tower included) runs once as a KV-cache prefill under
+    stop_gradient and only the response slots are differentiated: the same values, ≈2.5× cheaper on
+    ~900-token prompts with ~60-token responses, but no gradient reaches the prompt's representations.
     """
     ids, mask, pos, pv, vision, resp, rmask = batch
     t = resp.shape[1]
     n = ids.shape[1] - t  # prompt bucket L
     emb = None if pv is None else model.visual(pv, vision)
-    h, _ = model.hidden_states(ids, pos, mask, emb)
-    h = h[:, n - 1:n - 1 + t]  # (B, T, D): slot L-1+s predicts response token s
+    if prompt_gradient:
+        h, _ = model.hidden_states(ids, pos, mask, emb)
+        h = h[:, n - 1:n - 1 + t]  # (B, T, D): slot L-1+s predicts response token s
+    else:
+        # Slots [0, L-1) are prefilled; the second pass starts at the last prompt token so that slot
+        # L-1 (which predicts response token 0) is differentiated too.
+        cache = model.init_cache(ids.shape[0], ids.shape[1])
+        _, cache = model.hidden_states(ids[:, :n - 1], pos[:, :, :n - 1], mask, emb, cache, 0)
+        cache = jax.lax.stop_gradient(cache)
+        h, _ = model.hidden_states(ids[:, n - 1:], pos[:, :, n - 1:], mask, None, cache, n - 1)
+        h = h[:, :t]  # (B, T, D)
     w = model.lm_head_weight()  # (D, V)
 
     @jax.checkpoint
@@ -200,6 +214,8 @@ class SFTConfig:
       max_target_length: T, response slots (the longest target, eos included, must fit).
       seed: batch order.
       log_every: steps between metric lines.
+      prompt_gradient: differentiate through the prompt (and the vision tower); False trains only the
+        response slots over a stop-gradient prompt cache (response_logprobs), ≈2.5× cheaper on CPU.
     """
 
     steps: int = 200
@@ -211,6 +227,7 @@ class SFTConfig:
     max_target_length: int = 128
     seed: int = 0
     log_every: int = 10
+    prompt_gradient: bool = True
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "max_target_length", "log_every"):
@@ -243,9 +260,10 @@ def make_optimizer(cfg: SFTConfig) -> optax.GradientTransformation:
                        optax.adamw(sched, weight_decay=cfg.weight_decay))
 
 
-def sft_loss(model: nnx.Module, batch: TeacherForcedBatch | tuple) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """Token-mean cross-entropy over response tokens, and its metrics (loss, token accuracy proxy)."""
-    logp = response_logprobs(model, batch)  # (B, T)
+def sft_loss(model: nnx.Module, batch: TeacherForcedBatch | tuple, *,
+             prompt_gradient: bool = True) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Token-mean cross-entropy over response tokens, and its metrics (loss, mean target log-prob)."""
+    logp = response_logprobs(model, batch, prompt_gradient=prompt_gradient)  # (B, T)
     m = batch[6].astype(jnp.float32)
     n_tok = jnp.maximum(m.sum(), 1.0)
     loss = -(logp * m).sum() / n_tok
@@ -266,13 +284,14 @@ class SFTTrainer:
         self.params = jax.tree.map(jnp.copy, params)
         self.tx = make_optimizer(cfg)
         self.opt_state = self.tx.init(self.params)
+        self.prompt_gradient = cfg.prompt_gradient
         self.step_count = 0
         self.trace_count = 0
         self._step = jax.jit(self._step_impl, donate_argnums=(0, 1))
         self._eval = jax.jit(self._eval_impl)
 
     def _loss(self, params, rest, batch):
-        return sft_loss(nnx.merge(self.graphdef, params, rest), batch)
+        return sft_loss(nnx.merge(self.graphdef, params, rest), batch, prompt_gradient=self.prompt_gradient)
 
     def _step_impl(self, params, opt_state, rest, batch):
         self.trace_count += 1

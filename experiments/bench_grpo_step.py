@@ -1,0 +1,244 @@
+r"""One GRPO step, our JAX trainer vs the same step written with transformers + PyTorch, on the stand-in.
+
+  python experiments/bench_grpo_step.py --json=runs/bench/bench_grpo_step.json
+
+Setting: the ``standin`` preset (written to a temp dir), ONE prompt (the affordance template, ≈250 text
+tokens) with a 224×224 image (64 image tokens), G = 5 rollouts of 64 new tokens at temperature 1, the
+paper's objective (clip ε = 0.2, k3 KL to the frozen reference with β = 0.01, token mean), AdamW, grad
+clip 1.0, float32. A step is: rollout → reward → log-probs (π_ref by teacher forcing; π_old is the
+sampler's own) → update (forward + backward + AdamW).
+
+* ours: the GRPO loop's own step (``train.loop``'s run object: RolloutEngine + Updater, the phase
+  timers it logs as time/rollout_s, time/reward_s, time/logprobs_s, time/update_s), one-sample dataset.
+* torch: written here: ``generate(do_sample=True, top_k=0, num_return_sequences=5, min_new_tokens=64,
+  max_new_tokens=64, output_logits=True)`` (π_old from its logits), the reward in Python over
+  ``parse_response`` (the paper's dense formula), a no-grad reference forward, then the loss, backward,
+  ``clip_grad_norm_`` and ``torch.optim.AdamW``; ``torch.set_num_threads(2)``.
+
+Each side runs in its OWN subprocess (``--side=ours|torch``) so ``ru_maxrss`` is its own peak RSS.
+Seconds per step = median over ``--reps`` steps after ``--warmup`` steps (ours: compilation happens in
+the warm-up steps; its extra time is reported as ours_compile_s). The main invocation writes one flat JSON
+object: ours_s_per_step, torch_s_per_step, speedup, ours_peak_rss_mb, torch_peak_rss_mb, and the phase
+split ``{ours,torch}_{rollout,reward,logprobs,update}_s``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+from absl import app, flags
+
+_JSON = flags.DEFINE_string("json", None, "Write the flat result object here.")
+_SIDE = flags.DEFINE_enum("side", "both", ["both", "ours", "torch"], "Which side to run (subprocess use).")
+_MODEL = flags.DEFINE_string("model_dir", None, "Stand-in directory (default: write one to a temp dir).")
+_RESULT = flags.DEFINE_string("result", None, "Subprocess: write this side's JSON result here.")
+_REPS = flags.DEFINE_integer("reps", 3, "Timed steps per side.")
+_WARMUP = flags.DEFINE_integer("warmup", 2, "Untimed steps first (ours compiles here).")
+_NEW = flags.DEFINE_integer("new_tokens", 64, "New tokens per rollout.")
+_GROUP = flags.DEFINE_integer("group", 5, "Rollouts per prompt (G).")
+_THREADS = flags.DEFINE_integer("threads", 2, "torch threads (the spec: 2).")
+
+SIZE = 224
+THETA_D, LAMBDAS, BETA, CLIP, LR = 70.0, (0.1, 1.0, 1.0), 0.01, 0.2, 1e-6
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _sample():
+    import numpy as np
+
+    from navimaster_jax.actions import Action, ActionType, Domain
+    from navimaster_jax.data.trajectory import Step, Trajectory
+
+    image = np.random.default_rng(0).integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)
+    step = Step(image=image, action=Action(ActionType.MOVETO, point=(120.0, 150.0)), thought="free floor ahead")
+    return Trajectory("Point to the free space on the floor between the table and the sofa, close to the "
+                      "window.", Domain.EMBODIED, [step], "bench", "bench-0", {"task": "affordance"})
+
+
+def run_ours(model_dir: str, reps: int, warmup: int, new: int, group: int) -> dict:
+    """Steps of the GRPO loop on a one-sample dataset; phase times from the loop's own timers."""
+    from navimaster_jax.data.dataset import DatasetWriter
+    from navimaster_jax.train import loop
+    from navimaster_jax.train.config import default_config, validate
+
+    work = tempfile.mkdtemp(prefix="bench_grpo_ours_")
+    with DatasetWriter(os.path.join(work, "data")) as w:
+        w.append(_sample())
+    c = default_config()
+    c.model_path, c.data.dataset_dirs, c.data.mix_ratio = model_dir, os.path.join(work, "data"), "0:1"
+    c.dtype = c.param_dtype = "float32"
+    c.rollout.group_size, c.rollout.prompts_per_rollout, c.rollout.max_new_tokens = group, 1, new
+    c.train.prompts_per_update, c.train.micro_batch_size, c.train.remat = 1, group, False
+    c.reward.theta_d, c.objective.beta, c.optim.learning_rate, c.optim.schedule = THETA_D, BETA, LR, "constant"
+    c.total_steps, c.checkpoint.every_steps, c.log.progress_bar, c.log.text_every_steps = 1000, 0, False, 0
+    run = loop._Run(validate(c), os.path.join(work, "run"))
+    rows = []
+    for _ in range(warmup + reps):
+        t0 = time.perf_counter()
+        m = run.rollout_step()
+        rows.append({"total": time.perf_counter() - t0, "rollout": m["time/rollout_s"], "reward": m["time/reward_s"],
+                     "logprobs": m["time/logprobs_s"], "update": m["time/update_s"],
+                     "tokens": m["response/length_mean"] * group})
+    timed = rows[warmup:]
+    out = {f"{k}_s": statistics.median(r[k] for r in timed) for k in ("rollout", "reward", "logprobs", "update")}
+    out["s_per_step"] = statistics.median(r["total"] for r in timed)
+    out["compile_s"] = max(0.0, rows[0]["total"] - out["s_per_step"])
+    out["new_tokens_mean"] = statistics.mean(r["tokens"] for r in timed) / group
+    return out
+
+
+def _py_reward(text: str, gt_point: tuple[float, float], scale: tuple[float, float]) -> float:
+    """The dense reward of one moveto response in plain Python: λ1·R_F + λ2·R_T + λ3·R_G (no depth)."""
+    from navimaster_jax.actions import ActionType, ParseStatus, parse_response
+
+    p = parse_response(text)
+    if p.status != ParseStatus.OK:
+        return 0.0
+    r = LAMBDAS[0]
+    if p.action.type is ActionType.MOVETO:
+        x, y = p.action.point[0] / scale[0], p.action.point[1] / scale[1]
+        d = math.hypot(x - gt_point[0], y - gt_point[1])
+        inside = 0 <= x < SIZE and 0 <= y < SIZE
+        r += LAMBDAS[1] + (LAMBDAS[2] * (1 - d / THETA_D) if d < THETA_D and inside else 0.0)
+    return r
+
+
+def _resp_logp(model, batch, n_prompt: int):
+    """(G, T) teacher-forced log-probs of the responses: one forward over [prompt ; response]."""
+    seq, mask, pv, grid, resp = batch
+    logits = model(input_ids=seq, attention_mask=mask, pixel_values=pv, image_grid_thw=grid).logits
+    return logits[:, n_prompt - 1:-1].float().log_softmax(-1).gather(-1, resp[..., None])[..., 0]
+
+
+def run_torch(model_dir: str, reps: int, warmup: int, new: int, group: int, threads: int) -> dict:
+    """The same step with transformers + torch (module docstring)."""
+    import copy
+
+    import numpy as np
+    import torch
+    from transformers import Qwen2_5_VLForConditionalGeneration
+
+    from navimaster_jax.data.prompts import build_messages
+    from navimaster_jax.data.samples import samples_from_trajectory
+    from navimaster_jax.models.tokenizer import PromptEncoder
+    from navimaster_jax.train.sft import sample_messages
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    policy = Qwen2_5_VLForConditionalGeneration.from_pretrained(model_dir, dtype=torch.float32)
+    ref = copy.deepcopy(policy).eval()
+    for p in ref.parameters():
+        p.requires_grad_(False)
+    opt = torch.optim.AdamW(policy.parameters(), lr=LR, weight_decay=0.01)
+    enc = PromptEncoder.from_pretrained(model_dir)
+    (sample,) = samples_from_trajectory(_sample())
+    messages, cmap = sample_messages(sample, enc)
+    assert messages == build_messages(sample, scale=cmap.scale_xy, with_image=True)
+    p = enc.encode(messages)
+    ids = torch.tensor(p.input_ids[None], dtype=torch.long)
+    pv, grid = torch.tensor(p.pixel_values), torch.tensor(p.grid_thw)
+    n_prompt = ids.shape[1]
+    eos = list(enc.eos_token_ids)
+    rows = []
+    for _ in range(warmup + reps):
+        t0 = time.perf_counter()
+        policy.eval()
+        with torch.no_grad():
+            out = policy.generate(input_ids=ids, attention_mask=torch.ones_like(ids), pixel_values=pv,
+                                  image_grid_thw=grid, do_sample=True, temperature=1.0, top_k=0, top_p=1.0,
+                                  num_return_sequences=group, min_new_tokens=new, max_new_tokens=new,
+                                  output_logits=True, return_dict_in_generate=True, eos_token_id=eos,
+                                  pad_token_id=enc.pad_token_id)
+        seq = out.sequences  # (G, L + T)
+        resp = seq[:, n_prompt:]
+        old = torch.stack(out.logits, 1).float().log_softmax(-1).gather(-1, resp[..., None])[..., 0]  # (G, T)
+        t1 = time.perf_counter()
+        texts = [enc.decode(r.tolist()) for r in resp]
+        rewards = torch.tensor([_py_reward(t, sample.action.point, cmap.scale_xy) for t in texts])
+        adv = (rewards - rewards.mean()) / (rewards.std() + 1e-6)
+        t2 = time.perf_counter()
+        batch = (seq, torch.ones_like(seq), pv.repeat(group, 1), grid.repeat(group, 1), resp)
+        with torch.no_grad():
+            ref_lp = _resp_logp(ref, batch, n_prompt)
+        t3 = time.perf_counter()
+        policy.train()
+        logp = _resp_logp(policy, batch, n_prompt)
+        ratio = torch.exp(logp - old)
+        pg = -torch.minimum(ratio * adv[:, None], ratio.clamp(1 - CLIP, 1 + CLIP) * adv[:, None])
+        diff = torch.clamp(ref_lp - logp, -10, 10)
+        kl = torch.exp(diff) - diff - 1  # k3
+        loss = (pg + BETA * kl).mean()  # every response token is valid (forced length)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        opt.step()
+        t4 = time.perf_counter()
+        rows.append({"total": t4 - t0, "rollout": t1 - t0, "reward": t2 - t1, "logprobs": t3 - t2,
+                     "update": t4 - t3})
+    timed = rows[warmup:]
+    res = {f"{k}_s": statistics.median(r[k] for r in timed) for k in ("rollout", "reward", "logprobs", "update")}
+    res["s_per_step"] = statistics.median(r["total"] for r in timed)
+    res["prompt_tokens"] = int(n_prompt)
+    res["finite_loss"] = bool(np.isfinite(float(loss)))
+    return res
+
+
+def _side(side: str, model_dir: str) -> dict:
+    """Runs one side in a subprocess and returns its JSON (with its peak RSS)."""
+    with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
+        path = f.name
+    cmd = [sys.executable, os.path.abspath(__file__), f"--side={side}", f"--model_dir={model_dir}",
+           f"--result={path}", f"--reps={_REPS.value}", f"--warmup={_WARMUP.value}",
+           f"--new_tokens={_NEW.value}", f"--group={_GROUP.value}", f"--threads={_THREADS.value}"]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                                                        os.environ.get("PYTHONPATH", "")])}
+    subprocess.run(cmd, check=True, env=env)
+    with open(path) as f:
+        return json.load(f)
+
+
+def main(argv: list[str]) -> None:
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    model_dir = _MODEL.value
+    if model_dir is None:
+        from navimaster_jax.models.standin import write_standin
+
+        model_dir = write_standin(tempfile.mkdtemp(prefix="bench_grpo_standin_"), "standin")
+    if _SIDE.value != "both":
+        if _SIDE.value == "ours":
+            res = run_ours(model_dir, _REPS.value, _WARMUP.value, _NEW.value, _GROUP.value)
+        else:
+            res = run_torch(model_dir, _REPS.value, _WARMUP.value, _NEW.value, _GROUP.value, _THREADS.value)
+        res["peak_rss_mb"] = _peak_rss_mb()
+        with open(_RESULT.value, "w") as f:
+            json.dump(res, f)
+        return
+    ours, torch_ = _side("ours", model_dir), _side("torch", model_dir)
+    out = {f"ours_{k}": v for k, v in ours.items()} | {f"torch_{k}": v for k, v in torch_.items()}
+    out["speedup"] = torch_["s_per_step"] / ours["s_per_step"]
+    out["rss_ratio"] = ours["peak_rss_mb"] / torch_["peak_rss_mb"]
+    out.update(group=_GROUP.value, new_tokens=_NEW.value, image=SIZE, reps=_REPS.value)
+    for k in ("rollout", "reward", "logprobs", "update"):
+        print(f"{k:<9} ours {ours[f'{k}_s']:.3f}s  torch {torch_[f'{k}_s']:.3f}s")
+    print(f"step      ours {ours['s_per_step']:.3f}s  torch {torch_['s_per_step']:.3f}s  speedup {out['speedup']:.2f}x")
+    print(f"peak RSS  ours {ours['peak_rss_mb']:.0f} MB  torch {torch_['peak_rss_mb']:.0f} MB")
+    if _JSON.value:
+        os.makedirs(os.path.dirname(os.path.abspath(_JSON.value)), exist_ok=True)
+        with open(_JSON.value, "w") as f:
+            json.dump(out, f, indent=2, sort_keys=True)
+
+
+if __name__ == "__main__":
+    app.run(main)

@@ -16,6 +16,12 @@ Config args (the base run every variant starts from):
   "paper"  configs/navimaster_7b.py (give model_path / dataset_dirs); eval on the paper's analysis
            benchmarks AC-High/Low, Where2Place, RefSpatial (give their paths with --eval_set).
 
+Expected: one ROOT/<sweep>/<variant>/seed_<k>/ per run with the trainer's workdir, eval/ and results.json
+(written last); a rerun prints "finished earlier, skipped" for each; `:tiny` smoke ≈ 1 min for both runs.
+The paper's own findings (θd = 200 best, θh = 0.1 m hurts, dense > sparse, absolute > relative, 5:5 and
+mix best) are for the 7B model; on the random-init stand-in the sweeps check the mechanism, not those
+numbers. Seeds: seed_k runs the whole pipeline (data, SFT, GRPO, eval sampling) with config.seed + k.
+
 θd on small images. The paper's θd values (100–400 px) are defined on frames ≥ 1280×720; the stand-in
 frames have a ≈520 px diagonal and use θd = 70 px for the paper's 200 (configs/standin.py). Every pixel
 threshold of a sweep is mapped with the SAME RATIO to the default: θ = paper_px × (base θd / 200), so on

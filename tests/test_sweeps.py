@@ -301,3 +301,16 @@ def test_parallel_jobs_report_failed_runs_with_their_logs(assets, tmp_path):
         assert f"{r.variant}/seed_0 (exit 1, log {r.workdir}/sweep.log)" in str(err.value)
         assert "model directory not found" in open(os.path.join(r.workdir, "sweep.log")).read()
         assert not os.path.exists(os.path.join(r.workdir, "results.json"))
+
+
+def test_standin_preparation_is_shared_only_between_equal_data_settings(tmp_path):
+    # Reward-only variants share one model/data/SFT directory; a seed or an SFT change gets its own.
+    runs = plan(SWEEPS, "theta_d", str(tmp_path), seeds=2)
+    fps = {(r.variant, r.seed): runner_mod.prep_fingerprint(runner_mod.build_config(r)) for r in runs}
+    assert len({fp for (_, seed), fp in fps.items() if seed == 0}) == 1
+    assert fps[("theta_d_100", 0)] != fps[("theta_d_100", 1)]
+    other = plan(SWEEPS, "theta_d", str(tmp_path), set_overrides={"sft.steps": 7})[0]
+    assert runner_mod.prep_fingerprint(runner_mod.build_config(other)) != fps[("theta_d_100", 0)]
+    evals = plan(SWEEPS, "theta_d", str(tmp_path), set_overrides={"pipeline.eval.num_samples": 3})[0]
+    assert runner_mod.prep_fingerprint(runner_mod.build_config(evals)) == fps[("theta_d_100", 0)]
+    assert runner_mod.is_pipeline(runner_mod.build_config(runs[0]))

@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 BENCH_OUT ?= runs/bench
 
-.PHONY: venv run quick test lint bench clean
+.PHONY: venv run quick test lint bench eval-quick clean
 
 $(STAMP): setup.py
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -14,9 +14,17 @@ $(STAMP): setup.py
 
 venv: $(STAMP)
 
-# The main job. Until the trainer lands this is the reward benchmark on its built-in synthetic data.
+# The main job: stand-in model -> simulator data -> SFT warm start -> GRPO -> held-out before/after
+# (runs/standin/results.json). About 15-20 minutes on 2 CPU cores; `make quick` is a few-minute smoke run.
 run: venv
-	$(BIN)/python experiments/bench_rewards.py --json runs/bench_rewards.json
+	$(BIN)/python experiments/grpo.py --config=configs/standin.py --workdir=runs/standin
+
+quick: venv
+	$(BIN)/python experiments/grpo.py --config=configs/standin.py:quick --workdir=runs/standin_quick
+
+# The evaluation runner with the oracle reference agent on every built-in suite (a smoke run).
+eval-quick: venv
+	$(BIN)/python experiments/evaluate.py --config=configs/eval_standin.py:quick --policy=oracle --out=runs/eval_quick
 
 test: venv
 	$(BIN)/python -m pytest -q tests

@@ -190,7 +190,7 @@ def run_torch(model_dir: str, reps: int, warmup: int, new: int, group: int, thre
     res = {f"{k}_s": statistics.median(r[k] for r in timed) for k in ("rollout", "reward", "logprobs", "update")}
     res["s_per_step"] = statistics.median(r["total"] for r in timed)
     res["prompt_tokens"] = int(n_prompt)
-    res["finite_loss"] = bool(np.isfinite(float(loss)))
+    res["finite_loss"] = bool(np.isfinite(float(loss.detach())))
     return res
 
 

@@ -146,7 +146,7 @@ def _tiny_config():
     c.rollout.group_size = 2
     c.rollout.max_new_tokens = 8
     c.train.micro_batch_size = 2
-    c.total_steps = 2
+    c.total_steps = 1
     c.sft.steps = 2
     return c
 

@@ -109,7 +109,9 @@ def test_response_logprobs_equal_full_forward(tiny):
 def test_sft_lowers_loss_and_raises_target_logprob(tiny):
     _, model, cfg, enc = tiny
     samples = [_sample(i, point=(20.0 + 5 * i, 30.0)) for i in range(4)]
-    c = sft.SFTConfig(steps=6, batch_size=4, learning_rate=3e-3, warmup_steps=1, max_target_length=48)
+    # prompt_gradient=False: the stand-in config's mode (test_train_sft_exports covers the full gradient).
+    c = sft.SFTConfig(steps=6, batch_size=4, learning_rate=3e-3, warmup_steps=1, max_target_length=48,
+                      prompt_gradient=False)
     ex = sft.encode_examples(enc, samples, 48)
     batch = sft.make_batch(enc, cfg, ex, range(4), 48)
     start = np.asarray(model.language_model.embed_tokens[...]).copy()
@@ -123,6 +125,10 @@ def test_sft_lowers_loss_and_raises_target_logprob(tiny):
     assert trainer.trace_count == 1  # one shape, one compile
     # The caller's model is untouched: the donated params are the trainer's own copies.
     np.testing.assert_array_equal(np.asarray(model.language_model.embed_tokens[...]), start)
+    # No gradient reaches the image path over the stop-gradient prompt prefill.
+    vis0 = jax.tree.leaves(nnx.state(model.visual, nnx.Param))
+    vis1 = jax.tree.leaves(nnx.state(trainer.model().visual, nnx.Param))
+    assert all(np.array_equal(a, b) for a, b in zip(vis0, vis1))
 
 
 def test_train_sft_exports_loadable_model(tiny, tmp_path):
@@ -172,17 +178,3 @@ def test_empty_training_set(tiny):
     with pytest.raises(ValueError, match="no training samples"):
         sft.train_sft(model, cfg, enc, [], sft.SFTConfig())
 
-
-def test_prompt_frozen_sft_leaves_vision_tower_untouched(tiny):
-    _, model, cfg, enc = tiny
-    c = sft.SFTConfig(steps=2, batch_size=2, warmup_steps=1, max_target_length=48, prompt_gradient=False)
-    ex = sft.encode_examples(enc, [_sample(0), _sample(1)], 48)
-    batch = sft.make_batch(enc, cfg, ex, range(2), 48)
-    trainer = sft.SFTTrainer(model, c)
-    before = trainer.evaluate(batch)["loss"]
-    for _ in range(2):
-        trainer.step(batch)
-    assert trainer.evaluate(batch)["loss"] < before
-    vis0 = jax.tree.leaves(nnx.state(model.visual, nnx.Param))
-    vis1 = jax.tree.leaves(nnx.state(trainer.model().visual, nnx.Param))
-    assert all(np.array_equal(a, b) for a, b in zip(vis0, vis1))  # no gradient reaches the image path

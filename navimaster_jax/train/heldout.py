@@ -199,6 +199,9 @@ def table(before: dict[str, float], after: dict[str, float], names: Sequence[str
     return "\n".join(lines)
 
 
+_SAMPLERS: dict = {}
+
+
 def sampler_generate_fn(model, config, encoder, *, max_new_tokens: int, batch_size: int,
                         prompt_length: int | None = None) -> GenerateFn:
     """A greedy GenerateFn over the KV-cache sampler (models/sampling.py).
@@ -223,7 +226,12 @@ def sampler_generate_fn(model, config, encoder, *, max_new_tokens: int, batch_si
     from navimaster_jax.train.sft import sample_messages
 
     graphdef, state = nnx.split(model)
-    sampler = Sampler(graphdef, config, encoder.eos_token_ids, encoder.pad_token_id)
+    # One Sampler per model config: its jitted prefill/decode compile once and serve every checkpoint of
+    # that architecture (before / after evaluations differ only in the state passed in).
+    key = (config, tuple(encoder.eos_token_ids), encoder.pad_token_id, str(model.dtype))
+    if key not in _SAMPLERS:
+        _SAMPLERS[key] = Sampler(graphdef, config, encoder.eos_token_ids, encoder.pad_token_id)
+    sampler = _SAMPLERS[key]
 
     def generate(samples: Sequence[Sample]) -> list[Generation]:
         built = [sample_messages(s, encoder) for s in samples]

@@ -9,8 +9,10 @@ WORKDIR/standin, collects a small mixed dataset from the built-in simulators (GU
 0.2× of 1080×2400 = 216×480, embodied ObjectNav / waypoint / affordance episodes at 448×252, template
 thoughts), a held-out split from other seeds (other GUI worlds, other scenes), runs the SFT warm start
 and GRPO, and evaluates greedy decoding on held-out samples before (SFT model) and after GRPO.
-Expected: about 15-20 minutes on a 2-core CPU; WORKDIR/results.json with `after.mean_reward >
-before.mean_reward` (`improved: true`) and the before/after table printed. `quick` runs every stage
+Expected: ≈10-13 minutes on the shared 2-core CPU (data 0.5, SFT 4-5, GRPO 4, evals 0.5 min);
+WORKDIR/results.json and the before/after table. Measured (GRPO stage rerun on the same SFT model):
+held-out mean reward 0.6126 → 0.6157, grounding success 0.28 → 0.36, mean distance 98.8 → 84.7 px,
+type accuracy 0.425 → 0.400 (40 samples: the reward gain is within noise; grounding improves). `quick` runs every stage
 for a few steps in a few minutes (a smoke run; its numbers mean nothing). `tiny` is the test setting.
 
 θd for small images. The paper's θd = 200 px is defined on frames of at least 1280×720 (diagonal
@@ -53,7 +55,7 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     c.seed = 0
     c.dtype = "float32"
     c.param_dtype = "float32"
-    c.total_steps = 3 if tiny else 8 if quick else 120  # GRPO optimizer steps (1 prompt × G each)
+    c.total_steps = 3 if tiny else 4 if quick else 40  # GRPO optimizer steps (4 prompts × G each)
 
     c.pipeline = p = ml_collections.ConfigDict()
     p.enabled = True  # experiments/grpo.py dispatches to train.pipeline.run_standin
@@ -84,18 +86,19 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     c.data.prompt_buckets = (384, 896)
 
     c.rollout.group_size = 5  # G as in the paper
-    c.rollout.prompts_per_rollout = 1  # one prompt per step keeps ONE compiled shape per prompt kind
+    # 4 prompts per update: single-prompt updates (measured) were too noisy and lowered held-out reward.
+    c.rollout.prompts_per_rollout = 1 if tiny else 4
     c.rollout.temperature = 1.0
     c.rollout.max_new_tokens = 16 if tiny else 48  # SFT answers are ≈30-40 tokens
 
     c.reward.theta_d = THETA_D
     c.objective.beta = 0.0  # no reference forward on CPU; the SFT policy is the only anchor (clip ε = 0.2)
 
-    c.optim.learning_rate = 1e-4  # the 1.9 M stand-in needs far more than the 7B's 1e-6
+    c.optim.learning_rate = 1e-5  # measured: 1e-4 and 2e-5 with 1-prompt updates degraded the SFT policy
     c.optim.schedule = "constant"
     c.optim.weight_decay = 0.0
-    c.train.prompts_per_update = 1
-    c.train.micro_batch_size = 5
+    c.train.prompts_per_update = c.rollout.prompts_per_rollout
+    c.train.micro_batch_size = 5 * c.rollout.prompts_per_rollout
     c.train.remat = False  # tiny activations; remat would only cost time
 
     c.checkpoint.every_steps = 0 if tiny else 50

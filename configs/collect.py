@@ -1,17 +1,25 @@
-r"""Trajectory collection from the procedural embodied simulator (and, once registered, the GUI sources).
+r"""Trajectory collection: the embodied simulator, the GUI simulator and GUI dataset directories, with thoughts.
 
-    python experiments/collect_trajectories.py --config=configs/collect.py --out=data/embodied
-    python experiments/collect_trajectories.py --config=configs/collect.py:quick --out=/tmp/emb_quick
+    python experiments/collect_trajectories.py --config=configs/collect.py --out=data/mixed
+    python experiments/collect_trajectories.py --config=configs/collect.py:quick --out=/tmp/mixed_quick
 
 The default collects 1000 ObjectNav, 250 waypoint-following and 1000 affordance episodes at 1280×720
-(the paper's θd = 200 px is defined on frames of at least 1280×720). Measured on the 2-core CPU: 8 episodes
-(42 steps) in 24 s, i.e. ≈3 s per episode, ≈2 h for the default; the dataset stores float32 .npy depth,
-≈3.6 MB per step, so the default (≈12k steps) needs ≈45 GB of disk. `quick` collects 3 episodes per
-source at 320×180 in about 10 s. Rerunning the same command resumes: episodes already in --out are
-skipped, never duplicated. At the end a table of step counts per action type is printed.
+(the paper's θd = 200 px is defined on frames of at least 1280×720) and 1000 GUI-simulator episodes at
+1080×2400, each step with a template reasoning thought. Measured on the 2-core CPU: ≈3 s per embodied
+episode (≈2 h for the default); depth is stored as 16-bit millimetre PNGs. `quick` collects 3 episodes per
+source (embodied at 320×180, GUI at 0.25× scale) in well under a minute. Rerunning the same command
+resumes: episodes already in --out are skipped, never duplicated. At the end a table of step counts per
+action type and domain is printed.
+
+GUI datasets on disk: `--config.sources.gui_odyssey=500 --config.gui_odyssey.root=/data/GUI-Odyssey
+--config.gui_odyssey.split=random:train`, `--config.sources.android_control=500
+--config.android_control.path=/data/ac.jsonl --config.android_control.mode=high`. Thoughts from an
+OpenAI-compatible server: `--config.thoughts.generator=openai --config.thoughts.openai.base_url=...
+--config.thoughts.openai.model=gpt-4o --config.thoughts.openai.api_key_env=OPENAI_API_KEY
+--config.thoughts.openai.cache_dir=/data/thought_cache` (`none` writes empty thoughts).
 
 Overrides: `--config.sources.embodied_affordance=100`, `--config.embodied.camera.width=1920`,
-`--config.embodied.episode.step_length=1.0`, `--config.seed=1`.
+`--config.embodied.episode.step_length=1.0`, `--config.gui.scale=0.5`, `--config.seed=1`.
 """
 
 import ml_collections
@@ -30,6 +38,26 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
             "embodied_objectnav": n or 1000,
             "embodied_waypoints": n or 250,
             "embodied_affordance": n or 1000,
+            "gui_sim": n or 1000,
+            "gui_odyssey": 0,  # set a count and gui_odyssey.root to read a GUI-Odyssey copy
+            "android_control": 0,  # set a count and android_control.path to read an AndroidControl export
+        }
+    )
+    c.gui = ml_collections.ConfigDict({"scale": 0.25 if quick else 1.0, "resolutions": [(1080, 2400)]})
+    c.gui_odyssey = ml_collections.ConfigDict({"root": "", "split": "", "on_missing": "raise"})
+    c.android_control = ml_collections.ConfigDict({"path": "", "mode": "high", "on_missing": "raise"})
+    c.thoughts = ml_collections.ConfigDict(
+        {
+            "generator": "template",  # template | openai | none
+            "seed": 0,
+            "openai": ml_collections.ConfigDict(
+                {
+                    "base_url": "https://api.openai.com/v1",
+                    "model": "gpt-4o",
+                    "api_key_env": "OPENAI_API_KEY",
+                    "cache_dir": "thought_cache",
+                }
+            ),
         }
     )
     c.embodied = ml_collections.ConfigDict()

@@ -107,7 +107,11 @@ def test_quick_config_parses():
         "embodied_objectnav",
         "embodied_waypoints",
         "embodied_affordance",
+        "gui_sim",
+        "gui_odyssey",
+        "android_control",
     }
+    assert set(quick.sources) <= set(col.SOURCES)
     assert mod.get_config("").embodied.camera.width >= 1280  # θd = 200 px needs frames ≥ 1280×720
     with pytest.raises(ValueError, match="unknown arg"):
         mod.get_config("huge")

@@ -6,6 +6,10 @@ resume. Adding one is one line: `SOURCES["gui_sim"] = my_generator` (or the `reg
 `config.sources` maps source name → how many episodes the dataset should hold; `collect` writes only the
 missing ones (keys (source, episode_id) already on disk are never duplicated).
 
+GUI sources ("gui_sim", "gui_odyssey", "android_control") live in `data/gui_sources.py`. When
+`config.thoughts.generator` is set (template | openai), every trajectory gets its reasoning thoughts t_i
+before it is written (paper eq. 4).
+
 Embodied sources ("embodied_objectnav", "embodied_waypoints", "embodied_affordance") read
 `config.embodied` (camera, scene, nav, episode, episodes_per_scene, max_attempts; see configs/collect.py).
 Episode i of a source draws everything from `np.random.default_rng([seed, crc32(name), i, attempt])`, and
@@ -28,6 +32,7 @@ from tqdm import tqdm
 
 from navimaster_jax.data import dataset as ds
 from navimaster_jax.data import embodied_episodes as emb
+from navimaster_jax.data import gui_sources
 from navimaster_jax.data.trajectory import Trajectory
 from navimaster_jax.data.visual_target import TrajectoryCollectionError, VisualTargetConfig
 from navimaster_jax.envs.embodied.camera import CameraConfig
@@ -152,6 +157,9 @@ def _objectnav(sim, scene, rng, cfg, eid):
 SOURCES["embodied_objectnav"] = _embodied_source("embodied_objectnav", _objectnav)
 SOURCES["embodied_waypoints"] = _embodied_source("embodied_waypoints", emb.waypoint_trajectory)
 SOURCES["embodied_affordance"] = _embodied_source("embodied_affordance", emb.affordance_trajectory)
+SOURCES["gui_sim"] = gui_sources.gui_sim_source
+SOURCES["gui_odyssey"] = gui_sources.gui_odyssey_source
+SOURCES["android_control"] = gui_sources.android_control_source
 
 
 @dataclasses.dataclass
@@ -163,15 +171,18 @@ class CollectSummary:
     by_action: dict[str, int]  # action name -> steps in the whole dataset
     trajectories: int  # in the whole dataset
     seconds: float
+    by_domain: dict[str, dict[str, int]] = dataclasses.field(default_factory=dict)  # domain -> action -> steps
 
     def table(self) -> str:
-        """A plain-text table of the action counts."""
+        """A plain-text table of the step counts per action type, per domain and in all."""
         total = sum(self.by_action.values()) or 1
-        lines = [f"{'action':<14}{'steps':>8}{'share':>8}"]
-        lines += [
-            f"{a:<14}{n:>8}{n / total:>8.1%}"
-            for a, n in sorted(self.by_action.items(), key=lambda kv: -kv[1])
-        ]
+        domains = sorted(self.by_domain)
+        lines = [f"{'action':<14}" + "".join(f"{d:>10}" for d in domains) + f"{'steps':>8}{'share':>8}"]
+        for a, n in sorted(self.by_action.items(), key=lambda kv: -kv[1]):
+            per = "".join(f"{self.by_domain[d].get(a, 0):>10}" for d in domains)
+            lines.append(f"{a:<14}{per}{n:>8}{n / total:>8.1%}")
+        per = "".join(f"{sum(self.by_domain[d].values()):>10}" for d in domains)
+        lines.append(f"{'total':<14}{per}{sum(self.by_action.values()):>8}")
         return "\n".join(lines)
 
 
@@ -206,6 +217,7 @@ def collect(config: Any, out_dir: str, *, progress: bool = True) -> CollectSumma
         if int(n) < 0:
             raise ValueError(f"config.sources.{name}: count must be >= 0, got {n}")
     seed = int(c.get("seed", 0))
+    thinker = gui_sources.make_thought_generator(config)
     t0 = time.time()
     written, present = collections.Counter(), {}
     with ds.DatasetWriter(out_dir) as writer:
@@ -223,6 +235,8 @@ def collect(config: Any, out_dir: str, *, progress: bool = True) -> CollectSumma
                     break
                 if (traj.source, traj.episode_id) in writer or idx in have[name]:
                     continue  # collected by an earlier run
+                if thinker is not None:
+                    traj = thinker.annotate([traj])[0]
                 writer.append(traj)
                 have[name].add(idx)
                 written[name] += 1
@@ -234,7 +248,8 @@ def collect(config: Any, out_dir: str, *, progress: bool = True) -> CollectSumma
     by_action: collections.Counter[str] = collections.Counter()
     for counts in s.by_action.values():
         by_action.update(counts)
-    out = CollectSummary(dict(written), present, dict(by_action), s.trajectories, time.time() - t0)
+    by_domain = {str(d): dict(v) for d, v in s.by_action.items()}
+    out = CollectSummary(dict(written), present, dict(by_action), s.trajectories, time.time() - t0, by_domain)
     if progress:
         print(
             f"collected {sum(written.values())} new trajectories in {out.seconds:.1f}s into {out_dir} ({s.trajectories} total)"

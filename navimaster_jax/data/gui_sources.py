@@ -1,0 +1,123 @@
+"""GUI collection sources for `data/collect.py`: the GUI simulator and dataset directories on disk.
+
+Registered in `collect.SOURCES` on import (collect.py imports this module):
+  * ``gui_sim``: expert trajectories of the synthetic phone simulator (`envs/gui`); episode i is expert
+    trajectory 0 of a seed derived from (seed, i), so episode i never depends on episodes < i. Reads
+    `config.gui` (scale, resolutions, kinds; all optional).
+  * ``gui_odyssey``: episodes of a GUI-Odyssey root (`config.gui_odyssey.root`, optional `.split`).
+  * ``android_control``: episodes of an AndroidControl JSON export (`config.android_control.path`,
+    `.mode` = high | low).
+Dataset sources are re-keyed as `collect.episode_id(name, i)` in the loader's order (the loaders stream in a
+deterministic order); the original id is kept in `meta["source_episode_id"]`, so a resumed run skips what is
+already there. Missing screenshots follow `on_missing` (raise by default; `skip` counts them in the log).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator, Mapping
+from typing import Any
+
+import numpy as np
+
+from navimaster_jax.data.trajectory import Trajectory
+
+_log = logging.getLogger(__name__)
+
+
+def _block(config: Any, name: str, allowed: set[str]) -> dict:
+    from navimaster_jax.data.collect import _as_dict
+
+    c = _as_dict(config).get(name) or {}
+    if not isinstance(c, Mapping):
+        raise ValueError(f"config.{name} must be a mapping, got {type(c).__name__}")
+    unknown = sorted(set(c) - allowed)
+    if unknown:
+        raise ValueError(f"config.{name}: unknown key(s) {unknown}; allowed {sorted(allowed)}")
+    return dict(c)
+
+
+def gui_sim_source(config: Any, seed: int, start_index: int) -> Iterator[Trajectory]:
+    """Episodes start_index, start_index + 1, … of the GUI simulator (see the module docstring)."""
+    from navimaster_jax.data.collect import episode_id
+    from navimaster_jax.envs.gui import generate_expert_trajectories
+
+    c = _block(config, "gui", {"scale", "resolutions", "kinds"})
+    resolutions = [tuple(r) if not isinstance(r, str) else r for r in c.get("resolutions") or [(1080, 2400)]]
+    kinds = c.get("kinds") or None
+    index = start_index
+    while True:
+        episode_seed = int(np.random.SeedSequence([seed, 0x6755, index]).generate_state(1)[0] & 0x7FFFFFFF)
+        traj = next(
+            generate_expert_trajectories(
+                1, episode_seed, resolutions=resolutions, scale=float(c.get("scale", 1.0)), kinds=kinds
+            )
+        )
+        traj.episode_id = episode_id("gui_sim", index)
+        traj.meta = {**traj.meta, "collect_source": "gui_sim", "episode_seed": episode_seed}
+        yield traj
+        index += 1
+
+
+def _rekeyed(name: str, trajs: Iterator[Trajectory], start_index: int) -> Iterator[Trajectory]:
+    from navimaster_jax.data.collect import episode_id
+
+    for index, traj in enumerate(trajs):
+        if index < start_index:
+            continue
+        traj.meta = {**traj.meta, "source_episode_id": traj.episode_id, "collect_source": name}
+        traj.source, traj.episode_id = name, episode_id(name, index)
+        yield traj
+
+
+def gui_odyssey_source(config: Any, seed: int, start_index: int) -> Iterator[Trajectory]:
+    """GUI-Odyssey episodes from `config.gui_odyssey` (root, split, on_missing, appselect)."""
+    del seed  # the order is the dataset's
+    from navimaster_jax.data.loaders import load_gui_odyssey
+
+    c = _block(config, "gui_odyssey", {"root", "split", "on_missing", "appselect"})
+    if not c.get("root"):
+        raise ValueError("config.gui_odyssey.root is required for the gui_odyssey source")
+    trajs = load_gui_odyssey(
+        c["root"],
+        c.get("split") or None,
+        on_missing=c.get("on_missing", "raise"),
+        appselect=c.get("appselect", "skip_step"),
+    )
+    yield from _rekeyed("gui_odyssey", trajs, start_index)
+
+
+def android_control_source(config: Any, seed: int, start_index: int) -> Iterator[Trajectory]:
+    """AndroidControl episodes from `config.android_control` (path, mode, on_missing)."""
+    del seed
+    from navimaster_jax.data.loaders import load_android_control
+
+    c = _block(config, "android_control", {"path", "mode", "on_missing"})
+    if not c.get("path"):
+        raise ValueError("config.android_control.path is required for the android_control source")
+    trajs = load_android_control(c["path"], c.get("mode", "high"), on_missing=c.get("on_missing", "raise"))
+    yield from _rekeyed("android_control", trajs, start_index)
+
+
+def make_thought_generator(config: Any):
+    """The ThoughtGenerator named by `config.thoughts.generator` (template | openai | none), or None.
+
+    `openai` reads `config.thoughts.openai` (OpenAIChatConfig fields: base_url, model, api_key_env,
+    cache_dir, …); GUI-simulator episodes get their final "after" screenshot by replay.
+    """
+    from navimaster_jax.data import thoughts as th
+
+    c = _block(config, "thoughts", {"generator", "seed", "openai"})
+    kind = c.get("generator", "none")
+    if kind in (None, "none"):
+        return None
+    if kind == "template":
+        return th.TemplateThoughtGenerator(seed=int(c.get("seed", 0)))
+    if kind == "openai":
+        fields = dict(c.get("openai") or {})
+        try:
+            cfg = th.OpenAIChatConfig(**fields)
+        except TypeError as err:
+            raise ValueError(f"config.thoughts.openai: {err}") from None
+        return th.OpenAIChatThoughtGenerator(cfg, final_frame_fn=th.gui_sim_final_frame)
+    raise ValueError(f"config.thoughts.generator must be template, openai or none, got {kind!r}")

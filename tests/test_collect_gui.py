@@ -1,0 +1,63 @@
+"""The GUI part of the collection driver: simulator + AndroidControl sources, thoughts, resume, tables."""
+
+import json
+
+import pytest
+
+from navimaster_jax.data import collect as col
+from navimaster_jax.data import dataset as ds
+from tests.test_loaders import AC_ACTIONS, _ac_episode
+
+
+def _config(tmp_path, **extra):
+    ac = tmp_path / "ac.jsonl"
+    ac.write_text("".join(json.dumps(_ac_episode(eid, AC_ACTIONS[:n])) + "\n" for eid, n in ((11, 3), (12, 2))))
+    c = {
+        "seed": 1,
+        "sources": {"gui_sim": 2, "android_control": 2},
+        "gui": {"scale": 0.2},
+        "android_control": {"path": str(ac), "mode": "low"},
+        "thoughts": {"generator": "template"},
+    }
+    c.update(extra)
+    return c
+
+
+def test_gui_sources_with_thoughts_resume_and_table(tmp_path, capsys):
+    out = tmp_path / "gui"
+    s1 = col.collect(_config(tmp_path), str(out))
+    assert s1.written == {"gui_sim": 2, "android_control": 2}
+    printed = capsys.readouterr().out
+    assert "gui" in printed.splitlines()[1] and "total" in printed  # per-domain columns and a total row
+    trajs = list(ds.read_dataset(out))
+    assert sorted(t.source for t in trajs) == ["android_control", "android_control", "gui_sim", "gui_sim"]
+    ac = sorted((t for t in trajs if t.source == "android_control"), key=lambda t: t.episode_id)
+    assert [t.meta["source_episode_id"] for t in ac] == ["11", "12"]
+    assert [len(t) for t in ac] == [3, 2]
+    for t in trajs:  # every step has a one-line thought
+        assert all(s.thought and "\n" not in s.thought for s in t.steps)
+    assert sum(s1.by_domain["gui"].values()) == sum(len(t) for t in trajs)
+    # A rerun with larger counts writes only what is missing, never a duplicate.
+    s2 = col.collect(_config(tmp_path, sources={"gui_sim": 3, "android_control": 2}), str(out), progress=False)
+    assert s2.written == {"gui_sim": 1} and s2.present == {"gui_sim": 2, "android_control": 2}
+    keys = [(t.source, t.episode_id) for t in ds.read_dataset(out)]
+    assert len(keys) == len(set(keys)) == 5
+    # The same episode index gives the same trajectory (seeded per episode, not per run).
+    again = {t.episode_id: t for t in ds.read_dataset(out) if t.source == "gui_sim"}
+    first = {t.episode_id: t for t in trajs if t.source == "gui_sim"}
+    for eid, t in first.items():
+        assert [s.action for s in t.steps] == [s.action for s in again[eid].steps]
+
+
+def test_gui_source_config_errors(tmp_path):
+    with pytest.raises(ValueError, match=r"config.android_control.path is required"):
+        col.collect({"sources": {"android_control": 1}}, str(tmp_path / "a"), progress=False)
+    with pytest.raises(ValueError, match=r"config.gui: unknown key\(s\) \['zoom'\]"):
+        col.collect({"sources": {"gui_sim": 1}, "gui": {"zoom": 2}}, str(tmp_path / "b"), progress=False)
+    with pytest.raises(ValueError, match=r"thoughts\.generator must be template, openai or none"):
+        col.collect(_config(tmp_path, thoughts={"generator": "gpt"}), str(tmp_path / "c"), progress=False)
+    with pytest.raises(ValueError, match=r"config\.thoughts\.openai"):
+        col.collect(
+            _config(tmp_path, thoughts={"generator": "openai", "openai": {"bogus": 1}}), str(tmp_path / "d"),
+            progress=False,
+        )

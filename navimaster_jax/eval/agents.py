@@ -214,12 +214,42 @@ class PolicyAgent:
 REFERENCE_AGENTS = {"random": RandomAgent, "centre": CentreAgent, "oracle": OracleAgent}
 
 
+def _is_model_dir(path: str) -> bool:
+    """An HF model directory: a config.json with a model_type (a training workdir's config.json has none)."""
+    import json
+    import os
+
+    try:
+        with open(os.path.join(path, "config.json")) as f:
+            return "model_type" in json.load(f)
+    except (OSError, ValueError):
+        return False
+
+
+def _checkpoint_as_model(path: str) -> str:
+    """`path` itself, or an HF export of the orbax checkpoint that `path` names (see make_agent)."""
+    import os
+    import tempfile
+
+    parent, leaf = os.path.split(os.path.normpath(path))
+    if leaf.isdigit() and os.path.basename(parent) == "checkpoints":  # RUN/checkpoints/<step>
+        run, step = os.path.dirname(parent), int(leaf)
+    elif not _is_model_dir(path) and os.path.isdir(os.path.join(path, "checkpoints")):
+        run, step = path, None  # a training workdir without an export: its latest checkpoint
+    else:
+        return path
+    from navimaster_jax.train.checkpoint import export_checkpoint
+
+    return export_checkpoint(run, tempfile.mkdtemp(prefix="navimaster_ckpt_"), step)
+
+
 def make_agent(spec: str, *, seed: int = 0, policy_kwargs: dict[str, Any] | None = None,
                dtype: str = "float32") -> Agent:
     """An agent from a `--policy` value: "random", "centre", "oracle", or a model directory.
 
-    A directory is an HF-format model (config.json) or a run directory whose `export/` holds one (the
-    trainer's final export).
+    A directory is an HF-format model (config.json), a run directory whose `export/` holds one (the
+    trainer's final export), a run directory with only `checkpoints/` (its latest checkpoint), or one
+    checkpoint `RUN/checkpoints/<step>`; a checkpoint is exported to a temporary HF directory first.
 
     Args:
       spec: the agent name or path.
@@ -240,9 +270,9 @@ def make_agent(spec: str, *, seed: int = 0, policy_kwargs: dict[str, Any] | None
     if spec in REFERENCE_AGENTS:
         return REFERENCE_AGENTS[spec]()
     path = spec
-    if os.path.isdir(path) and not os.path.isfile(os.path.join(path, "config.json")):
-        if os.path.isfile(os.path.join(path, "export", "config.json")):
-            path = os.path.join(path, "export")
+    if not _is_model_dir(path) and _is_model_dir(os.path.join(path, "export")):
+        path = os.path.join(path, "export")
+    path = _checkpoint_as_model(path)
     if not os.path.isfile(os.path.join(path, "config.json")):
         raise FileNotFoundError(
             f"--policy={spec!r}: not one of {sorted(REFERENCE_AGENTS)} and no HF model directory "

@@ -84,3 +84,59 @@ class Checkpointer:
         """Waits for pending writes and releases the manager."""
         self.manager.wait_until_finished()
         self.manager.close()
+
+
+def export_checkpoint(run_dir: str | os.PathLike, out_dir: str | os.PathLike, step: int | None = None) -> str:
+    """Writes the policy of a run's checkpoint as an HF directory (for evaluation of any checkpoint).
+
+    The run's config.json names the base model (`model_path`); its architecture, tokenizer and processor
+    files are reused, and the checkpoint's parameters replace the weights.
+
+    Args:
+      run_dir: a GRPO/SFT workdir (holding config.json and checkpoints/).
+      out_dir: where to write the HF directory.
+      step: which checkpoint; None = the latest.
+
+    Returns:
+      out_dir.
+
+    Raises:
+      FileNotFoundError: no config.json / checkpoint in run_dir, or its base model is missing.
+      ValueError: the checkpoint's parameters do not fit the base model's structure.
+    """
+    import json
+
+    from flax import nnx
+
+    from navimaster_jax.models.loading import export_hf, load_pretrained
+
+    run_dir = os.path.abspath(os.fspath(run_dir))
+    cfg_path = os.path.join(run_dir, "config.json")
+    if not os.path.isfile(cfg_path):
+        raise FileNotFoundError(f"{run_dir}: no config.json (not a training workdir)")
+    with open(cfg_path) as f:
+        model_path = json.load(f).get("model_path")
+    if not model_path or not os.path.isdir(model_path):
+        raise FileNotFoundError(f"{cfg_path}: model_path {model_path!r} (the run's base model) is not a directory")
+    manager = ocp.CheckpointManager(os.path.join(run_dir, "checkpoints"), item_names=("state", "meta"))
+    step = manager.latest_step() if step is None else int(step)
+    if step is None or step not in manager.all_steps():
+        raise FileNotFoundError(f"{run_dir}/checkpoints: no checkpoint {'at all' if step is None else step}")
+    restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
+    manager.close()
+
+    def strip(tree):  # orbax stores each nnx Variable as {"value": array}
+        if isinstance(tree, dict):
+            if set(tree) == {"value"}:
+                return tree["value"]
+            return {k: strip(v) for k, v in tree.items()}
+        return tree
+
+    model, config = load_pretrained(model_path)
+    graphdef, state = nnx.split(model)
+    try:
+        nnx.replace_by_pure_dict(state, strip(restored["params"]))
+    except (KeyError, ValueError, TypeError) as err:
+        raise ValueError(f"{run_dir}/checkpoints/{step}: parameters do not fit {model_path}: {err}") from None
+    export_hf(nnx.merge(graphdef, state), config, out_dir, source_dir=model_path)
+    return os.fspath(out_dir)

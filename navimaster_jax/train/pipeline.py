@@ -27,7 +27,7 @@ import json
 import os
 import time
 import zlib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 import ml_collections
@@ -35,40 +35,14 @@ import numpy as np
 
 from navimaster_jax.data import collect as collect_mod
 from navimaster_jax.data.dataset import DatasetWriter, read_dataset
+from navimaster_jax.data.gui_sources import gui_sim_source
 from navimaster_jax.data.samples import Sample
 from navimaster_jax.data.thoughts import TemplateThoughtGenerator
 from navimaster_jax.data.trajectory import Trajectory
 from navimaster_jax.rewards import RewardConfig
 
-# ---- the gui_sim collection source ---------------------------------------------------------------------
-
-
-def gui_sim_source(config: Any, seed: int, start_index: int) -> Iterator[Trajectory]:
-    """Collection source over the GUI simulator: episode i is expert trajectory 0 of seed (seed, i).
-
-    Reads ``config.gui`` (scale, resolutions, kinds; all optional). Episode ids follow
-    ``collect.episode_id("gui_sim", i)`` so ``collect`` can resume.
-    """
-    from navimaster_jax.envs.gui import generate_expert_trajectories
-
-    c = collect_mod._as_dict(config).get("gui") or {}
-    unknown = sorted(set(c) - {"scale", "resolutions", "kinds"})
-    if unknown:
-        raise ValueError(f"config.gui: unknown key(s) {unknown}; allowed ['kinds', 'resolutions', 'scale']")
-    resolutions = [tuple(r) if not isinstance(r, str) else r for r in c.get("resolutions") or [(1080, 2400)]]
-    kinds = c.get("kinds") or None
-    index = start_index
-    while True:
-        # One generator call per episode with its own seed: episode i never depends on episodes < i.
-        episode_seed = int(np.random.SeedSequence([seed, 0x6755, index]).generate_state(1)[0] & 0x7FFFFFFF)
-        traj = next(generate_expert_trajectories(1, episode_seed, resolutions=resolutions,
-                                                 scale=float(c.get("scale", 1.0)), kinds=kinds))
-        traj.episode_id = collect_mod.episode_id("gui_sim", index)
-        traj.meta = {**traj.meta, "collect_source": "gui_sim", "episode_seed": episode_seed}
-        yield traj
-        index += 1
-
-
+# data/gui_sources.py registers "gui_sim" (episode i = expert trajectory 0 of a seed derived from (seed, i);
+# config.gui = scale, resolutions, kinds); registered here only for a collect.py without the GUI sources.
 if "gui_sim" not in collect_mod.SOURCES:
     collect_mod.register_source("gui_sim")(gui_sim_source)
 

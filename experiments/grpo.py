@@ -42,6 +42,12 @@ def main(argv):
             return
         if not _WORKDIR.value:
             raise app.UsageError("--workdir is required")
+        if "pipeline" in config and config.pipeline.get("enabled", False):
+            # The stand-in main job: stand-in model -> data -> SFT -> this GRPO loop -> held-out eval.
+            from navimaster_jax.train.pipeline import run_standin
+
+            run_standin(config, _WORKDIR.value)
+            return
         from navimaster_jax.train.loop import train_and_evaluate
 
         result = train_and_evaluate(config, _WORKDIR.value)

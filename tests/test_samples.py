@@ -211,3 +211,18 @@ def test_truncation_with_the_standin_tokenizer(tmp_path):
         else:
             assert got.history_start == want and counts[want] <= budget
     assert truncate_history(sample, count, full - 1, build=build).history_start == 1
+
+
+def test_task_kind_maps_collection_labels_to_prompt_templates():
+    from navimaster_jax.actions import Action, ActionType, Domain
+    from navimaster_jax.data.samples import task_kind
+    from navimaster_jax.data.trajectory import Step, Trajectory
+
+    def traj(task):
+        step = Step(image=np.zeros((4, 4, 3), np.uint8), action=Action(ActionType.STOP))
+        return Trajectory("find the bed", Domain.EMBODIED, [step], "embodied_sim", "e", meta={"task": task})
+
+    assert [task_kind(traj(t)) for t in ("objectnav", "waypoints", "navigation", "affordance")] == [
+        "navigation", "navigation", "navigation", "affordance"]  # fmt: skip
+    with pytest.raises(ValueError, match=r"meta\['task'\] must be one of"):
+        task_kind(traj("dance"))

@@ -77,15 +77,21 @@ class Rejected:
     reason: str
 
 
+# Embodied episode kinds (Trajectory.meta["task"], as the collection sources write them) → prompt template.
+_EMBODIED_TASKS = {"navigation": "navigation", "objectnav": "navigation", "waypoints": "navigation",
+                   "affordance": "affordance"}  # fmt: skip
+
+
 def task_kind(traj: Trajectory) -> str:
-    """The prompt template of a trajectory's samples: GUI → "gui"; embodied → `traj.meta["task"]` when it
-    is "affordance" or "navigation", else "navigation"."""
+    """The prompt template of a trajectory's samples: GUI → "gui"; embodied → "affordance" or "navigation"
+    from `traj.meta["task"]` (objectnav and waypoint episodes use the navigation prompt; absent → navigation)."""
     if traj.domain == Domain.GUI:
         return "gui"
-    kind = traj.meta.get("task", "navigation")
-    if kind not in ("navigation", "affordance"):
+    kind = _EMBODIED_TASKS.get(traj.meta.get("task", "navigation"))
+    if kind is None:
         raise ValueError(
-            f"trajectory {traj.episode_id!r}: meta['task'] must be navigation/affordance, got {kind!r}"
+            f"trajectory {traj.episode_id!r}: meta['task'] must be one of {sorted(_EMBODIED_TASKS)}, "
+            f"got {traj.meta.get('task')!r}"
         )
     return kind
 

@@ -35,16 +35,12 @@ import numpy as np
 
 from navimaster_jax.data import collect as collect_mod
 from navimaster_jax.data.dataset import DatasetWriter, read_dataset
-from navimaster_jax.data.gui_sources import gui_sim_source
 from navimaster_jax.data.samples import Sample
 from navimaster_jax.data.thoughts import TemplateThoughtGenerator
 from navimaster_jax.data.trajectory import Trajectory
 from navimaster_jax.rewards import RewardConfig
 
-# data/gui_sources.py registers "gui_sim" (episode i = expert trajectory 0 of a seed derived from (seed, i);
-# config.gui = scale, resolutions, kinds); registered here only for a collect.py without the GUI sources.
-if "gui_sim" not in collect_mod.SOURCES:
-    collect_mod.register_source("gui_sim")(gui_sim_source)
+# The "gui_sim" collection source is data/gui_sources.py's (registered by data/collect.py).
 
 
 class PipelineThoughts(TemplateThoughtGenerator):

@@ -12,11 +12,22 @@ the previous checkpoint as the latest one.
 
 from __future__ import annotations
 
+import logging
 import os
 from typing import Any
 
 import jax
 import orbax.checkpoint as ocp
+
+
+class _QuietOrbax(logging.Filter):
+    """Drops orbax's INFO chatter (a dozen lines per save) from the console; its warnings still show."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return record.levelno >= logging.WARNING or "/orbax/" not in record.pathname.replace("\\", "/")
+
+
+logging.getLogger("absl").addFilter(_QuietOrbax())
 
 
 class Checkpointer:

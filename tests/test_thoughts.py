@@ -417,3 +417,15 @@ def test_retry_after_accepts_seconds_and_http_dates():
     assert th._retry_after("2") == 2.0 and th._retry_after("0.25") == 0.25
     assert 3.0 < th._retry_after(email.utils.formatdate(time.time() + 5, usegmt=True)) <= 5.0
     assert th._retry_after(None) is None and th._retry_after("soon") is None
+
+
+def test_policy_generator_from_our_flax_policy(tmp_path):
+    from navimaster_jax.models.policy import Policy
+    from navimaster_jax.models.standin import write_standin
+
+    policy = Policy.from_pretrained(write_standin(str(tmp_path / "m"), preset="tiny", seed=0))
+    gen = th.PolicyThoughtGenerator.from_policy(policy, max_new_tokens=6)
+    traj = _embodied_traj()
+    first = gen.generate(traj, 0)
+    assert isinstance(first, str) and "\n" not in first
+    assert gen.generate(traj, 0) == first  # greedy: the same thought again

@@ -282,6 +282,24 @@ class PolicyThoughtGenerator(ThoughtGenerator):
             )
         return clean_thought(out)
 
+    @classmethod
+    def from_policy(cls, policy: Any, *, max_new_tokens: int = 128,
+                    final_frame_fn: FinalFrameFn | None = None) -> PolicyThoughtGenerator:
+        """Thoughts from a `models.policy.Policy` (e.g. `Policy.from_pretrained(dir)`), greedy decoding.
+
+        Args:
+          policy: anything with the Policy `generate(messages_list, images_list, *, group_size,
+            max_new_tokens, greedy)` method returning Rollouts with `.texts[b][g]`.
+          max_new_tokens: the thought's token budget.
+          final_frame_fn: see the class docstring.
+        """
+
+        def generate_fn(messages: list[dict[str, Any]], images: list[np.ndarray]) -> str:
+            out = policy.generate([messages], [images], group_size=1, max_new_tokens=max_new_tokens, greedy=True)
+            return out.texts[0][0]
+
+        return cls(generate_fn, final_frame_fn)
+
 
 _GUI_TEMPLATES: dict[ActionType, tuple[str, ...]] = {
     ActionType.CLICK: (

@@ -17,22 +17,10 @@ Held-out: every simulator world / scene seed is ≥ 2³¹ (navimaster_jax/eval/h
 
 import ml_collections
 
+from navimaster_jax.envs.embodied.presets import standin_embodied
+
 SUITES = ("gui_sim,gui_sim_loop,android_control_high,android_control_low,gui_odyssey,affordance_sim,"
           "where2place,robospatial,refspatial,roborefit,objectnav")
-
-
-def _embodied(width: int, height: int) -> dict:
-    # The stand-in pipeline's simulator settings (configs/standin.py), so held-out scenes look alike.
-    return {
-        "camera": {"width": width, "height": height, "hfov_deg": 90.0, "camera_height": 1.25,
-                   "base_pitch_deg": 25.0, "pitch_step_deg": 30.0, "max_pitch_deg": 85.0},
-        "scene": {"rows": 1, "cols": 2, "room_size": (3.5, 5.0), "objects_per_room": (2, 4), "max_boxes": 48},
-        "nav": {"cell_size": 0.1, "agent_radius": 0.18, "agent_height": 1.5},
-        "episode": {"step_length": 1.5, "view_radius": 1.0, "min_geodesic": 1.5, "affordance_min_pixels": 0.004},
-        "visual_target": {"max_view_actions": 4, "min_move": 0.3},
-        "episodes_per_scene": 1,
-        "max_attempts": 8,
-    }
 
 
 def get_config(arg: str = "") -> ml_collections.ConfigDict:
@@ -80,7 +68,7 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     c.objectnav.num_episodes = 2 if quick else 12
     c.objectnav.max_steps = 10 if quick else 40  # VLMnav's benchmark budget
 
-    c.embodied = _embodied(448, 252)
+    c.embodied = standin_embodied(448, 252, episodes_per_scene=1)  # as configs/standin.py
     c.report = ml_collections.ConfigDict()
     c.report.case_study_per_suite = 2 if quick else 4
     return c

@@ -26,24 +26,12 @@ Overrides: `--config.pipeline.train_sources.gui_sim=80`, `--config.sft.steps=200
 
 import ml_collections
 
+from navimaster_jax.envs.embodied.presets import standin_embodied
 from navimaster_jax.train.config import default_config
 
 GUI_SCALE = 0.2
 EMBODIED_WH = (448, 252)
 THETA_D = 70.0  # 200 px × (520 / 1468.6): see the module docstring
-
-
-def _embodied(width: int, height: int) -> dict:
-    return {
-        "camera": {"width": width, "height": height, "hfov_deg": 90.0, "camera_height": 1.25,
-                   "base_pitch_deg": 25.0, "pitch_step_deg": 30.0, "max_pitch_deg": 85.0},
-        "scene": {"rows": 1, "cols": 2, "room_size": (3.5, 5.0), "objects_per_room": (2, 4), "max_boxes": 48},
-        "nav": {"cell_size": 0.1, "agent_radius": 0.18, "agent_height": 1.5},
-        "episode": {"step_length": 1.5, "view_radius": 1.0, "min_geodesic": 1.5, "affordance_min_pixels": 0.004},
-        "visual_target": {"max_view_actions": 4, "min_move": 0.3},
-        "episodes_per_scene": 3,
-        "max_attempts": 8,
-    }
 
 
 def get_config(arg: str = "") -> ml_collections.ConfigDict:
@@ -62,7 +50,7 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     p.preset = "tiny" if tiny else "standin"  # models/standin.py preset written into WORKDIR/standin
     p.standin_seed = 0  # weight seed of the stand-in
     p.gui = {"scale": GUI_SCALE, "resolutions": [(1080, 2400)]}  # read by the gui_sim source
-    p.embodied = _embodied(*EMBODIED_WH)  # read by the embodied_* sources (data/collect.py)
+    p.embodied = standin_embodied(*EMBODIED_WH, episodes_per_scene=3)  # read by the embodied_* sources (data/collect.py)
     n = {"gui_sim": 40, "embodied_objectnav": 14, "embodied_waypoints": 6, "embodied_affordance": 24}
     if quick or tiny:
         n = {"gui_sim": 3, "embodied_objectnav": 1, "embodied_waypoints": 0, "embodied_affordance": 2}

@@ -6,6 +6,7 @@ import pytest
 
 from navimaster_jax.data import collect as col
 from navimaster_jax.data import dataset as ds
+from navimaster_jax.data import gui_sources
 from tests.test_loaders import AC_ACTIONS, _ac_episode
 
 
@@ -61,3 +62,16 @@ def test_gui_source_config_errors(tmp_path):
             _config(tmp_path, thoughts={"generator": "openai", "openai": {"bogus": 1}}), str(tmp_path / "d"),
             progress=False,
         )
+
+
+def test_gui_sim_source_resumes_identically():
+    cfg = {"gui": {"scale": 0.2}}
+    gen = gui_sources.gui_sim_source(cfg, 3, 0)
+    first = [next(gen) for _ in range(2)]
+    again = next(gui_sources.gui_sim_source(cfg, 3, 1))
+    assert [t.episode_id for t in first] == ["gui_sim-000000", "gui_sim-000001"]
+    assert again.episode_id == first[1].episode_id and again.instruction == first[1].instruction
+    assert [s.action for s in again.steps] == [s.action for s in first[1].steps]
+    assert again.steps[0].image.shape == first[1].steps[0].image.shape == (480, 216, 3)
+    with pytest.raises(ValueError, match=r"config.gui: unknown key\(s\) \['scal'\]"):
+        next(gui_sources.gui_sim_source({"gui": {"scal": 0.2}}, 0, 0))

@@ -103,19 +103,6 @@ def test_table_has_both_columns():
     assert "before" in t and "after" in t and "0.7500" in t and "\nn " not in t
 
 
-def test_gui_sim_source_resumes_identically():
-    cfg = {"gui": {"scale": 0.2}}
-    gen = pipeline.gui_sim_source(cfg, 3, 0)
-    first = [next(gen) for _ in range(2)]
-    again = next(pipeline.gui_sim_source(cfg, 3, 1))
-    assert [t.episode_id for t in first] == ["gui_sim-000000", "gui_sim-000001"]
-    assert again.episode_id == first[1].episode_id and again.instruction == first[1].instruction
-    assert [s.action for s in again.steps] == [s.action for s in first[1].steps]
-    assert again.steps[0].image.shape == first[1].steps[0].image.shape == (480, 216, 3)
-    with pytest.raises(ValueError, match=r"config.gui: unknown key\(s\) \['scal'\]"):
-        next(pipeline.gui_sim_source({"gui": {"scal": 0.2}}, 0, 0))
-
-
 def test_thoughts_and_navigation_task_label():
     step = Step(image=np.zeros((8, 8, 3), np.uint8), action=Action(ActionType.STOP))
     traj = Trajectory("find the chair", Domain.EMBODIED, [step], "embodied_sim", "x", {"task": "objectnav",

@@ -15,7 +15,7 @@ $(STAMP): setup.py
 venv: $(STAMP)
 
 # The main job: stand-in model -> simulator data -> SFT warm start -> GRPO -> held-out before/after
-# (runs/standin/results.json). About 15-20 minutes on 2 CPU cores; `make quick` is a few-minute smoke run.
+# (runs/standin/results.json). About 8-9 minutes on 2 CPU cores; `make quick` is a few-minute smoke run.
 run: venv
 	$(BIN)/python experiments/grpo.py --config=configs/standin.py --workdir=runs/standin
 

@@ -9,8 +9,8 @@ WORKDIR/standin, collects a small mixed dataset from the built-in simulators (GU
 0.2× of 1080×2400 = 216×480, embodied ObjectNav / waypoint / affordance episodes at 448×252, template
 thoughts), a held-out split from other seeds (other GUI worlds, other scenes), runs the SFT warm start
 and GRPO, and evaluates greedy decoding on held-out samples before (SFT model) and after GRPO.
-Expected: ≈10-13 minutes on the shared 2-core CPU (data 0.5, SFT 4-5, GRPO 4, evals 0.5 min);
-WORKDIR/results.json and the before/after table. Measured (GRPO stage rerun on the same SFT model):
+Expected: ≈8 minutes on a quiet 2-core CPU (measured from a fresh clone: data + SFT 191 s, GRPO 253 s,
+456 s in all); WORKDIR/results.json and the before/after table. Measured:
 held-out mean reward 0.6126 → 0.6157, grounding success 0.28 → 0.36, mean distance 98.8 → 84.7 px,
 type accuracy 0.425 → 0.400 (40 samples: the reward gain is within noise; grounding improves). `quick` runs every stage
 for a few steps in a few minutes (a smoke run; its numbers mean nothing). `tiny` is the test setting.

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from navimaster_jax.models.scoring import chunked_logprobs
 from navimaster_jax.models.vision_index import VisionInputs
 
 
@@ -60,21 +61,7 @@ def chunked_token_logprobs(hidden: jax.Array, head: jax.Array, tokens: jax.Array
     Returns:
       (N, T) float32 log-probs.
     """
-    n, t, d = hidden.shape
-    c = max(1, min(chunk, t))
-    pad = (-t) % c
-    h = jnp.pad(hidden, ((0, 0), (0, pad), (0, 0))).reshape(n, (t + pad) // c, c, d).swapaxes(0, 1)
-    tok = jnp.pad(tokens, ((0, 0), (0, pad))).reshape(n, (t + pad) // c, c).swapaxes(0, 1)
-
-    @jax.checkpoint
-    def one(args):
-        hc, tc = args  # (N, c, D), (N, c)
-        logits = jnp.einsum("ncd,dv->ncv", hc, head, preferred_element_type=jnp.float32)
-        picked = jnp.take_along_axis(logits, tc[..., None], axis=-1)[..., 0]
-        return picked - jax.nn.logsumexp(logits, axis=-1)  # (N, c)
-
-    out = jax.lax.map(one, (h, tok))  # (chunks, N, c)
-    return out.swapaxes(0, 1).reshape(n, t + pad)[:, :t]
+    return chunked_logprobs(hidden, head, tokens, chunk)  # the one chunked log-softmax (models/scoring.py)
 
 
 def response_logprobs(model: Any, batch: ScoreInputs, *, chunk: int = 256) -> jax.Array:

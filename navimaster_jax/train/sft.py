@@ -36,6 +36,7 @@ from navimaster_jax.data.samples import Sample
 from navimaster_jax.models.config import ModelConfig
 from navimaster_jax.models.positions import get_rope_index
 from navimaster_jax.models.processor import CoordinateMap
+from navimaster_jax.models.scoring import chunked_logprobs
 from navimaster_jax.models.tokenizer import EncodedPrompt, PromptEncoder, choose_bucket
 from navimaster_jax.models.vision_index import VisionInputs, vision_inputs
 
@@ -184,17 +185,7 @@ def response_logprobs(model: nnx.Module, batch: TeacherForcedBatch | tuple, *,
         cache = jax.lax.stop_gradient(cache)
         h, _ = model.hidden_states(ids[:, n - 1:], pos[:, :, n - 1:], mask, None, cache, n - 1)
         h = h[:, :t]  # (B, T, D)
-    w = model.lm_head_weight()  # (D, V)
-
-    @jax.checkpoint
-    def chunk_logp(hc, tc):
-        logits = jnp.einsum("btd,dv->btv", hc, w, preferred_element_type=jnp.float32)  # (B, c, V)
-        lse = jax.nn.logsumexp(logits, -1)
-        return jnp.take_along_axis(logits, tc[..., None], -1)[..., 0] - lse
-
-    c = min(LOGIT_CHUNK, t)
-    parts = [chunk_logp(h[:, s:s + c], resp[:, s:s + c]) for s in range(0, t, c)]
-    return jnp.concatenate(parts, 1) * rmask
+    return chunked_logprobs(h, model.lm_head_weight(), resp, LOGIT_CHUNK) * rmask
 
 
 # ---- training ------------------------------------------------------------------------------------------

@@ -34,12 +34,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navimaster_jax.actions import ActionType, Domain, RewardInputs
+from navimaster_jax.actions import POINT_ACTIONS, ActionType, Domain, RewardInputs
 
 #: Incremented each time a kernel body is traced; tests assert it stays put on repeated calls.
 TRACE_COUNTS: collections.Counter[str] = collections.Counter()
 
-_POINT_TYPES = (ActionType.CLICK, ActionType.LONG_PRESS, ActionType.MOVETO)
+_POINT_TYPES = tuple(sorted(POINT_ACTIONS))  # click, long_press, moveto
 # Types whose argument is the type itself: grounding is 1 on a type match.
 _ARGLESS_TYPES = (
     ActionType.NAVIGATE_HOME,

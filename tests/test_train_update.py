@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from navimaster_jax.models import load_pretrained
+from navimaster_jax.models import load_pretrained, scoring
 from navimaster_jax.models.positions import get_rope_index
 from navimaster_jax.models.standin import write_standin
 from navimaster_jax.models.vision_index import vision_inputs
 from navimaster_jax.objective import ObjectiveConfig
 from navimaster_jax.train.config import OptimConfig
-from navimaster_jax.train.logprobs import ScoreInputs, chunked_token_logprobs
+from navimaster_jax.train.logprobs import ScoreInputs, chunked_token_logprobs, packed_mask, response_logprobs
 from navimaster_jax.train.state import create_state, make_optimizer, path_str, trainable_mask
 from navimaster_jax.train.update import UpdateBatch, Updater
 
@@ -74,6 +74,62 @@ def test_chunked_logprobs_match_full_log_softmax():
     want = jnp.take_along_axis(jax.nn.log_softmax(h @ w, -1), tok[..., None], -1)[..., 0]
     for chunk in (1, 3, 7, 100):
         np.testing.assert_allclose(chunked_token_logprobs(h, w, tok, chunk), want, rtol=1e-5, atol=1e-5)
+
+
+def separate_sequences(score: ScoreInputs, image_rows: int) -> scoring.ScoreInputs:
+    """The same micro-batch as G separate [prompt | response] rows (models/scoring.py's layout)."""
+    ids, pmask, pos = np.asarray(score.prompt_ids), np.asarray(score.prompt_mask), np.asarray(score.positions)
+    tokens = np.asarray(score.tokens)
+    p, g, t = tokens.shape
+    resp = tokens.reshape(p * g, t)
+    resp_pos = np.broadcast_to((np.repeat(np.asarray(score.start), g)[:, None] + np.arange(t))[None], (3, p * g, t))
+    index = np.concatenate([np.arange(i * image_rows, (i + 1) * image_rows) for i in range(p) for _ in range(g)])
+    return scoring.ScoreInputs(np.concatenate([np.repeat(ids, g, 0), resp], 1),
+                               np.concatenate([np.repeat(pos, g, 1), resp_pos], 2).astype(np.int32),
+                               np.concatenate([np.repeat(pmask, g, 0), np.ones_like(resp)], 1), resp,
+                               score.pixel_values, score.vision, index.astype(np.int32))
+
+
+def test_packed_mask_structure():
+    """Hand-checked: L = 3 (slot 0 padding), G = 2, T = 2 (rollout 1's last token invalid)."""
+    m = np.asarray(packed_mask(np.array([[0, 1, 1]]), np.array([[[1, 1], [1, 0]]])))[0, 0, 0]
+    want = np.array([
+        # keys: p0 p1 p2 | g0s0 g0s1 | g1s0 g1s1
+        [0, 0, 0, 0, 0, 0, 0],  # p0 (a pad query: fully masked, ignored)
+        [0, 1, 0, 0, 0, 0, 0],  # p1
+        [0, 1, 1, 0, 0, 0, 0],  # p2
+        [0, 1, 1, 1, 0, 0, 0],  # g0 s0
+        [0, 1, 1, 1, 1, 0, 0],  # g0 s1
+        [0, 1, 1, 0, 0, 1, 0],  # g1 s0
+        [0, 1, 1, 0, 0, 1, 0],  # g1 s1 (its own slot is invalid)
+    ], bool)
+    np.testing.assert_array_equal(m, want)
+
+
+def test_packed_scorer_matches_separate_sequences(model):
+    """Packed prompt + G responses per row = G separate sequences (the oracle checked against transformers
+    in test_scoring), in value and in every parameter's gradient; left padding, images and an early EOS."""
+    (graphdef, params), cfg = model
+    batch = make_batch(cfg, [0, 1, 2])
+    score, mask = batch.score, np.asarray(batch.score.mask)
+    ref_inputs = separate_sequences(score, image_rows=4)
+    w = np.random.default_rng(3).normal(size=mask.shape).astype(np.float32).reshape(-1, T)
+
+    def packed(prm):
+        return response_logprobs(nnx.merge(graphdef, prm), score, chunk=3)
+
+    def separate(prm):
+        return scoring.response_logprobs(nnx.merge(graphdef, prm), ref_inputs, chunk_size=3)
+
+    m = mask.reshape(-1, T)
+    got, want = jax.jit(packed)(params), jax.jit(separate)(params)
+    np.testing.assert_allclose(np.asarray(got)[m > 0], np.asarray(want)[m > 0], rtol=1e-5, atol=1e-5)
+    assert np.all(np.asarray(got)[m == 0] == 0)
+    g_packed = jax.jit(jax.grad(lambda prm: jnp.sum(packed(prm) * w * m)))(params)
+    g_sep = jax.jit(jax.grad(lambda prm: jnp.sum(separate(prm) * w * m)))(params)
+    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(g_packed)[0], jax.tree.leaves(g_sep)):
+        scale = float(np.abs(b).max()) + 1e-12
+        np.testing.assert_allclose(np.asarray(a) / scale, np.asarray(b) / scale, atol=2e-5, err_msg=path_str(path))
 
 
 def test_trainable_masks_by_path(model):

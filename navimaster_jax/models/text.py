@@ -153,16 +153,19 @@ class TextModel(nnx.Module):
         self.layers = nnx.List([DecoderLayer(cfg, dtype=dtype, rngs=rngs) for _ in range(cfg.num_layers)])
         self.norm = RMSNorm(cfg.hidden_size, eps=cfg.rms_norm_eps, dtype=dtype)
 
-    def __call__(self, x, positions, attention_mask, cache=None, cache_index=0, return_layers=False):
+    def __call__(self, x, positions, attention_mask, cache=None, cache_index=0, return_layers=False,
+                 mask4d=None):
         """Decoder over input embeddings.
 
         Args:
           x: (B, L, D) input embeddings.
           positions: (3, B, L) int M-RoPE positions (a (B, L) array is broadcast to 3 rows).
-          attention_mask: (B, L) without cache, (B, S) with cache; 1 = valid key.
+          attention_mask: (B, L) without cache, (B, S) with cache; 1 = valid key. Ignored with mask4d.
           cache: optional KVCache; this call's keys/values are written at cache_index.
           cache_index: int or scalar int array, slot of the first token of this call.
           return_layers: also return every layer's output (before the final norm).
+          mask4d: optional (B, 1, 1, L, L) boolean "query i sees key j" (no cache), replacing the causal
+            mask: packed layouts such as train/logprobs.py's prompt + G responses per row.
 
         Returns:
           (hidden (B, L, D) after the final norm, cache or None[, list of per-layer outputs]).
@@ -170,7 +173,12 @@ class TextModel(nnx.Module):
         if positions.ndim == 2:
             positions = jnp.broadcast_to(positions[None], (3, *positions.shape))
         cos, sin = mrope_cos_sin(self.cfg, positions, x.dtype)
-        mask = attention_mask_4d(attention_mask, x.shape[1], cache_index if cache is not None else 0)
+        if mask4d is not None:
+            if cache is not None:
+                raise ValueError("mask4d replaces the causal mask of a cache-free call; pass no cache with it")
+            mask = mask4d
+        else:
+            mask = attention_mask_4d(attention_mask, x.shape[1], cache_index if cache is not None else 0)
         outs = []
         for i, layer in enumerate(self.layers):
             if self.remat and cache is None:

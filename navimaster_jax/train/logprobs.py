@@ -1,19 +1,26 @@
 """Teacher-forced log-probs of sampled responses, differentiable, for the GRPO ratio, π_old and π_ref.
 
-For P prompts (left-padded to L) with G responses of T tokens each, the N = P·G sequences
-[prompt | response] run through the decoder once; the hidden state at position L − 1 + s predicts response
-token s. Positions follow the sampler exactly: prompt positions from `get_rope_index`, response token s at
+Packed group layout. For P prompts (left-padded to L) with G responses of T tokens each, row p of the
+decoder input is ONE sequence of S = L + G·T tokens: the prompt, then rollout 0's T tokens, rollout 1's, …
+A block mask (`packed_mask`) keeps the rollouts apart: prompt tokens attend causally within the prompt;
+token s of rollout g attends to every valid prompt token and to tokens 0..s of rollout g only. Because a
+causal decoder's prompt states do not depend on what follows, this computes exactly what G separate
+[prompt | response] sequences would (models/scoring.py's layout, the test oracle), but the prompt runs
+through every layer ONCE per group instead of G times: P·(L + G·T) tokens instead of P·G·(L + T) — for
+the stand-in step (L ≈ 320, T = 64, G = 5) 640 instead of 1920, and for the 7B setting (L = 7000, T = 1024)
+about 3.3× fewer in projections, MLPs and activation memory. Gradients reach the shared prompt states
+from all G rollouts, as the sum over G copies would.
+
+Positions follow the sampler exactly: prompt positions from `get_rope_index`, response token s at
 n_valid + rope_delta + s on all three M-RoPE axes (decode-style), so the scores equal the sampler's
-untempered log-probs up to float error.
+untempered log-probs up to float error. The hidden state predicting token 0 of every rollout is the
+prompt's last (position L − 1); token s > 0 is predicted by rollout g's slot s − 1.
 
-Two details that keep it exact and cheap:
-  * The prompt is embedded once per prompt (vision tower over its images, image rows scattered into the
-    image pads) and repeated G times; response tokens are embedded by table lookup, never through the
-    image-pad scatter, so a sampled `<|image_pad|>` token cannot shift the image rows.
-  * The (N, T, V) logits are never materialised: the vocabulary projection, log-sum-exp and the gather
-    run over chunks of T under `jax.checkpoint`, so the backward pass recomputes a chunk's logits.
-
-This is the training-side scorer; models/scoring.py (if present) serves evaluation.
+  * The prompt is embedded once (vision tower over its images, image rows scattered into the image pads);
+    response tokens are embedded by table lookup, never through the image-pad scatter, so a sampled
+    `<|image_pad|>` token cannot shift the image rows.
+  * The (N, T, V) logits are never materialised: models/scoring.chunked_logprobs projects chunks of T
+    under `jax.checkpoint`, so the backward pass recomputes a chunk's logits.
 """
 
 from __future__ import annotations
@@ -64,8 +71,32 @@ def chunked_token_logprobs(hidden: jax.Array, head: jax.Array, tokens: jax.Array
     return chunked_logprobs(hidden, head, tokens, chunk)  # the one chunked log-softmax (models/scoring.py)
 
 
+def packed_mask(prompt_mask: jax.Array, resp_mask: jax.Array) -> jax.Array:
+    """(P, 1, 1, S, S) boolean "query i sees key j" of the packed layout (module docstring).
+
+    Args:
+      prompt_mask: (P, L) 1 = valid prompt token (left padding 0).
+      resp_mask: (P, G, T) 1 = valid response token.
+
+    Returns:
+      The mask for TextModel's ``mask4d``, S = L + G·T.
+    """
+    length = prompt_mask.shape[1]
+    _, g, t = resp_mask.shape
+    # Static structure (numpy: shapes are static): owner rollout and step of every slot, -1 on the prompt.
+    owner = np.concatenate([np.full(length, -1), np.repeat(np.arange(g), t)])
+    step = np.concatenate([np.arange(length), np.tile(np.arange(t), g)])
+    is_prompt_key = owner[None, :] < 0
+    causal_prompt = is_prompt_key & ((owner[:, None] >= 0) | (step[None, :] <= step[:, None]))
+    same_rollout = (owner[None, :] >= 0) & (owner[:, None] == owner[None, :]) & (step[None, :] <= step[:, None])
+    structure = jnp.asarray(causal_prompt | same_rollout)  # (S, S)
+    valid = jnp.concatenate([jnp.asarray(prompt_mask).astype(bool),
+                             jnp.asarray(resp_mask).astype(bool).reshape(resp_mask.shape[0], g * t)], axis=1)
+    return (structure[None] & valid[:, None, :])[:, None, None]
+
+
 def response_logprobs(model: Any, batch: ScoreInputs, *, chunk: int = 256) -> jax.Array:
-    """log π(response token | prompt, earlier tokens) for every response token.
+    """log π(response token | prompt, earlier tokens) for every response token (packed group layout).
 
     Args:
       model: a merged QwenVL (inside jit: `nnx.merge(graphdef, params)`).
@@ -77,23 +108,23 @@ def response_logprobs(model: Any, batch: ScoreInputs, *, chunk: int = 256) -> ja
     """
     p, g, t = batch.tokens.shape
     ids = jnp.asarray(batch.prompt_ids)
+    length = ids.shape[1]
     emb = None if batch.pixel_values is None else model.visual(batch.pixel_values, batch.vision)
     x_prompt = model.embed(ids, emb)  # (P, L, D)
-    table = model.language_model.embed_tokens[...]
-    tokens = jnp.asarray(batch.tokens).reshape(p * g, t)
-    x_resp = jnp.take(table, tokens, axis=0)  # (N, T, D)
-    x = jnp.concatenate([jnp.repeat(x_prompt, g, axis=0), x_resp.astype(x_prompt.dtype)], axis=1)
-    resp_mask = jnp.asarray(batch.mask).reshape(p * g, t)
-    att = jnp.concatenate([jnp.repeat(jnp.asarray(batch.prompt_mask), g, axis=0), resp_mask], axis=1)
-    resp_pos = jnp.asarray(batch.start)[:, None] + jnp.arange(t, dtype=jnp.int32)[None]  # (P, T)
-    resp_pos = jnp.broadcast_to(resp_pos[None], (3, p, t))
-    pos = jnp.concatenate([jnp.asarray(batch.positions), resp_pos], axis=2)  # (3, P, L + T)
-    pos = jnp.repeat(pos, g, axis=1)  # (3, N, L + T)
-    hidden, _ = model.language_model(x, pos, att)  # (N, L + T, D)
-    length = ids.shape[1]
-    h = hidden[:, length - 1 : length - 1 + t]  # (N, T, D): position L−1+s predicts token s
-    logp = chunked_token_logprobs(h, model.lm_head_weight(), tokens, chunk)
-    return jnp.where(resp_mask > 0, logp, 0.0)
+    tokens = jnp.asarray(batch.tokens)  # (P, G, T)
+    x_resp = jnp.take(model.language_model.embed_tokens[...], tokens.reshape(p, g * t), axis=0)  # (P, G·T, D)
+    x = jnp.concatenate([x_prompt, x_resp.astype(x_prompt.dtype)], axis=1)  # (P, S, D)
+    resp_mask = jnp.asarray(batch.mask)
+    resp_pos = jnp.asarray(batch.start)[:, None] + jnp.tile(jnp.arange(t, dtype=jnp.int32), g)[None]  # (P, G·T)
+    pos = jnp.concatenate([jnp.asarray(batch.positions), jnp.broadcast_to(resp_pos[None], (3, p, g * t))], axis=2)
+    mask = packed_mask(jnp.asarray(batch.prompt_mask), resp_mask)
+    hidden, _ = model.language_model(x, pos, None, mask4d=mask)  # (P, S, D)
+    d = hidden.shape[-1]
+    first = jnp.broadcast_to(hidden[:, length - 1][:, None, None], (p, g, 1, d))  # predicts token 0
+    rest = hidden[:, length:].reshape(p, g, t, d)[:, :, : t - 1]  # rollout g's slot s − 1 predicts token s
+    h = jnp.concatenate([first, rest], axis=2).reshape(p * g, t, d)
+    logp = chunked_token_logprobs(h, model.lm_head_weight(), tokens.reshape(p * g, t), chunk)
+    return jnp.where(resp_mask.reshape(p * g, t) > 0, logp, 0.0)
 
 
 def split_prompts(inputs: Any, index: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:

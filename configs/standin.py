@@ -61,10 +61,13 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     p.heldout_seed_offset = 1000  # held-out seed = seed + offset: other GUI worlds, other scenes
     p.thought_words = 3  # template thoughts cut to 3 words (0 = whole): short free text, learnable on CPU
     p.eval = ml_collections.ConfigDict()
-    p.eval.num_samples = 4 if tiny else 8 if quick else 40  # held-out samples evaluated (0 = all)
+    p.eval.num_samples = 4 if tiny else 8 if quick else 0  # held-out samples evaluated (0 = all: 82 here)
     p.eval.batch_size = 4 if tiny else 8  # prompts per greedy sampler call
     p.eval.max_new_tokens = 24 if tiny else 48  # greedy response budget (answers are ≈30-40 tokens)
     p.eval.random_init = False  # also evaluate the random stand-in ("init" column)
+    # Also answer each held-out sample this many times at the rollout temperature ("sampled/…" metrics):
+    # the distribution GRPO optimises, next to the greedy answers the paper reports.
+    p.eval.sampled_per_sample = 1 if tiny else 4
 
     c.data.mix_ratio = "5:5"
     c.data.num_epochs = 3
@@ -94,6 +97,9 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     c.log.progress_bar = not tiny
 
     c.sft.enabled = True  # warm start: answer format + coarse grounding before GRPO
+    # SFT trains on the samples GRPO's data schedule selects (data.mix_ratio), so data-ratio ablations
+    # change both stages' data.
+    c.sft.follow_mix_ratio = True
     c.sft.steps = 4 if tiny else 10 if quick else 250
     c.sft.batch_size = 2 if tiny else 8
     c.sft.learning_rate = 3e-3

@@ -39,6 +39,8 @@ RESULTS = "results.json"
 # them gets its own preparation directory.
 PREP_FIELDS = ("seed", "pipeline", "sft", "data.max_prompt_length", "data.prompt_buckets", "data.instruction_mode",
                "data.with_image")
+# ...and, when the SFT warm start follows the data schedule (config.sft.follow_mix_ratio), these too.
+SELECTION_FIELDS = ("data.mix_ratio", "data.total_samples")
 # Last-row training metrics copied into results.json["train"].
 TRAIN_KEYS = ("step", "reward/total", "reward/total/gui", "reward/total/embodied", "reward/format", "reward/type",
               "reward/grounding", "parse/ok", "kl/ref", "loss/loss")
@@ -121,7 +123,8 @@ def prep_fingerprint(config: ml_collections.ConfigDict) -> str:
     """A short hash of the fields the shared stand-in preparation depends on."""
     flat = config.to_dict()
     picked = {}
-    for field in PREP_FIELDS:
+    follow = bool(config.get("sft", {}).get("follow_mix_ratio", False))
+    for field in PREP_FIELDS + (SELECTION_FIELDS if follow else ()):
         node: Any = flat
         for part in field.split("."):
             node = node.get(part) if isinstance(node, Mapping) else None

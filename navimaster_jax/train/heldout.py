@@ -186,11 +186,17 @@ def evaluate(samples: Sequence[Sample], generate_fn: GenerateFn, reward: RewardC
     return summarize(records), records
 
 
+SAMPLED_ROWS = tuple(f"sampled/{m}" for m in ("mean_reward", "mean_reward/gui", "mean_reward/embodied", "format_rate",
+                                               "step_success_rate", "grounding_success_rate"))
+
+
 def table(before: dict[str, float], after: dict[str, float], names: Sequence[str] | None = None,
           extra: dict[str, dict[str, float]] | None = None) -> str:
     """A plain-text before/after table of the shared metric names (optionally more columns first)."""
     cols = {**(extra or {}), "before": before, "after": after}
-    keys = names or [k for k in before if k in after and not k.startswith(("n", "parse/"))]
+    keys = names or [k for k in before if k in after and not k.startswith(("n", "parse/", "sampled/"))]
+    if names is None:  # sampled responses (train/pipeline.py): the headline rows only
+        keys += [k for k in SAMPLED_ROWS if k in before and k in after]
     head = f"{'metric':<34}" + "".join(f"{c:>12}" for c in cols)
     lines = [head, "-" * len(head)]
     for k in keys:
@@ -203,8 +209,9 @@ _SAMPLERS: dict = {}
 
 
 def sampler_generate_fn(model, config, encoder, *, max_new_tokens: int, batch_size: int,
-                        prompt_length: int | None = None) -> GenerateFn:
-    """A greedy GenerateFn over the KV-cache sampler (models/sampling.py).
+                        prompt_length: int | None = None, temperature: float | None = None,
+                        seed: int = 0) -> GenerateFn:
+    """A greedy (or sampling) GenerateFn over the KV-cache sampler (models/sampling.py).
 
     Every call is padded to ``batch_size`` prompts (the last one repeated) and, when given, to
     ``prompt_length`` tokens, so one jitted prefill/decode serves every chunk of a shape group.
@@ -216,6 +223,8 @@ def sampler_generate_fn(model, config, encoder, *, max_new_tokens: int, batch_si
       max_new_tokens: response budget.
       batch_size: B of every call.
       prompt_length: fixed padded prompt length, or None for the encoder's bucket.
+      temperature: None = greedy; otherwise sample at this temperature, call k with seed + k (the same
+        sequence of calls gives the same responses).
 
     Returns:
       GenerateFn.
@@ -232,14 +241,18 @@ def sampler_generate_fn(model, config, encoder, *, max_new_tokens: int, batch_si
     if key not in _SAMPLERS:
         _SAMPLERS[key] = Sampler(graphdef, config, encoder.eos_token_ids, encoder.pad_token_id)
     sampler = _SAMPLERS[key]
+    calls = [0]
 
     def generate(samples: Sequence[Sample]) -> list[Generation]:
         built = [sample_messages(s, encoder) for s in samples]
         encoded = [encoder.encode(m) for m, _ in built]
         encoded += [encoded[-1]] * (batch_size - len(encoded))
         batch = encoder.batch(encoded, prompt_length)
-        out = sampler.generate(state, prepare_prompts(batch, config), group_size=1,
-                               max_new_tokens=max_new_tokens, greedy=True)
+        greedy = temperature is None
+        out = sampler.generate(state, prepare_prompts(batch, config), group_size=1, max_new_tokens=max_new_tokens,
+                               greedy=greedy, temperature=1.0 if greedy else float(temperature),
+                               seed=seed + calls[0])
+        calls[0] += 1
         texts = [encoder.decode(out.tokens[b, 0][out.mask[b, 0] > 0]) for b in range(len(samples))]
         return [Generation(t, cmap.scale_xy) for t, (_, cmap) in zip(texts, built)]
 

@@ -178,6 +178,22 @@ def load_samples(config: Any, model_path: str, dataset_dir: str) -> list[Sample]
     return pools["gui"] + pools["embodied"]
 
 
+def mix_selection(config: Any, model_path: str, dataset_dir: str) -> list[Sample]:
+    """The samples the GRPO data schedule selects (config.data.mix_ratio / total_samples), GUI first.
+
+    What the SFT warm start trains on with `config.sft.follow_mix_ratio`: a data-ratio ablation then
+    changes the data of both stages (a "without GUI" run has seen no GUI sample at all), not GRPO alone.
+    """
+    from navimaster_jax.train.config import validate
+    from navimaster_jax.train.loop import make_mixer
+    from navimaster_jax.train.rollout import load_pools
+
+    cfg = validate(grpo_config(config, model_path, dataset_dir))
+    pools, _ = load_pools(cfg, encoder_for(config, model_path))
+    mixer = make_mixer(cfg, pools)
+    return [pools[name][i] for name in ("gui", "embodied") for i in sorted(mixer.selected.get(name, ()))]
+
+
 def heldout_subset(samples: list[Sample], n: int, seed: int) -> list[Sample]:
     """n held-out samples, the domains in proportion (fixed by seed), in a stable order."""
     if n <= 0 or n >= len(samples):
@@ -216,31 +232,45 @@ def ensure_sft(config: Any, paths: Paths, model_path: str, train: list[Sample],
 
 def evaluate_model(config: Any, model_path: str, samples: list[Sample], cache: str | None,
                    log: Callable[[str], None] = print) -> dict[str, float]:
-    """Greedy held-out metrics of one model directory (cached as JSON when ``cache`` is given)."""
+    """Held-out metrics of one model directory (cached as JSON when ``cache`` is given).
+
+    Greedy decoding (the paper's evaluation) gives the plain metric names. With
+    ``pipeline.eval.sampled_per_sample = k > 0`` every sample is also answered k times at the rollout
+    temperature (fixed seeds), the quantity GRPO itself raises, under ``sampled/<metric>``.
+    """
     from navimaster_jax.models.loading import load_pretrained
     from navimaster_jax.train.heldout import evaluate, sampler_generate_fn
 
+    ec = config.pipeline.eval
+    k = int(ec.get("sampled_per_sample", 0))
     if cache and os.path.isfile(cache):
         with open(cache) as f:
             stored = json.load(f)
-        if stored.get("model_path") == model_path and stored.get("n") == len(samples):
+        if stored.get("model_path") == model_path and stored.get("n") == len(samples) and stored.get("k", 0) == k:
             log(f"[eval] reusing {cache}")
             return stored["metrics"]
-    ec = config.pipeline.eval
     t0 = time.time()
     model, mcfg = load_pretrained(model_path)
     encoder = encoder_for(config, model_path)
     gen = sampler_generate_fn(model, mcfg, encoder, max_new_tokens=ec.max_new_tokens, batch_size=ec.batch_size)
     metrics, records = evaluate(samples, gen, reward_config(config), batch_size=ec.batch_size)
+    if k > 0:
+        sampled = sampler_generate_fn(model, mcfg, encoder, max_new_tokens=ec.max_new_tokens,
+                                      batch_size=ec.batch_size, temperature=float(config.rollout.temperature),
+                                      seed=int(config.seed) * 100_003 + 17)
+        repeated = [s for s in samples for _ in range(k)]
+        s_metrics, _ = evaluate(repeated, sampled, reward_config(config), batch_size=ec.batch_size)
+        metrics.update({f"sampled/{name}": v for name, v in s_metrics.items()})
     metrics["seconds"] = time.time() - t0
     if cache:
         os.makedirs(os.path.dirname(cache), exist_ok=True)
         examples = [{"key": list(r.key), "text": r.text, "reward": r.reward} for r in records[:8]]
         with open(cache + ".tmp", "w") as f:
-            json.dump({"model_path": model_path, "n": len(samples), "metrics": metrics, "examples": examples},
-                      f, indent=2)
+            json.dump({"model_path": model_path, "n": len(samples), "k": k, "metrics": metrics,
+                       "examples": examples}, f, indent=2)
         os.replace(cache + ".tmp", cache)
-    log(f"[eval] {model_path}: mean_reward {metrics['mean_reward']:.4f}  format {metrics['format_rate']:.3f}  "
+    extra = f"  sampled ×{k} {metrics['sampled/mean_reward']:.4f}" if k > 0 else ""
+    log(f"[eval] {model_path}: mean_reward {metrics['mean_reward']:.4f}  format {metrics['format_rate']:.3f}{extra}  "
         f"({metrics['seconds']:.0f}s)")
     return metrics
 
@@ -269,7 +299,11 @@ def prepare(config: Any, workdir: str, log: Callable[[str], None] = print) -> di
     train = load_samples(config, standin, paths.train)
     heldout = heldout_subset(load_samples(config, standin, paths.heldout), pc.eval.num_samples, config.seed)
     log(f"[data] {len(train)} train samples, {len(heldout)} held-out samples")
-    warm = ensure_sft(config, paths, standin, train, log)
+    sft_samples = train
+    if config.sft.get("follow_mix_ratio", False):
+        sft_samples = mix_selection(config, standin, paths.train)
+        log(f"[sft] follows data.mix_ratio={config.data.mix_ratio}: {len(sft_samples)} of the {len(train)} samples")
+    warm = ensure_sft(config, paths, standin, sft_samples, log)
     return {"paths": paths, "standin": standin, "warm": warm, "train": train, "heldout": heldout}
 
 

@@ -236,10 +236,11 @@ class SFTConfig:
         """From a ConfigDict / mapping; unknown keys fail naming config.sft.<key>."""
         d = dict(block.to_dict() if hasattr(block, "to_dict") else block)
         d.pop("enabled", None)
+        d.pop("follow_mix_ratio", None)  # which samples SFT sees is the pipeline's choice (train/pipeline.py)
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
-            raise ValueError(f"config.sft: unknown key(s) {unknown}; allowed {sorted(names | {'enabled'})}")
+            raise ValueError(f"config.sft: unknown key(s) {unknown}; allowed {sorted(names | {'enabled', 'follow_mix_ratio'})}")
         return cls(**d)
 
 

@@ -314,3 +314,46 @@ def test_standin_preparation_is_shared_only_between_equal_data_settings(tmp_path
     evals = plan(SWEEPS, "theta_d", str(tmp_path), set_overrides={"pipeline.eval.num_samples": 3})[0]
     assert runner_mod.prep_fingerprint(runner_mod.build_config(evals)) == fps[("theta_d_100", 0)]
     assert runner_mod.is_pipeline(runner_mod.build_config(runs[0]))
+
+
+def test_a_run_with_the_config_of_a_finished_one_reuses_it(tiny_sweep, assets, tmp_path, monkeypatch):
+    """The shared baseline trains once: another sweep's variant with the same full config (and eval config)
+    copies the finished run's results and metrics instead of training again."""
+    root, runs, _ = tiny_sweep
+    cfg = tmp_path / "again.py"
+    cfg.write_text(
+        "import importlib.util\n"
+        f"_s = importlib.util.spec_from_file_location('_base', {SWEEPS!r})\n"
+        "_m = importlib.util.module_from_spec(_s)\n_s.loader.exec_module(_m)\n"
+        "get_config, get_eval_config = _m.get_config, _m.get_eval_config\n"
+        "def sweep_again(add, arg=''):\n"
+        "    add(name='same_as_200', **{'reward.theta_d': 200.0})\n")
+
+    def no_training(*a, **k):
+        raise AssertionError("a twin of a finished run must not train")
+
+    monkeypatch.setattr("navimaster_jax.train.loop.train_and_evaluate", no_training)
+    again = plan(f"{cfg}:tiny", "again", root, set_overrides=assets, eval_set=EVAL_SET)
+    assert run_sweep(again, jobs=1)["ran"] == ["same_as_200/seed_0"]
+    res = json.load(open(os.path.join(again[0].workdir, "results.json")))
+    twin = json.load(open(os.path.join(runs[1].workdir, "results.json")))
+    assert res["reused_from"] == runs[1].workdir and res["variant"] == "same_as_200" and res["sweep"] == "again"
+    assert res["fingerprint"] == twin["fingerprint"] and res["train"] == twin["train"]
+    assert read_metrics(again[0].workdir) == read_metrics(runs[1].workdir)
+    # A different value is a different run: it is not matched to the finished one.
+    other = plan(f"{cfg}:tiny", "again", root, set_overrides={**assets, "reward.lambdas": (0.1, 1.0, 2.0)},
+                 eval_set=EVAL_SET)[0]
+    assert runner_mod.find_twin(other, runner_mod.run_fingerprint(other, runner_mod.build_config(other))) is None
+
+
+def test_sft_follows_the_mix_ratio_in_the_preparation_fingerprint(tmp_path):
+    runs = plan(SWEEPS, "data_ratio", str(tmp_path))
+    fps = [runner_mod.prep_fingerprint(runner_mod.build_config(r)) for r in runs]
+    assert len(set(fps)) == 4  # each ratio warm-starts from its own SFT (configs/standin.py follows the ratio)
+    fixed = plan(SWEEPS, "data_ratio", str(tmp_path), set_overrides={"sft.follow_mix_ratio": False})
+    assert len({runner_mod.prep_fingerprint(runner_mod.build_config(r)) for r in fixed}) == 1
+    # The report setting: one preparation for every seed (pipeline.prep_seed), GRPO seeds differ.
+    report = plan(f"{SWEEPS}:report", "theta_d", str(tmp_path), seeds=2)
+    assert len({runner_mod.prep_fingerprint(runner_mod.build_config(r)) for r in report}) == 1
+    assert {int(runner_mod.build_config(r).seed) for r in report} == {0, 1}
+    assert runner_mod.build_eval_config(report[0]) is None

@@ -116,6 +116,8 @@ def build_eval_config(run: RunSpec) -> ml_collections.ConfigDict | None:
         if fn is None:
             return None
         config = fn(arg)
+        if config is None:  # the config file's choice: no evaluator (the stand-in held-out eval still runs)
+            return None
     return spec_mod.apply_overrides(config, run.eval_set, where="--eval_set")
 
 
@@ -131,6 +133,10 @@ def prep_fingerprint(config: ml_collections.ConfigDict) -> str:
         if field == "pipeline" and isinstance(node, Mapping):
             node = {k: v for k, v in node.items() if k != "eval"}  # evaluation size: not preparation
         picked[field] = node
+    if is_pipeline(config):
+        from navimaster_jax.train.pipeline import prep_seed
+
+        picked["seed"] = prep_seed(config)  # the seed the preparation actually uses
     blob = json.dumps(spec_mod.jsonable(picked), sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
@@ -218,6 +224,53 @@ def prepare_shared(run: RunSpec, log: Callable[[str], None] = print) -> RunSpec:
                                           "heldout": paths.heldout, "dir": prep_dir})
 
 
+def run_fingerprint(run: RunSpec, config: ml_collections.ConfigDict) -> str:
+    """A hash of everything that decides a run's outcome: its full config (seed included) and eval config."""
+    ev = build_eval_config(run)
+    blob = json.dumps(spec_mod.jsonable({"config": config.to_dict(), "eval": None if ev is None else ev.to_dict()}),
+                      sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def find_twin(run: RunSpec, fingerprint: str) -> str | None:
+    """A finished run elsewhere under the sweep root with the same fingerprint (its workdir), or None.
+
+    The sweeps share a baseline: θd = 200 px, θh = 1 m, λ = (0.1, 1, 1), dense, 5:5, mixed is the same run in
+    nine families; it trains once and the others reuse its results.
+    """
+    root = os.path.dirname(os.path.dirname(os.path.dirname(run.workdir)))
+    if not os.path.isdir(root):
+        return None
+    for sweep in sorted(os.listdir(root)):
+        sdir = os.path.join(root, sweep)
+        if sweep.startswith(("_", ".")) or not os.path.isdir(sdir):
+            continue
+        for variant in sorted(os.listdir(sdir)):
+            workdir = os.path.join(sdir, variant, f"seed_{run.seed}")
+            if os.path.abspath(workdir) == os.path.abspath(run.workdir):
+                continue
+            done = read_results(workdir) if os.path.isdir(workdir) else None
+            if done is not None and done.get("fingerprint") == fingerprint and not done.get("reused_from"):
+                return workdir
+    return None
+
+
+def _reuse(run: RunSpec, twin: str, fingerprint: str, log: Callable[[str], None]) -> dict[str, Any]:
+    """Copies the twin's metrics.jsonl and config.json and writes this run's results.json pointing at it."""
+    import shutil
+
+    os.makedirs(run.workdir, exist_ok=True)
+    for name in ("metrics.jsonl", "config.json"):
+        if os.path.isfile(os.path.join(twin, name)):
+            shutil.copyfile(os.path.join(twin, name), os.path.join(run.workdir, name))
+    results = dict(read_results(twin) or {})
+    results.update(sweep=run.sweep, variant=run.variant, seed=run.seed,
+                   overrides=spec_mod.jsonable(dict(run.overrides)), fingerprint=fingerprint, reused_from=twin)
+    write_json(os.path.join(run.workdir, RESULTS), results)
+    log(f"[sweep] {run.variant}/seed_{run.seed}: same config as {twin}: reused its results")
+    return results
+
+
 def _train_summary(workdir: str) -> dict[str, float]:
     from navimaster_jax.train.logger import read_metrics
 
@@ -250,6 +303,10 @@ def run_one(run: RunSpec, log: Callable[[str], None] = print) -> dict[str, Any]:
     from navimaster_jax.train.loop import train_and_evaluate
 
     config = build_config(run)
+    fingerprint = run_fingerprint(run, config)
+    twin = find_twin(run, fingerprint)
+    if twin is not None:
+        return _reuse(run, twin, fingerprint, log)
     t0 = time.time()
     train_config = config
     if is_pipeline(config):
@@ -265,16 +322,16 @@ def run_one(run: RunSpec, log: Callable[[str], None] = print) -> dict[str, Any]:
     results: dict[str, Any] = {"sweep": run.sweep, "variant": run.variant, "seed": run.seed,
                                "config_seed": int(config.seed), "config": run.config,
                                "overrides": spec_mod.jsonable(dict(run.overrides)),
-                               "train": _train_summary(run.workdir), "export": export}
+                               "train": _train_summary(run.workdir), "export": export, "fingerprint": fingerprint}
     t1 = time.time()
     eval_config = build_eval_config(run)
     if eval_config is not None:
         results["eval"] = _evaluate(eval_config, export, os.path.join(run.workdir, "eval"), log)
     if run.prep:
-        from navimaster_jax.train.pipeline import evaluate_model, heldout_subset, load_samples
+        from navimaster_jax.train.pipeline import evaluate_model, heldout_subset, load_samples, prep_seed
 
         samples = heldout_subset(load_samples(config, run.prep["standin"], run.prep["heldout"]),
-                                 config.pipeline.eval.num_samples, config.seed)
+                                 config.pipeline.eval.num_samples, prep_seed(config))
         results["heldout"] = evaluate_model(config, export, samples, os.path.join(run.workdir, "eval", "heldout.json"),
                                             log)
     results["seconds"] = {"train": round(t_train, 2), "eval": round(time.time() - t1, 2)}

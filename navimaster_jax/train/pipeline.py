@@ -133,16 +133,24 @@ def _annotate(raw: str, out: str, seed: int, max_words: int) -> int:
     return n
 
 
+def prep_seed(config: Any) -> int:
+    """The seed of data collection, the held-out subset and the SFT selection: `pipeline.prep_seed`, or
+    `config.seed` when that is negative / absent. A fixed prep seed lets sweep seeds vary GRPO only."""
+    s = int(config.pipeline.get("prep_seed", -1))
+    return int(config.seed) if s < 0 else s
+
+
 def ensure_datasets(config: Any, paths: Paths, log: Callable[[str], None] = print) -> dict[str, int]:
     """Collects and annotates the train and held-out datasets (resumable); returns trajectories written."""
     pc = config.pipeline
     out = {}
-    for split, sources, seed in (("train", pc.train_sources, config.seed),
-                                 ("heldout", pc.heldout_sources, config.seed + pc.heldout_seed_offset)):
+    seed0 = prep_seed(config)
+    for split, sources, seed in (("train", pc.train_sources, seed0),
+                                 ("heldout", pc.heldout_sources, seed0 + pc.heldout_seed_offset)):
         raw, final = getattr(paths, f"raw_{split}"), getattr(paths, split)
         t0 = time.time()
         collect_mod.collect(_collect_config(pc, sources, seed), raw, progress=False)
-        out[split] = _annotate(raw, final, config.seed, pc.thought_words)
+        out[split] = _annotate(raw, final, seed0, pc.thought_words)
         log(f"[data] {split}: {out[split]} new annotated trajectories in {time.time() - t0:.1f}s -> {final}")
     return out
 
@@ -188,7 +196,9 @@ def mix_selection(config: Any, model_path: str, dataset_dir: str) -> list[Sample
     from navimaster_jax.train.loop import make_mixer
     from navimaster_jax.train.rollout import load_pools
 
-    cfg = validate(grpo_config(config, model_path, dataset_dir))
+    c = grpo_config(config, model_path, dataset_dir)
+    c.seed = prep_seed(config)
+    cfg = validate(c)
     pools, _ = load_pools(cfg, encoder_for(config, model_path))
     mixer = make_mixer(cfg, pools)
     return [pools[name][i] for name in ("gui", "embodied") for i in sorted(mixer.selected.get(name, ()))]
@@ -297,7 +307,7 @@ def prepare(config: Any, workdir: str, log: Callable[[str], None] = print) -> di
     standin = ensure_standin(paths, pc.preset, pc.standin_seed, log)
     ensure_datasets(config, paths, log)
     train = load_samples(config, standin, paths.train)
-    heldout = heldout_subset(load_samples(config, standin, paths.heldout), pc.eval.num_samples, config.seed)
+    heldout = heldout_subset(load_samples(config, standin, paths.heldout), pc.eval.num_samples, prep_seed(config))
     log(f"[data] {len(train)} train samples, {len(heldout)} held-out samples")
     sft_samples = train
     if config.sft.get("follow_mix_ratio", False):

@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 BENCH_OUT ?= runs/bench
 
-.PHONY: venv run quick test lint bench eval-quick clean
+.PHONY: venv run quick test lint bench eval-quick reproduce report clean
 
 $(STAMP): setup.py
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -41,3 +41,17 @@ bench: venv
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis .ruff_cache
+
+# The reproduction sweeps (configs/sweeps.py:report; WORKSPACE.md "Reproduction report"): every family, one
+# seed first, then the second seed; resumable (rerun to continue), then the report into experiments/results.
+SWEEP_ROOT ?= runs/sweeps
+SWEEP_JOBS ?= 2
+SWEEP_FAMILIES ?= theta_d reward_mode threshold theta_h data_ratio domains lambdas data_usage reward_components
+reproduce: venv
+	for seeds in 1 2; do for s in $(SWEEP_FAMILIES); do \
+	  $(BIN)/python experiments/sweep.py --config=configs/sweeps.py:report --sweep=$$s --root=$(SWEEP_ROOT) \
+	    --seeds=$$seeds --jobs=$(SWEEP_JOBS) || exit 1; done; done
+	$(MAKE) report
+
+report: venv
+	$(BIN)/python experiments/sweep_report.py --root=$(SWEEP_ROOT) --out=experiments/results

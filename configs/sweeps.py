@@ -8,12 +8,12 @@ r"""The paper's ablations (§4.4, appendices H–I) as sweeps: one `sweep_<name>
 
 Config args (the base run every variant starts from):
   ""       the stand-in pipeline (configs/standin.py): shared stand-in model, data and SFT warm start per
-           seed (ROOT/<sweep>/_prep/), then one GRPO run per variant; eval = configs/eval_standin.py on the
+           seed (ROOT/_prep/), then one GRPO run per variant; eval = configs/eval_standin.py on the
            simulator suites, plus the pipeline's held-out greedy reward. Hours of CPU for a whole family.
   "report" the reproduction report's setting (experiments/results/, WORKSPACE.md "Reproduction"): the
            stand-in pipeline with ONE preparation shared by all seeds (pipeline.prep_seed = 0: same data and
-           SFT warm start; seeds vary GRPO's data order and sampling), 30 GRPO steps, evaluation on all 82
-           held-out samples, greedy plus 2 sampled answers each (no simulator suites: minutes per run).
+           SFT warm start; seeds vary GRPO's data order and sampling), 20 GRPO steps, evaluation on all 82
+           held-out samples, greedy plus 1 sampled answer each (no simulator suites: minutes per run).
   "quick"  the same at configs/standin.py:quick sizes with configs/eval_standin.py:quick (numbers mean
            nothing; the plumbing runs in minutes per variant).
   "tiny"   configs/tiny.py (2 steps; give model_path and data.dataset_dirs with --set); tiny eval.
@@ -39,7 +39,7 @@ import os
 
 import ml_collections
 
-REPORT_STEPS = 30  # GRPO steps per run of the "report" setting (4 prompts × G = 5 each)
+REPORT_STEPS = 20  # GRPO steps per run of the "report" setting (4 prompts × G = 5 each)
 PAPER_THETA_D = 200.0  # the paper's default θd, pixels of ≥1280×720 frames
 ARGS = ("", "report", "quick", "tiny", "paper")
 _HERE = os.path.dirname(os.path.abspath(__file__))
@@ -67,7 +67,7 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
         c = _load("standin").get_config("")
         c.pipeline.prep_seed = 0  # one data set and SFT warm start for every seed
         c.total_steps = REPORT_STEPS
-        c.pipeline.eval.sampled_per_sample = 2
+        c.pipeline.eval.sampled_per_sample = 1
         c.checkpoint.every_steps = 10  # an interrupted run resumes from its last 10-step checkpoint
         c.log.text_every_steps = 0
         return c

@@ -7,7 +7,7 @@ Layout under ROOT::
                                                 tensorboard/, checkpoints/, export/)
     ROOT/<sweep>/<variant>/seed_<k>/eval/       the evaluator's results.json, results.md, predictions/
     ROOT/<sweep>/<variant>/seed_<k>/results.json  written LAST: the run is finished (the DONE marker)
-    ROOT/<sweep>/_prep/<fingerprint>/           stand-in pipeline only: model, data, SFT warm start,
+    ROOT/_prep/<fingerprint>/                   stand-in pipeline only: model, data, SFT warm start,
                                                 shared by every variant with the same data settings
 
 A run whose results.json exists is skipped; an interrupted one is simply run again, and the trainer
@@ -207,7 +207,7 @@ def write_json(path: str, obj: Any) -> None:
 
 
 def prepare_shared(run: RunSpec, log: Callable[[str], None] = print) -> RunSpec:
-    """Stand-in pipeline: model, datasets and SFT in ROOT/<sweep>/_prep/<fingerprint> (resumable).
+    """Stand-in pipeline: model, datasets and SFT in ROOT/_prep/<fingerprint> (resumable).
 
     Returns:
       The run with `prep` filled in (unchanged for a plain trainer config).
@@ -217,7 +217,9 @@ def prepare_shared(run: RunSpec, log: Callable[[str], None] = print) -> RunSpec:
         return run
     from navimaster_jax.train.pipeline import prepare
 
-    prep_dir = os.path.join(os.path.dirname(os.path.dirname(run.workdir)), "_prep", prep_fingerprint(config))
+    # ROOT/_prep/<fingerprint>: shared by every sweep under the root (the families share the base data).
+    prep_dir = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(run.workdir))), "_prep",
+                            prep_fingerprint(config))
     out = prepare(config, prep_dir, log)
     paths = out["paths"]
     return dataclasses.replace(run, prep={"standin": out["standin"], "warm": out["warm"], "train": paths.train,

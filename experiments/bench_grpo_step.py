@@ -218,9 +218,9 @@ def main(argv: list[str]) -> None:
         model_dir = write_standin(tempfile.mkdtemp(prefix="bench_grpo_standin_"), "standin")
     if _SIDE.value != "both":
         if _SIDE.value == "ours":
-            from navimaster_jax.runtime import block_torch
+            from navimaster_jax.runtime import setup_jax_process
 
-            block_torch()  # what experiments/grpo.py does: the JAX trainer never loads PyTorch
+            setup_jax_process()  # what experiments/grpo.py does (no PyTorch import, compiler heap trimmed)
             res = run_ours(model_dir, _REPS.value, _WARMUP.value, _NEW.value, _GROUP.value)
         else:
             res = run_torch(model_dir, _REPS.value, _WARMUP.value, _NEW.value, _GROUP.value, _THREADS.value)

@@ -16,7 +16,7 @@ from ml_collections import config_flags
 
 from navimaster_jax.eval.agents import make_agent
 from navimaster_jax.eval.runner import evaluate
-from navimaster_jax.runtime import block_torch
+from navimaster_jax.runtime import setup_jax_process
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/eval_standin.py", "Eval config file.")
 _POLICY = flags.DEFINE_string("policy", None, "random | centre | oracle | model or run directory.", required=True)
@@ -28,7 +28,7 @@ _PROGRESS = flags.DEFINE_bool("progress", True, "Show progress bars.")
 def main(argv: list[str]) -> None:
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-    block_torch()  # JAX only: keeps transformers / tensorboardX from loading PyTorch (navimaster_jax/runtime.py)
+    setup_jax_process()  # no PyTorch import, compiler heap trimmed (navimaster_jax/runtime.py)
     c = _CONFIG.value
     p = c.policy
     agent = make_agent(_POLICY.value, seed=int(c.seed), dtype=str(p.dtype),

@@ -16,7 +16,7 @@ from absl import app, flags, logging
 from ml_collections import config_flags
 
 from navimaster_jax.data.dataset import DatasetError
-from navimaster_jax.runtime import block_torch
+from navimaster_jax.runtime import setup_jax_process
 from navimaster_jax.train.config import validate
 from navimaster_jax.train.rollout import DataError
 
@@ -29,7 +29,7 @@ _DEVICES = flags.DEFINE_integer("num_devices", 8, "Devices assumed by --memory_p
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-    block_torch()  # JAX only: keeps transformers / tensorboardX from loading PyTorch (navimaster_jax/runtime.py)
+    setup_jax_process()  # no PyTorch import, compiler heap trimmed (navimaster_jax/runtime.py)
     config = _CONFIG.value
     if config is None:
         raise app.UsageError("--config is required")

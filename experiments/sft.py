@@ -13,7 +13,7 @@ from __future__ import annotations
 from absl import app, flags
 from ml_collections import config_flags
 
-from navimaster_jax.runtime import block_torch
+from navimaster_jax.runtime import setup_jax_process
 from navimaster_jax.train.pipeline import prepare
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/standin.py", "Pipeline config file.")
@@ -23,7 +23,7 @@ _WORKDIR = flags.DEFINE_string("workdir", None, "Run directory.", required=True)
 def main(argv: list[str]) -> None:
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-    block_torch()  # JAX only: keeps transformers / tensorboardX from loading PyTorch (navimaster_jax/runtime.py)
+    setup_jax_process()  # no PyTorch import, compiler heap trimmed (navimaster_jax/runtime.py)
     out = prepare(_CONFIG.value, _WORKDIR.value)
     print(f"warm start: {out['warm']}")
 

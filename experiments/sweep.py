@@ -16,7 +16,7 @@ import sys
 
 from absl import app, flags
 
-from navimaster_jax.runtime import block_torch
+from navimaster_jax.runtime import setup_jax_process
 from navimaster_jax.sweeps import (
     SweepError,
     SweepRunError,
@@ -43,7 +43,7 @@ _LIST = flags.DEFINE_bool("list", False, "List the sweeps and their variants, th
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-    block_torch()  # JAX only: keeps transformers / tensorboardX from loading PyTorch (navimaster_jax/runtime.py)
+    setup_jax_process()  # no PyTorch import, compiler heap trimmed (navimaster_jax/runtime.py)
     try:
         if _LIST.value:
             path, arg = split_config_arg(_CONFIG.value)

@@ -92,18 +92,19 @@ def separate_sequences(score: ScoreInputs, image_rows: int) -> scoring.ScoreInpu
 
 def test_packed_mask_structure():
     """Hand-checked: L = 3 (slot 0 padding), G = 2, T = 2 (rollout 1's last token invalid)."""
-    m = np.asarray(packed_mask(np.array([[0, 1, 1]]), np.array([[[1, 1], [1, 0]]])))[0, 0, 0]
-    want = np.array([
-        # keys: p0 p1 p2 | g0s0 g0s1 | g1s0 g1s1
-        [0, 0, 0, 0, 0, 0, 0],  # p0 (a pad query: fully masked, ignored)
-        [0, 1, 0, 0, 0, 0, 0],  # p1
-        [0, 1, 1, 0, 0, 0, 0],  # p2
-        [0, 1, 1, 1, 0, 0, 0],  # g0 s0
-        [0, 1, 1, 1, 1, 0, 0],  # g0 s1
-        [0, 1, 1, 0, 0, 1, 0],  # g1 s0
-        [0, 1, 1, 0, 0, 1, 0],  # g1 s1 (its own slot is invalid)
-    ], bool)
-    np.testing.assert_array_equal(m, want)
+    m = packed_mask(np.array([[0, 1, 1]]), np.array([[[1, 1], [1, 0]]]))
+    assert m.group == 2
+    np.testing.assert_array_equal(np.asarray(m.prompt)[0, 0], np.array([
+        [0, 0, 0],  # p0 (a pad query: fully masked, ignored)
+        [0, 1, 0],
+        [0, 1, 1]], bool))
+    #                                     keys: p0 p1 p2 | own s0 s1
+    np.testing.assert_array_equal(np.asarray(m.response)[:, 0], np.array([
+        [[0, 1, 1, 1, 0],   # rollout 0, s0
+         [0, 1, 1, 1, 1]],  # rollout 0, s1
+        [[0, 1, 1, 1, 0],   # rollout 1, s0
+         [0, 1, 1, 1, 0]],  # rollout 1, s1 (its own slot is invalid)
+    ], bool))
 
 
 def test_packed_scorer_matches_separate_sequences(model):

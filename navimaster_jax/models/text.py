@@ -38,6 +38,23 @@ class KVCache(NamedTuple):
     v: tuple[jax.Array, ...]
 
 
+class PackedMask(NamedTuple):
+    """Masks of the packed group layout (train/logprobs.py): each row is a prompt of L tokens followed by
+    G responses of T tokens; the shapes carry L, G and T.
+
+    prompt: (P, 1, L, L) boolean, causal over the prompt and its valid (non-padding) keys.
+    response: (P·G, 1, T, L + T) boolean: response token s of rollout g sees the valid prompt keys, then
+      tokens 0..s of its own rollout (valid ones).
+    """
+
+    prompt: jax.Array
+    response: jax.Array
+
+    @property
+    def group(self) -> int:
+        return self.response.shape[0] // self.prompt.shape[0]
+
+
 def init_cache(cfg: TextConfig, batch: int, max_len: int, dtype: jnp.dtype = jnp.float32) -> KVCache:
     """A zeroed cache for ``batch`` rows of ``max_len`` slots."""
     shape = (batch, cfg.num_kv_heads, max_len, cfg.head_dim)
@@ -80,6 +97,17 @@ class Attention(nnx.Module):
         c, s = cos[:, :, None, :], sin[:, :, None, :]
         q = q * c[:, :, None] + rotate_half(q) * s[:, :, None]
         k = k * c + rotate_half(k) * s
+        if isinstance(mask, PackedMask):
+            return self.o_proj(self._packed(q.reshape(b, n, self.heads, hd), k, v, mask)), None
+        if cache is None:
+            # No cache (training, scoring, SFT): jax.nn.dot_product_attention on the (B, L, heads, hd)
+            # layout, GQA grouped inside (head j → kv head j // G, as here). Measured on XLA:CPU (one
+            # stand-in layer, 576 tokens): its backward pass is ≈1.5× faster than the einsums below,
+            # which keep the cache's (B, KV, S, hd) layout for decoding.
+            out = jax.nn.dot_product_attention(q.reshape(b, n, self.heads, hd), k, v,
+                                               mask=mask.reshape(mask.shape[0], 1, *mask.shape[-2:]),
+                                               scale=hd**-0.5, implementation="xla")
+            return self.o_proj(out.reshape(b, n, self.heads * hd)), None
         k, v = k.transpose(0, 2, 1, 3), v.transpose(0, 2, 1, 3)  # (B, KV, L, hd): the cache layout
         if cache is not None:
             start = (0, 0, cache_index, 0)
@@ -93,6 +121,31 @@ class Attention(nnx.Module):
         p = masked_softmax(scores, mask).astype(x.dtype)  # mask (B, 1, 1, L, S)
         out = jnp.einsum("bkgls,bksd->blkgd", p, v).reshape(b, n, self.heads * hd)  # head j = kv*G + g
         return self.o_proj(out), cache
+
+
+    def _packed(self, q, k, v, mask: PackedMask):
+        """Attention of the packed layout: the prompt over itself, each rollout over prompt + itself.
+
+        Only the blocks a token may see are computed: P·(L² + G·T·(L + T)) scores instead of P·(L + G·T)²
+        (≈ half on the stand-in step, L = 256, G = 5, T = 64). The prompt's keys and values are broadcast
+        to the G rollouts (KV heads only, cheap); their gradient sums over the G copies.
+        """
+        p, length = mask.prompt.shape[0], mask.prompt.shape[-1]
+        g, t = mask.group, mask.response.shape[-2]
+        scale = self.head_dim**-0.5
+        h = jax.nn.dot_product_attention(q[:, :length], k[:, :length], v[:, :length], mask=mask.prompt, scale=scale,
+                                         implementation="xla")  # (P, L, H, hd)
+
+        def per_rollout(a):  # (P, G·T, heads, hd) -> (P·G, T, heads, hd)
+            return a[:, length:].reshape(p * g, t, *a.shape[2:])
+
+        def with_prompt(a):  # prompt keys/values repeated for each rollout, then the rollout's own
+            return jnp.concatenate([jnp.repeat(a[:, :length], g, axis=0), per_rollout(a)], axis=1)
+
+        r = jax.nn.dot_product_attention(per_rollout(q), with_prompt(k), with_prompt(v), mask=mask.response,
+                                         scale=scale, implementation="xla")  # (P·G, T, H, hd)
+        out = jnp.concatenate([h, r.reshape(p, g * t, *r.shape[2:])], axis=1)
+        return out.reshape(p, length + g * t, self.heads * self.head_dim)
 
 
 class MLP(nnx.Module):
@@ -154,18 +207,18 @@ class TextModel(nnx.Module):
         self.norm = RMSNorm(cfg.hidden_size, eps=cfg.rms_norm_eps, dtype=dtype)
 
     def __call__(self, x, positions, attention_mask, cache=None, cache_index=0, return_layers=False,
-                 mask4d=None):
+                 packed: PackedMask | None = None):
         """Decoder over input embeddings.
 
         Args:
           x: (B, L, D) input embeddings.
           positions: (3, B, L) int M-RoPE positions (a (B, L) array is broadcast to 3 rows).
-          attention_mask: (B, L) without cache, (B, S) with cache; 1 = valid key. Ignored with mask4d.
+          attention_mask: (B, L) without cache, (B, S) with cache; 1 = valid key. Ignored with packed.
           cache: optional KVCache; this call's keys/values are written at cache_index.
           cache_index: int or scalar int array, slot of the first token of this call.
           return_layers: also return every layer's output (before the final norm).
-          mask4d: optional (B, 1, 1, L, L) boolean "query i sees key j" (no cache), replacing the causal
-            mask: packed layouts such as train/logprobs.py's prompt + G responses per row.
+          packed: a PackedMask (no cache): rows are prompt + G responses (train/logprobs.py), attention
+            runs per block instead of causally over the row.
 
         Returns:
           (hidden (B, L, D) after the final norm, cache or None[, list of per-layer outputs]).
@@ -173,10 +226,10 @@ class TextModel(nnx.Module):
         if positions.ndim == 2:
             positions = jnp.broadcast_to(positions[None], (3, *positions.shape))
         cos, sin = mrope_cos_sin(self.cfg, positions, x.dtype)
-        if mask4d is not None:
+        if packed is not None:
             if cache is not None:
-                raise ValueError("mask4d replaces the causal mask of a cache-free call; pass no cache with it")
-            mask = mask4d
+                raise ValueError("a packed layout has no cache; call without one")
+            mask = packed
         else:
             mask = attention_mask_4d(attention_mask, x.shape[1], cache_index if cache is not None else 0)
         outs = []

@@ -72,9 +72,9 @@ def main(argv: Sequence[str]) -> int:
     if len(argv) != 2:
         print("usage: python -m navimaster_jax.sweeps.worker SPEC.json", file=sys.stderr)
         return 2
-    from navimaster_jax.runtime import block_torch
+    from navimaster_jax.runtime import setup_jax_process
 
-    block_torch()  # a JAX-only process (navimaster_jax/runtime.py)
+    setup_jax_process()  # a JAX-only process (navimaster_jax/runtime.py)
     with open(argv[1]) as f:
         run = RunSpec(**json.load(f))
     run_one(run)

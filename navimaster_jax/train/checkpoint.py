@@ -17,7 +17,6 @@ import os
 from typing import Any
 
 import jax
-import orbax.checkpoint as ocp
 
 
 class _QuietOrbax(logging.Filter):
@@ -30,6 +29,12 @@ class _QuietOrbax(logging.Filter):
 logging.getLogger("absl").addFilter(_QuietOrbax())
 
 
+def _ocp() -> Any:
+    import orbax.checkpoint as ocp
+
+    return ocp
+
+
 class Checkpointer:
     """Save / restore of (state, meta) under workdir/checkpoints.
 
@@ -40,11 +45,27 @@ class Checkpointer:
 
     def __init__(self, workdir: str | os.PathLike, keep: int):
         self.directory = os.path.join(os.path.abspath(os.fspath(workdir)), "checkpoints")
-        options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False)
-        self.manager = ocp.CheckpointManager(self.directory, options=options, item_names=("state", "meta"))
+        self.keep = int(keep)
+        self._manager = None
+
+    @property
+    def manager(self) -> Any:
+        """The orbax CheckpointManager, built (and orbax imported) on first use.
+
+        Deferred: orbax and tensorstore add ≈30 MB of resident memory, which a fresh run does not need
+        before its first save, while its first steps compile (the process's memory peak).
+        """
+        if self._manager is None:
+            ocp = _ocp()
+            options = ocp.CheckpointManagerOptions(max_to_keep=self.keep, create=True,
+                                                   enable_async_checkpointing=False)
+            self._manager = ocp.CheckpointManager(self.directory, options=options, item_names=("state", "meta"))
+        return self._manager
 
     def latest_step(self) -> int | None:
         """The newest complete checkpoint's step, or None."""
+        if self._manager is None and not (os.path.isdir(self.directory) and os.listdir(self.directory)):
+            return None  # nothing on disk: no need to load orbax to know
         return self.manager.latest_step()
 
     def all_steps(self) -> list[int]:
@@ -59,6 +80,7 @@ class Checkpointer:
           state: TrainState.
           meta: JSON-serialisable run metadata.
         """
+        ocp = _ocp()
         self.manager.save(
             int(step),
             args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
@@ -85,6 +107,7 @@ class Checkpointer:
         abstract = jax.tree.map(
             lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)), template
         )
+        ocp = _ocp()
         out = self.manager.restore(
             int(step),
             args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()),
@@ -93,8 +116,9 @@ class Checkpointer:
 
     def close(self) -> None:
         """Waits for pending writes and releases the manager."""
-        self.manager.wait_until_finished()
-        self.manager.close()
+        if self._manager is not None:
+            self._manager.wait_until_finished()
+            self._manager.close()
 
 
 def export_checkpoint(run_dir: str | os.PathLike, out_dir: str | os.PathLike, step: int | None = None) -> str:
@@ -129,6 +153,7 @@ def export_checkpoint(run_dir: str | os.PathLike, out_dir: str | os.PathLike, st
         model_path = json.load(f).get("model_path")
     if not model_path or not os.path.isdir(model_path):
         raise FileNotFoundError(f"{cfg_path}: model_path {model_path!r} (the run's base model) is not a directory")
+    ocp = _ocp()
     manager = ocp.CheckpointManager(os.path.join(run_dir, "checkpoints"), item_names=("state", "meta"))
     step = manager.latest_step() if step is None else int(step)
     if step is None or step not in manager.all_steps():

@@ -58,6 +58,7 @@ class MetricsLogger:
     """
 
     def __init__(self, workdir: str, *, keep_lines: int | None = None, tensorboard: bool = True):
+        os.makedirs(workdir, exist_ok=True)
         self.path = os.path.join(workdir, "metrics.jsonl")
         if keep_lines is not None and os.path.exists(self.path):
             with open(self.path, "rb") as f:

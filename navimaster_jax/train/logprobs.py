@@ -2,8 +2,9 @@
 
 Packed group layout. For P prompts (left-padded to L) with G responses of T tokens each, row p of the
 decoder input is ONE sequence of S = L + G·T tokens: the prompt, then rollout 0's T tokens, rollout 1's, …
-A block mask (`packed_mask`) keeps the rollouts apart: prompt tokens attend causally within the prompt;
-token s of rollout g attends to every valid prompt token and to tokens 0..s of rollout g only. Because a
+Attention runs per block (`packed_mask`, models/text.PackedMask): prompt tokens attend causally within the
+prompt; token s of rollout g attends to every valid prompt token and to tokens 0..s of rollout g only, so
+no score is computed for a pair that is masked anyway. Because a
 causal decoder's prompt states do not depend on what follows, this computes exactly what G separate
 [prompt | response] sequences would (models/scoring.py's layout, the test oracle), but the prompt runs
 through every layer ONCE per group instead of G times: P·(L + G·T) tokens instead of P·G·(L + T) — for
@@ -32,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from navimaster_jax.models.scoring import chunked_logprobs
+from navimaster_jax.models.text import PackedMask
 from navimaster_jax.models.vision_index import VisionInputs
 
 
@@ -71,28 +73,26 @@ def chunked_token_logprobs(hidden: jax.Array, head: jax.Array, tokens: jax.Array
     return chunked_logprobs(hidden, head, tokens, chunk)  # the one chunked log-softmax (models/scoring.py)
 
 
-def packed_mask(prompt_mask: jax.Array, resp_mask: jax.Array) -> jax.Array:
-    """(P, 1, 1, S, S) boolean "query i sees key j" of the packed layout (module docstring).
+def packed_mask(prompt_mask: jax.Array, resp_mask: jax.Array) -> PackedMask:
+    """The masks of the packed layout (module docstring; models/text.PackedMask).
 
     Args:
       prompt_mask: (P, L) 1 = valid prompt token (left padding 0).
       resp_mask: (P, G, T) 1 = valid response token.
 
     Returns:
-      The mask for TextModel's ``mask4d``, S = L + G·T.
+      PackedMask: prompt (P, 1, L, L), response (P·G, 1, T, L + T).
     """
-    length = prompt_mask.shape[1]
+    p, length = prompt_mask.shape
     _, g, t = resp_mask.shape
-    # Static structure (numpy: shapes are static): owner rollout and step of every slot, -1 on the prompt.
-    owner = np.concatenate([np.full(length, -1), np.repeat(np.arange(g), t)])
-    step = np.concatenate([np.arange(length), np.tile(np.arange(t), g)])
-    is_prompt_key = owner[None, :] < 0
-    causal_prompt = is_prompt_key & ((owner[:, None] >= 0) | (step[None, :] <= step[:, None]))
-    same_rollout = (owner[None, :] >= 0) & (owner[:, None] == owner[None, :]) & (step[None, :] <= step[:, None])
-    structure = jnp.asarray(causal_prompt | same_rollout)  # (S, S)
-    valid = jnp.concatenate([jnp.asarray(prompt_mask).astype(bool),
-                             jnp.asarray(resp_mask).astype(bool).reshape(resp_mask.shape[0], g * t)], axis=1)
-    return (structure[None] & valid[:, None, :])[:, None, None]
+    pvalid = jnp.asarray(prompt_mask).astype(bool)
+    rvalid = jnp.asarray(resp_mask).astype(bool).reshape(p * g, t)
+    causal_l = jnp.tril(jnp.ones((length, length), bool))
+    causal_t = jnp.tril(jnp.ones((t, t), bool))
+    prompt = causal_l[None] & pvalid[:, None, :]  # (P, L, L)
+    to_prompt = jnp.broadcast_to(jnp.repeat(pvalid, g, axis=0)[:, None, :], (p * g, t, length))
+    response = jnp.concatenate([to_prompt, causal_t[None] & rvalid[:, None, :]], axis=2)  # (P·G, T, L + T)
+    return PackedMask(prompt[:, None], response[:, None])
 
 
 def response_logprobs(model: Any, batch: ScoreInputs, *, chunk: int = 256) -> jax.Array:
@@ -118,7 +118,7 @@ def response_logprobs(model: Any, batch: ScoreInputs, *, chunk: int = 256) -> ja
     resp_pos = jnp.asarray(batch.start)[:, None] + jnp.tile(jnp.arange(t, dtype=jnp.int32), g)[None]  # (P, G·T)
     pos = jnp.concatenate([jnp.asarray(batch.positions), jnp.broadcast_to(resp_pos[None], (3, p, g * t))], axis=2)
     mask = packed_mask(jnp.asarray(batch.prompt_mask), resp_mask)
-    hidden, _ = model.language_model(x, pos, None, mask4d=mask)  # (P, S, D)
+    hidden, _ = model.language_model(x, pos, None, packed=mask)  # (P, S, D)
     d = hidden.shape[-1]
     first = jnp.broadcast_to(hidden[:, length - 1][:, None, None], (p, g, 1, d))  # predicts token 0
     rest = hidden[:, length:].reshape(p, g, t, d)[:, :, : t - 1]  # rollout g's slot s − 1 predicts token s

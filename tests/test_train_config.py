@@ -102,7 +102,11 @@ def test_memory_plan_7b_from_shapes_only():
     assert plan["total"] < 80
     no_kl = t.__class__(**{**t.__dict__, "objective": t.objective.__class__(beta=0.0)})
     assert mp.memory_plan(no_kl, 8, fused_attention=True)["reference"] == 0
-    assert mp.memory_plan(t, 8)["activations"] > plan["activations"]  # materialised attention scores
+    materialised = mp.memory_plan(t, 8)
+    assert materialised["activations"] > plan["activations"]  # materialised attention scores
+    # The packed layout (prompt once per group, attention per block) fits 80 GB even without a flash kernel:
+    # with G = 5 separate 8024-token sequences the materialised scores alone were ≈ 50 GiB per device.
+    assert materialised["total"] < 80
 
 
 def test_missing_model_dir_and_dataset(tmp_path):

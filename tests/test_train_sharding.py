@@ -83,6 +83,28 @@ for name, devices, mesh_cfg in [("one", jax.devices()[:1], MeshConfig(data=1, fs
         sharded=sum(1 for x in jax.tree.leaves(state.params) if x.sharding.spec != jax.sharding.PartitionSpec()),
         devices=len({d for x in jax.tree.leaves(state.params) for d in x.devices()}),
         params=[np.asarray(x).tolist() for x in jax.tree.leaves(state.params)])
+# Rollouts: the sampler splits its prompts over the mesh and decodes the same tokens as on one device.
+from navimaster_jax.models.sampling import PrefillInputs, Sampler
+from navimaster_jax.models.positions import get_rope_index
+rng = np.random.default_rng(5)
+ids = rng.integers(10, 900, (8, 12)).astype(np.int32)
+amask = np.ones((8, 12), np.int32)
+amask[2, :3] = 0
+pos, deltas = get_rope_index(ids, image_token_id=cfg.image_token_id, video_token_id=cfg.video_token_id,
+                             attention_mask=amask, spatial_merge_size=2)
+inputs = PrefillInputs(input_ids=ids, positions=np.asarray(pos, np.int32), attention_mask=amask,
+                       n_valid=amask.sum(1).astype(np.int32), rope_deltas=np.asarray(deltas).reshape(-1).astype(np.int32),
+                       pixel_values=None, vision=None, grid_thw=np.zeros((0, 3), np.int64),
+                       images_per_prompt=np.zeros(8, np.int64), image_rows=np.zeros(8, np.int64))
+for name, devices in [("one", jax.devices()[:1]), ("eight", jax.devices())]:
+    mesh = shd.make_mesh(MeshConfig(data=-1, fsdp=1, distributed="off"), devices)
+    place = lambda x, axis: jax.device_put(x, shd.batch_sharding(mesh, np.ndim(x), axis))
+    sampler = Sampler(graphdef, cfg, [5], 0, batch_placement=place, num_shards=shd.num_batch_shards(mesh))
+    st = jax.device_put(params, shd.replicated(mesh))
+    out = sampler.generate(st, inputs, group_size=2, max_new_tokens=6, greedy=True)
+    samp = sampler.generate(st, inputs, group_size=2, max_new_tokens=6, temperature=1.0, seed=3)
+    results[name]["rollout"] = dict(tokens=out.tokens.tolist(), logp=out.logprobs.tolist(),
+                                    sampled=samp.tokens.tolist(), split=sampler.prefill_split)
 json.dump(results, open(OUT + "/result.json", "w"))
 """
 
@@ -101,3 +123,9 @@ def test_eight_device_step_equals_one_device(tmp_path):
     assert eight["grad_norm"] == pytest.approx(one["grad_norm"], rel=1e-4)
     for a, b in zip(eight["params"], one["params"]):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+    # Rollouts split over the 8 devices (one prompt each), with the single device's greedy tokens and
+    # log-probs, and the same sampled tokens for the same seed.
+    r1, r8 = one["rollout"], eight["rollout"]
+    assert r8["split"] == [True, True] and r1["split"] == [False, False]
+    assert r8["tokens"] == r1["tokens"] and r8["sampled"] == r1["sampled"]
+    np.testing.assert_allclose(np.asarray(r8["logp"]), np.asarray(r1["logp"]), rtol=1e-4, atol=1e-5)

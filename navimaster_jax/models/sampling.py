@@ -39,7 +39,7 @@ Outputs (B, G, T): ``tokens`` (pad id after a row's EOS), ``logprobs`` (0 where 
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import jax
@@ -371,12 +371,19 @@ class Sampler:
       fuse_weights: fuse q/k/v(+RoPE) and gate/up into single matmuls per decode call; None = only when
         the fused copies are under FUSE_MAX_BYTES (the CPU stand-ins), never for 3B/7B.
 
+      batch_placement: optional ``(array, axis) -> device array`` splitting the batch axis over devices
+        (train/loop.py passes the mesh's data × fsdp split), and ``num_shards`` the number of ways; a batch
+        that divides into them is decoded data-parallel (prefill inputs and the decode's per-row arrays
+        are placed with it; the caches and tokens inherit the split), any other is left unplaced.
+
     ``trace_counts`` counts traces of each jitted function (a retrace shows up as a count > 1 per shape);
-    ``prefill_rows`` lists the batch size of every prefill run (B with a shared prefix, B·G without).
+    ``prefill_rows`` lists the batch size of every prefill run (B with a shared prefix, B·G without);
+    ``prefill_split`` whether each prefill's output was split over devices (batch_placement used).
     """
 
     def __init__(self, graphdef: Any, config: ModelConfig, eos_ids: Sequence[int], pad_id: int,
-                 trim_memory: bool = True, fuse_weights: bool | None = None):
+                 trim_memory: bool = True, fuse_weights: bool | None = None,
+                 batch_placement: Callable[[Any, int], Any] | None = None, num_shards: int = 1):
         if not eos_ids:
             raise ValueError("eos_ids must not be empty")
         self.graphdef = graphdef
@@ -389,6 +396,8 @@ class Sampler:
         self.fuse_weights = bool(fuse_weights)
         self.trace_counts: Counter = Counter()
         self.prefill_rows: list[int] = []
+        self.prefill_split: list[bool] = []
+        self.batch_placement, self.num_shards = batch_placement, int(num_shards)
         # Vision and prompt prefill are two jits: each compiles (and holds its temporaries) separately,
         # which lowers the peak RSS of a rollout worker; images are never re-encoded either way.
         self._vision = jax.jit(self._vision_impl)
@@ -525,9 +534,14 @@ class Sampler:
         self.prefill_rows.append(int(ids.shape[0]))
         # Shared: B rows of L slots (grown to L + G·T inside decode). Reference: N rows of L + T.
         cache_len = n if shared_prefix else n + t_new
+        start = np.repeat(inputs.n_valid + inputs.rope_deltas, g).astype(np.int32)  # (N,) position of step 0
+        place = self.batch_placement
+        if place is not None and self.num_shards > 1 and ids.shape[0] % self.num_shards == 0:
+            # Data-parallel decoding: each device prefills and decodes its share of the prompts.
+            ids, pos, mask, start = place(ids, 0), place(pos, 1), place(mask, 0), place(start, 0)
         emb = None if pv is None else self._vision(state, pv, vis)
         logits, cache = self._prefill(state, emb, ids, pos, mask, cache_len=cache_len)
-        start = np.repeat(inputs.n_valid + inputs.rope_deltas, g).astype(np.int32)  # (N,) position of step 0
+        self.prefill_split.append(not logits.sharding.is_fully_replicated)
         decode = self._decode_shared if shared_prefix else self._decode_full
         out = decode(state, cache, jnp.asarray(mask), logits, jnp.asarray(start), jax.random.PRNGKey(seed),
                            jnp.float32(temperature), jnp.float32(top_p), jnp.asarray(eos), group=g, n_new=t_new,

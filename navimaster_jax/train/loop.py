@@ -116,15 +116,19 @@ class _Run:
         self.tx, self.schedule = make_optimizer(cfg.optim, self.mask, self.total_steps)
         state = create_state(params, self.tx, cfg.seed)
         self.state_sharding = shd.state_shardings(state, self.mesh)
-        self.state: TrainState = jax.device_put(state, self.state_sharding)
+        self.state: TrainState = shd.put_tree(state, self.state_sharding)
         # π_ref = the initial policy, frozen, in the compute dtype; not even built when β = 0.
         # A real copy: the state's buffers are donated to the update, the reference must outlive them.
-        self.ref_params = (jax.device_put(jax.tree.map(lambda p: jnp.array(p, dtype=compute, copy=True), params),
-                                          self.state_sharding.params) if cfg.needs_reference else None)
+        self.ref_params = (shd.put_tree(jax.tree.map(lambda p: jnp.array(p, dtype=compute, copy=True), params),
+                                        self.state_sharding.params) if cfg.needs_reference else None)
         del params, state
         self.updater = Updater(self.graphdef, self.tx, cfg.objective, self.mask, compute_dtype=compute,
                                state_sharding=self.state_sharding)
-        sampler = Sampler(self.graphdef, self.model_config, self.encoder.eos_token_ids, self.encoder.pad_token_id)
+        # Rollouts are data-parallel like the update: each device decodes its share of the prompts.
+        mesh = self.mesh
+        sampler = Sampler(self.graphdef, self.model_config, self.encoder.eos_token_ids, self.encoder.pad_token_id,
+                          batch_placement=lambda x, axis: shd.place_batch(mesh, x, axis),
+                          num_shards=shd.num_batch_shards(mesh))
         self.engine = RolloutEngine(sampler, self.encoder, cfg)
         self.sampler_dtype = DTYPES[cfg.rollout.sampler_dtype]
         self.ckpt = Checkpointer(workdir, cfg.checkpoint.keep)
@@ -266,12 +270,13 @@ class _Run:
 
 
 def put_batch(tree: Any, mesh: Any) -> Any:
-    """device_put of an UpdateBatch / ScoreInputs: prompt-major arrays split, images replicated."""
+    """An UpdateBatch / ScoreInputs on the mesh: prompt-major arrays split, images replicated (sharding.put_global:
+    on several hosts each process transfers only its own devices' shards)."""
     def split(x, axis=0):
-        return None if x is None else jax.device_put(x, shd.batch_sharding(mesh, np.ndim(x), axis))
+        return None if x is None else shd.place_batch(mesh, x, axis)
 
     def rep(x):
-        return None if x is None else jax.device_put(x, shd.replicated(mesh))
+        return None if x is None else shd.put_global(x, shd.replicated(mesh))
 
     def score(s: ScoreInputs) -> ScoreInputs:
         return ScoreInputs(split(s.prompt_ids), split(s.prompt_mask), split(s.positions, 1), split(s.start),

@@ -7,11 +7,13 @@ Counts, per device of a (data, fsdp) mesh with the sharding rules of sharding.py
   reference   π_ref in the compute dtype (0 when β = 0);
   grads       the float32 gradient accumulator;
   optimizer   the Adam moments of the trainable leaves;
-  activations one micro-batch's decoder activations: with remat, each layer's input (S × D) is kept plus
-              one layer's working set recomputed in the backward pass; without remat every layer's
-              working set is kept. Working set per layer ≈ S·(6·D + 3·I)·bytes + the attention scores
-              H·S²·(4 + 2) bytes (float32 scores, compute-dtype probabilities) unless `fused_attention`; the chunked
-              vocabulary projection adds chunk·V·4 bytes per sequence.
+  activations one micro-batch's decoder activations in the trainer's packed layout (train/logprobs.py:
+              a row = the prompt once + its G responses, N = P·(L + G·T) tokens for P prompts): with
+              remat, each layer's input (N × D) is kept plus one layer's working set recomputed in the
+              backward pass; without remat every layer's working set is kept. Working set per layer ≈
+              N·(6·D + 3·I)·bytes + the attention scores of the blocks that are computed,
+              P·H·(L² + G·T·(L + T))·(4 + 2) bytes (float32 scores, compute-dtype probabilities), unless
+              `fused_attention`; the chunked vocabulary projection adds chunk·V·4 bytes per sequence.
   kv_cache    the sampler's cache for one rollout micro-batch: prefix (B, L) + suffix (B·G, T) slots.
 
 It is an estimate for planning (which knobs make 7B fit 80 GB), not a measurement.
@@ -75,8 +77,8 @@ def memory_plan(config: TrainConfig, num_devices: int, model_config: ModelConfig
       config: the validated run config.
       num_devices: devices of the mesh (data × fsdp, data = -1 resolved against it).
       model_config: the architecture; default Qwen2.5-VL-7B.
-      fused_attention: attention that never materialises the (H, S, S) scores (a flash kernel); False
-        counts them, as the current models/text.py attention does.
+      fused_attention: attention that never materialises the scores (a flash kernel); False counts them,
+        as models/text.py's attention (jax.nn.dot_product_attention, implementation "xla") does.
 
     Returns:
       {"params", "compute", "reference", "grads", "optimizer", "activations", "kv_cache", "total"} in GiB,
@@ -103,11 +105,16 @@ def memory_plan(config: TrainConfig, num_devices: int, model_config: ModelConfig
     }
     t = mc.text
     seqs = config.train.micro_batch_size // (data * fsdp) or 1  # sequences per device per micro-batch
-    s = config.data.max_prompt_length + config.rollout.max_new_tokens
+    g = config.rollout.group_size
+    prompts_mb = max(seqs // g, 1)  # whole prompts per device per micro-batch (micro-batches are whole prompts)
+    length, t_new = config.data.max_prompt_length, config.rollout.max_new_tokens
     d, inter, v = t.hidden_size, t.intermediate_size, t.vocab_size
-    scores = 0 if fused_attention else seqs * t.num_heads * s * s * (4 + c_bytes)  # f32 logits + probs
-    layer_ws = seqs * s * (6 * d + 3 * inter) * c_bytes + scores
-    kept = seqs * s * d * c_bytes * t.num_layers if config.train.remat else layer_ws * t.num_layers
+    # The packed layout (train/logprobs.py): a row is the prompt once + its G responses, attention per block.
+    tokens = prompts_mb * (length + g * t_new)
+    score_entries = prompts_mb * t.num_heads * (length * length + g * t_new * (length + t_new))
+    scores = 0 if fused_attention else score_entries * (4 + c_bytes)  # f32 logits + probs
+    layer_ws = tokens * (6 * d + 3 * inter) * c_bytes + scores
+    kept = tokens * d * c_bytes * t.num_layers if config.train.remat else layer_ws * t.num_layers
     out["activations"] = kept + layer_ws + seqs * 256 * v * 4
     prompts = max(config.rollout.micro_batch_prompts or config.rollout.prompts_per_rollout, 1)
     prompts_dev = max(prompts // (data * fsdp), 1)

@@ -153,6 +153,28 @@ def replicated(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, PartitionSpec())
 
 
+def put_global(x: Any, sharding: NamedSharding) -> jax.Array:
+    """A host array that every process holds whole (the same batch: the data schedule is seeded) as a
+    global jax.Array: each process transfers only the shards its own devices hold
+    (`jax.make_array_from_callback`), so on several hosts no host ships another host's part of the batch.
+    On one host it is a plain sharded device_put."""
+    x = np.asarray(x)
+    return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
+
+
+def put_tree(tree: Any, shardings: Any) -> Any:
+    """A pytree (params, train state) onto its shardings: device_put in one process; with several,
+    put_global per leaf (device_put cannot target other hosts' devices from a local array)."""
+    if jax.process_count() == 1:
+        return jax.device_put(tree, shardings)
+    return jax.tree.map(put_global, tree, shardings)
+
+
+def place_batch(mesh: Mesh, x: Any, axis: int = 0) -> jax.Array:
+    """put_global of a batch array split over data × fsdp along `axis`."""
+    return put_global(x, batch_sharding(mesh, np.ndim(x), axis))
+
+
 def num_batch_shards(mesh: Mesh) -> int:
     """How many ways the batch's leading axis is split (data × fsdp)."""
     return mesh.shape[DATA] * mesh.shape[FSDP]

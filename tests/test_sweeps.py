@@ -357,3 +357,22 @@ def test_sft_follows_the_mix_ratio_in_the_preparation_fingerprint(tmp_path):
     assert len({runner_mod.prep_fingerprint(runner_mod.build_config(r)) for r in report}) == 1
     assert {int(runner_mod.build_config(r).seed) for r in report} == {0, 1}
     assert runner_mod.build_eval_config(report[0]) is None
+
+
+def test_heldout_is_judged_by_the_base_reward_and_refreshed(tmp_path):
+    """Every variant's held-out answers are scored with the sweep's BASE reward (θd = 70 px here, not the
+    variant's 35 px), and finished runs from before that protocol take a twin's refreshed numbers."""
+    runs = plan(SWEEPS, "theta_d", str(tmp_path))
+    assert runner_mod.build_config(runs[0]).reward.theta_d == 35.0
+    assert runner_mod.base_config(runs[0]).reward.theta_d == 70.0
+    twin_dir = str(tmp_path / "elsewhere" / "theta_d_200" / "seed_0")
+    runner_mod.write_json(os.path.join(twin_dir, "results.json"), {
+        "heldout": {"mean_reward": 0.5}, "heldout_protocol": runner_mod.HELDOUT_PROTOCOL,
+        "heldout_reward": {"theta_d": 70.0}})
+    stale = {"variant": "theta_d_100", "heldout": {"mean_reward": 0.9}, "reused_from": twin_dir}
+    runner_mod.write_json(os.path.join(runs[0].workdir, "results.json"), stale)
+    assert runner_mod.refresh_heldout(runs[0], log=lambda s: None)
+    fresh = runner_mod.read_results(runs[0].workdir)
+    assert fresh["heldout"] == {"mean_reward": 0.5} and fresh["heldout_protocol"] == runner_mod.HELDOUT_PROTOCOL
+    assert fresh["variant"] == "theta_d_100"
+    assert not runner_mod.refresh_heldout(runs[0], log=lambda s: None)  # current: nothing to do

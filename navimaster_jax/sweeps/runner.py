@@ -46,6 +46,12 @@ TRAIN_KEYS = ("step", "reward/total", "reward/total/gui", "reward/total/embodied
               "reward/grounding", "parse/ok", "kl/ref", "loss/loss")
 
 
+# How the stand-in held-out evaluation scores every run: with the BASE config's reward (θd, θh, λ, variant of
+# the sweep's starting point), not the variant's own, so a θd = 35 px run and a θd = 140 px run are judged
+# by the same grounding threshold. Finished runs evaluated under another protocol are re-evaluated.
+HELDOUT_PROTOCOL = "base-reward-v1"
+
+
 class SweepRunError(RuntimeError):
     """One or more runs of a sweep failed (each is named with its log)."""
 
@@ -288,6 +294,62 @@ def _train_summary(workdir: str) -> dict[str, float]:
     return out
 
 
+def base_config(run: RunSpec) -> ml_collections.ConfigDict:
+    """The sweep's starting point: get_config(arg) with --set, without the variant's overrides."""
+    path, arg = spec_mod.split_config_arg(run.config)
+    config = spec_mod.load_module(path).get_config(arg)
+    return spec_mod.apply_overrides(config, run.set_overrides, where="--set")
+
+
+def heldout_eval(run: RunSpec, config: ml_collections.ConfigDict, export: str,
+                 log: Callable[[str], None]) -> dict[str, Any]:
+    """The stand-in held-out evaluation of a run's export under the base config's reward (HELDOUT_PROTOCOL).
+
+    Returns:
+      {"heldout": metrics, "heldout_protocol": ..., "heldout_reward": the reward block used}.
+    """
+    from navimaster_jax.train.pipeline import (
+        evaluate_model,
+        heldout_subset,
+        load_samples,
+        prep_seed,
+        reward_config,
+    )
+
+    samples = heldout_subset(load_samples(config, run.prep["standin"], run.prep["heldout"]),
+                             config.pipeline.eval.num_samples, prep_seed(config))
+    base = base_config(run)
+    reward = reward_config(base)
+    metrics = evaluate_model(config, export, samples, os.path.join(run.workdir, "eval", "heldout.json"), log,
+                             reward=reward)
+    return {"heldout": metrics, "heldout_protocol": HELDOUT_PROTOCOL,
+            "heldout_reward": spec_mod.jsonable(base.reward.to_dict())}
+
+
+def refresh_heldout(run: RunSpec, log: Callable[[str], None] = print) -> bool:
+    """Re-evaluates a finished stand-in run whose held-out numbers predate HELDOUT_PROTOCOL; True if it did.
+
+    A run that reused a twin's results takes the twin's refreshed numbers (the twin is refreshed first).
+    """
+    done = read_results(run.workdir)
+    if done is None or done.get("heldout_protocol") == HELDOUT_PROTOCOL or "heldout" not in done:
+        return False
+    config = build_config(run)
+    if not is_pipeline(config):
+        return False
+    twin = done.get("reused_from")
+    twin_done = read_results(twin) if twin else None
+    if twin_done is not None and twin_done.get("heldout_protocol") == HELDOUT_PROTOCOL:
+        update = {k: twin_done[k] for k in ("heldout", "heldout_protocol", "heldout_reward")}
+    else:
+        run = prepare_shared(run, log) if not run.prep else run
+        log(f"[sweep] {label(run)}: re-evaluating held-out samples under the base reward ({HELDOUT_PROTOCOL})")
+        update = heldout_eval(run, config, done.get("export") or os.path.join(run.workdir, "export"), log)
+    done.update(update)
+    write_json(os.path.join(run.workdir, RESULTS), done)
+    return True
+
+
 def run_one(run: RunSpec, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Trains (or resumes) one variant × seed, evaluates its export, writes results.json last.
 
@@ -330,12 +392,7 @@ def run_one(run: RunSpec, log: Callable[[str], None] = print) -> dict[str, Any]:
     if eval_config is not None:
         results["eval"] = _evaluate(eval_config, export, os.path.join(run.workdir, "eval"), log)
     if run.prep:
-        from navimaster_jax.train.pipeline import evaluate_model, heldout_subset, load_samples, prep_seed
-
-        samples = heldout_subset(load_samples(config, run.prep["standin"], run.prep["heldout"]),
-                                 config.pipeline.eval.num_samples, prep_seed(config))
-        results["heldout"] = evaluate_model(config, export, samples, os.path.join(run.workdir, "eval", "heldout.json"),
-                                            log)
+        results.update(heldout_eval(run, config, export, log))
     results["seconds"] = {"train": round(t_train, 2), "eval": round(time.time() - t1, 2)}
     write_json(os.path.join(run.workdir, RESULTS), results)
     log(f"[sweep] {run.variant}/seed_{run.seed}: done ({t_train:.0f}s train, {time.time() - t1:.0f}s eval)")
@@ -395,6 +452,9 @@ def run_sweep(runs: Sequence[RunSpec], *, jobs: int = 1, compile_cache: str | No
     pending = [r for r in runs if read_results(r.workdir) is None]
     for name in skipped:
         log(f"[sweep] {name}: finished earlier, skipped")
+    for r in runs:
+        if read_results(r.workdir) is not None:
+            refresh_heldout(r, log)
     if compile_cache:
         enable_compile_cache(compile_cache)
     # Shared preparation first and serially: parallel runs must not write the same directories.

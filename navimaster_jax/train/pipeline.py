@@ -241,43 +241,46 @@ def ensure_sft(config: Any, paths: Paths, model_path: str, train: list[Sample],
 
 
 def evaluate_model(config: Any, model_path: str, samples: list[Sample], cache: str | None,
-                   log: Callable[[str], None] = print) -> dict[str, float]:
+                   log: Callable[[str], None] = print, reward: RewardConfig | None = None) -> dict[str, float]:
     """Held-out metrics of one model directory (cached as JSON when ``cache`` is given).
 
     Greedy decoding (the paper's evaluation) gives the plain metric names. With
     ``pipeline.eval.sampled_per_sample = k > 0`` every sample is also answered k times at the rollout
-    temperature (fixed seeds), the quantity GRPO itself raises, under ``sampled/<metric>``.
+    temperature (fixed seeds), the quantity GRPO itself raises, under ``sampled/<metric>``. ``reward``
+    scores the answers (default: the config's own reward block; sweeps pass their base config's).
     """
     from navimaster_jax.models.loading import load_pretrained
     from navimaster_jax.train.heldout import evaluate, sampler_generate_fn
 
     ec = config.pipeline.eval
     k = int(ec.get("sampled_per_sample", 0))
+    reward = reward or reward_config(config)
+    temperature = float(config.rollout.temperature)
+    key = {"model_path": model_path, "n": len(samples), "k": k, "reward": repr(reward), "temperature": temperature}
     if cache and os.path.isfile(cache):
         with open(cache) as f:
             stored = json.load(f)
-        if stored.get("model_path") == model_path and stored.get("n") == len(samples) and stored.get("k", 0) == k:
+        if all(stored.get(name) == value for name, value in key.items()):
             log(f"[eval] reusing {cache}")
             return stored["metrics"]
     t0 = time.time()
     model, mcfg = load_pretrained(model_path)
     encoder = encoder_for(config, model_path)
     gen = sampler_generate_fn(model, mcfg, encoder, max_new_tokens=ec.max_new_tokens, batch_size=ec.batch_size)
-    metrics, records = evaluate(samples, gen, reward_config(config), batch_size=ec.batch_size)
+    metrics, records = evaluate(samples, gen, reward, batch_size=ec.batch_size)
     if k > 0:
         sampled = sampler_generate_fn(model, mcfg, encoder, max_new_tokens=ec.max_new_tokens,
-                                      batch_size=ec.batch_size, temperature=float(config.rollout.temperature),
+                                      batch_size=ec.batch_size, temperature=temperature,
                                       seed=int(config.seed) * 100_003 + 17)
         repeated = [s for s in samples for _ in range(k)]
-        s_metrics, _ = evaluate(repeated, sampled, reward_config(config), batch_size=ec.batch_size)
+        s_metrics, _ = evaluate(repeated, sampled, reward, batch_size=ec.batch_size)
         metrics.update({f"sampled/{name}": v for name, v in s_metrics.items()})
     metrics["seconds"] = time.time() - t0
     if cache:
         os.makedirs(os.path.dirname(cache), exist_ok=True)
         examples = [{"key": list(r.key), "text": r.text, "reward": r.reward} for r in records[:8]]
         with open(cache + ".tmp", "w") as f:
-            json.dump({"model_path": model_path, "n": len(samples), "k": k, "metrics": metrics,
-                       "examples": examples}, f, indent=2)
+            json.dump({**key, "metrics": metrics, "examples": examples}, f, indent=2)
         os.replace(cache + ".tmp", cache)
     extra = f"  sampled ×{k} {metrics['sampled/mean_reward']:.4f}" if k > 0 else ""
     log(f"[eval] {model_path}: mean_reward {metrics['mean_reward']:.4f}  format {metrics['format_rate']:.3f}{extra}  "

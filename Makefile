@@ -47,6 +47,7 @@ clean:
 SWEEP_ROOT ?= runs/sweeps
 SWEEP_JOBS ?= 2
 SWEEP_FAMILIES ?= theta_d reward_mode threshold theta_h data_ratio domains lambdas data_usage reward_components
+REPORT_METRICS ?= heldout/mean_reward,heldout/grounding_success_rate,heldout/step_success_rate,heldout/mean_distance,heldout/sampled/mean_reward,heldout/mean_reward/gui,heldout/mean_reward/embodied,train/reward/total_mean
 reproduce: venv
 	for seeds in 1 2; do for s in $(SWEEP_FAMILIES); do \
 	  $(BIN)/python experiments/sweep.py --config=configs/sweeps.py:report --sweep=$$s --root=$(SWEEP_ROOT) \
@@ -54,4 +55,5 @@ reproduce: venv
 	$(MAKE) report
 
 report: venv
-	$(BIN)/python experiments/sweep_report.py --root=$(SWEEP_ROOT) --out=experiments/results
+	$(BIN)/python experiments/sweep_report.py --root=$(SWEEP_ROOT) --out=experiments/results \
+	  --metrics=$(REPORT_METRICS)

@@ -10,6 +10,8 @@ only) and each run's metrics.jsonl, and writes into out_dir (default ROOT/report
   <sweep>_vs_<field>.png           headline metrics vs the swept field when its values are numbers or
                                    GUI:embodied ratios (x = GUI share), e.g. vs theta_d, vs mix_ratio;
   <sweep>_metrics.png              otherwise the metrics per variant (categorical x)
+  claims.md                        the paper's claims judged on these sweeps (sweeps/claims.py), also at the
+                                   top of report.md
 
 Spread: std is the sample standard deviation over seeds (ddof = 1; 0 for one seed); min–max is in the CSV.
 Metric names: "eval/<suite>/<protocol>/<metric>" from the evaluator, "heldout/<metric>" from the stand-in
@@ -281,8 +283,10 @@ def build_report(root: str, out_dir: str | None = None, metrics: Sequence[str] |
     os.makedirs(out_dir, exist_ok=True)
     summary: dict[str, Any] = {"out_dir": out_dir, "sweeps": {}}
     md_all = ["# Sweep report", "", f"root: `{os.path.abspath(root)}`", ""]
+    tables = {}
     for sweep, rows in sweeps.items():
         variants, names, table = aggregate(rows)
+        tables[sweep] = table
         overrides = {r["variant"]: r["overrides"] for r in rows}
         shown = headline(names, metrics)
         csv_path, md_path = os.path.join(out_dir, f"{sweep}.csv"), os.path.join(out_dir, f"{sweep}.md")
@@ -293,6 +297,14 @@ def build_report(root: str, out_dir: str | None = None, metrics: Sequence[str] |
         pngs = plot_sweep(out_dir, sweep, rows, variants, shown, table, overrides)
         md_all += [md] + [f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in pngs] + [""]
         summary["sweeps"][sweep] = {"variants": variants, "csv": csv_path, "md": md_path, "png": pngs}
+    from navimaster_jax.sweeps.claims import claims_markdown, evaluate_claims
+
+    summary["claims"] = evaluate_claims(tables)
+    claims_md = claims_markdown(summary["claims"])
+    summary["claims_md"] = os.path.join(out_dir, "claims.md")
+    with open(summary["claims_md"], "w") as f:
+        f.write(claims_md)
+    md_all[4:4] = [claims_md]
     summary["report_md"] = os.path.join(out_dir, "report.md")
     with open(summary["report_md"], "w") as f:
         f.write("\n".join(md_all))

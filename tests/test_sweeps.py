@@ -394,3 +394,10 @@ def test_claims_are_judged_on_seed_spread():
     assert [r["verdict"] for r in rows] == ["reproduced", "missing"]
     md = claims_markdown(rows)
     assert "| a beats b | m | a 0.6000 ± 0.0100 (n=2) | b 0.5000 ± 0.0100 (n=2) | +0.1000 |" in md and "missing" in md
+
+
+def test_moving_average_by_hand():
+    from navimaster_jax.sweeps.report import moving_average
+
+    assert moving_average([1.0, 3.0, 5.0, 7.0], 2) == [1.0, 2.0, 4.0, 6.0]
+    assert moving_average([2.0], 5) == [2.0] and moving_average([], 3) == []

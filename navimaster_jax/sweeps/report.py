@@ -190,6 +190,20 @@ def axis_of(overrides: Mapping[str, Mapping[str, Any]], variants: Sequence[str])
     return key, xs
 
 
+SMOOTH = 5  # trailing moving-average window of the reward curves (steps)
+
+
+def moving_average(values: Sequence[float], window: int) -> list[float]:
+    """Trailing mean over the last `window` values (fewer at the start)."""
+    out, acc = [], 0.0
+    for i, v in enumerate(values):
+        acc += v
+        if i >= window:
+            acc -= values[i - window]
+        out.append(acc / min(i + 1, window))
+    return out
+
+
 def _reward_curves(rows: Sequence[Mapping[str, Any]], variants: Sequence[str], key: str = "reward/total"):
     from navimaster_jax.train.logger import read_metrics
 
@@ -221,11 +235,16 @@ def plot_sweep(out_dir: str, sweep: str, rows: Sequence[Mapping[str, Any]], vari
     curves = _reward_curves(rows, variants)
     if curves:
         fig, ax = plt.subplots(figsize=(6, 4))
+        # Every variant of a seed draws the same prompts at each step, so the raw curves share the batch-to-
+        # batch swings; the moving average shows the trend, the faint line the raw seed mean.
         for v, (steps, mean, lo, hi) in curves.items():
-            (line,) = ax.plot(steps, mean, marker="o" if len(steps) < 20 else None, label=v)
-            ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.2)
-        ax.set(xlabel="optimizer step", ylabel="reward/total (mean over seeds, min–max band)",
-               title=f"{sweep}: reward curves")
+            (line,) = ax.plot(steps, moving_average(mean, SMOOTH), label=v)
+            ax.plot(steps, mean, color=line.get_color(), alpha=0.25, linewidth=0.8)
+            ax.fill_between(steps, moving_average(lo, SMOOTH), moving_average(hi, SMOOTH), color=line.get_color(),
+                            alpha=0.15)
+        ax.set(xlabel="optimizer step",
+               ylabel=f"reward/total, {SMOOTH}-step moving average\n(mean over seeds, min–max band)",
+               title=f"{sweep}: training reward curves (each under its own reward)")
         ax.legend(fontsize=8)
         fig.tight_layout()
         paths.append(os.path.join(out_dir, f"{sweep}_reward_curves.png"))

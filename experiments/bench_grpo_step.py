@@ -15,7 +15,9 @@ sampler's own) → update (forward + backward + AdamW).
   ``parse_response`` (the paper's dense formula), a no-grad reference forward, then the loss, backward,
   ``clip_grad_norm_`` and ``torch.optim.AdamW``; ``torch.set_num_threads(2)``.
 
-Each side runs in its OWN subprocess (``--side=ours|torch``) so ``ru_maxrss`` is its own peak RSS.
+Each side runs in its OWN subprocess (``--side=ours|torch``) so ``ru_maxrss`` is its own peak RSS; each side
+runs ``--runs`` times (default 3, alternating) and every figure is the median over its processes (peak RSS
+moves by a few per cent between identical processes).
 Seconds per step = median over ``--reps`` steps after ``--warmup`` steps (ours: compilation happens in
 the warm-up steps; its extra time is reported as ours_compile_s). The main invocation writes one flat JSON
 object: ours_s_per_step, torch_s_per_step, speedup, ours_peak_rss_mb, torch_peak_rss_mb, and the phase
@@ -45,6 +47,7 @@ _WARMUP = flags.DEFINE_integer("warmup", 2, "Untimed steps first (ours compiles 
 _NEW = flags.DEFINE_integer("new_tokens", 64, "New tokens per rollout.")
 _GROUP = flags.DEFINE_integer("group", 5, "Rollouts per prompt (G).")
 _THREADS = flags.DEFINE_integer("threads", 2, "torch threads (the spec: 2).")
+_RUNS = flags.DEFINE_integer("runs", 3, "Subprocesses per side, alternating; each figure is the median over them.")
 
 SIZE = 224
 THETA_D, LAMBDAS, BETA, CLIP, LR = 70.0, (0.1, 1.0, 1.0), 0.01, 0.2, 1e-6
@@ -194,6 +197,15 @@ def run_torch(model_dir: str, reps: int, warmup: int, new: int, group: int, thre
     return res
 
 
+def _median_of(results: list[dict]) -> dict:
+    """Per numeric field, the median over a side's subprocess runs; the peak RSS of each run is kept too."""
+    out = {k: statistics.median(r[k] for r in results) for k, v in results[0].items() if isinstance(v, int | float)
+           and not isinstance(v, bool)}
+    out.update({k: v for k, v in results[0].items() if k not in out})
+    out["peak_rss_mb_runs"] = [r["peak_rss_mb"] for r in results]
+    return out
+
+
 def _side(side: str, model_dir: str) -> dict:
     """Runs one side in a subprocess and returns its JSON (with its peak RSS)."""
     with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
@@ -228,15 +240,22 @@ def main(argv: list[str]) -> None:
         with open(_RESULT.value, "w") as f:
             json.dump(res, f)
         return
-    ours, torch_ = _side("ours", model_dir), _side("torch", model_dir)
+    # Peak RSS varies by a few % from process to process (allocator arenas): each side runs in `--runs`
+    # fresh subprocesses, alternating, and every figure is the median over them.
+    runs = {"ours": [], "torch": []}
+    for _ in range(max(1, _RUNS.value)):
+        for side in ("ours", "torch"):
+            runs[side].append(_side(side, model_dir))
+    ours, torch_ = _median_of(runs["ours"]), _median_of(runs["torch"])
     out = {f"ours_{k}": v for k, v in ours.items()} | {f"torch_{k}": v for k, v in torch_.items()}
     out["speedup"] = torch_["s_per_step"] / ours["s_per_step"]
     out["rss_ratio"] = ours["peak_rss_mb"] / torch_["peak_rss_mb"]
-    out.update(group=_GROUP.value, new_tokens=_NEW.value, image=SIZE, reps=_REPS.value)
+    out.update(group=_GROUP.value, new_tokens=_NEW.value, image=SIZE, reps=_REPS.value, runs=len(runs["ours"]))
     for k in ("rollout", "reward", "logprobs", "update"):
         print(f"{k:<9} ours {ours[f'{k}_s']:.3f}s  torch {torch_[f'{k}_s']:.3f}s")
     print(f"step      ours {ours['s_per_step']:.3f}s  torch {torch_['s_per_step']:.3f}s  speedup {out['speedup']:.2f}x")
-    print(f"peak RSS  ours {ours['peak_rss_mb']:.0f} MB  torch {torch_['peak_rss_mb']:.0f} MB")
+    print(f"peak RSS  ours {ours['peak_rss_mb']:.0f} MB  torch {torch_['peak_rss_mb']:.0f} MB  (median of "
+          f"{len(runs['ours'])} processes each: ours {ours['peak_rss_mb_runs']}, torch {torch_['peak_rss_mb_runs']})")
     if _JSON.value:
         os.makedirs(os.path.dirname(os.path.abspath(_JSON.value)), exist_ok=True)
         with open(_JSON.value, "w") as f:

@@ -79,19 +79,21 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     c.data.prompt_buckets = (384, 896)
 
     c.rollout.group_size = 5  # G as in the paper
-    # 4 prompts per update: single-prompt updates (measured) were too noisy and lowered held-out reward.
-    c.rollout.prompts_per_rollout = 1 if tiny else 4
+    # 8 prompts per update at lr 2e-5. Measured on one SFT model: single-prompt updates were noisy enough to
+    # lower the held-out reward; 4 prompts at lr 1e-5 moved it by less than the noise; 4 prompts at
+    # 3e-5 to 1e-4 collapsed or lost grounding; 8 prompts at 2e-5 gave the gain in the docstring.
+    c.rollout.prompts_per_rollout = 1 if tiny else 4 if quick else 8  # quick: its few samples
     c.rollout.temperature = 1.0
     c.rollout.max_new_tokens = 16 if tiny else 48  # SFT answers are ≈30-40 tokens
 
     c.reward.theta_d = THETA_D
     c.objective.beta = 0.0  # no reference forward on CPU; the SFT policy is the only anchor (clip ε = 0.2)
 
-    c.optim.learning_rate = 1e-5  # measured: 1e-4 and 2e-5 with 1-prompt updates degraded the SFT policy
+    c.optim.learning_rate = 2e-5  # with 8-prompt updates (above); 1e-4 / 2e-5 with 1-prompt updates degraded SFT
     c.optim.schedule = "constant"
     c.optim.weight_decay = 0.0
     c.train.prompts_per_update = c.rollout.prompts_per_rollout
-    c.train.micro_batch_size = 5 * c.rollout.prompts_per_rollout
+    c.train.micro_batch_size = 5 if tiny else 20  # 4 prompts × G per micro-batch: two per update
     c.train.remat = False  # tiny activations; remat would only cost time
 
     c.checkpoint.every_steps = 0 if tiny else 50

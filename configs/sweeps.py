@@ -66,6 +66,11 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     if arg == "report":
         c = _load("standin").get_config("")
         c.pipeline.prep_seed = 0  # one data set and SFT warm start for every seed
+        # The GRPO settings the committed report (experiments/results/) ran with: 4 prompts per update at
+        # lr 1e-5 (configs/standin.py has since moved to 8 prompts at 2e-5).
+        c.rollout.prompts_per_rollout = c.train.prompts_per_update = 4
+        c.train.micro_batch_size = 20
+        c.optim.learning_rate = 1e-5
         c.total_steps = REPORT_STEPS
         c.pipeline.eval.sampled_per_sample = 1
         c.checkpoint.every_steps = 10  # an interrupted run resumes from its last 10-step checkpoint

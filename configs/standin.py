@@ -9,12 +9,11 @@ WORKDIR/standin, collects a small mixed dataset from the built-in simulators (GU
 0.2× of 1080×2400 = 216×480, embodied ObjectNav / waypoint / affordance episodes at 448×252, template
 thoughts), a held-out split from other seeds (other GUI worlds, other scenes), runs the SFT warm start
 and GRPO, and evaluates greedy decoding on held-out samples before (SFT model) and after GRPO.
-Expected: ≈8 minutes on a quiet 2-core CPU (measured from a fresh clone, 2026-12-15: 8 min 3 s with the
-venv; the pipeline 404 s: data + SFT 200 s, GRPO 40 steps 118 s, two held-out evaluations ≈ 86 s);
+Expected: ≈9 minutes on a quiet 2-core CPU (measured from a fresh clone, 2026-12-15: 9 min 3 s with the
+venv; the pipeline 468 s: data + SFT 196 s, GRPO 40 steps × 8 prompts 188 s, two held-out evaluations ≈ 84 s);
 WORKDIR/results.json and the before/after table. Measured on all 82 held-out samples, greedy: mean reward
-0.5889 → 0.6017, grounding success 0.091 → 0.164, step success 0.061 → 0.110, parse failures 0.024 → 0.037;
-4 sampled answers per sample: mean reward 0.271 → 0.245. The greedy gain is within the sample noise
-(≈ 0.03), and the sampled reward drops: GRPO at this scale does not yet give a clear held-out gain. `quick` runs every stage
+0.5889 → 0.6238, parse failures 0.024 → 0.000, grounding success 0.091 → 0.164, step success 0.061 → 0.110;
+4 sampled answers per sample: mean reward 0.271 → 0.301, format rate 0.470 → 0.567. `quick` runs every stage
 for a few steps in a few minutes (a smoke run; its numbers mean nothing). `tiny` is the test setting.
 
 θd for small images. The paper's θd = 200 px is defined on frames of at least 1280×720 (diagonal

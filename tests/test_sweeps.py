@@ -13,7 +13,6 @@ import os
 import subprocess
 import sys
 
-import jax
 import ml_collections
 import pytest
 
@@ -41,22 +40,6 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SWEEPS = os.path.join(ROOT, "configs", "sweeps.py")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 EVAL_SET = {"suites": "affordance_sim"}
-
-
-@pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory):
-    from jax._src import compilation_cache as cc
-
-    d = str(tmp_path_factory.mktemp("jaxcache"))
-    old = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs,
-           jax.config.jax_persistent_cache_min_entry_size_bytes)
-    runner_mod.enable_compile_cache(d)
-    cc.reset_cache()
-    yield d
-    jax.config.update("jax_compilation_cache_dir", old[0])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", old[1])
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", old[2])
-    cc.reset_cache()
 
 
 @pytest.fixture(scope="module")

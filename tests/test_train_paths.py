@@ -4,12 +4,12 @@ learning rate."""
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import math
 import os
 
 import numpy as np
 import pytest
+from test_train_e2e import _config  # the tiny trainer config with a model and dataset set
 
 from navimaster_jax.actions import Domain
 from navimaster_jax.models.standin import write_standin
@@ -20,20 +20,6 @@ from navimaster_jax.train.state import learning_rate_schedule
 from navimaster_jax.train.toy import write_toy_dataset
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def _tiny(**over):
-    spec = importlib.util.spec_from_file_location("tiny_cfg", os.path.join(ROOT, "configs", "tiny.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    c = mod.get_config("")
-    for k, v in over.items():
-        node = c
-        *parents, leaf = k.split(".")
-        for p in parents:
-            node = node[p]
-        node[leaf] = v
-    return c
 
 
 @pytest.fixture(scope="module")
@@ -47,10 +33,8 @@ def test_chunked_rollouts_equal_one_sampler_call(assets, tmp_path):
     """rollout.micro_batch_prompts = 1 (one sampler call per prompt, the same padded length, seed + i for
     chunk i) gives what one call over all prompts gives; at a near-zero temperature sampling is argmax,
     so tokens and the (untempered) log-probs must match."""
-    model, data = assets
-    cfg = validate(_tiny(**{"model_path": model, "data.dataset_dirs": data, "rollout.prompts_per_rollout": 4,
-                            "rollout.temperature": 1e-4, "train.prompts_per_update": 4,
-                            "train.micro_batch_size": 8, "total_steps": 1}))
+    cfg = validate(_config(assets, **{"rollout.prompts_per_rollout": 4, "rollout.temperature": 1e-4,
+                                      "train.prompts_per_update": 4, "train.micro_batch_size": 8, "total_steps": 1}))
     run = loop_mod._Run(cfg, str(tmp_path / "run"))
     samples = run.next_samples()
     chunked = RolloutEngine(run.engine.sampler, run.encoder,
@@ -69,9 +53,8 @@ def test_chunked_rollouts_equal_one_sampler_call(assets, tmp_path):
                                                  ("embodied_then_gui", Domain.EMBODIED, Domain.GUI)])
 def test_staged_schedules_train_one_domain_after_the_other(assets, stages, first, second):
     """config.data.stages: all epochs of the first domain, then all of the second (appendix E)."""
-    model, data = assets
-    cfg = validate(_tiny(**{"model_path": model, "data.dataset_dirs": data, "data.stages": stages,
-                            "data.num_epochs": 2}))
+    model, _ = assets
+    cfg = validate(_config(assets, **{"data.stages": stages, "data.num_epochs": 2}))
     from navimaster_jax.models.tokenizer import PromptEncoder
 
     pools, _ = load_pools(cfg, PromptEncoder.from_pretrained(model, buckets=cfg.data.prompt_buckets))
@@ -79,7 +62,7 @@ def test_staged_schedules_train_one_domain_after_the_other(assets, stages, first
     domains = [next(mixer).domain for _ in range(len(mixer))]
     n_first = 2 * len(mixer.selected["gui" if first is Domain.GUI else "embodied"])
     assert domains[:n_first] == [first] * n_first and set(domains[n_first:]) == {second}
-    mixed = loop_mod.make_mixer(validate(_tiny(**{"model_path": model, "data.dataset_dirs": data})), pools)
+    mixed = loop_mod.make_mixer(validate(_config(assets)), pools)
     seq = [next(mixed).domain for _ in range(len(mixed))]
     assert seq[: len(seq) // 2].count(Domain.GUI) not in (0, len(seq) // 2)  # the mixed schedule interleaves
 

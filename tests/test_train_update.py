@@ -10,11 +10,12 @@ from flax import nnx
 
 from navimaster_jax.models import load_pretrained, scoring
 from navimaster_jax.models.positions import get_rope_index
+from navimaster_jax.models.scoring import chunked_logprobs
 from navimaster_jax.models.standin import write_standin
 from navimaster_jax.models.vision_index import vision_inputs
 from navimaster_jax.objective import ObjectiveConfig
 from navimaster_jax.train.config import OptimConfig
-from navimaster_jax.train.logprobs import ScoreInputs, chunked_token_logprobs, packed_mask, response_logprobs
+from navimaster_jax.train.logprobs import ScoreInputs, packed_mask, response_logprobs
 from navimaster_jax.train.state import create_state, make_optimizer, path_str, trainable_mask
 from navimaster_jax.train.update import UpdateBatch, Updater
 
@@ -73,7 +74,7 @@ def test_chunked_logprobs_match_full_log_softmax():
     tok = jnp.asarray(rng.integers(0, 11, (3, 7)))
     want = jnp.take_along_axis(jax.nn.log_softmax(h @ w, -1), tok[..., None], -1)[..., 0]
     for chunk in (1, 3, 7, 100):
-        np.testing.assert_allclose(chunked_token_logprobs(h, w, tok, chunk), want, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(chunked_logprobs(h, w, tok, chunk), want, rtol=1e-5, atol=1e-5)
 
 
 def separate_sequences(score: ScoreInputs, image_rows: int) -> scoring.ScoreInputs:

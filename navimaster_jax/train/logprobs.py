@@ -8,7 +8,7 @@ no score is computed for a pair that is masked anyway. Because a
 causal decoder's prompt states do not depend on what follows, this computes exactly what G separate
 [prompt | response] sequences would (models/scoring.py's layout, the test oracle), but the prompt runs
 through every layer ONCE per group instead of G times: P·(L + G·T) tokens instead of P·G·(L + T) — for
-the stand-in step (L ≈ 320, T = 64, G = 5) 640 instead of 1920, and for the 7B setting (L = 7000, T = 1024)
+the stand-in step (L = 256, T = 64, G = 5) 576 instead of 1600, and for the 7B setting (L = 7000, T = 1024)
 about 3.3× fewer in projections, MLPs and activation memory. Gradients reach the shared prompt states
 from all G rollouts, as the sum over G copies would.
 
@@ -56,21 +56,6 @@ class ScoreInputs(NamedTuple):
     vision: VisionInputs | None
     tokens: Any
     mask: Any
-
-
-def chunked_token_logprobs(hidden: jax.Array, head: jax.Array, tokens: jax.Array, chunk: int) -> jax.Array:
-    """log softmax(hidden @ head)[tokens] without materialising all logits.
-
-    Args:
-      hidden: (N, T, D) hidden states predicting each token.
-      head: (D, V) output projection.
-      tokens: (N, T) int target ids.
-      chunk: positions of T per chunk (T is padded up to a multiple).
-
-    Returns:
-      (N, T) float32 log-probs.
-    """
-    return chunked_logprobs(hidden, head, tokens, chunk)  # the one chunked log-softmax (models/scoring.py)
 
 
 def packed_mask(prompt_mask: jax.Array, resp_mask: jax.Array) -> PackedMask:
@@ -123,7 +108,7 @@ def response_logprobs(model: Any, batch: ScoreInputs, *, chunk: int = 256) -> ja
     first = jnp.broadcast_to(hidden[:, length - 1][:, None, None], (p, g, 1, d))  # predicts token 0
     rest = hidden[:, length:].reshape(p, g, t, d)[:, :, : t - 1]  # rollout g's slot s − 1 predicts token s
     h = jnp.concatenate([first, rest], axis=2).reshape(p * g, t, d)
-    logp = chunked_token_logprobs(h, model.lm_head_weight(), tokens.reshape(p * g, t), chunk)
+    logp = chunked_logprobs(h, model.lm_head_weight(), tokens.reshape(p * g, t), chunk)
     return jnp.where(resp_mask.reshape(p * g, t) > 0, logp, 0.0)
 
 

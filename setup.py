@@ -26,6 +26,8 @@ setup(
         "pillow>=11,<14",
         "tqdm>=4.66,<5",
         "matplotlib>=3.9,<4",
+        # data/thought_client.py; 3.69 is the first with the on_retry / on_call_finished hooks it uses
+        "openai>=3.69.1,<4",
     ],
     extras_require={
         # torch is only a test oracle (transformers' PyTorch model); the library never imports it.

@@ -21,17 +21,20 @@ gradient accumulation, bf16 compute with float32 master weights, SFT off (R1-Zer
 
 import ml_collections
 
-from navimaster_jax.train.config import default_config
+from navimaster_jax import schema
+from navimaster_jax.train.config import TrainConfig, default_config
 
 
 def get_config(arg: str = "") -> ml_collections.ConfigDict:
-    """The 7B config. arg: "" (paper: 128 prompts per rollout, one update) or "public_layout" (512 / 4×128)."""
+    """The 7B config. arg: "" (paper: 128 prompts per rollout, one update) or "public_layout" (512 / 4×128),
+    then typed key=value pairs (e.g. "public_layout,reward.theta_d=100")."""
+    preset, pairs = schema.split_arg(arg, ("", "public_layout"), "configs/navimaster_7b.py")
     c = default_config()
     c.seed = 1  # the public code's data seed
     c.model_path = ""  # required: --config.model_path=/path/to/Qwen2.5-VL-7B-Instruct
     c.dtype = "bfloat16"
     c.param_dtype = "float32"
-    c.total_steps = 0  # one pass over the schedule: 3 epochs of the 20k selected samples
+    c.total_steps = None  # one pass over the schedule: 3 epochs of the 20k selected samples
 
     c.data.mix_ratio = "5:5"
     c.data.total_samples = 20000
@@ -75,12 +78,9 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     c.checkpoint.every_steps = 20
     c.checkpoint.keep = 3
     c.log.text_every_steps = 10
-    c.sft.enabled = False
 
-    if arg == "public_layout":
+    if preset == "public_layout":
         c.rollout.prompts_per_rollout = 512  # 4 optimizer steps of 128 per rollout step
         c.rollout.old_logprobs = "recompute"
         c.optim.schedule = "constant"  # the public code's lr is constant (warm-up 0)
-    elif arg:
-        raise ValueError(f"configs/navimaster_7b.py: unknown arg {arg!r} (known: '', 'public_layout')")
-    return c
+    return schema.apply_arg(c, pairs, TrainConfig, where="configs/navimaster_7b.py")

@@ -1,7 +1,8 @@
 r"""The CPU stand-in main job (`make run`): stand-in model → simulator data → SFT → GRPO → held-out eval.
 
-    python experiments/grpo.py --config=configs/standin.py --workdir=runs/standin
-    python experiments/grpo.py --config=configs/standin.py:quick --workdir=/tmp/standin_quick
+    python experiments/standin.py --config=configs/standin.py --workdir=runs/standin
+    python experiments/standin.py --config=configs/standin.py:quick --workdir=/tmp/standin_quick
+    python experiments/standin.py --config=configs/standin.py:quick,reward=sparse --workdir=/tmp/sparse
     python experiments/sft.py --config=configs/standin.py --workdir=runs/standin   # stages 1-3 only
 
 From a fresh clone, no downloads: writes the `standin` preset (≈1.9 M parameters, random weights) into
@@ -22,36 +23,50 @@ for a few steps in a few minutes (a smoke run; its numbers mean nothing). `tiny`
 θd = 200 · 520 / 1468.6 ≈ 70.8 → 70 px. θh (metres) does not depend on the image size and stays 1.0.
 
 Overrides: `--config.pipeline.train_sources.gui_sim=80`, `--config.sft.steps=200`, `--config.total_steps=50`,
-`--config.reward.theta_d=100`, `--config.pipeline.eval.random_init=True` (also evaluate the random init).
+`--config.reward.theta_d=100`, `--config.pipeline.eval.random_init=True` (also evaluate the random init);
+in the config argument, typed pairs: `:reward=sparse` (the variant, with θ̂d = 7 px), `:reward.theta_h=None`
+(the depth gate off), `:quick,seed=3`.
 """
 
 import ml_collections
 
+from navimaster_jax import schema
 from navimaster_jax.envs.embodied.presets import standin_embodied
-from navimaster_jax.train.config import default_config
+from navimaster_jax.workflows.config import StandinConfig, default_config
 
 GUI_SCALE = 0.2
 EMBODIED_WH = (448, 252)
 THETA_D = 70.0  # 200 px × (520 / 1468.6): see the module docstring
+PRESETS = ("", "quick", "tiny")
+SPARSE_RADIUS = 7.0  # the paper's θ̂d = 20 px scaled like θd (configs/sweeps.py)
+
+
+def _reward(c: ml_collections.ConfigDict, variant: str) -> None:
+    """The `reward=<variant>` knob: the grounding variant with its threshold scaled to these frames."""
+    c.reward.variant = variant
+    if variant == "sparse":
+        c.reward.sparse_radius = SPARSE_RADIUS
+
+
+KNOBS = {"reward": _reward}
 
 
 def get_config(arg: str = "") -> ml_collections.ConfigDict:
-    """Args: "" (the main job), "quick" (smoke run, a few steps of every stage), "tiny" (tests)."""
-    if arg not in ("", "quick", "tiny"):
-        raise ValueError(f"configs/standin.py: unknown arg {arg!r}; use '', 'quick' or 'tiny'")
-    quick, tiny = arg == "quick", arg == "tiny"
+    """Args: a preset ("" the main job, "quick" a smoke run, "tiny" tests), then typed key=value pairs: the
+    knob reward=dense|sparse|stepped|relative or any dotted field (e.g. "quick,reward=sparse,seed=3")."""
+    preset, pairs = schema.split_arg(arg, PRESETS, "configs/standin.py")
+    quick, tiny = preset == "quick", preset == "tiny"
     c = default_config()
     c.seed = 0
     c.dtype = "float32"
     c.param_dtype = "float32"
-    c.total_steps = 3 if tiny else 4 if quick else 40  # GRPO optimizer steps (4 prompts × G each)
+    c.total_steps = 3 if tiny else 4 if quick else 40  # GRPO optimizer steps
 
-    c.pipeline = p = ml_collections.ConfigDict()
-    p.enabled = True  # experiments/grpo.py dispatches to train.pipeline.run_standin
+    p = c.pipeline
     p.preset = "tiny" if tiny else "standin"  # models/standin.py preset written into WORKDIR/standin
     p.standin_seed = 0  # weight seed of the stand-in
     p.gui = {"scale": GUI_SCALE, "resolutions": [(1080, 2400)]}  # read by the gui_sim source
-    p.embodied = standin_embodied(*EMBODIED_WH, episodes_per_scene=3)  # read by the embodied_* sources (data/collect.py)
+    p.embodied = standin_embodied(*EMBODIED_WH, episodes_per_scene=3)  # read by the embodied_* sources
     n = {"gui_sim": 40, "embodied_objectnav": 14, "embodied_waypoints": 6, "embodied_affordance": 24}
     if quick or tiny:
         n = {"gui_sim": 3, "embodied_objectnav": 1, "embodied_waypoints": 0, "embodied_affordance": 2}
@@ -61,8 +76,7 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
                           "embodied_affordance": 8})
     p.heldout_seed_offset = 1000  # held-out seed = seed + offset: other GUI worlds, other scenes
     p.thought_words = 3  # template thoughts cut to 3 words (0 = whole): short free text, learnable on CPU
-    p.eval = ml_collections.ConfigDict()
-    p.eval.num_samples = 4 if tiny else 8 if quick else 0  # held-out samples evaluated (0 = all: 82 here)
+    p.eval.num_samples = 4 if tiny else 8 if quick else None  # held-out samples evaluated (None = all: 82 here)
     p.eval.batch_size = 4 if tiny else 8  # prompts per greedy sampler call
     p.eval.max_new_tokens = 24 if tiny else 48  # greedy response budget (answers are ≈30-40 tokens)
     p.eval.random_init = False  # also evaluate the random stand-in ("init" column)
@@ -95,8 +109,8 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     c.train.micro_batch_size = 5 if tiny else 20  # 4 prompts × G per micro-batch: two per update
     c.train.remat = False  # tiny activations; remat would only cost time
 
-    c.checkpoint.every_steps = 0 if tiny else 50
-    c.log.text_every_steps = 0 if tiny else 25
+    c.checkpoint.every_steps = None if tiny else 50
+    c.log.text_every_steps = None if tiny else 25
     c.log.progress_bar = not tiny
 
     c.sft.enabled = True  # warm start: answer format + coarse grounding before GRPO
@@ -112,4 +126,4 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     # The prompt runs as a stop-gradient prefill and only the ≈40 response slots are trained: ≈2.5× cheaper
     # per step on ≈900-token prompts; measured 300 steps × 8 → held-out format 100 %, reward 0.38.
     c.sft.prompt_gradient = False
-    return c
+    return schema.apply_arg(c, pairs, StandinConfig, knobs=KNOBS, where="configs/standin.py")

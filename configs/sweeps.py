@@ -74,12 +74,12 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
         c.total_steps = REPORT_STEPS
         c.pipeline.eval.sampled_per_sample = 1
         c.checkpoint.every_steps = 10  # an interrupted run resumes from its last 10-step checkpoint
-        c.log.text_every_steps = 0
+        c.log.text_every_steps = None
         return c
     if arg == "tiny":
         c = _load("tiny").get_config("nokl")
-        c.checkpoint.every_steps = 0  # end only: a 2-step run needs no intermediate checkpoint
-        c.log.text_every_steps = 0
+        c.checkpoint.every_steps = None  # end only: a 2-step run needs no intermediate checkpoint
+        c.log.text_every_steps = None
         return c
     return _load("navimaster_7b").get_config("")
 
@@ -139,8 +139,8 @@ def sweep_theta_d(add, arg=""):
 
 
 def sweep_theta_h(add, arg=""):
-    """Table 12: θh off, 0.1, 1, 10 m (off = a negative θh, the trainer's switch for the depth gate)."""
-    add(name="theta_h_off", **{"reward.theta_h": -1.0})
+    """Table 12: θh off, 0.1, 1, 10 m (off = θh None: the depth gate switched off)."""
+    add(name="theta_h_off", **{"reward.theta_h": None})
     for m in (0.1, 1.0, 10.0):
         add(name=f"theta_h_{m:g}", **{"reward.theta_h": m})
 

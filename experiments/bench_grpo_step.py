@@ -84,7 +84,7 @@ def run_ours(model_dir: str, reps: int, warmup: int, new: int, group: int) -> di
     c.rollout.group_size, c.rollout.prompts_per_rollout, c.rollout.max_new_tokens = group, 1, new
     c.train.prompts_per_update, c.train.micro_batch_size, c.train.remat = 1, group, False
     c.reward.theta_d, c.objective.beta, c.optim.learning_rate, c.optim.schedule = THETA_D, BETA, LR, "constant"
-    c.total_steps, c.checkpoint.every_steps, c.log.progress_bar, c.log.text_every_steps = 1000, 0, False, 0
+    c.total_steps, c.checkpoint.every_steps, c.log.progress_bar, c.log.text_every_steps = 1000, None, False, None
     run = loop._Run(validate(c), os.path.join(work, "run"))
     rows = []
     for _ in range(warmup + reps):
@@ -132,10 +132,9 @@ def run_torch(model_dir: str, reps: int, warmup: int, new: int, group: int, thre
     import torch
     from transformers import Qwen2_5_VLForConditionalGeneration
 
-    from navimaster_jax.data.prompts import build_messages
+    from navimaster_jax.data.prompts import policy_prompt
     from navimaster_jax.data.samples import samples_from_trajectory
     from navimaster_jax.models.tokenizer import PromptEncoder
-    from navimaster_jax.train.sft import sample_messages
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)
@@ -146,8 +145,7 @@ def run_torch(model_dir: str, reps: int, warmup: int, new: int, group: int, thre
     opt = torch.optim.AdamW(policy.parameters(), lr=LR, weight_decay=0.01)
     enc = PromptEncoder.from_pretrained(model_dir)
     (sample,) = samples_from_trajectory(_sample())
-    messages, cmap = sample_messages(sample, enc)
-    assert messages == build_messages(sample, scale=cmap.scale_xy, with_image=True)
+    messages, cmap = policy_prompt(sample, enc.image_processor)  # the prompt our trainer builds
     p = enc.encode(messages)
     ids = torch.tensor(p.input_ids[None], dtype=torch.long)
     pv, grid = torch.tensor(p.pixel_values), torch.tensor(p.grid_thw)

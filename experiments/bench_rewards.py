@@ -35,10 +35,9 @@ from navimaster_jax.actions import (
     ActionType,
     Direction,
     Domain,
-    RewardTarget,
-    encode_batch,
     parse_response,
 )
+from navimaster_jax.rewards import RewardTarget, encode_batch
 
 _NUM = flags.DEFINE_integer("num", 8192, "number of responses")
 _GROUP = flags.DEFINE_integer("group", 4, "rollouts per prompt (G); B = ceil(num / G)")

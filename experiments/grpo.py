@@ -1,4 +1,5 @@
-r"""GRPO training (NaviMaster): a thin absl main around `train.loop.train_and_evaluate`.
+r"""GRPO training (NaviMaster): a thin absl main around `train.loop.train_and_evaluate`. It runs GRPO only;
+the stand-in workflow (configs/standin.py: model → data → SFT → GRPO → held-out eval) is experiments/standin.py.
 
   python experiments/grpo.py --config=configs/tiny.py --workdir=/tmp/grpo \
       --config.model_path=DIR --config.data.dataset_dirs=DATA
@@ -16,9 +17,9 @@ from absl import app, flags, logging
 from ml_collections import config_flags
 
 from navimaster_jax.data.dataset import DatasetError
+from navimaster_jax.data.pools import DataError
 from navimaster_jax.runtime import setup_jax_process
 from navimaster_jax.train.config import validate
-from navimaster_jax.train.rollout import DataError
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Config file (configs/*.py[:arg]).", lock_config=True)
 _WORKDIR = flags.DEFINE_string("workdir", None, "Run directory (created; resumed when it has checkpoints).")
@@ -34,25 +35,22 @@ def main(argv):
     if config is None:
         raise app.UsageError("--config is required")
     try:
+        if "pipeline" in config:
+            raise ValueError("this config is the stand-in workflow's (it has a `pipeline` block); run it with "
+                             "experiments/standin.py, or give experiments/grpo.py a trainer config")
+        cfg = validate(config)  # every key and value checked before any work
         if _PLAN.value:
-            from navimaster_jax.train.memory_plan import format_plan, memory_plan
+            from navimaster_jax.workflows.memory_plan import format_plan, memory_plan
 
-            cfg = validate(config)
             for fused in (False, True):
                 print(f"## {'fused' if fused else 'materialised'} attention, {_DEVICES.value} devices")
                 print(format_plan(memory_plan(cfg, _DEVICES.value, fused_attention=fused)))
             return
         if not _WORKDIR.value:
             raise app.UsageError("--workdir is required")
-        if "pipeline" in config and config.pipeline.get("enabled", False):
-            # The stand-in main job: stand-in model -> data -> SFT -> this GRPO loop -> held-out eval.
-            from navimaster_jax.train.pipeline import run_standin
-
-            run_standin(config, _WORKDIR.value)
-            return
         from navimaster_jax.train.loop import train_and_evaluate
 
-        result = train_and_evaluate(config, _WORKDIR.value)
+        result = train_and_evaluate(cfg, _WORKDIR.value)
         logging.info("finished at step %s", result.get("step"))
     except (ValueError, FileNotFoundError, DataError, DatasetError) as e:
         # Configuration and input errors: one line, no traceback (they name the field or file).

@@ -6,7 +6,7 @@ r"""Run an ablation sweep: one GRPO run per variant × seed, then the evaluator 
       --set=model_path=/tmp/tiny_model --set=data.dataset_dirs=/tmp/toy
   python experiments/sweep.py --config=configs/sweeps.py --list          # the sweeps and their variants
 
-Runs land in ROOT/<sweep>/<variant>/seed_<k>/ (navimaster_jax/sweeps/runner.py); a rerun skips finished
+Runs land in ROOT/<sweep>/<variant>/seed_<k>/ (navimaster_jax/workflows/sweeps/runner.py); a rerun skips finished
 runs and resumes interrupted ones from their checkpoints. Then: python experiments/sweep_report.py --root=ROOT.
 --set FIELD=VALUE overrides the base config of every variant; --eval_set the eval config; --eval_config
 picks another eval config file ("none" = no evaluation). A bad field fails before any run starts.
@@ -17,7 +17,7 @@ import sys
 from absl import app, flags
 
 from navimaster_jax.runtime import setup_jax_process
-from navimaster_jax.sweeps import (
+from navimaster_jax.workflows.sweeps import (
     SweepError,
     SweepRunError,
     expand,
@@ -26,7 +26,7 @@ from navimaster_jax.sweeps import (
     plan,
     run_sweep,
 )
-from navimaster_jax.sweeps.spec import split_config_arg, sweep_names
+from navimaster_jax.workflows.sweeps.spec import split_config_arg, sweep_names
 
 _CONFIG = flags.DEFINE_string("config", None, "Sweep config file (configs/sweeps.py[:arg]).", required=True)
 _SWEEP = flags.DEFINE_string("sweep", None, "Sweep name: the config's sweep_<name>(add).")

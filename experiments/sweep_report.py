@@ -5,14 +5,14 @@ r"""Tables (CSV, Markdown) and plots (PNG) of every sweep under a root, from its
 
 Writes OUT/<sweep>.csv (mean, std, min, max, n over seeds of every metric), OUT/<sweep>.md and OUT/report.md
 (headline metrics, mean ± sample std), OUT/<sweep>_reward_curves.png and OUT/<sweep>_vs_<field>.png or
-OUT/<sweep>_metrics.png (navimaster_jax/sweeps/report.py).
+OUT/<sweep>_metrics.png (navimaster_jax/workflows/sweeps/report.py).
 """
 
 import sys
 
 from absl import app, flags
 
-from navimaster_jax.sweeps import build_report
+from navimaster_jax.workflows.sweeps import build_report
 
 _ROOT = flags.DEFINE_string("root", None, "Sweep root directory (as given to experiments/sweep.py).", required=True)
 _OUT = flags.DEFINE_string("out", None, "Output directory (default ROOT/report).")

@@ -6,6 +6,8 @@ test oracle): transformers' tokenizer loading (`is_torch_available()` → `impor
 writer module. Measured on the stand-in GRPO step (experiments/bench_grpo_step.py): ≈200 MB of resident
 memory and about a second of start-up. Both libraries treat torch as optional and work without it.
 Call it first thing in an entry point's main, never in library code or tests (the parity tests need torch).
+einops picks a tensor's backend by trying every framework that has an entry in `sys.modules`, the blocked
+torch included, so `block_torch()` loads einops' JAX backend first (one rearrange of a JAX array).
 
 `trim_after_compiles()` returns the XLA compiler's freed heap to the OS after every compilation
 (glibc `malloc_trim`, via a jax.monitoring listener on the backend-compile event, which fires before the
@@ -25,6 +27,10 @@ def block_torch() -> bool:
     """Hides PyTorch from this process; returns False (and does nothing) when torch is already imported."""
     if sys.modules.get("torch") is not None:
         return False
+    import einops
+    import jax.numpy as jnp
+
+    einops.rearrange(jnp.zeros((1,)), "a -> a")  # einops' JAX backend, found while torch is not in sys.modules
     sys.modules["torch"] = None  # type: ignore[assignment]  # import → ImportError, find_spec → None
     # transformers' one "PyTorch was not found" advisory is expected here, not news.
     os.environ.setdefault("TRANSFORMERS_NO_ADVISORY_WARNINGS", "1")

@@ -1,12 +1,16 @@
 """Tests for the unified action space: Action validation and JSON, the response parser, text matching and
-the host-side batch encoder (navimaster_jax/actions.py, navimaster_jax/text_match.py)."""
+the host-side batch encoder (navimaster_jax/actions/, navimaster_jax/rewards/inputs.py,
+navimaster_jax/text_match.py)."""
 
 from __future__ import annotations
 
+import ast
 import json
 import math
 import random
 import re
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,13 +26,14 @@ from navimaster_jax.actions import (
     Domain,
     ParsedResponse,
     ParseStatus,
-    RewardInputs,
-    RewardTarget,
+    action_from_dict,
+    action_from_json,
     direction_from_swipe,
-    encode_batch,
-    encode_responses,
     parse_response,
+    to_model_frame,
+    to_original_frame,
 )
+from navimaster_jax.rewards import RewardInputs, RewardTarget, encode_batch, encode_responses
 from navimaster_jax.text_match import app_matches, text_matches, token_f1
 
 OK, NO_TAGS, BAD_JSON = ParseStatus.OK, ParseStatus.NO_TAGS, ParseStatus.BAD_JSON
@@ -93,8 +98,8 @@ def test_answer_round_trip(a: Action, think: str) -> None:
     assert r.status is OK, (a, a.to_answer())
     assert same(r.action, a)
     assert r.think == think.strip()
-    assert same(Action.from_dict(a.to_dict()), a)
-    assert same(Action.from_json(a.to_json()), a)
+    assert same(action_from_dict(a.to_dict()), a)
+    assert same(action_from_json(a.to_json()), a)
     assert a.to_json().isascii()
 
 
@@ -120,9 +125,9 @@ def test_to_dict_matches_the_prompts() -> None:
     assert parse_response(wrap(a.to_answer())).action == a
     # Inconsistent explicit direction survives the round trip.
     b = Action(T.SCROLL, point=(5, 900), end_point=(5, 100), direction=Direction.UP)
-    assert b.to_dict()["direction"] == "up" and Action.from_dict(b.to_dict()) == b
+    assert b.to_dict()["direction"] == "up" and action_from_dict(b.to_dict()) == b
     assert same(
-        Action.from_json(Action(T.CLICK, point=(-0.0, 0.1)).to_json()), Action(T.CLICK, point=(-0.0, 0.1))
+        action_from_json(Action(T.CLICK, point=(-0.0, 0.1)).to_json()), Action(T.CLICK, point=(-0.0, 0.1))
     )
 
 
@@ -178,21 +183,21 @@ def test_action_normalises_inputs() -> None:
     ],
 )
 def test_from_dict_errors_name_the_field(d, field) -> None:
-    with pytest.raises(ValueError, match=f"Action.from_dict: .*{re.escape(field)}"):
-        Action.from_dict(d)
+    with pytest.raises(ValueError, match=f"action_from_dict: .*{re.escape(field)}"):
+        action_from_dict(d)
 
 
 def test_from_dict_and_json_accept_trusted_forms_and_reject_garbage() -> None:
-    assert Action.from_dict({"action": "turn_back"}) == Action(T.TURN_AROUND)
-    assert Action.from_dict({"action": "click", "point": (np.int32(4), 5.5)}).point == (4.0, 5.5)
+    assert action_from_dict({"action": "turn_back"}) == Action(T.TURN_AROUND)
+    assert action_from_dict({"action": "click", "point": (np.int32(4), 5.5)}).point == (4.0, 5.5)
     rec = {"action": "scroll", "start_point": [1, 900], "end_point": [1, 100], "direction": "down"}
-    assert Action.from_dict(rec) == Action(T.SCROLL, point=(1, 900), end_point=(1, 100))
+    assert action_from_dict(rec) == Action(T.SCROLL, point=(1, 900), end_point=(1, 100))
     with pytest.raises(ValueError, match="expected a dict"):
-        Action.from_dict([{"action": "stop"}])
+        action_from_dict([{"action": "stop"}])
     with pytest.raises(ValueError, match="not valid JSON"):
-        Action.from_json('{"action": "stop"')
+        action_from_json('{"action": "stop"')
     with pytest.raises(ValueError, match="not valid JSON"):
-        Action.from_json(None)
+        action_from_json(None)
 
 
 # ------------------------------------------------------------------------------------------ parse_response
@@ -295,7 +300,7 @@ def test_parse_values() -> None:
 
 def _json_path(answer: str) -> Action | None:
     """The general decoder on the same answer (what parse_response does when no fast path applies)."""
-    from navimaster_jax.actions import _decode_element
+    from navimaster_jax.actions.codec import _decode_element
 
     out = _decode_element(json.loads(answer)[0], False)
     return out if isinstance(out, Action) else None
@@ -687,7 +692,161 @@ def test_encode_responses_mixed_names() -> None:
 
 def test_public_names() -> None:
     import navimaster_jax.actions as actions_mod
+    import navimaster_jax.rewards as rewards_mod
 
-    assert all(hasattr(actions_mod, n) for n in actions_mod.__all__)
-    for n in ("Action", "parse_response", "encode_batch", "encode_responses", "RewardTarget", "token_f1"):
+    for mod in (actions_mod, rewards_mod):
+        assert all(hasattr(mod, n) for n in mod.__all__)
+    for n in ("Action", "ParseStatus", "parse_response", "action_from_dict", "to_original_frame"):
         assert n in actions_mod.__all__
+    for n in ("RewardInputs", "RewardTarget", "encode_batch", "encode_responses", "compute_rewards"):
+        assert n in rewards_mod.__all__ and n not in actions_mod.__all__
+
+
+def _imported(path: Path) -> set[str]:
+    """Every module `path` imports, at any depth (function bodies and TYPE_CHECKING blocks included)."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            assert node.level == 0, f"{path.name}: relative import"
+            out.add(node.module)
+    return out
+
+
+def test_layering_of_actions_and_rewards() -> None:
+    pkg = Path(__file__).resolve().parents[1] / "navimaster_jax"
+    ours = {  # module → the project modules it may import (a DAG: no cycles)
+        "actions/space.py": set(),
+        "actions/codec.py": {"navimaster_jax.actions.space"},
+        "actions/parser.py": {"navimaster_jax.actions.space", "navimaster_jax.actions.codec"},
+        "actions/__init__.py": {f"navimaster_jax.actions.{m}" for m in ("space", "codec", "parser")},
+        "rewards/kernel.py": {"navimaster_jax.actions.space"},
+        "rewards/inputs.py": {
+            "navimaster_jax.actions",
+            "navimaster_jax.rewards.kernel",
+            "navimaster_jax.text_match",
+        },
+        "rewards/__init__.py": {"navimaster_jax.rewards.kernel", "navimaster_jax.rewards.inputs"},
+    }
+    assert {str(p.relative_to(pkg)) for p in (pkg / "actions").glob("*.py")} | {
+        str(p.relative_to(pkg)) for p in (pkg / "rewards").glob("*.py")
+    } == set(ours)
+    for rel, allowed in ours.items():
+        got = _imported(pkg / rel)
+        project = {m for m in got if m.split(".")[0] == "navimaster_jax"}
+        assert project <= allowed, (rel, project - allowed)
+        if rel == "rewards/kernel.py":  # the kernel: jax, numpy and the action enums only
+            other = {m.split(".")[0] for m in got - project} - set(sys.stdlib_module_names) - {"__future__"}
+            assert other <= {"jax", "numpy"}, other
+
+
+# ------------------------------------------------------------------------------------------ frame mapping
+
+
+def test_frame_mapping_hand_computed() -> None:
+    s = (0.5, 0.3)
+    m = to_model_frame(Action(T.CLICK, point=(108, 354)), s)
+    assert m == Action(T.CLICK, point=(54, 106))  # 354 · 0.3 = 106.2 → 106
+    assert m.to_answer() == '[{"action": "click", "point": [54, 106]}]'  # the prompts' integer form
+    o = to_original_frame(m, s)
+    assert o.type is T.CLICK and o.point == pytest.approx((108, 106 / 0.3))
+    assert to_model_frame(Action(T.MOVETO, point=(640.4, 10.0)), (1.0, 1.0)).point == (640.0, 10.0)
+    assert to_model_frame(Action(T.INPUT_TEXT, text="hi", point=(14, 20)), s) == Action(
+        T.INPUT_TEXT, text="hi", point=(7, 6)
+    )
+    sc = to_model_frame(Action(T.SCROLL, point=(100, 900), end_point=(100, 300)), s)  # finger up: DOWN
+    assert sc == Action(T.SCROLL, point=(50, 270), end_point=(50, 90)) and sc.direction is Direction.DOWN
+    back = to_original_frame(sc, s)
+    assert back.point == pytest.approx((100, 900)) and back.end_point == pytest.approx((100, 300))
+    assert back.direction is Direction.DOWN
+    for a in (
+        Action(T.STOP),
+        Action(T.SCROLL, direction=Direction.LEFT),
+        Action(T.OPEN_APP, text="Maps"),
+        Action(T.INPUT_TEXT, text="hi"),
+    ):
+        assert to_model_frame(a, s) is a and to_original_frame(a, s) is a
+    c = Action(T.CLICK, point=(1.5, 2.5))
+    assert to_original_frame(c, (1.0, 1.0)) is c and to_original_frame(c, (1, 1)) is c
+
+
+def test_frame_mapping_keeps_the_scroll_direction() -> None:
+    # The finger moves 40 px right and 30 px up: x dominates → LEFT. Halving x makes y dominate (DOWN).
+    a = Action(T.SCROLL, point=(100, 500), end_point=(140, 470))
+    assert a.direction is Direction.LEFT
+    m = to_model_frame(a, (0.5, 1.0))
+    assert m.point == (50.0, 500.0) and m.end_point == (70.0, 470.0)
+    assert direction_from_swipe(m.point, m.end_point) is Direction.DOWN and m.direction is Direction.LEFT
+    assert m.to_dict()["direction"] == "left"  # written out, since the points now imply another direction
+    assert parse_response(wrap(m.to_answer())).action == m
+    assert to_original_frame(m, (0.5, 1.0)) == a
+    # A model answer the other way round: DOWN in the model frame stays DOWN in the original frame.
+    answer = '[{"action": "scroll", "start_point": [50, 500], "end_point": [70, 470]}]'
+    p = parse_response(wrap(answer)).action
+    o = to_original_frame(p, (0.5, 1.0))
+    assert o.point == (100, 500) and o.end_point == (140, 470) and o.direction is Direction.DOWN
+    # Rounding can collapse a short swipe to no motion; the direction is kept.
+    z = to_model_frame(Action(T.SCROLL, point=(10, 10), end_point=(10.8, 10)), (0.5, 0.5))
+    assert z.point == z.end_point == (5.0, 5.0) and z.direction is Direction.LEFT
+
+
+frame_coord = st.one_of(st.integers(-5000, 5000), st.floats(-5000, 5000))
+frame_scale = st.tuples(st.floats(0.05, 4.0), st.floats(0.05, 4.0))
+
+
+@st.composite
+def frame_actions(draw, coord=frame_coord) -> Action:
+    """Any action, with coordinates of image size (so scaling stays finite); a scroll's direction may
+    disagree with its points."""
+    a = draw(actions())
+
+    def pt(p):
+        return None if p is None else draw(st.tuples(coord, coord))
+
+    return Action(a.type, pt(a.point), pt(a.end_point), a.direction, a.text)
+
+
+@fast(300)
+@given(frame_actions(), frame_scale)
+def test_frame_mapping_round_trip(a: Action, s: tuple[float, float]) -> None:
+    m = to_model_frame(a, s)
+    back = to_original_frame(m, s)
+    for b in (m, back):
+        assert (b.type, b.direction, b.text) == (a.type, a.direction, a.text)
+    if a.point is None:
+        assert m is a and back is a
+        return
+    assert parse_response(wrap(m.to_answer())).action == m  # integer pixels: the prompts' answer format
+    for p, q in ((a.point, back.point), (a.end_point, back.end_point)):
+        assert (p is None) == (q is None)
+        for i in range(2 if p is not None else 0):
+            assert abs(q[i] - p[i]) <= 0.5 / s[i] + 1e-9 * max(1.0, abs(p[i]))  # within the rounding
+
+
+@fast(200)
+@given(frame_actions(coord=st.integers(-5000, 5000)), frame_scale)
+def test_frame_mapping_of_integer_answers_is_exact(a: Action, s: tuple[float, float]) -> None:
+    assert to_model_frame(to_original_frame(a, s), s) == a
+
+
+@pytest.mark.parametrize(
+    "scale",
+    [(0, 1), (1, -2), (math.nan, 1), (1, math.inf), (True, 1), ("1", 1), (1,), 2.0, None, (10**400, 1)],
+)
+def test_frame_mapping_rejects_a_bad_scale(scale) -> None:
+    for fn in (to_model_frame, to_original_frame):
+        for a in (Action(T.CLICK, point=(1, 2)), Action(T.STOP)):
+            with pytest.raises(ValueError, match=f"{fn.__name__}: scale_xy"):
+                fn(a, scale)
+
+
+def test_frame_mapping_errors() -> None:
+    with pytest.raises(ValueError, match="to_model_frame: action must be an Action"):
+        to_model_frame({"action": "stop"}, (1.0, 1.0))
+    with pytest.raises(ValueError, match="to_original_frame: action must be an Action"):
+        to_original_frame(None, (1.0, 1.0))
+    with pytest.raises(ValueError, match=r"to_model_frame: point .* not finite"):
+        to_model_frame(Action(T.CLICK, point=(1e308, 0)), (10.0, 1.0))
+    with pytest.raises(ValueError, match=r"to_original_frame: Action\.end_point must be finite"):
+        to_original_frame(Action(T.SCROLL, point=(0, 0), end_point=(0, 1e308)), (1.0, 0.1))

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from navimaster_jax.actions import Action, ActionType, Direction, Domain
+from navimaster_jax.actions import Action, ActionType, Direction, Domain, action_from_dict
 from navimaster_jax.data import dataset as ds
 from navimaster_jax.data.trajectory import Step, Trajectory
 
@@ -141,9 +141,9 @@ VALID_ACTIONS = [
 def test_action_codec_round_trip_all_types():
     assert {a.type for a in VALID_ACTIONS} == set(ActionType)
     for a in VALID_ACTIONS:
-        assert ds.Action.from_dict(json.loads(json.dumps(a.to_dict()))) == a
+        assert action_from_dict(json.loads(json.dumps(a.to_dict()))) == a
     with pytest.raises(ValueError, match="unknown action"):
-        ds.Action.from_dict({"action": "fly"})
+        action_from_dict({"action": "fly"})
 
 
 def test_resume_keys_and_duplicates(tmp_path):

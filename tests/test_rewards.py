@@ -17,17 +17,16 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 
 from navimaster_jax import rewards
-from navimaster_jax.actions import (
-    Action,
-    ActionType,
-    Direction,
-    Domain,
-    ParseStatus,
+from navimaster_jax.actions import Action, ActionType, Direction, Domain, ParseStatus
+from navimaster_jax.rewards import (
+    RewardConfig,
     RewardInputs,
     RewardTarget,
+    compute_rewards,
+    compute_rewards_multi_threshold,
     encode_responses,
+    kernel,
 )
-from navimaster_jax.rewards import RewardConfig, compute_rewards, compute_rewards_multi_threshold
 
 B, G = 4, 3  # every hypothesis batch has this shape, so each variant compiles once for the module
 SETTINGS = settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -263,7 +262,7 @@ def test_unbatched_matches_reference(variant, case):
 def _slice(inp: RewardInputs, b: int, g: int) -> RewardInputs:
     return RewardInputs(
         **{
-            k: (v[b : b + 1, g : g + 1] if k in rewards._PRED_FIELDS else v[b : b + 1])
+            k: (v[b : b + 1, g : g + 1] if k in kernel._PRED_FIELDS else v[b : b + 1])
             for k, v in inp._asdict().items()
         }
     )

@@ -1,6 +1,6 @@
-"""Teacher-forced scorer: chunked log-softmax vs the unchunked one (values and gradients), equality with
-the sampler's log-probs, the per-prompt image sharing against a naive repeated forward, retracing and
-bad inputs."""
+"""The one teacher-forced scorer (models/scoring.py): the packed group layout against the one-row-per-response
+oracle (tests/oracles.py) in value and gradient, the chunked log-softmax against the unchunked one, equality
+with the sampler's log-probs, the stop-gradient prompt, micro-batch subsets, retracing and bad inputs."""
 
 from __future__ import annotations
 
@@ -12,13 +12,10 @@ from flax import nnx
 
 from navimaster_jax.models.policy import Policy
 from navimaster_jax.models.sampling import prepare_prompts
-from navimaster_jax.models.scoring import (
-    chunked_logprobs,
-    full_logprobs,
-    response_logprobs,
-    score_inputs,
-)
+from navimaster_jax.models.scoring import Scorer, chunked_logprobs, packed_mask, response_logprobs, score_inputs
 from navimaster_jax.models.standin import write_standin
+from navimaster_jax.train.state import path_str
+from oracles import full_logprobs, separate_inputs, separate_logprobs
 
 G, T = 3, 10
 
@@ -38,7 +35,10 @@ def prompts(policy):
 
 @pytest.fixture(scope="module")
 def sampled(policy, prompts):
-    return policy.sampler.generate(policy.state, prompts, group_size=G, max_new_tokens=T, temperature=1.0, seed=7)
+    out = policy.sampler.generate(policy.state, prompts, group_size=G, max_new_tokens=T, temperature=1.0, seed=7)
+    mask = out.mask.copy()
+    mask[1, 2, 6:] = 0  # an early end in the row with the image
+    return out._replace(mask=mask)
 
 
 @pytest.mark.parametrize("n,t,chunk", [(3, 12, 5), (4, 9, 1)])  # padded last chunk; chunk of one
@@ -73,72 +73,147 @@ def test_chunked_logprobs_by_hand():
     np.testing.assert_allclose(chunked_logprobs(h, w, y, 1)[0], want, rtol=1e-6)
 
 
-def test_scorer_equals_sampler_logprobs(policy, prompts, sampled):
-    lp = policy.scorer.score(policy.state, score_inputs(prompts, sampled.tokens), G)
-    assert lp.shape == (2, G, T)
-    np.testing.assert_allclose(lp * sampled.mask, sampled.logprobs, atol=1e-5)
-    cold = policy.sampler.generate(policy.state, prompts, group_size=G, max_new_tokens=T, temperature=0.6, seed=8)
-    lp = policy.scorer.score(policy.state, score_inputs(prompts, cold.tokens), G)
-    np.testing.assert_allclose(lp * cold.mask, cold.logprobs, atol=1e-5)  # untempered on both sides
+def test_packed_mask_structure():
+    """Hand-checked: L = 3 (slot 0 padding), G = 2, T = 2 (rollout 1's last token invalid)."""
+    m = packed_mask(np.array([[0, 1, 1]]), np.array([[[1, 1], [1, 0]]]))
+    assert m.group == 2
+    np.testing.assert_array_equal(np.asarray(m.prompt)[0, 0], np.array([
+        [0, 0, 0],  # p0 (a pad query: fully masked, ignored)
+        [0, 1, 0],
+        [0, 1, 1]], bool))
+    #                                     keys: p0 p1 p2 | own s0 s1
+    np.testing.assert_array_equal(np.asarray(m.response)[:, 0], np.array([
+        [[0, 1, 1, 1, 0],   # rollout 0, s0
+         [0, 1, 1, 1, 1]],  # rollout 0, s1
+        [[0, 1, 1, 1, 0],   # rollout 1, s0
+         [0, 1, 1, 1, 0]],  # rollout 1, s1 (its own slot is invalid)
+    ], bool))
 
 
-def test_shared_images_equal_a_naive_repeated_forward(policy, prompts, sampled):
-    """Images encoded once per prompt and gathered for G rows == repeating pixels G times, full logits."""
-    inputs = score_inputs(prompts, sampled.tokens)
+def test_scorer_equals_sampler_logprobs(policy, prompts):
+    for temperature, seed in ((1.0, 7), (0.6, 8)):  # untempered log-probs on both sides
+        out = policy.sampler.generate(policy.state, prompts, group_size=G, max_new_tokens=T,
+                                      temperature=temperature, seed=seed)
+        lp = policy.scorer.score(policy.state, score_inputs(prompts, out.tokens, out.mask))
+        assert lp.shape == (2, G, T)
+        np.testing.assert_allclose(lp, out.logprobs, atol=1e-5)
+        assert np.all(lp[out.mask == 0] == 0)
+
+
+def _grads(fn, params, weight):
+    return jax.jit(jax.grad(lambda prm: jnp.sum(fn(prm) * weight)))(params)
+
+
+@pytest.mark.parametrize("prompt_gradient", [True, False])
+def test_packed_scorer_equals_separate_rows(policy, prompts, sampled, prompt_gradient):
+    """Packed prompt + G responses per row == G separate [prompt | response] rows (values; and, with the
+    prompt differentiated, every parameter's gradient): left padding, an image, an early end."""
+    graphdef, params, rest = nnx.split(policy.model, nnx.Param, ...)
+    batch = score_inputs(prompts, sampled.tokens, sampled.mask)
+    ref = separate_inputs(batch, prompts.image_rows)
+    m = sampled.mask.reshape(-1, T)
+    w = np.random.default_rng(3).normal(size=m.shape).astype(np.float32) * m
+
+    def packed(prm):
+        return response_logprobs(nnx.merge(graphdef, prm, rest), batch, chunk=3, prompt_gradient=prompt_gradient)
+
+    def separate(prm):
+        return separate_logprobs(nnx.merge(graphdef, prm, rest), ref)
+
+    got, want = jax.jit(packed)(params), jax.jit(separate)(params)
+    np.testing.assert_allclose(np.asarray(got)[m > 0], np.asarray(want)[m > 0], rtol=1e-5, atol=1e-5)
+    assert np.all(np.asarray(got)[m == 0] == 0)
+    if not prompt_gradient:
+        return
+    g_packed, g_sep = _grads(packed, params, w), _grads(separate, params, w)
+    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(g_packed)[0], jax.tree.leaves(g_sep)):
+        scale = float(np.abs(b).max()) + 1e-12
+        np.testing.assert_allclose(np.asarray(a) / scale, np.asarray(b) / scale, atol=2e-5, err_msg=path_str(path))
+
+
+def test_stop_gradient_prompt_keeps_the_response_path_only(policy, prompts, sampled):
+    """prompt_gradient=False: same values; the head and the final norm (reached only through the response
+    slots) get the same gradient; the vision tower gets none; layers that also see the prompt differ."""
+    graphdef, params, rest = nnx.split(policy.model, nnx.Param, ...)
+    batch = score_inputs(prompts, sampled.tokens, sampled.mask)
+    w = np.random.default_rng(4).normal(size=(2 * G, T)).astype(np.float32) * sampled.mask.reshape(-1, T)
+    full = _grads(lambda p: response_logprobs(nnx.merge(graphdef, p, rest), batch, chunk=4), params, w)
+    stop = _grads(lambda p: response_logprobs(nnx.merge(graphdef, p, rest), batch, chunk=4,
+                                              prompt_gradient=False), params, w)
+    lm_full, lm_stop = full["language_model"], stop["language_model"]
+    np.testing.assert_allclose(lm_stop["norm"]["weight"][...], lm_full["norm"]["weight"][...], rtol=1e-4, atol=1e-6)
+    assert all(float(jnp.abs(x).max()) == 0 for x in jax.tree.leaves(stop["visual"]))
+    assert max(float(jnp.abs(x).max()) for x in jax.tree.leaves(full["visual"])) > 0
+    k_full = lm_full["layers"][0]["self_attn"]["k_proj"]["kernel"][...]
+    k_stop = lm_stop["layers"][0]["self_attn"]["k_proj"]["kernel"][...]
+    assert float(jnp.abs(k_full - k_stop).max()) > 1e-6 * float(jnp.abs(k_full).max())
+
+
+def test_oracle_image_rows_equal_a_repeated_image_forward(policy, prompts, sampled):
+    """The oracle itself: images encoded once per prompt and gathered for G rows == repeating the pixels."""
+    ref = separate_inputs(score_inputs(prompts, sampled.tokens, sampled.mask), prompts.image_rows)
     pv, vis = policy.sampler._repeat_images(prompts, G)
     n = prompts.input_ids.shape[1]
 
     @jax.jit
-    def run(state, inputs, pv, vis):
+    def run(state):
         model = nnx.merge(policy.graphdef, state)
-        ours = response_logprobs(model, inputs, chunk_size=4)
-        h, _ = model.hidden_states(inputs.input_ids, inputs.positions, inputs.attention_mask, model.visual(pv, vis))
-        ref = full_logprobs(h[:, n - 1:n + T - 1], model.lm_head_weight(), inputs.targets)
-        pre = model.visual(inputs.pixel_values, inputs.vision)
-        return ours, ref, response_logprobs(model, inputs, image_embeds=pre, chunk_size=4)
+        h, _ = model.hidden_states(ref.input_ids, ref.positions, ref.attention_mask, model.visual(pv, vis))
+        return separate_logprobs(model, ref), full_logprobs(h[:, n - 1:n + T - 1], model.lm_head_weight(), ref.targets)
 
-    ours, ref, with_pre = run(policy.state, inputs, pv, vis)
-    np.testing.assert_allclose(ours, ref, atol=1e-5)
-    np.testing.assert_allclose(with_pre, ours, atol=1e-6)
+    ours, naive = run(policy.state)
+    np.testing.assert_allclose(ours, naive, atol=1e-5)
 
 
 def test_image_pad_id_inside_a_response_is_a_plain_token(policy, prompts, sampled):
     tokens = sampled.tokens.copy()
     tokens[0, 0, 5] = policy.config.image_token_id  # prompt 0 has no image; a naive scatter would shift rows
     tokens[1, 2, 3] = policy.config.image_token_id
-    lp = policy.scorer.score(policy.state, score_inputs(prompts, tokens), G)
-    base = policy.scorer.score(policy.state, score_inputs(prompts, sampled.tokens), G)
+    lp = policy.scorer.score(policy.state, score_inputs(prompts, tokens))
+    base = policy.scorer.score(policy.state, score_inputs(prompts, sampled.tokens))
     np.testing.assert_allclose(lp[0, 0, :5], base[0, 0, :5], atol=1e-6)  # causal: earlier tokens unchanged
     np.testing.assert_allclose(lp[1, 2, :3], base[1, 2, :3], atol=1e-6)
     np.testing.assert_allclose(lp[1, :2], base[1, :2], atol=1e-6)  # other rows keep their image rows
 
 
-def test_gradient_through_chunked_scorer_matches_single_chunk(policy, prompts, sampled):
-    inputs = score_inputs(prompts, sampled.tokens)
-    mask = jnp.asarray(sampled.mask.reshape(-1, T), jnp.float32)
+def test_gradient_through_chunks_matches_single_chunk(policy, prompts, sampled):
+    inputs = score_inputs(prompts, sampled.tokens, sampled.mask)
     graphdef, params, rest = nnx.split(policy.model, nnx.Param, ...)
 
     def loss(p, chunk):
-        return jnp.sum(response_logprobs(nnx.merge(graphdef, p, rest), inputs, chunk_size=chunk) * mask)
+        return jnp.sum(response_logprobs(nnx.merge(graphdef, p, rest), inputs, chunk=chunk))
 
     g_chunked, g_single = jax.jit(lambda p: (jax.grad(loss)(p, 3), jax.grad(loss)(p, T)))(params)
     flat_a, flat_b = jax.tree.leaves(g_chunked), jax.tree.leaves(g_single)
     assert len(flat_a) == len(flat_b) > 10
     for a, b in zip(flat_a, flat_b):
         np.testing.assert_allclose(a, b, atol=2e-5, rtol=1e-4)
-    # The vision tower is on the differentiated path too (image embeddings are computed inside).
-    assert max(float(jnp.abs(x).max()) for x in jax.tree.leaves(g_chunked["visual"])) > 0
+
+
+def test_prompt_subset_equals_scoring_those_prompts(policy, prompts, sampled):
+    """score_inputs(index=...) (a micro-batch of prompts, with just their images) scores like the full batch."""
+    full = policy.scorer.score(policy.state, score_inputs(prompts, sampled.tokens, sampled.mask))
+    for idx in ([1], [0], [0, 1]):
+        sub = score_inputs(prompts, sampled.tokens, sampled.mask, index=np.array(idx), config=policy.config)
+        assert (sub.pixel_values is None) == (idx == [0])
+        np.testing.assert_allclose(policy.scorer.score(policy.state, sub), full[idx], atol=1e-5)
+
+
+def test_policy_score_is_the_same_scorer(policy):
+    gen = policy.generate([[{"role": "user", "content": "hello there"}]] * 2, group_size=2, max_new_tokens=6, seed=3)
+    np.testing.assert_allclose(policy.score(gen), gen.logprobs, atol=1e-5)
 
 
 def test_no_retrace_and_bad_inputs(policy, prompts, sampled):
-    scorer = policy.scorer
-    scorer.score(policy.state, score_inputs(prompts, sampled.tokens), G)
-    n = scorer.trace_counts["score"]
-    scorer.score(policy.state, score_inputs(prompts, sampled.tokens[:, ::-1].copy()), G)
-    assert scorer.trace_counts["score"] == n
+    scorer = Scorer(policy.graphdef)
+    scorer.score(policy.state, score_inputs(prompts, sampled.tokens))
+    scorer.score(policy.state, score_inputs(prompts, sampled.tokens[:, ::-1].copy(), sampled.mask))
+    assert scorer.trace_counts["score"] == 1
     with pytest.raises(ValueError, match=r"responses must be \(B=2"):
         score_inputs(prompts, sampled.tokens[0])
+    with pytest.raises(ValueError, match="response mask shape"):
+        score_inputs(prompts, sampled.tokens, sampled.mask[:, :2])
+    with pytest.raises(ValueError, match="needs the model config"):
+        score_inputs(prompts, sampled.tokens, index=np.array([0]))
     with pytest.raises(ValueError, match="targets shape"):
         chunked_logprobs(jnp.zeros((2, 3, 4)), jnp.zeros((4, 5)), jnp.zeros((2, 4), jnp.int32))
-    with pytest.raises(ValueError, match="multiple of group_size"):
-        scorer.score(policy.state, score_inputs(prompts, sampled.tokens), 4)

@@ -17,7 +17,7 @@ import ml_collections
 import pytest
 
 from navimaster_jax.models.standin import write_standin
-from navimaster_jax.sweeps import (
+from navimaster_jax.workflows.sweeps import (
     SweepError,
     SweepRunError,
     aggregate,
@@ -30,9 +30,9 @@ from navimaster_jax.sweeps import (
     plan,
     run_sweep,
 )
-from navimaster_jax.sweeps import report as report_mod
-from navimaster_jax.sweeps import runner as runner_mod
-from navimaster_jax.sweeps.spec import split_config_arg
+from navimaster_jax.workflows.sweeps import report as report_mod
+from navimaster_jax.workflows.sweeps import runner as runner_mod
+from navimaster_jax.workflows.sweeps.spec import split_config_arg
 from navimaster_jax.train.logger import read_metrics
 from navimaster_jax.train.toy import write_toy_dataset
 
@@ -362,7 +362,7 @@ def test_heldout_is_judged_by_the_base_reward_and_refreshed(tmp_path):
 
 
 def test_claims_are_judged_on_seed_spread():
-    from navimaster_jax.sweeps.claims import Claim, claims_markdown, evaluate_claims, judge
+    from navimaster_jax.workflows.sweeps.claims import Claim, claims_markdown, evaluate_claims, judge
 
     def st(mean, std, n):
         return {"mean": mean, "std": std, "n": n}
@@ -380,7 +380,7 @@ def test_claims_are_judged_on_seed_spread():
 
 
 def test_moving_average_by_hand():
-    from navimaster_jax.sweeps.report import moving_average
+    from navimaster_jax.workflows.sweeps.report import moving_average
 
     assert moving_average([1.0, 3.0, 5.0, 7.0], 2) == [1.0, 2.0, 4.0, 6.0]
     assert moving_average([2.0], 5) == [2.0] and moving_average([], 3) == []

@@ -1,13 +1,15 @@
-"""Tests of reasoning-thought generation (navimaster_jax/data/thoughts.py, data/annotate.py).
+"""Tests of reasoning-thought generation (navimaster_jax/data/thoughts.py, data/thought_client.py,
+data/annotate.py).
 
-The OpenAI-compatible client is exercised against a real HTTP server on 127.0.0.1 (port 0) that the test
-starts; it serves the chat-completions contract and scripted failures.
+The OpenAI-compatible client (the `openai` SDK underneath) is exercised against a real HTTP server on
+127.0.0.1 (port 0) that the test starts; it serves the chat-completions contract and scripted failures.
 """
 
 from __future__ import annotations
 
 import base64
 import dataclasses
+import email.utils
 import http.server
 import io
 import json
@@ -21,6 +23,7 @@ import pytest
 from PIL import Image
 
 from navimaster_jax.actions import Action, ActionType, Domain
+from navimaster_jax.data import thought_client as tc
 from navimaster_jax.data import thoughts as th
 from navimaster_jax.data.annotate import draw_corner_label, draw_point_marker
 from navimaster_jax.data.dataset import DatasetWriter, read_dataset
@@ -194,7 +197,11 @@ class _Server:
                 body = self.rfile.read(int(self.headers["Content-Length"]))
                 with srv.lock:
                     srv.requests.append(
-                        {"path": self.path, "headers": dict(self.headers), "body": json.loads(body)}
+                        {
+                            "path": self.path,
+                            "headers": {k.lower(): v for k, v in self.headers.items()},
+                            "body": json.loads(body),
+                        }
                     )
                     step = srv.script.pop(0) if srv.script else None
                     epoch = srv.epoch
@@ -267,13 +274,11 @@ def client_env(server, tmp_path, monkeypatch):
             api_key_env=KEY_ENV,
             cache_dir=str(tmp_path / "cache"),
             timeout_s=5.0,
-            max_retries=3,
-            backoff_base_s=0.01,
-            backoff_max_s=2.0,
+            max_retries=3,  # the SDK's backoff: 0.5 s, 1 s, 2 s (less jitter); the tests need one retry
         )
         final_frame_fn = kw.pop("final_frame_fn", None)
         cfg.update(kw)
-        return th.OpenAIChatThoughtGenerator(th.OpenAIChatConfig(**cfg), final_frame_fn=final_frame_fn)
+        return tc.OpenAIChatThoughtGenerator(tc.OpenAIChatConfig(**cfg), final_frame_fn=final_frame_fn)
 
     return make
 
@@ -294,7 +299,7 @@ def test_client_contract_cache_and_key_hygiene(server, client_env, gui_trajs, tm
     assert thought.startswith("I act on step") and "\n" not in thought
     (req,) = server.requests
     assert req["path"] == "/v1/chat/completions"
-    assert req["headers"]["Authorization"] == f"Bearer {SECRET}"
+    assert req["headers"]["authorization"] == f"Bearer {SECRET}"
     body = req["body"]
     assert body["model"] == "gpt-test" and body["max_tokens"] == 200 and body["temperature"] == 0.0
     content = body["messages"][0]["content"]
@@ -309,30 +314,40 @@ def test_client_contract_cache_and_key_hygiene(server, client_env, gui_trajs, tm
     assert again.stats["cache_hits"] == 1 and again.stats["http_calls"] == 0
     assert SECRET.encode() not in _all_bytes(tmp_path / "cache")
     assert SECRET not in repr(gen) and SECRET not in repr(gen.config)
+    assert SECRET not in gen._client.api_key  # the SDK client never holds the key: it goes per request
+    # api_key_env=None sends no Authorization header at all
+    client_env(api_key_env=None, cache_dir=str(tmp_path / "cache_nokey")).generate(traj, 0)
+    assert len(server.requests) == 2 and "authorization" not in server.requests[-1]["headers"]
 
 
 def test_client_retries_500_then_succeeds(server, client_env, gui_trajs, caplog):
     server.script = [(500, {}, json.dumps({"error": "boom"}), 0.0)]
     gen = client_env()
-    with caplog.at_level(logging.WARNING, logger="navimaster_jax.data.thoughts"):
+    with caplog.at_level(logging.DEBUG):  # every logger, the SDK's and the HTTP library's included
         assert gen.generate(gui_trajs[0], 1)
-    assert len(server.requests) == 2 and gen.stats["retries"] == 1
-    assert "HTTP 500" in caplog.text and SECRET not in caplog.text
+    assert len(server.requests) == 2 and gen.stats["retries"] == 1 and gen.stats["http_calls"] == 2
+    ours = [r for r in caplog.records if r.name == "navimaster_jax.data.thought_client"]
+    assert len(ours) == 1 and "HTTP 500 (attempt 1 of 4)" in ours[0].getMessage()
+    assert SECRET not in caplog.text
 
 
-def test_client_honours_retry_after_on_429(server, client_env, gui_trajs):
-    server.script = [(429, {"Retry-After": "1"}, "{}", 0.0)]
-    gen = client_env(backoff_base_s=0.0)  # so only Retry-After can explain the wait
+@pytest.mark.parametrize("http_date", [False, True], ids=["seconds", "http_date"])
+def test_client_honours_retry_after_on_429(server, client_env, gui_trajs, http_date):
+    # an HTTP date has whole seconds: time + 2 s is 1 to 2 s away
+    value = email.utils.formatdate(time.time() + 2, usegmt=True) if http_date else "1"
+    server.script = [(429, {"Retry-After": value}, "{}", 0.0)]
+    gen = client_env()
     t0 = time.monotonic()
     assert gen.generate(gui_trajs[0], 1)
-    assert time.monotonic() - t0 >= 0.95 and len(server.requests) == 2
+    # the SDK's own first backoff is at most 0.5 s, so only Retry-After explains the wait
+    assert time.monotonic() - t0 >= 0.9 and len(server.requests) == 2 and gen.stats["retries"] == 1
 
 
 def test_client_times_out_and_reports_without_the_key(server, client_env, gui_trajs, caplog):
     server.delay_s = 1.0
     gen = client_env(timeout_s=0.2, max_retries=1)
     t0 = time.monotonic()
-    with caplog.at_level(logging.WARNING), pytest.raises(th.ThoughtGenerationError, match="timed out") as e:
+    with caplog.at_level(logging.WARNING), pytest.raises(tc.ThoughtGenerationError, match="timed out") as e:
         gen.generate(gui_trajs[0], 1)
     assert time.monotonic() - t0 < 3.0 and len(server.requests) == 2
     assert "2 attempts" in str(e.value) and SECRET not in str(e.value) and SECRET not in caplog.text
@@ -342,17 +357,17 @@ def test_client_times_out_and_reports_without_the_key(server, client_env, gui_tr
 def test_client_non_retryable_error_scrubs_an_echoed_key(server, client_env, gui_trajs):
     server.script = [(401, {}, "ECHO_AUTH", 0.0)]
     gen = client_env()
-    with pytest.raises(th.ThoughtGenerationError, match="HTTP 401") as e:
+    with pytest.raises(tc.ThoughtGenerationError, match="HTTP 401") as e:
         gen.generate(gui_trajs[0], 1)
     assert SECRET not in str(e.value) and "***" in str(e.value) and len(server.requests) == 1
 
 
 def test_client_malformed_reply_and_missing_key(server, client_env, gui_trajs, monkeypatch):
     server.script = [(200, {}, "not json at all", 0.0)]
-    with pytest.raises(th.ThoughtGenerationError, match="malformed reply"):
+    with pytest.raises(tc.ThoughtGenerationError, match="malformed reply"):
         client_env().generate(gui_trajs[0], 1)
     monkeypatch.delenv(KEY_ENV)
-    with pytest.raises(th.ThoughtGenerationError, match=KEY_ENV):
+    with pytest.raises(tc.ThoughtGenerationError, match=KEY_ENV):
         client_env().generate(gui_trajs[1], 0)
 
 
@@ -365,10 +380,10 @@ def test_client_bounded_concurrency_and_resumable_run(server, client_env, gui_tr
     assert [t.episode_id for t in out] == [t.episode_id for t in gui_trajs]
     assert all(s.thought for t in out for s in t.steps) and len(server.requests) == n_steps
     assert server.max_inflight == 2  # concurrent, and never more than max_concurrency
-    assert th.read_progress(progress) == {(t.source, t.episode_id) for t in gui_trajs}
+    assert tc.read_progress(progress) == {(t.source, t.episode_id) for t in gui_trajs}
     with open(progress, "a") as f:
         f.write('{"source": "gui_sim", "episo')  # a torn line from a crash is ignored
-    assert len(th.read_progress(progress)) == len(gui_trajs)
+    assert len(tc.read_progress(progress)) == len(gui_trajs)
     resumed = client_env(max_concurrency=2)
     again = resumed.annotate(gui_trajs)
     assert len(server.requests) == n_steps and resumed.stats["cache_hits"] == n_steps
@@ -377,17 +392,17 @@ def test_client_bounded_concurrency_and_resumable_run(server, client_env, gui_tr
 
 def test_config_validation_names_the_field_and_never_echoes_a_key(tmp_path):
     with pytest.raises(ValueError, match="base_url"):
-        th.OpenAIChatConfig(base_url="ftp://x", cache_dir=str(tmp_path))
+        tc.OpenAIChatConfig(base_url="ftp://x", cache_dir=str(tmp_path))
     with pytest.raises(ValueError, match="api_key_env") as e:
-        th.OpenAIChatConfig(api_key_env=SECRET, cache_dir=str(tmp_path))
+        tc.OpenAIChatConfig(api_key_env=SECRET, cache_dir=str(tmp_path))
     assert SECRET not in str(e.value)
     with pytest.raises(ValueError, match="max_concurrency"):
-        th.OpenAIChatConfig(max_concurrency=0, cache_dir=str(tmp_path))
-    cfg = th.OpenAIChatConfig(cache_dir=str(tmp_path))
+        tc.OpenAIChatConfig(max_concurrency=0, cache_dir=str(tmp_path))
+    cfg = tc.OpenAIChatConfig(cache_dir=str(tmp_path))
     assert dataclasses.replace(cfg, model="m2").model == "m2"
     body = {"model": "a", "messages": [], "max_tokens": 1, "temperature": 0.0}
-    assert th.request_hash(body) == th.request_hash(dict(reversed(body.items())))
-    assert th.request_hash(body) != th.request_hash({**body, "model": "b"})
+    assert tc.request_hash(body) == tc.request_hash(dict(reversed(body.items())))
+    assert tc.request_hash(body) != tc.request_hash({**body, "model": "b"})
 
 
 def test_annotate_dataset_is_resumable_and_uses_the_final_frame(server, client_env, gui_trajs, tmp_path):
@@ -409,14 +424,6 @@ def test_annotate_dataset_is_resumable_and_uses_the_final_frame(server, client_e
     n_steps = sum(len(t) for t in gui_trajs[:2])
     assert len(server.requests) == n_steps
     assert all(len(r["body"]["messages"][0]["content"]) == 3 for r in server.requests)  # text, before, after
-
-
-def test_retry_after_accepts_seconds_and_http_dates():
-    import email.utils
-
-    assert th._retry_after("2") == 2.0 and th._retry_after("0.25") == 0.25
-    assert 3.0 < th._retry_after(email.utils.formatdate(time.time() + 5, usegmt=True)) <= 5.0
-    assert th._retry_after(None) is None and th._retry_after("soon") is None
 
 
 def test_policy_generator_from_our_flax_policy(tmp_path):

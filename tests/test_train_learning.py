@@ -19,8 +19,6 @@ from navimaster_jax.actions import (
     Domain,
     ParsedResponse,
     ParseStatus,
-    RewardTarget,
-    encode_batch,
 )
 from navimaster_jax.advantages import AdvantageConfig, compute_advantages
 from navimaster_jax.models import load_pretrained
@@ -29,7 +27,7 @@ from navimaster_jax.models.standin import write_standin
 from navimaster_jax.models.tokenizer import PromptEncoder
 from navimaster_jax.models.vision_index import vision_inputs
 from navimaster_jax.objective import ObjectiveConfig
-from navimaster_jax.rewards import RewardConfig, compute_rewards
+from navimaster_jax.rewards import RewardConfig, RewardTarget, compute_rewards, encode_batch
 from navimaster_jax.train.config import OptimConfig
 from navimaster_jax.train.logprobs import ScoreInputs
 from navimaster_jax.train.state import create_state, make_optimizer, trainable_mask

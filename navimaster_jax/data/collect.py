@@ -2,7 +2,8 @@
 
 A source is `fn(config, seed, start_index) -> Iterator[Trajectory]` yielding episodes start_index,
 start_index + 1, … in order, each with `episode_id = episode_id(name, index)` so a rerun knows where to
-resume. Adding one is one line: `SOURCES["gui_sim"] = my_generator` (or the `register_source` decorator).
+resume. Adding one is one line: `SOURCES["gui_sim"] = my_generator` (or the `register_source` decorator);
+the table and `episode_id` live in `data/sources.py` and are re-exported here.
 `config.sources` maps source name → how many episodes the dataset should hold; `collect` writes only the
 missing ones (keys (source, episode_id) already on disk are never duplicated).
 
@@ -33,76 +34,74 @@ from tqdm import tqdm
 from navimaster_jax.data import dataset as ds
 from navimaster_jax.data import embodied_episodes as emb
 from navimaster_jax.data import gui_sources
+from navimaster_jax.data.sources import SOURCES, SourceFn, as_dict, episode_id, register_source
 from navimaster_jax.data.trajectory import Trajectory
 from navimaster_jax.data.visual_target import TrajectoryCollectionError, VisualTargetConfig
 from navimaster_jax.envs.embodied.camera import CameraConfig
 from navimaster_jax.envs.embodied.navgrid import UnreachableError
 from navimaster_jax.envs.embodied.scene import SceneConfig, generate_scene
 from navimaster_jax.envs.embodied.simulator import ProceduralSimulator, SimConfig
+from navimaster_jax.schema import unknown_key_error
+
+# SOURCES, SourceFn, episode_id and register_source are re-exported from data/sources.py.
+__all__ = [
+    "SOURCES",
+    "CollectSummary",
+    "SourceFn",
+    "collect",
+    "embodied_settings",
+    "episode_id",
+    "register_source",
+]
 
 _log = logging.getLogger(__name__)
-SourceFn = Callable[[Any, int, int], Iterator[Trajectory]]
-SOURCES: dict[str, SourceFn] = {}
-
-
-def register_source(name: str) -> Callable[[SourceFn], SourceFn]:
-    """Decorator adding a generator to SOURCES under `name`."""
-
-    def deco(fn: SourceFn) -> SourceFn:
-        SOURCES[name] = fn
-        return fn
-
-    return deco
-
-
-def episode_id(name: str, index: int) -> str:
-    """The episode id of episode `index` of source `name` (the resume point is parsed back from it)."""
-    return f"{name}-{index:06d}"
-
-
-def _as_dict(cfg: Any) -> dict:
-    if hasattr(cfg, "to_dict"):
-        return cfg.to_dict()
-    if isinstance(cfg, Mapping):
-        return {k: _as_dict(v) if isinstance(v, Mapping) else v for k, v in cfg.items()}
-    raise TypeError(f"expected a ConfigDict or mapping, got {type(cfg).__name__}")
 
 
 def _build(cls, values: Mapping | None, where: str, **extra):
     values = dict(values or {})
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - names)
-    if unknown:
-        raise ValueError(f"{where}: unknown key(s) {unknown}; allowed {sorted(names - set(extra))}")
+    names = sorted({f.name for f in dataclasses.fields(cls)} - set(extra))
+    for key in values:
+        if key not in names:
+            raise unknown_key_error(f"{where}.{key}", key, names)
     for k, v in values.items():
         if isinstance(v, list):
             values[k] = tuple(v)
-    return cls(**values, **extra)
+    try:
+        return cls(**values, **extra)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{where}: {e}") from None
 
 
-def embodied_settings(config: Any) -> tuple[SimConfig, emb.EpisodeConfig, int, int]:
+_EMBODIED_KEYS = ("camera", "scene", "nav", "episode", "visual_target", "episodes_per_scene", "max_attempts")
+
+
+def embodied_settings(config: Any, where: str = "config.embodied") -> tuple[SimConfig, emb.EpisodeConfig, int, int]:
     """Parses `config.embodied` into (SimConfig, EpisodeConfig, episodes_per_scene, max_attempts).
 
+    Args:
+      config: a config (mapping or ConfigDict) with an `embodied` block.
+      where: the block's dotted path in error messages.
+
     Raises:
-      ValueError: for a missing `embodied` block, unknown keys (named with their path) or bad values.
+      ValueError: for a missing `embodied` block, unknown keys (named with their path and the nearest valid
+        name) or bad values.
     """
-    c = _as_dict(config)
+    c = as_dict(config)
     if "embodied" not in c:
         raise ValueError("config has no 'embodied' block (needed by the embodied_* sources)")
     e = dict(c["embodied"])
-    allowed = {"camera", "scene", "nav", "episode", "visual_target", "episodes_per_scene", "max_attempts"}
-    unknown = sorted(set(e) - allowed)
-    if unknown:
-        raise ValueError(f"config.embodied: unknown key(s) {unknown}; allowed {sorted(allowed)}")
-    cam = _build(CameraConfig, e.get("camera"), "config.embodied.camera")
-    scene = _build(SceneConfig, e.get("scene"), "config.embodied.scene")
-    sim = _build(SimConfig, e.get("nav"), "config.embodied.nav", camera=cam, scene=scene)
-    vt = _build(VisualTargetConfig, e.get("visual_target"), "config.embodied.visual_target")
-    epi = _build(emb.EpisodeConfig, e.get("episode"), "config.embodied.episode", visual_target=vt)
+    for key in e:
+        if key not in _EMBODIED_KEYS:
+            raise unknown_key_error(f"{where}.{key}", key, list(_EMBODIED_KEYS))
+    cam = _build(CameraConfig, e.get("camera"), f"{where}.camera")
+    scene = _build(SceneConfig, e.get("scene"), f"{where}.scene")
+    sim = _build(SimConfig, e.get("nav"), f"{where}.nav", camera=cam, scene=scene)
+    vt = _build(VisualTargetConfig, e.get("visual_target"), f"{where}.visual_target")
+    epi = _build(emb.EpisodeConfig, e.get("episode"), f"{where}.episode", visual_target=vt)
     per_scene, attempts = int(e.get("episodes_per_scene", 4)), int(e.get("max_attempts", 8))
     if per_scene < 1 or attempts < 1:
         raise ValueError(
-            f"config.embodied: episodes_per_scene and max_attempts must be >= 1, got {per_scene}, {attempts}"
+            f"{where}: episodes_per_scene and max_attempts must be >= 1, got {per_scene}, {attempts}"
         )
     return sim, epi, per_scene, attempts
 
@@ -209,7 +208,7 @@ def collect(config: Any, out_dir: str, *, progress: bool = True) -> CollectSumma
     Raises:
       ValueError: for an unknown source name or a negative count.
     """
-    c = _as_dict(config)
+    c = as_dict(config)
     sources = dict(c.get("sources") or {})
     for name, n in sources.items():
         if name not in SOURCES:

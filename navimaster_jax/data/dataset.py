@@ -22,7 +22,7 @@ the same string never share files. A record (one line) looks like::
 All paths are relative to DIR. `action` is `Action.to_dict()`, the same JSON the prompts use:
 `{"action": "click", "point": [x, y]}`, `{"action": "scroll", "start_point": [x, y], "end_point": [x, y]}`
 or `{"action": "scroll", "direction": "down"}`, `{"action": "input_text", "text": ...}`,
-`{"action": "open_app", "app_name": ...}`; read back with `Action.from_dict`.
+`{"action": "open_app", "app_name": ...}`; read back with `action_from_dict`.
 
 Crash safety: a trajectory's files are written first, then its line is appended with ONE `os.write` on an
 O_APPEND descriptor and flushed. A crash therefore leaves at worst orphan image files (overwritten when the
@@ -47,7 +47,7 @@ from typing import Any, Literal
 import numpy as np
 from PIL import Image
 
-from navimaster_jax.actions import Action, ActionType, Domain
+from navimaster_jax.actions import ActionType, Domain, action_from_dict
 from navimaster_jax.data.trajectory import Step, Trajectory
 
 FORMAT_VERSION = 1
@@ -281,7 +281,7 @@ def _validate(rec: Any) -> None:
             if not isinstance(s.get(k), t):
                 raise ValueError(f"steps[{i}].{k} missing or not {t.__name__}")
         try:
-            Action.from_dict(s["action"])
+            action_from_dict(s["action"])
         except (ValueError, KeyError, TypeError) as e:
             raise ValueError(f"steps[{i}].action: {e}") from None
 
@@ -394,7 +394,7 @@ class DatasetReader:
             steps.append(
                 Step(
                     image=image,
-                    action=Action.from_dict(s["action"]),
+                    action=action_from_dict(s["action"]),
                     thought=s.get("thought", ""),
                     depth=depth,
                     target_box=None if box is None else tuple(float(v) for v in box),
@@ -458,7 +458,7 @@ def summary(root: str | os.PathLike, *, on_error: Literal["raise", "skip"] = "ra
             n_steps += 1
             by_domain[rec["domain"]] += 1
             by_source[rec["source"]] += 1
-            by_action[rec["domain"]][ActionType(Action.from_dict(s["action"]).type).name.lower()] += 1
+            by_action[rec["domain"]][ActionType(action_from_dict(s["action"]).type).name.lower()] += 1
     return DatasetSummary(
         trajectories=n_traj,
         steps=n_steps,

@@ -1,13 +1,13 @@
 """GUI collection sources for `data/collect.py`: the GUI simulator and dataset directories on disk.
 
-Registered in `collect.SOURCES` on import (collect.py imports this module):
+Registered in `collect.SOURCES` (the table of `data/sources.py`) by collect.py, which imports this module:
   * ``gui_sim``: expert trajectories of the synthetic phone simulator (`envs/gui`); episode i is expert
     trajectory 0 of a seed derived from (seed, i), so episode i never depends on episodes < i. Reads
     `config.gui` (scale, resolutions, kinds; all optional).
   * ``gui_odyssey``: episodes of a GUI-Odyssey root (`config.gui_odyssey.root`, optional `.split`).
   * ``android_control``: episodes of an AndroidControl JSON export (`config.android_control.path`,
     `.mode` = high | low).
-Dataset sources are re-keyed as `collect.episode_id(name, i)` in the loader's order (the loaders stream in a
+Dataset sources are re-keyed as `sources.episode_id(name, i)` in the loader's order (the loaders stream in a
 deterministic order); the original id is kept in `meta["source_episode_id"]`, so a resumed run skips what is
 already there. Missing screenshots follow `on_missing` (raise by default; `skip` counts them in the log).
 """
@@ -20,15 +20,14 @@ from typing import Any
 
 import numpy as np
 
+from navimaster_jax.data.sources import as_dict, episode_id
 from navimaster_jax.data.trajectory import Trajectory
 
 _log = logging.getLogger(__name__)
 
 
 def _block(config: Any, name: str, allowed: set[str]) -> dict:
-    from navimaster_jax.data.collect import _as_dict
-
-    c = _as_dict(config).get(name) or {}
+    c = as_dict(config).get(name) or {}
     if not isinstance(c, Mapping):
         raise ValueError(f"config.{name} must be a mapping, got {type(c).__name__}")
     unknown = sorted(set(c) - allowed)
@@ -39,7 +38,6 @@ def _block(config: Any, name: str, allowed: set[str]) -> dict:
 
 def gui_sim_source(config: Any, seed: int, start_index: int) -> Iterator[Trajectory]:
     """Episodes start_index, start_index + 1, … of the GUI simulator (see the module docstring)."""
-    from navimaster_jax.data.collect import episode_id
     from navimaster_jax.envs.gui import generate_expert_trajectories
 
     c = _block(config, "gui", {"scale", "resolutions", "kinds"})
@@ -60,8 +58,6 @@ def gui_sim_source(config: Any, seed: int, start_index: int) -> Iterator[Traject
 
 
 def _rekeyed(name: str, trajs: Iterator[Trajectory], start_index: int) -> Iterator[Trajectory]:
-    from navimaster_jax.data.collect import episode_id
-
     for index, traj in enumerate(trajs):
         if index < start_index:
             continue
@@ -114,10 +110,12 @@ def make_thought_generator(config: Any):
     if kind == "template":
         return th.TemplateThoughtGenerator(seed=int(c.get("seed", 0)))
     if kind == "openai":
+        from navimaster_jax.data import thought_client  # imports the openai package only when asked for
+
         fields = dict(c.get("openai") or {})
         try:
-            cfg = th.OpenAIChatConfig(**fields)
+            cfg = thought_client.OpenAIChatConfig(**fields)
         except TypeError as err:
             raise ValueError(f"config.thoughts.openai: {err}") from None
-        return th.OpenAIChatThoughtGenerator(cfg, final_frame_fn=th.gui_sim_final_frame)
+        return thought_client.OpenAIChatThoughtGenerator(cfg, final_frame_fn=th.gui_sim_final_frame)
     raise ValueError(f"config.thoughts.generator must be template, openai or none, got {kind!r}")

@@ -25,6 +25,12 @@ T = TypeVar("T")
 
 #: The paper's GUI:embodied ratios (main run and ablation).
 PAPER_RATIOS = {"5:5": (5, 5), "0:10": (0, 10), "1:9": (1, 9), "3:7": (3, 7)}
+#: config.data.stages → the DataMixer's stage schedule (appendix E "Data Usage"); None = one mixed stage.
+STAGES: dict[str, list[list[str]] | None] = {
+    "mix": None,
+    "gui_then_embodied": [["gui"], ["embodied"]],
+    "embodied_then_gui": [["embodied"], ["gui"]],
+}
 
 
 def action_type_key(item: Any) -> Hashable:

@@ -23,12 +23,10 @@ History H_i is rendered as text lines, one per earlier step, pairing thought and
 from __future__ import annotations
 
 import json
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 from navimaster_jax.actions import Action
-
-if TYPE_CHECKING:
-    from navimaster_jax.data.samples import Sample
+from navimaster_jax.data.trajectory import Sample
 
 IMAGE_PLACEHOLDER = "<image>"
 TASK_KINDS = ("gui", "navigation", "affordance")
@@ -248,3 +246,22 @@ def build_messages(
     else:
         raise ValueError(f"image_position must be 'inline' or 'first', got {image_position!r}")
     return [{"role": "user", "content": content}]
+
+
+def policy_prompt(sample: Sample, image_processor: Any) -> tuple[list[dict[str, Any]], Any]:
+    """A sample's chat messages as the policy is prompted with them, and the frame it answers in.
+
+    The one place a prompt and its coordinate map are built (training rollouts, SFT targets, evaluation
+    agents): history points are rendered in the frame of the image the model sees (after smart_resize),
+    the observation goes into the image item, and the returned `CoordinateMap`
+    (`image_processor.coordinate_map`) maps the model's answer back to the original frame.
+
+    Args:
+      sample: the sample.
+      image_processor: the policy's `models.processor.ImageProcessor` (duck-typed: `coordinate_map(h, w)`).
+
+    Returns:
+      (messages, coordinate map).
+    """
+    cmap = image_processor.coordinate_map(*sample.image.shape[:2])
+    return build_messages(sample, scale=cmap.scale_xy, with_image=True), cmap

@@ -2,7 +2,8 @@
 
 A sample is {I, H_i, o_i, h_i, a_i}: the instruction, the (thought, action) history of the earlier steps,
 the current observation and depth, and the ground-truth action, plus where it came from. Its prompt is
-built by `prompts.build_messages`.
+built by `prompts.build_messages`. The `Sample` type itself lives in `data/trajectory.py` beside Step and
+Trajectory (so prompts.py can name it without importing this module) and is re-exported here.
 
 History truncation (appendix E): when the prompt exceeds `max_prompt_length` tokens (7000 in the paper),
 drop the fewest OLDEST history steps until it fits. Token counts are monotone in the number of kept steps
@@ -17,55 +18,12 @@ import dataclasses
 from collections.abc import Callable, Iterable
 from typing import Any
 
-import numpy as np
-
-from navimaster_jax.actions import Action, Domain
+from navimaster_jax.actions import Domain
 from navimaster_jax.data import prompts
-from navimaster_jax.data.trajectory import Trajectory
+from navimaster_jax.data.trajectory import Sample, Trajectory  # Sample is defined there, re-exported here
 
 DEFAULT_MAX_PROMPT_LENGTH = 7000
 CountTokens = Callable[[list[dict[str, Any]]], int]
-
-
-@dataclasses.dataclass
-class Sample:
-    """One training / evaluation sample.
-
-    Attributes:
-      instruction: user instruction I (AndroidControl: the goal).
-      history: H_i = [(t_0, a_0), …, (t_{i-1}, a_{i-1})], possibly without its oldest steps (truncation).
-      image: o_i, uint8 (H, W, 3).
-      action: a_i, the ground truth (pixels of `image`).
-      domain: Domain.GUI or Domain.EMBODIED.
-      task: "gui", "navigation" or "affordance" (picks the prompt template).
-      source, episode_id, step_index: where it came from (step i of that trajectory).
-      thought: t_i, the step's own thought (not shown in the prompt).
-      depth: h_i float32 (H, W) or None (GUI: treated as zeros).
-      target_box, target_mask: grounding targets, where known.
-      step_instruction: the low-level instruction shown with the task (AC-Low), else None.
-      history_start: how many oldest history steps truncation dropped (history[0] is step history_start).
-    """
-
-    instruction: str
-    history: list[tuple[str, Action]]
-    image: np.ndarray
-    action: Action
-    domain: Domain
-    task: str
-    source: str
-    episode_id: str
-    step_index: int
-    thought: str = ""
-    depth: np.ndarray | None = None
-    target_box: tuple[float, float, float, float] | None = None
-    target_mask: np.ndarray | None = None
-    step_instruction: str | None = None
-    history_start: int = 0
-
-    @property
-    def key(self) -> tuple[str, str, int]:
-        """(source, episode_id, step_index)."""
-        return self.source, self.episode_id, self.step_index
 
 
 @dataclasses.dataclass(frozen=True)

@@ -11,8 +11,9 @@ moveto steps the target marked "Next point"), the action and, for GUI steps only
   are never modified);
 * `TemplateThoughtGenerator` (deterministic text from the action, task and target; the stand-in pipeline),
   `PolicyThoughtGenerator` (our own policy through a `generate_fn(messages, images) -> str` callable, e.g.
-  the sampler), and `OpenAIChatThoughtGenerator` (an OpenAI-compatible chat-completions client on the
-  standard library: bounded concurrency, retries with backoff, a request-hash disk cache, resumable runs).
+  the sampler); `OpenAIChatThoughtGenerator` (an OpenAI-compatible chat-completions client on the `openai`
+  package: bounded concurrency, the SDK's retries, a request-hash disk cache, resumable runs) lives in
+  `data/thought_client.py`.
 
 The GUI "after" image of the last step is the final screenshot, which a Trajectory does not store: give
 the generators a `final_frame_fn(trajectory) -> image | None` (for simulator data `gui_sim_final_frame`,
@@ -23,31 +24,14 @@ a generator over a dataset directory into another one, resumably.
 from __future__ import annotations
 
 import abc
-import base64
-import collections
-import concurrent.futures
 import dataclasses
-import email.utils
-import hashlib
-import http.client
-import io
 import json
-import logging
 import os
-import random
-import re
-import tempfile
-import threading
-import time
-import urllib.error
-import urllib.parse
-import urllib.request
 import zlib
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
-from PIL import Image
 
 from navimaster_jax.actions import Action, ActionType, Domain
 from navimaster_jax.data.annotate import draw_corner_label, draw_point_marker
@@ -229,10 +213,22 @@ class ThoughtGenerator(abc.ABC):
 FinalFrameFn = Callable[[Trajectory], "np.ndarray | None"]
 
 
-def _final_frame(fn: FinalFrameFn | None, traj: Trajectory, step_index: int) -> np.ndarray | None:
-    if fn is None or traj.domain != Domain.GUI or step_index != len(traj.steps) - 1:
-        return None
-    return fn(traj)
+def step_request(
+    traj: Trajectory, step_index: int, final_frame_fn: FinalFrameFn | None = None
+) -> ThoughtRequest:
+    """`build_request` for a generator: the last GUI step's after-image comes from `final_frame_fn`.
+
+    Args:
+      traj: the trajectory.
+      step_index: which step.
+      final_frame_fn: the GUI screenshot after the trajectory's last action, or None (no after image).
+
+    Returns:
+      The ThoughtRequest.
+    """
+    last_gui = traj.domain == Domain.GUI and step_index == len(traj.steps) - 1
+    after = final_frame_fn(traj) if final_frame_fn is not None and last_gui else None
+    return build_request(traj, step_index, after)
 
 
 def gui_sim_final_frame(traj: Trajectory) -> np.ndarray | None:
@@ -274,7 +270,7 @@ class PolicyThoughtGenerator(ThoughtGenerator):
         self.final_frame_fn = final_frame_fn
 
     def generate(self, trajectory: Trajectory, step_index: int) -> str:
-        req = build_request(trajectory, step_index, _final_frame(self.final_frame_fn, trajectory, step_index))
+        req = step_request(trajectory, step_index, self.final_frame_fn)
         out = self.generate_fn(policy_messages(req), list(req.images))
         if not isinstance(out, str):
             raise TypeError(
@@ -283,8 +279,9 @@ class PolicyThoughtGenerator(ThoughtGenerator):
         return clean_thought(out)
 
     @classmethod
-    def from_policy(cls, policy: Any, *, max_new_tokens: int = 128,
-                    final_frame_fn: FinalFrameFn | None = None) -> PolicyThoughtGenerator:
+    def from_policy(
+        cls, policy: Any, *, max_new_tokens: int = 128, final_frame_fn: FinalFrameFn | None = None
+    ) -> PolicyThoughtGenerator:
         """Thoughts from a `models.policy.Policy` (e.g. `Policy.from_pretrained(dir)`), greedy decoding.
 
         Args:
@@ -295,7 +292,9 @@ class PolicyThoughtGenerator(ThoughtGenerator):
         """
 
         def generate_fn(messages: list[dict[str, Any]], images: list[np.ndarray]) -> str:
-            out = policy.generate([messages], [images], group_size=1, max_new_tokens=max_new_tokens, greedy=True)
+            out = policy.generate(
+                [messages], [images], group_size=1, max_new_tokens=max_new_tokens, greedy=True
+            )
             return out.texts[0][0]
 
         return cls(generate_fn, final_frame_fn)
@@ -405,316 +404,6 @@ def _goal_phrase(instruction: str) -> str:
     """'Send 'hi' to Bob' → "send 'hi' to Bob" (the goal as a verb phrase)."""
     s = instruction.strip().rstrip(".?!")
     return s[:1].lower() + s[1:] if s else "finish the task"
-
-
-# ---- OpenAI-compatible chat-completions client ------------------------------------------------------------
-
-logger = logging.getLogger(__name__)
-_ENV_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
-_LOOPBACK = {"127.0.0.1", "localhost", "::1"}
-
-
-class ThoughtGenerationError(RuntimeError):
-    """A thought could not be generated (HTTP error, retries exhausted, malformed reply, missing key)."""
-
-
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class OpenAIChatConfig:
-    """Settings of `OpenAIChatThoughtGenerator`.
-
-    Attributes:
-      base_url: API root ("https://api.openai.com/v1", a vLLM server "http://127.0.0.1:8000/v1"); requests
-        go to `{base_url}/chat/completions`.
-      model: model name (GPT-4o in the paper).
-      api_key_env: the NAME of the environment variable that holds the key, read at each request (the key
-        never enters the config, caches, logs or errors); None sends no Authorization header.
-      cache_dir: response cache directory (one JSON file per request hash).
-      max_concurrency: most requests in flight at once.
-      timeout_s: socket timeout of one attempt.
-      max_retries: retries after the first attempt on 429, 5xx, timeouts and connection errors.
-      backoff_base_s, backoff_max_s: wait before retry k is backoff_base_s·2^k (+ up to 10% jitter), at most
-        backoff_max_s; a 429's Retry-After (seconds, fractional accepted, or an HTTP date) replaces it.
-      max_tokens, temperature: sampling parameters (part of the request hash).
-    """
-
-    base_url: str = "https://api.openai.com/v1"
-    model: str = "gpt-4o"
-    api_key_env: str | None = "OPENAI_API_KEY"
-    cache_dir: str = "runs/thought_cache"
-    max_concurrency: int = 4
-    timeout_s: float = 60.0
-    max_retries: int = 5
-    backoff_base_s: float = 1.0
-    backoff_max_s: float = 60.0
-    max_tokens: int = 200
-    temperature: float = 0.0
-
-    def __post_init__(self) -> None:
-        u = urllib.parse.urlsplit(self.base_url)
-        if u.scheme not in ("http", "https") or not u.netloc:
-            raise ValueError(f"OpenAIChatConfig.base_url must be an http(s) URL, got {self.base_url!r}")
-        if self.api_key_env is not None and not _ENV_NAME.fullmatch(self.api_key_env):
-            # never echo the value: a pasted key is the likely mistake
-            raise ValueError(
-                "OpenAIChatConfig.api_key_env must be the NAME of an environment variable (letters, digits, _), not a key"
-            )
-        for name, ok in (
-            ("max_concurrency", self.max_concurrency >= 1),
-            ("timeout_s", self.timeout_s > 0),
-            ("max_retries", self.max_retries >= 0),
-            ("backoff_base_s", self.backoff_base_s >= 0),
-            ("backoff_max_s", self.backoff_max_s >= 0),
-            ("max_tokens", self.max_tokens >= 1),
-            ("temperature", 0.0 <= self.temperature <= 2.0),
-            ("cache_dir", bool(self.cache_dir)),
-        ):
-            if not ok:
-                raise ValueError(f"OpenAIChatConfig.{name} is out of range: {getattr(self, name)!r}")
-
-
-def png_data_url(image: np.ndarray) -> str:
-    """A uint8 (H, W, 3) image as a base64 PNG data URL (deterministic bytes for equal pixels)."""
-    buf = io.BytesIO()
-    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(buf, format="PNG")
-    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
-
-
-def request_hash(body: dict[str, Any]) -> str:
-    """sha256 of the canonical JSON of the request body (model, messages, sampling; never the key)."""
-    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
-
-
-def _retry_after(value: str | None) -> float | None:
-    if not value:
-        return None
-    try:
-        return max(0.0, float(value))
-    except ValueError:
-        pass
-    try:
-        when = email.utils.parsedate_to_datetime(value)
-    except (TypeError, ValueError):
-        return None
-    return max(0.0, when.timestamp() - time.time())
-
-
-def read_progress(path: str) -> set[tuple[str, str]]:
-    """(source, episode_id) of the trajectories a previous `iter_annotate` run finished (a torn last line from
-    a crash is ignored; a missing file means nothing was done)."""
-    done: set[tuple[str, str]] = set()
-    if not os.path.exists(path):
-        return done
-    with open(path, encoding="utf-8") as f:
-        for line in f:
-            try:
-                d = json.loads(line)
-                done.add((d["source"], d["episode_id"]))
-            except (ValueError, KeyError, TypeError):
-                continue
-    return done
-
-
-class OpenAIChatThoughtGenerator(ThoughtGenerator):
-    """Thoughts from an OpenAI-compatible chat-completions endpoint (GPT-4o in the paper).
-
-    Each step's prompt and annotated images (base64 PNG data URLs) form one request; its sha256 keys an
-    on-disk cache, so a rerun over the same data makes no new calls. `iter_annotate` runs the steps of a
-    window of trajectories concurrently (at most `max_concurrency` requests in flight, also when
-    `generate` is called from several threads) and appends finished (source, episode_id) to
-    `progress_path`.
-
-    Args:
-      config: the OpenAIChatConfig.
-      final_frame_fn: the GUI screenshot after a trajectory's last action, or None (see module docstring).
-    """
-
-    def __init__(self, config: OpenAIChatConfig, final_frame_fn: FinalFrameFn | None = None):
-        self.config = config
-        self.final_frame_fn = final_frame_fn
-        self._slots = threading.BoundedSemaphore(config.max_concurrency)
-        self._lock = threading.Lock()
-        self.stats = {"http_calls": 0, "retries": 0, "cache_hits": 0, "generated": 0}
-        os.makedirs(config.cache_dir, exist_ok=True)
-        host = urllib.parse.urlsplit(config.base_url).hostname or ""
-        # loopback servers are reached directly, never through an environment proxy
-        handlers = [urllib.request.ProxyHandler({})] if host in _LOOPBACK else []
-        self._opener = urllib.request.build_opener(*handlers)
-
-    def __repr__(self) -> str:
-        c = self.config
-        return f"OpenAIChatThoughtGenerator(base_url={c.base_url!r}, model={c.model!r}, api_key_env={c.api_key_env!r})"
-
-    def request_body(self, request: ThoughtRequest) -> dict[str, Any]:
-        """The chat-completions JSON body of a request (text first, then the images in order)."""
-        content: list[dict[str, Any]] = [{"type": "text", "text": request.text}]
-        content += [{"type": "image_url", "image_url": {"url": png_data_url(im)}} for im in request.images]
-        c = self.config
-        return {
-            "model": c.model,
-            "messages": [{"role": "user", "content": content}],
-            "max_tokens": c.max_tokens,
-            "temperature": c.temperature,
-        }
-
-    def generate(self, trajectory: Trajectory, step_index: int) -> str:
-        return self.complete(
-            build_request(trajectory, step_index, _final_frame(self.final_frame_fn, trajectory, step_index))
-        )
-
-    def complete(self, request: ThoughtRequest) -> str:
-        """The thought of one request: from the cache, else from the endpoint (then cached).
-
-        Raises:
-          ThoughtGenerationError: on a non-retryable HTTP error, exhausted retries or a malformed reply.
-        """
-        body = self.request_body(request)
-        h = request_hash(body)
-        path = os.path.join(self.config.cache_dir, h[:2], h + ".json")
-        if os.path.exists(path):
-            with open(path, encoding="utf-8") as f:
-                thought = json.load(f)["thought"]
-            with self._lock:
-                self.stats["cache_hits"] += 1
-            return thought
-        with self._slots:
-            thought = self._post(body)
-        os.makedirs(os.path.dirname(path), exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".tmp")
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(
-                {"request_hash": h, "model": self.config.model, "key": list(request.key), "thought": thought},
-                f,
-            )
-        os.replace(tmp, path)  # atomic: a crash leaves no half-written entry
-        with self._lock:
-            self.stats["generated"] += 1
-        return thought
-
-    def iter_annotate(
-        self, trajectories: Iterable[Trajectory], progress_path: str | None = None, window: int = 8
-    ) -> Iterator[Trajectory]:
-        """Yields trajectories with thoughts, in input order, keeping up to `window` trajectories in flight."""
-        pool = concurrent.futures.ThreadPoolExecutor(max_workers=self.config.max_concurrency)
-        pending: collections.deque = collections.deque()
-        try:
-            for traj in trajectories:
-                pending.append((traj, [pool.submit(self.generate, traj, i) for i in range(len(traj.steps))]))
-                while len(pending) > window:
-                    yield self._finish(*pending.popleft(), progress_path)
-            while pending:
-                yield self._finish(*pending.popleft(), progress_path)
-        finally:
-            pool.shutdown(wait=True, cancel_futures=True)
-
-    def _finish(self, traj: Trajectory, futures: list, progress_path: str | None) -> Trajectory:
-        out = with_thoughts(traj, [f.result() for f in futures])
-        if progress_path is not None:
-            with self._lock, open(progress_path, "a", encoding="utf-8") as f:
-                f.write(
-                    json.dumps(
-                        {"source": traj.source, "episode_id": traj.episode_id, "steps": len(traj.steps)}
-                    )
-                    + "\n"
-                )
-        return out
-
-    # ---- HTTP --------------------------------------------------------------------------------------------
-
-    def _api_key(self) -> str | None:
-        name = self.config.api_key_env
-        if name is None:
-            return None
-        key = os.environ.get(name)
-        if not key:
-            raise ThoughtGenerationError(
-                f"environment variable {name} (OpenAIChatConfig.api_key_env) is not set"
-            )
-        return key
-
-    def _post(self, body: dict[str, Any]) -> str:
-        c = self.config
-        url = c.base_url.rstrip("/") + "/chat/completions"
-        data = json.dumps(body).encode()
-        key = self._api_key()
-        last = ""
-        for attempt in range(c.max_retries + 1):
-            headers = {"Content-Type": "application/json"}
-            if key:
-                headers["Authorization"] = f"Bearer {key}"
-            req = urllib.request.Request(url, data=data, headers=headers, method="POST")
-            delay = None
-            with self._lock:
-                self.stats["http_calls"] += 1
-            try:
-                with self._opener.open(req, timeout=c.timeout_s) as resp:
-                    payload = resp.read()
-                return _parse_reply(payload, url, key)
-            except urllib.error.HTTPError as e:
-                text = _scrub(_error_body(e), key)
-                if e.code != 429 and not 500 <= e.code < 600:
-                    raise ThoughtGenerationError(
-                        f"chat completion at {url} failed: HTTP {e.code}: {text}"
-                    ) from None
-                last = f"HTTP {e.code}: {text}"
-                if e.code == 429:
-                    delay = _retry_after(e.headers.get("Retry-After"))
-            except (TimeoutError, urllib.error.URLError, http.client.HTTPException, ConnectionError) as e:
-                reason = getattr(e, "reason", e)
-                last = (
-                    f"timed out after {c.timeout_s}s"
-                    if isinstance(reason, TimeoutError)
-                    else f"connection error: {_scrub(str(reason), key)}"
-                )
-            if attempt == c.max_retries:
-                break
-            if delay is None:
-                delay = c.backoff_base_s * 2**attempt * (1.0 + 0.1 * random.random())
-            delay = min(delay, c.backoff_max_s)
-            logger.warning(
-                "chat completion %s (attempt %d of %d); retrying in %.2fs",
-                last,
-                attempt + 1,
-                c.max_retries + 1,
-                delay,
-            )
-            with self._lock:
-                self.stats["retries"] += 1
-            time.sleep(delay)
-        raise ThoughtGenerationError(
-            f"chat completion at {url} failed after {c.max_retries + 1} attempts: {last}"
-        )
-
-
-def _scrub(text: str, key: str | None) -> str:
-    """Removes the key from text a server sent back (a misbehaving one may echo the request headers)."""
-    return text.replace(key, "***") if key else text
-
-
-def _error_body(e: urllib.error.HTTPError) -> str:
-    try:
-        raw = e.read(2000)
-    except Exception:  # the body is diagnostics only
-        raw = b""
-    finally:
-        e.close()
-    return " ".join(raw.decode("utf-8", "replace").split())[:300]
-
-
-def _parse_reply(payload: bytes, url: str, key: str | None) -> str:
-    try:
-        d = json.loads(payload)
-        content = d["choices"][0]["message"]["content"]
-        if isinstance(content, list):  # some servers return content parts
-            content = " ".join(p.get("text", "") for p in content if isinstance(p, dict))
-        if not isinstance(content, str):
-            raise TypeError("content is not a string")
-    except (ValueError, KeyError, IndexError, TypeError) as e:
-        snippet = _scrub(payload[:200].decode("utf-8", "replace"), key)
-        raise ThoughtGenerationError(f"chat completion at {url}: malformed reply ({e}): {snippet}") from None
-    thought = clean_thought(content)
-    if not thought:
-        raise ThoughtGenerationError(f"chat completion at {url}: empty thought")
-    return thought
 
 
 def annotate_dataset(

@@ -1,6 +1,7 @@
 """The unified trajectory τ = {I, (o_i, t_i, a_i)} for GUI and embodied navigation (paper §3.1).
 
-One type for both domains. Images are uint8 RGB arrays (H, W, 3) in memory; depth maps are float32 metres
+One type for both domains; `Sample` (step i of τ with its history H_i, paper §3.2) is built from it by
+`data/samples.py`. Images are uint8 RGB arrays (H, W, 3) in memory; depth maps are float32 metres
 (H, W) (embodied only; GUI steps carry None and the reward treats the depth as all zero). Coordinates in
 actions and targets are pixels of that step's observation (the original frame, see DESIGN.md).
 
@@ -67,3 +68,44 @@ class Trajectory:
 
     def __len__(self) -> int:
         return len(self.steps)
+
+
+@dataclasses.dataclass
+class Sample:
+    """One training / evaluation sample.
+
+    Attributes:
+      instruction: user instruction I (AndroidControl: the goal).
+      history: H_i = [(t_0, a_0), …, (t_{i-1}, a_{i-1})], possibly without its oldest steps (truncation).
+      image: o_i, uint8 (H, W, 3).
+      action: a_i, the ground truth (pixels of `image`).
+      domain: Domain.GUI or Domain.EMBODIED.
+      task: "gui", "navigation" or "affordance" (picks the prompt template).
+      source, episode_id, step_index: where it came from (step i of that trajectory).
+      thought: t_i, the step's own thought (not shown in the prompt).
+      depth: h_i float32 (H, W) or None (GUI: treated as zeros).
+      target_box, target_mask: grounding targets, where known.
+      step_instruction: the low-level instruction shown with the task (AC-Low), else None.
+      history_start: how many oldest history steps truncation dropped (history[0] is step history_start).
+    """
+
+    instruction: str
+    history: list[tuple[str, Action]]
+    image: np.ndarray
+    action: Action
+    domain: Domain
+    task: str
+    source: str
+    episode_id: str
+    step_index: int
+    thought: str = ""
+    depth: np.ndarray | None = None
+    target_box: tuple[float, float, float, float] | None = None
+    target_mask: np.ndarray | None = None
+    step_instruction: str | None = None
+    history_start: int = 0
+
+    @property
+    def key(self) -> tuple[str, str, int]:
+        """(source, episode_id, step_index)."""
+        return self.source, self.episode_id, self.step_index

@@ -184,12 +184,6 @@ class PolicyAgent:
         self.greedy, self.temperature, self.top_p, self.seed, self.name = greedy, temperature, top_p, seed, name
         self.calls = 0
 
-    def _messages(self, sample: Sample) -> tuple[list[dict[str, Any]], tuple[float, float]]:
-        h, w = sample.image.shape[:2]
-        mh, mw = self.policy.encoder.image_processor.model_size(h, w)
-        scale = (mw / w, mh / h)
-        return prompts.build_messages(sample, scale=scale, with_image=True), scale
-
     def act(self, queries: Sequence[Query]) -> list[Response]:
         groups: dict[tuple, list[int]] = {}
         for i, q in enumerate(queries):
@@ -199,15 +193,16 @@ class PolicyAgent:
             idx = groups[key]
             for j in range(0, len(idx), self.batch_size):
                 part = idx[j:j + self.batch_size]
-                built = [self._messages(queries[i].sample) for i in part]
+                built = [prompts.policy_prompt(queries[i].sample, self.policy.encoder.image_processor)
+                         for i in part]
                 msgs = [m for m, _ in built]
                 msgs += [msgs[-1]] * (self.batch_size - len(msgs))
-                ro = self.policy.generate(msgs, None, group_size=1, max_new_tokens=self.max_new_tokens,
+                gen = self.policy.generate(msgs, None, group_size=1, max_new_tokens=self.max_new_tokens,
                                           temperature=self.temperature, top_p=self.top_p, greedy=self.greedy,
                                           seed=self.seed + self.calls)
                 self.calls += 1
                 for k, i in enumerate(part):
-                    out[i] = Response(ro.texts[k][0], built[k][1])
+                    out[i] = Response(gen.texts[k][0], built[k][1].scale_xy)
         return out  # type: ignore[return-value]
 
 

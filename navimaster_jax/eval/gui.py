@@ -52,9 +52,10 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
-from navimaster_jax.actions import ACTION_NAMES, Action, ActionType, Direction, text_matches
+from navimaster_jax.actions import ACTION_NAMES, Action, ActionType, Direction
 from navimaster_jax.eval.agents import Response
 from navimaster_jax.eval.predictions import align, parse_prediction
+from navimaster_jax.text_match import text_matches
 
 __all__ = [
     "PROTOCOLS",

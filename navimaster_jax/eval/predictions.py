@@ -20,7 +20,7 @@ from collections.abc import Iterable, Mapping, Sequence
 
 from tqdm import tqdm
 
-from navimaster_jax.actions import Action, ActionType, ParseStatus, parse_response
+from navimaster_jax.actions import Action, ParseStatus, parse_response, to_original_frame
 from navimaster_jax.eval.agents import Agent, Query, Response
 
 __all__ = [
@@ -30,7 +30,6 @@ __all__ = [
     "load_predictions",
     "parse_prediction",
     "save_predictions",
-    "to_original",
 ]
 
 
@@ -143,30 +142,12 @@ def align(record_ids: Iterable[str], preds: Mapping[str, Response]) -> Alignment
                      sorted(i for i in preds if i not in known))
 
 
-def to_original(action: Action, scale_xy: tuple[float, float]) -> Action:
-    """A predicted action with its points divided by (sx, sy): answer frame → original frame.
-
-    A scroll keeps the direction the model gave or implied (scaling x and y separately cannot flip a
-    swipe's sign, but can change which axis dominates, so the direction is carried over explicitly).
-    """
-    sx, sy = scale_xy
-    if (sx, sy) == (1.0, 1.0) or (action.point is None and action.end_point is None):
-        return action
-
-    def conv(p):
-        return None if p is None else (p[0] / sx, p[1] / sy)
-
-    kw = dict(type=action.type, point=conv(action.point), end_point=conv(action.end_point), text=action.text)
-    if action.type is ActionType.SCROLL:
-        kw["direction"] = action.direction
-    return Action(**kw)
-
-
 def parse_prediction(resp: Response | None) -> tuple[ParseStatus | None, Action | None]:
-    """Parses a response and maps it to the original frame; (None, None) for a missing prediction."""
+    """Parses a response and maps it to the original frame (`to_original_frame`); (None, None) for a missing
+    prediction."""
     if resp is None:
         return None, None
     p = parse_response(resp.text)
     if p.action is None:
         return p.status, None
-    return p.status, to_original(p.action, resp.scale_xy)
+    return p.status, to_original_frame(p.action, resp.scale_xy)

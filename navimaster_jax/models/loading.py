@@ -187,10 +187,13 @@ def export_hf(model: QwenVL, config: ModelConfig, out_dir: str | os.PathLike, *,
               source_dir: str | os.PathLike | None = None, dtype: jnp.dtype | None = None) -> Path:
     """Write an HF-format directory that transformers (and load_pretrained) loads.
 
+    The files go to a sibling temporary directory that replaces `out_dir` at the end, so an interrupted
+    export never leaves a half-written directory that passes for a model.
+
     Args:
       model: the model to export.
       config: its config.
-      out_dir: target directory (created).
+      out_dir: target directory (replaced if it exists).
       source_dir: if given, tokenizer/preprocessor/generation files found there are copied over.
       dtype: tensor dtype to write (default: the model's dtype).
 
@@ -198,18 +201,22 @@ def export_hf(model: QwenVL, config: ModelConfig, out_dir: str | os.PathLike, *,
       The output directory.
     """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
     dtype = np.dtype(dtype or model.dtype)
     tensors = {}
     for path, var in nnx.to_flat_state(nnx.state(model, nnx.Param)):
         key, transform = keymap.path_to_hf(path)
         tensors[key] = keymap.to_hf(np.asarray(var.get_value()).astype(dtype), transform, config)
-    save_file(tensors, str(out / SINGLE_FILE), metadata={"format": "pt"})
+    save_file(tensors, str(tmp / SINGLE_FILE), metadata={"format": "pt"})
     name = "bfloat16" if dtype == np.dtype(ml_dtypes.bfloat16) else str(dtype)
-    (out / "config.json").write_text(json.dumps(to_hf_dict(config, dtype=name), indent=2) + "\n")
+    (tmp / "config.json").write_text(json.dumps(to_hf_dict(config, dtype=name), indent=2) + "\n")
     if source_dir is not None:
         for fname in SIDE_FILES:
             src = Path(source_dir) / fname
-            if src.is_file() and src.resolve() != (out / fname).resolve():
-                shutil.copyfile(src, out / fname)
+            if src.is_file():
+                shutil.copyfile(src, tmp / fname)
+    shutil.rmtree(out, ignore_errors=True)
+    os.replace(tmp, out)
     return out

@@ -262,6 +262,11 @@ class ImageProcessor:
             return height, width
         return smart_resize(height, width, c.factor, c.min_pixels, c.max_pixels)
 
+    def coordinate_map(self, height: int, width: int) -> CoordinateMap:
+        """The original ↔ model-frame map of an image of this size (no pixels processed): the one place
+        a map is made, for prompts (history in the model frame) and answers (back to the original)."""
+        return CoordinateMap((height, width), self.model_size(height, width))
+
     def num_tokens(self, height: int, width: int) -> int:
         """LLM image tokens for an original image of this size, without processing it."""
         mh, mw = self.model_size(height, width)
@@ -280,8 +285,8 @@ class ImageProcessor:
         rgb = to_rgb_array(image) if c.do_convert_rgb else np.asarray(image)
         if rgb.ndim != 3 or rgb.shape[-1] != 3:
             raise ValueError(f"image must be (H, W, 3) after RGB conversion, got shape {rgb.shape}")
-        h, w = rgb.shape[:2]
-        mh, mw = self.model_size(h, w)
+        cmap = self.coordinate_map(*rgb.shape[:2])
+        (h, w), (mh, mw) = cmap.original_size, cmap.model_size
         if mh % c.factor or mw % c.factor:
             raise ValueError(f"image size {(h, w)} is not a multiple of {c.factor} and do_resize is false")
         if (mh, mw) != (h, w):
@@ -293,7 +298,7 @@ class ImageProcessor:
         x = np.ascontiguousarray(x.transpose(2, 0, 1))  # (C, H', W')
         pixel_values, gh, gw = patchify(x, c.patch_size, c.merge_size, c.temporal_patch_size)
         grid = np.array([[1, gh, gw]], dtype=np.int64)
-        return ProcessedImage(pixel_values, grid, CoordinateMap((h, w), (mh, mw)))
+        return ProcessedImage(pixel_values, grid, cmap)
 
     def __call__(self, images: Sequence[ImageLike]) -> tuple[np.ndarray, np.ndarray, list[CoordinateMap]]:
         """Preprocesses several images and concatenates them.

@@ -48,9 +48,8 @@ import numpy as np
 from flax import nnx
 
 from navimaster_jax.models.config import ModelConfig
-from navimaster_jax.models.layers import rotate_half
 from navimaster_jax.models.positions import get_rope_index
-from navimaster_jax.models.text import KVCache, init_cache, mrope_cos_sin
+from navimaster_jax.models.text import KVCache, mrope_cos_sin
 from navimaster_jax.models.tokenizer import PromptBatch
 from navimaster_jax.models.vision_index import VisionInputs, vision_inputs
 
@@ -169,76 +168,15 @@ def sample_tokens(logits: jax.Array, key: jax.Array, temperature: jax.Array, top
     return tok, jnp.take_along_axis(logits, tok[:, None], axis=-1)[:, 0] - lse
 
 
-class _LayerWeights(NamedTuple):
-    ln1: jax.Array  # (D,)
-    w_in: Any  # fused (D, (2H + 3KV)·hd) [q | k | v | rot q | rot k], or the (wq, wk, wv) kernels
-    b_in: Any  # fused ((2H + 3KV)·hd,), or (bq, bk, bv)
-    wo: jax.Array  # (H·hd, D)
-    ln2: jax.Array  # (D,)
-    w_gate_up: Any  # fused (D, 2F), or (w_gate, w_up)
-    w_down: jax.Array  # (F, D)
-
-
-class _DecodeWeights(NamedTuple):
-    embed: jax.Array  # (V, D)
-    layers: tuple[_LayerWeights, ...]
-    norm: jax.Array  # (D,)
-    head: jax.Array  # (D, V)
-
-
-def _rotate_columns(w: jax.Array, heads: int) -> jax.Array:
-    """Columns of a (…, heads·hd) projection permuted/negated so x @ result == rotate_half(x @ w) exactly."""
-    h = w.reshape(*w.shape[:-1], heads, -1)
-    half = h.shape[-1] // 2
-    return jnp.concatenate([-h[..., half:], h[..., :half]], -1).reshape(w.shape)
-
-
 #: Fuse weights when the per-call fused copies stay below this many bytes (stand-ins yes, 7B no).
 FUSE_MAX_BYTES = 64 * 2**20
 
 
 def fused_weight_bytes(cfg: Any, itemsize: int) -> int:
-    """Bytes of the fused q/k/v/rot and gate/up copies :func:`_decode_weights` would build."""
+    """Bytes of the fused q/k/v/rot and gate/up copies `TextModel.fused_projections` builds."""
     d, hd = cfg.hidden_size, cfg.head_dim
     per_layer = d * (2 * cfg.num_heads + 3 * cfg.num_kv_heads) * hd + 2 * d * cfg.intermediate_size
     return per_layer * cfg.num_layers * itemsize
-
-
-def _decode_weights(model: Any, fuse: bool) -> _DecodeWeights:
-    """Loop-invariant decode weights, gathered once per decode call (outside the while_loop).
-
-    With ``fuse``, q/k/v and the rotate_half images of q and k become ONE (D, (2H + 3KV)·hd) matmul, so
-    RoPE is a single elementwise fusion (q·cos + rot(q)·sin) instead of slices and a concatenate, and
-    gate and up become one (D, 2F) matmul. On CPU a small model's decode step is bound by per-kernel
-    overhead, not FLOPs, so fewer, wider kernels are what counts. The rotation is a column permutation
-    with sign flips, hence exact. The fused arrays are copies, so large models keep separate kernels.
-    """
-    lm = model.language_model
-    cfg = lm.cfg
-    layers = []
-    for layer in lm.layers:
-        att, mlp = layer.self_attn, layer.mlp
-        wq, wk, wv = att.q_proj.kernel[...], att.k_proj.kernel[...], att.v_proj.kernel[...]
-        bq, bk, bv = att.q_proj.bias[...], att.k_proj.bias[...], att.v_proj.bias[...]
-        wg, wu = mlp.gate_proj.kernel[...], mlp.up_proj.kernel[...]
-        if fuse:
-            h, kvh = cfg.num_heads, cfg.num_kv_heads
-            w_in = jnp.concatenate([wq, wk, wv, _rotate_columns(wq, h), _rotate_columns(wk, kvh)], -1)
-            b_in = jnp.concatenate([bq, bk, bv, _rotate_columns(bq, h), _rotate_columns(bk, kvh)], -1)
-            w_gate_up = jnp.concatenate([wg, wu], -1)
-        else:
-            w_in, b_in, w_gate_up = (wq, wk, wv), (bq, bk, bv), (wg, wu)
-        layers.append(_LayerWeights(layer.input_layernorm.weight[...], w_in, b_in, att.o_proj.kernel[...],
-                                    layer.post_attention_layernorm.weight[...], w_gate_up,
-                                    mlp.down_proj.kernel[...]))
-    return _DecodeWeights(lm.embed_tokens[...], tuple(layers), lm.norm.weight[...], model.lm_head_weight())
-
-
-def _rms_norm(x: jax.Array, weight: jax.Array, eps: float) -> jax.Array:
-    """Same arithmetic as layers.RMSNorm (float32 statistics, cast back, then scale)."""
-    xf = x.astype(jnp.float32)
-    y = xf * jax.lax.rsqrt(jnp.mean(xf * xf, axis=-1, keepdims=True) + eps)
-    return weight * y.astype(x.dtype)
 
 
 def group_slot_tables(prompt_len: int, group: int, n_new: int) -> tuple[np.ndarray, np.ndarray]:
@@ -250,89 +188,6 @@ def group_slot_tables(prompt_len: int, group: int, n_new: int) -> tuple[np.ndarr
     owner = np.where(j >= 0, j % group, -1).astype(np.int32)
     step = np.where(j >= 0, j // group, -1).astype(np.int32)
     return owner, step
-
-
-def _group_step(w: _DecodeWeights, cfg: Any, cache: KVCache, allowed: jax.Array, tok, cos, sin, slot):
-    """One decode step of the G rollouts of B prompts over their group caches.
-
-    Args:
-      w: from _decode_weights.
-      cfg: the TextConfig.
-      cache: per-layer tuples of (B, KV, S, hd), S = L + G·T: the prompt once, then the rollouts'
-        tokens interleaved step-major (see group_slot_tables).
-      allowed: (B, 1, G, 1, S) bool, which slots each rollout's queries may see at this step.
-      tok: (N,) tokens to feed, N = B·G, rollout-major within a prompt.
-      cos, sin: (N, 1, hd) rotary tables of their positions.
-      slot: first slot of this step's G keys (L + s·G).
-
-    Returns:
-      (logits (N, V) float32, updated cache).
-    """
-    b, kvh, n_slots, hd = cache.k[0].shape
-    nh = cfg.num_heads
-    qn, eps = nh // kvh, cfg.rms_norm_eps
-    g = tok.shape[0] // b
-    x = jnp.take(w.embed, tok, axis=0)  # (N, D)
-    scale = hd**-0.5
-    new_k, new_v = [], []
-    for i, lw in enumerate(w.layers):
-        hx = _rms_norm(x, lw.ln1, eps)
-        if isinstance(lw.w_in, tuple):
-            (wq, wk, wv), (bq, bk, bv) = lw.w_in, lw.b_in
-            qk = jnp.concatenate([(hx @ wq + bq).reshape(-1, nh, hd), (hx @ wk + bk).reshape(-1, kvh, hd)], 1)
-            v = (hx @ wv + bv).reshape(-1, kvh, hd)
-            qk = qk * cos + rotate_half(qk) * sin
-        else:
-            proj = (hx @ lw.w_in + lw.b_in).reshape(-1, 2 * nh + 3 * kvh, hd)  # (N, 2H + 3KV, hd)
-            qk, v, qk_rot = proj[:, :nh + kvh], proj[:, nh + kvh:nh + 2 * kvh], proj[:, nh + 2 * kvh:]
-            qk = qk * cos + qk_rot * sin  # RoPE on q and k at once
-        q, k = qk[:, :nh], qk[:, nh:]
-        # Rows (B, G, KV, ·) -> (B, KV, G, ·): per KV head, the G rollouts' queries / keys sit together.
-        q = q.reshape(b, g, kvh, qn, hd).transpose(0, 2, 1, 3, 4).reshape(b, kvh, g * qn, hd)
-        k_new = k.reshape(b, g, kvh, hd).transpose(0, 2, 1, 3).astype(cache.k[i].dtype)  # (B, KV, G, hd)
-        v_new = v.reshape(b, g, kvh, hd).transpose(0, 2, 1, 3).astype(cache.v[i].dtype)
-        ck = jax.lax.dynamic_update_slice(cache.k[i], k_new, (0, 0, slot, 0))  # (B, KV, S, hd)
-        cv = jax.lax.dynamic_update_slice(cache.v[i], v_new, (0, 0, slot, 0))
-        new_k.append(ck)
-        new_v.append(cv)
-        # All G rollouts of a prompt in ONE (G·Q, hd) x (hd, S) matmul per KV head; the mask keeps each
-        # rollout on the shared prompt slots plus its own earlier tokens.
-        sc = jnp.einsum("bkqd,bksd->bkqs", q, ck.astype(q.dtype), preferred_element_type=jnp.float32) * scale
-        sc = jnp.where(allowed, sc.reshape(b, kvh, g, qn, n_slots), -jnp.inf)  # (B, KV, G, Q, S)
-        e = jnp.exp(sc - sc.max(-1, keepdims=True))
-        # Normalise after the value product: (G·Q, hd) divisions instead of (G·Q, S).
-        o = jnp.einsum("bkqs,bksd->bkqd", e.reshape(b, kvh, g * qn, n_slots).astype(x.dtype), cv.astype(x.dtype))
-        o = o.reshape(b, kvh, g, qn, hd) / e.sum(-1, keepdims=True).astype(x.dtype)
-        o = o.transpose(0, 2, 1, 3, 4).reshape(-1, nh * hd)  # (N, H·hd)
-        x = x + o @ lw.wo
-        h2 = _rms_norm(x, lw.ln2, eps)
-        if isinstance(lw.w_gate_up, tuple):
-            gate, up = h2 @ lw.w_gate_up[0], h2 @ lw.w_gate_up[1]
-        else:
-            gate, up = jnp.split(h2 @ lw.w_gate_up, 2, axis=-1)
-        x = x + (jax.nn.silu(gate) * up) @ lw.w_down
-    h = _rms_norm(x, w.norm, eps)
-    logits = jnp.einsum("nd,dv->nv", h, w.head, preferred_element_type=jnp.float32)
-    return logits, KVCache(tuple(new_k), tuple(new_v))
-
-
-def _cache_layout(config: ModelConfig) -> tuple[bool, int]:
-    """(stacked, slot axis of one layer's (B, ·, ·, hd) array) of text.init_cache, found by probing.
-
-    Keeps the sampler independent of whether the model's cache is one stacked (layers, …) array or a
-    tuple of per-layer arrays, and of whether slots come before or after the KV-head axis.
-    """
-    probe = jax.eval_shape(lambda: init_cache(config.text, 1, config.text.num_kv_heads + 1))
-    stacked = not isinstance(probe.k, tuple | list)
-    shape = probe.k.shape[1:] if stacked else probe.k[0].shape
-    return stacked, shape.index(config.text.num_kv_heads + 1)
-
-
-def _per_layer_bksd(part: Any, config: ModelConfig) -> tuple[jax.Array, ...]:
-    """One cache part (keys or values) of the model's layout -> per layer (B, KV, S, hd)."""
-    stacked, slot_axis = _cache_layout(config)
-    layers = [part[i] for i in range(part.shape[0])] if stacked else list(part)
-    return tuple(a.transpose(0, 2, 1, 3) if slot_axis == 1 else a for a in layers)
 
 
 def _libc_malloc_trim() -> Any:
@@ -433,13 +288,16 @@ class Sampler:
         prompt_len = mask.shape[1]
         if shared:
             grow = ((0, 0), (0, 0), (0, group * n_new), (0, 0))  # (B, KV, L, hd) -> (B, KV, L + G·T, hd)
-            caches = KVCache(tuple(jnp.pad(a, grow) for a in _per_layer_bksd(cache.k, self.config)),
-                             tuple(jnp.pad(a, grow) for a in _per_layer_bksd(cache.v, self.config)))
-            weights = _decode_weights(model, self.fuse_weights)
-            # Rotary tables of every step, once per call: the three M-RoPE axes are equal while decoding.
+            caches = KVCache(tuple(jnp.pad(a, grow) for a in cache.k), tuple(jnp.pad(a, grow) for a in cache.v))
+            lm = model.language_model
+            # Loop invariants, built once per call: the fused projections (a weight copy, small models only),
+            # the embedding table, the head and the rotary tables of every step (the three M-RoPE axes are
+            # equal while decoding).
+            fused = lm.fused_projections() if self.fuse_weights else None
+            embed, head = lm.embed_tokens[...], model.lm_head_weight()
             steps = start_pos[:, None] + jnp.arange(n_new)[None]  # (N, T) position of token s
             cos_all, sin_all = mrope_cos_sin(self.config.text, jnp.broadcast_to(steps[None], (3, *steps.shape)),
-                                             weights.embed.dtype)  # (N, T, hd)
+                                             embed.dtype)  # (N, T, hd)
             owner, step_of = (jnp.asarray(a) for a in group_slot_tables(prompt_len, group, n_new))
             prompt_ok = jnp.pad(mask.astype(bool), ((0, 0), (0, group * n_new)))  # (B, S)
         else:
@@ -468,8 +326,9 @@ class Sampler:
                 allowed = (prompt_ok[:, None] | own[None])[:, None, :, None, :]  # (B, 1, G, 1, S)
                 cos = jax.lax.dynamic_slice_in_dim(cos_all, s - 1, 1, axis=1)  # (N, 1, hd)
                 sin = jax.lax.dynamic_slice_in_dim(sin_all, s - 1, 1, axis=1)
-                logits, caches = _group_step(weights, self.config.text, caches, allowed, tok, cos, sin,
-                                             prompt_len + (s - 1) * group)
+                h, caches = lm.decode_group(jnp.take(embed, tok, axis=0), cos, sin, caches, allowed,
+                                            prompt_len + (s - 1) * group, fused)  # the model's own layers
+                logits = jnp.einsum("nd,dv->nv", h, head, preferred_element_type=jnp.float32)
             else:
                 slots = jnp.arange(prompt_len + n_new)
                 kv_mask = jnp.concatenate([mask, jnp.zeros((n_rows, n_new), mask.dtype)], 1)

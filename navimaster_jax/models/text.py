@@ -19,6 +19,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from einops import rearrange
 from flax import nnx
 
 from navimaster_jax.models.config import TextConfig
@@ -39,7 +40,7 @@ class KVCache(NamedTuple):
 
 
 class PackedMask(NamedTuple):
-    """Masks of the packed group layout (train/logprobs.py): each row is a prompt of L tokens followed by
+    """Masks of the packed group layout (models/scoring.py): each row is a prompt of L tokens followed by
     G responses of T tokens; the shapes carry L, G and T.
 
     prompt: (P, 1, L, L) boolean, causal over the prompt and its valid (non-padding) keys.
@@ -76,6 +77,25 @@ def mrope_cos_sin(cfg: TextConfig, positions: jax.Array, dtype: jnp.dtype) -> tu
     return jnp.cos(emb).astype(dtype), jnp.sin(emb).astype(dtype)
 
 
+class FusedProjections(NamedTuple):
+    """One decoder layer's decode-time fused weights (TextModel.fused_projections).
+
+    qkv: ((D, (2H + 3KV)·hd) kernel, bias) = [q | k | v | rotate_half(q) | rotate_half(k)] columns, so a
+      single matmul gives q, k, v and the rotated q, k (RoPE is then one elementwise fusion).
+    gate_up: (D, 2F) = [gate | up].
+    """
+
+    qkv: tuple[jax.Array, jax.Array]
+    gate_up: jax.Array
+
+
+def _rotate_columns(w: jax.Array, heads: int) -> jax.Array:
+    """Columns of a (…, heads·hd) projection permuted/negated so x @ result == rotate_half(x @ w) exactly."""
+    h = rearrange(w, "... (h d) -> ... h d", h=heads)
+    half = h.shape[-1] // 2
+    return rearrange(jnp.concatenate([-h[..., half:], h[..., :half]], -1), "... h d -> ... (h d)")
+
+
 class Attention(nnx.Module):
     """q/k/v with biases, o without; GQA with repeat_interleave grouping (query head j → kv head j // G)."""
 
@@ -87,41 +107,89 @@ class Attention(nnx.Module):
         self.o_proj = Dense(cfg.num_heads * hd, d, bias=False, dtype=dtype, rngs=rngs)
         self.heads, self.kv_heads, self.head_dim = cfg.num_heads, cfg.num_kv_heads, hd
 
+    def fused_qkv(self) -> tuple[jax.Array, jax.Array]:
+        """The (kernel, bias) of FusedProjections.qkv for this layer (a copy of the weights)."""
+        wq, wk, wv = self.q_proj.kernel[...], self.k_proj.kernel[...], self.v_proj.kernel[...]
+        bq, bk, bv = self.q_proj.bias[...], self.k_proj.bias[...], self.v_proj.bias[...]
+        h, kvh = self.heads, self.kv_heads
+        w = jnp.concatenate([wq, wk, wv, _rotate_columns(wq, h), _rotate_columns(wk, kvh)], -1)
+        b = jnp.concatenate([bq, bk, bv, _rotate_columns(bq, h), _rotate_columns(bk, kvh)], -1)
+        return w, b
+
+    def qkv(self, x: jax.Array, cos: jax.Array, sin: jax.Array, fused: tuple[jax.Array, jax.Array] | None = None):
+        """q (..., H, hd), k and v (..., KV, hd) of x (..., D), RoPE applied to q and k.
+
+        cos, sin broadcast against (..., heads, hd) (a head axis of size 1). ``fused`` = fused_qkv(): one
+        matmul instead of three (decoding); the result is the same up to float rounding.
+        """
+        h, kvh = self.heads, self.kv_heads
+        if fused is None:
+            q = rearrange(self.q_proj(x), "... (h d) -> ... h d", h=h)
+            k = rearrange(self.k_proj(x), "... (h d) -> ... h d", h=kvh)
+            v = rearrange(self.v_proj(x), "... (h d) -> ... h d", h=kvh)
+            return q * cos + rotate_half(q) * sin, k * cos + rotate_half(k) * sin, v
+        w, b = fused
+        proj = rearrange(x @ w + b, "... (h d) -> ... h d", h=2 * h + 3 * kvh)  # (..., 2H + 3KV, hd)
+        qk, v, qk_rot = proj[..., : h + kvh, :], proj[..., h + kvh : h + 2 * kvh, :], proj[..., h + 2 * kvh :, :]
+        qk = qk * cos + qk_rot * sin  # RoPE on q and k at once
+        return qk[..., :h, :], qk[..., h:, :], v
+
     def __call__(self, x, cos, sin, mask, layer: int, cache: KVCache | None, cache_index):
-        b, n, _ = x.shape
-        kvh, hd = self.kv_heads, self.head_dim
-        g = self.heads // kvh
-        q = self.q_proj(x).reshape(b, n, kvh, g, hd)  # (B, L, KV, G, hd): head j = kv*G + g
-        k = self.k_proj(x).reshape(b, n, kvh, hd)
-        v = self.v_proj(x).reshape(b, n, kvh, hd)
-        c, s = cos[:, :, None, :], sin[:, :, None, :]
-        q = q * c[:, :, None] + rotate_half(q) * s[:, :, None]
-        k = k * c + rotate_half(k) * s
+        hd = self.head_dim
+        q, k, v = self.qkv(x, cos[:, :, None, :], sin[:, :, None, :])  # (B, L, H | KV, hd)
         if isinstance(mask, PackedMask):
-            return self.o_proj(self._packed(q.reshape(b, n, self.heads, hd), k, v, mask)), None
+            return self.o_proj(self._packed(q, k, v, mask)), None
         if cache is None:
             # No cache (training, scoring, SFT): jax.nn.dot_product_attention on the (B, L, heads, hd)
             # layout, GQA grouped inside (head j → kv head j // G, as here). Measured on XLA:CPU (one
             # stand-in layer, 576 tokens): its backward pass is ≈1.5× faster than the einsums below,
             # which keep the cache's (B, KV, S, hd) layout for decoding.
-            out = jax.nn.dot_product_attention(q.reshape(b, n, self.heads, hd), k, v,
-                                               mask=mask.reshape(mask.shape[0], 1, *mask.shape[-2:]),
+            out = jax.nn.dot_product_attention(q, k, v, mask=mask.reshape(mask.shape[0], 1, *mask.shape[-2:]),
                                                scale=hd**-0.5, implementation="xla")
-            return self.o_proj(out.reshape(b, n, self.heads * hd)), None
-        k, v = k.transpose(0, 2, 1, 3), v.transpose(0, 2, 1, 3)  # (B, KV, L, hd): the cache layout
-        if cache is not None:
-            start = (0, 0, cache_index, 0)
-            ck = jax.lax.dynamic_update_slice(cache.k[layer], k.astype(cache.k[layer].dtype), start)
-            cv = jax.lax.dynamic_update_slice(cache.v[layer], v.astype(cache.v[layer].dtype), start)
-            cache = KVCache((*cache.k[:layer], ck, *cache.k[layer + 1:]),
-                            (*cache.v[:layer], cv, *cache.v[layer + 1:]))
-            k, v = ck.astype(x.dtype), cv.astype(x.dtype)  # (B, KV, S, hd)
-        q = q.transpose(0, 2, 3, 1, 4)  # (B, KV, G, L, hd)
-        scores = jnp.einsum("bkgld,bksd->bkgls", q, k, preferred_element_type=jnp.float32) * hd**-0.5
+            return self.o_proj(rearrange(out, "b l h d -> b l (h d)")), None
+        start = (0, 0, cache_index, 0)
+        k, v = (rearrange(a, "b l k d -> b k l d") for a in (k, v))  # (B, KV, L, hd): the cache layout
+        ck = jax.lax.dynamic_update_slice(cache.k[layer], k.astype(cache.k[layer].dtype), start)
+        cv = jax.lax.dynamic_update_slice(cache.v[layer], v.astype(cache.v[layer].dtype), start)
+        cache = KVCache((*cache.k[:layer], ck, *cache.k[layer + 1:]), (*cache.v[:layer], cv, *cache.v[layer + 1:]))
+        q = rearrange(q, "b l (k g) d -> b k g l d", k=self.kv_heads)
+        scores = jnp.einsum("bkgld,bksd->bkgls", q, ck.astype(x.dtype), preferred_element_type=jnp.float32) * hd**-0.5
         p = masked_softmax(scores, mask).astype(x.dtype)  # mask (B, 1, 1, L, S)
-        out = jnp.einsum("bkgls,bksd->blkgd", p, v).reshape(b, n, self.heads * hd)  # head j = kv*G + g
-        return self.o_proj(out), cache
+        out = jnp.einsum("bkgls,bksd->blkgd", p, cv.astype(x.dtype))  # head j = kv*G + g
+        return self.o_proj(rearrange(out, "b l k g d -> b l (k g d)")), cache
 
+    def decode_group(self, x, cos, sin, kv: tuple[jax.Array, jax.Array], allowed, slot, fused=None):
+        """One decode step of the G rollouts of B prompts over their group caches (models/sampling.py).
+
+        Args:
+          x: (N, D) normed inputs, N = B·G, rollout-major within a prompt.
+          cos, sin: (N, 1, hd) rotary tables of this step's positions.
+          kv: this layer's (B, KV, S, hd) keys and values, S = L + G·T: the prompt once, then the
+            rollouts' tokens interleaved step-major (slot L + s·G + g holds rollout g's token s).
+          allowed: (B, 1, G, 1, S) bool, which slots each rollout's queries may see at this step.
+          slot: first slot of this step's G keys (L + s·G).
+          fused: fused_qkv() weights, or None.
+
+        Returns:
+          (attention output (N, D), updated (k, v)).
+        """
+        ck, cv = kv
+        b, kvh, n_slots, hd = ck.shape
+        g, qn = x.shape[0] // b, self.heads // kvh
+        q, k, v = self.qkv(x, cos, sin, fused)  # (N, H, hd), (N, KV, hd)
+        # Per KV head, the G rollouts' queries / keys sit together.
+        q = rearrange(q, "(b g) (k q) d -> b k (g q) d", b=b, k=kvh)
+        ck = jax.lax.dynamic_update_slice(ck, rearrange(k, "(b g) k d -> b k g d", b=b).astype(ck.dtype), (0, 0, slot, 0))
+        cv = jax.lax.dynamic_update_slice(cv, rearrange(v, "(b g) k d -> b k g d", b=b).astype(cv.dtype), (0, 0, slot, 0))
+        # All G rollouts of a prompt in ONE (G·Q, hd) x (hd, S) matmul per KV head; the mask keeps each
+        # rollout on the shared prompt slots plus its own earlier tokens.
+        sc = jnp.einsum("bkqd,bksd->bkqs", q, ck.astype(q.dtype), preferred_element_type=jnp.float32) * hd**-0.5
+        sc = jnp.where(allowed, sc.reshape(b, kvh, g, qn, n_slots), -jnp.inf)  # (B, KV, G, Q, S)
+        e = jnp.exp(sc - sc.max(-1, keepdims=True))
+        # Normalise after the value product: (G·Q, hd) divisions instead of (G·Q, S).
+        o = jnp.einsum("bkqs,bksd->bkqd", e.reshape(b, kvh, g * qn, n_slots).astype(x.dtype), cv.astype(x.dtype))
+        o = o.reshape(b, kvh, g, qn, hd) / e.sum(-1, keepdims=True).astype(x.dtype)
+        return self.o_proj(rearrange(o, "b k g q d -> (b g) (k q d)")), (ck, cv)
 
     def _packed(self, q, k, v, mask: PackedMask):
         """Attention of the packed layout: the prompt over itself, each rollout over prompt + itself.
@@ -131,21 +199,21 @@ class Attention(nnx.Module):
         to the G rollouts (KV heads only, cheap); their gradient sums over the G copies.
         """
         p, length = mask.prompt.shape[0], mask.prompt.shape[-1]
-        g, t = mask.group, mask.response.shape[-2]
+        g = mask.group
         scale = self.head_dim**-0.5
         h = jax.nn.dot_product_attention(q[:, :length], k[:, :length], v[:, :length], mask=mask.prompt, scale=scale,
                                          implementation="xla")  # (P, L, H, hd)
 
         def per_rollout(a):  # (P, G·T, heads, hd) -> (P·G, T, heads, hd)
-            return a[:, length:].reshape(p * g, t, *a.shape[2:])
+            return rearrange(a[:, length:], "p (g t) h d -> (p g) t h d", g=g)
 
         def with_prompt(a):  # prompt keys/values repeated for each rollout, then the rollout's own
             return jnp.concatenate([jnp.repeat(a[:, :length], g, axis=0), per_rollout(a)], axis=1)
 
         r = jax.nn.dot_product_attention(per_rollout(q), with_prompt(k), with_prompt(v), mask=mask.response,
                                          scale=scale, implementation="xla")  # (P·G, T, H, hd)
-        out = jnp.concatenate([h, r.reshape(p, g * t, *r.shape[2:])], axis=1)
-        return out.reshape(p, length + g * t, self.heads * self.head_dim)
+        out = jnp.concatenate([h, rearrange(r, "(p g) t h d -> p (g t) h d", p=p)], axis=1)
+        return rearrange(out, "p s h d -> p s (h d)")
 
 
 class MLP(nnx.Module):
@@ -157,8 +225,16 @@ class MLP(nnx.Module):
         self.up_proj = Dense(d, f, bias=False, dtype=dtype, rngs=rngs)
         self.down_proj = Dense(f, d, bias=False, dtype=dtype, rngs=rngs)
 
-    def __call__(self, x):
-        return self.down_proj(jax.nn.silu(self.gate_proj(x)) * self.up_proj(x))
+    def fused_gate_up(self) -> jax.Array:
+        """(D, 2F) [gate | up] kernel (FusedProjections.gate_up)."""
+        return jnp.concatenate([self.gate_proj.kernel[...], self.up_proj.kernel[...]], -1)
+
+    def __call__(self, x, fused_gate_up: jax.Array | None = None):
+        if fused_gate_up is None:
+            gate, up = self.gate_proj(x), self.up_proj(x)
+        else:
+            gate, up = jnp.split(x @ fused_gate_up, 2, axis=-1)
+        return self.down_proj(jax.nn.silu(gate) * up)
 
 
 class DecoderLayer(nnx.Module):
@@ -174,6 +250,13 @@ class DecoderLayer(nnx.Module):
         a, cache = self.self_attn(self.input_layernorm(x), cos, sin, mask, layer, cache, cache_index)
         x = x + a
         return x + self.mlp(self.post_attention_layernorm(x)), cache
+
+    def decode_group(self, x, cos, sin, kv, allowed, slot, fused: FusedProjections | None = None):
+        """The same layer for one group-cache decode step (Attention.decode_group): x (N, D)."""
+        a, kv = self.self_attn.decode_group(self.input_layernorm(x), cos, sin, kv, allowed, slot,
+                                            None if fused is None else fused.qkv)
+        x = x + a
+        return x + self.mlp(self.post_attention_layernorm(x), None if fused is None else fused.gate_up), kv
 
 
 def attention_mask_4d(attention_mask: jax.Array, n_query: int, cache_index) -> jax.Array:
@@ -217,7 +300,7 @@ class TextModel(nnx.Module):
           cache: optional KVCache; this call's keys/values are written at cache_index.
           cache_index: int or scalar int array, slot of the first token of this call.
           return_layers: also return every layer's output (before the final norm).
-          packed: a PackedMask (no cache): rows are prompt + G responses (train/logprobs.py), attention
+          packed: a PackedMask (no cache): rows are prompt + G responses (models/scoring.py), attention
             runs per block instead of causally over the row.
 
         Returns:
@@ -242,3 +325,31 @@ class TextModel(nnx.Module):
                 outs.append(x)
         h = self.norm(x)
         return (h, cache, outs) if return_layers else (h, cache)
+
+    def fused_projections(self) -> tuple[FusedProjections, ...]:
+        """Per layer, the decode-time fused q/k/v(+rotated) and gate/up weights (copies of the weights;
+        the sampler builds them once per decode call, outside its loop, for models where they are small)."""
+        return tuple(FusedProjections(layer.self_attn.fused_qkv(), layer.mlp.fused_gate_up()) for layer in self.layers)
+
+    def decode_group(self, x, cos, sin, cache: KVCache, allowed, slot,
+                     fused: tuple[FusedProjections, ...] | None = None) -> tuple[jax.Array, KVCache]:
+        """One group-cache decode step through every layer and the final norm (DecoderLayer.decode_group).
+
+        Args:
+          x: (N, D) embeddings of the tokens fed at this step, N = B·G.
+          cos, sin: (N, 1, hd) rotary tables.
+          cache: the group caches, per layer (B, KV, L + G·T, hd).
+          allowed: (B, 1, G, 1, S) visibility of the slots for each rollout.
+          slot: first slot of this step's G keys.
+          fused: fused_projections(), or None for the separate kernels.
+
+        Returns:
+          (hidden (N, D) after the final norm, updated cache).
+        """
+        ks, vs = [], []
+        for i, layer in enumerate(self.layers):
+            x, (k, v) = layer.decode_group(x, cos, sin, (cache.k[i], cache.v[i]), allowed, slot,
+                                           None if fused is None else fused[i])
+            ks.append(k)
+            vs.append(v)
+        return self.norm(x), KVCache(tuple(ks), tuple(vs))

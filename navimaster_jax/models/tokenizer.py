@@ -98,7 +98,7 @@ class PromptBatch(NamedTuple):
     coords: tuple[tuple[CoordinateMap, ...], ...]  # per row, per image
 
 
-def _load_chat_template(path: str, tokenizer: Any) -> str:
+def load_chat_template(path: str, tokenizer: Any) -> str:
     # transformers 5 puts it in chat_template.jinja; hub Qwen2.5-VL in tokenizer_config.json / chat_template.json.
     if getattr(tokenizer, "chat_template", None):
         return tokenizer.chat_template
@@ -192,7 +192,7 @@ class PromptEncoder:
         return cls(
             tokenizer,
             ImageProcessor.from_pretrained(path, min_pixels=min_pixels, max_pixels=max_pixels),
-            chat_template=_load_chat_template(path, tokenizer),
+            chat_template=load_chat_template(path, tokenizer),
             buckets=buckets,
             eos_ids=eos_token_ids(path, tokenizer),
         )

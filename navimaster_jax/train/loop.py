@@ -30,23 +30,20 @@ import numpy as np
 from absl import logging
 from flax import nnx
 
-from navimaster_jax.data.mixing import DataMixer
+from navimaster_jax.data.pools import DataError, load_pools, make_mixer
 from navimaster_jax.models.loading import export_hf, load_pretrained
+from navimaster_jax.models.policy import Policy, load_encoder
 from navimaster_jax.models.qwen2_5_vl import QwenVL
-from navimaster_jax.models.sampling import Sampler
-from navimaster_jax.models.tokenizer import PromptEncoder
-from navimaster_jax.models.vision_index import vision_inputs
+from navimaster_jax.models.scoring import ScoreInputs, score_inputs
 from navimaster_jax.train import sharding as shd
 from navimaster_jax.train.checkpoint import Checkpointer
 from navimaster_jax.train.config import TrainConfig, validate
 from navimaster_jax.train.logger import MetricsLogger, write_config
-from navimaster_jax.train.logprobs import ScoreInputs, split_prompts
-from navimaster_jax.train.rollout import DataError, RolloutEngine, Rollouts, load_pools
+from navimaster_jax.train.rollout import RolloutBatch, RolloutEngine
 from navimaster_jax.train.state import TrainState, create_state, make_optimizer, trainable_mask
 from navimaster_jax.train.update import UpdateBatch, Updater, cast
 
-DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
-STAGES = {"mix": None, "gui_then_embodied": [["gui"], ["embodied"]], "embodied_then_gui": [["embodied"], ["gui"]]}
+__all__ = ["DataError", "NonFiniteError", "build_graphdef", "put_batch", "rollout_seed", "train_and_evaluate"]
 
 
 class NonFiniteError(RuntimeError):
@@ -58,23 +55,6 @@ def rollout_seed(rng: jax.Array, rollout_step: int) -> int:
     of (config.seed, step) and a resumed run draws the same rollouts."""
     key = jax.random.fold_in(jnp.asarray(rng), rollout_step)
     return int(jax.random.randint(key, (), 0, np.iinfo(np.int32).max))
-
-
-def make_mixer(cfg: TrainConfig, pools: dict[str, list]) -> DataMixer:
-    """The DataMixer of the run (ratios, N, stages, epochs, seed from config.data)."""
-    gui, emb = cfg.data.mix_ratio
-    ratios = {"gui": gui, "embodied": emb}
-    for name, w in ratios.items():
-        if w > 0 and not pools[name]:
-            raise DataError(
-                f"config.data.mix_ratio={gui:g}:{emb:g} asks for {name} samples but "
-                f"config.data.dataset_dirs={list(cfg.data.dataset_dirs)} has none"
-            )
-    try:
-        return DataMixer(pools, ratios, total=cfg.data.total_samples, stages=STAGES[cfg.data.stages],
-                         epochs=cfg.data.num_epochs, seed=cfg.seed)
-    except ValueError as e:
-        raise DataError(f"config.data: {e}") from None
 
 
 def build_graphdef(model_config: Any, dtype: Any, remat: bool) -> Any:
@@ -91,17 +71,20 @@ class _Run:
         self.cfg, self.workdir = cfg, workdir
         if not cfg.model_path or not os.path.isdir(cfg.model_path):
             raise FileNotFoundError(f"config.model_path: model directory not found: {cfg.model_path!r}")
-        self.encoder = PromptEncoder.from_pretrained(cfg.model_path, buckets=cfg.data.prompt_buckets)
-        pools, self.data_counts = load_pools(cfg, self.encoder)
-        self.mixer = make_mixer(cfg, pools)
+        encoder = load_encoder(cfg.model_path, buckets=cfg.data.prompt_buckets)
+        d = cfg.data
+        pools, self.data_counts = load_pools(d.dirs, encoder, max_prompt_length=d.max_prompt_length,
+                                             instruction_mode=d.instruction_mode)
+        self.mixer = make_mixer(pools, d.ratio, total=d.total_samples, stages=d.stages, epochs=d.num_epochs,
+                                seed=cfg.seed)
         per_rollout = cfg.rollout.prompts_per_rollout
         if len(self.mixer) < per_rollout:
             raise DataError(f"config.rollout.prompts_per_rollout={per_rollout} > the {len(self.mixer)} samples "
                             f"of the data schedule (config.data)")
-        self.total_steps = cfg.total_steps or (len(self.mixer) // per_rollout) * cfg.train.updates_per_rollout
+        self.total_steps = cfg.total_steps or (len(self.mixer) // per_rollout) * cfg.updates_per_rollout
 
-        model, self.model_config = load_pretrained(cfg.model_path, DTYPES[cfg.param_dtype])
-        compute = DTYPES[cfg.dtype]
+        model, self.model_config = load_pretrained(cfg.model_path, jnp.dtype(cfg.param_dtype))
+        compute = jnp.dtype(cfg.dtype)
         self.graphdef = build_graphdef(self.model_config, compute, cfg.train.remat)
         params = nnx.state(model)
         del model
@@ -124,13 +107,12 @@ class _Run:
         del params, state
         self.updater = Updater(self.graphdef, self.tx, cfg.objective, self.mask, compute_dtype=compute,
                                state_sharding=self.state_sharding)
-        # Rollouts are data-parallel like the update: each device decodes its share of the prompts.
+        # RolloutBatch are data-parallel like the update: each device decodes its share of the prompts.
         mesh = self.mesh
-        sampler = Sampler(self.graphdef, self.model_config, self.encoder.eos_token_ids, self.encoder.pad_token_id,
-                          batch_placement=lambda x, axis: shd.place_batch(mesh, x, axis),
-                          num_shards=shd.num_batch_shards(mesh))
-        self.engine = RolloutEngine(sampler, self.encoder, cfg)
-        self.sampler_dtype = DTYPES[cfg.rollout.sampler_dtype]
+        policy = Policy(self.graphdef, None, self.model_config, encoder,
+                        batch_placement=lambda x, axis: shd.place_batch(mesh, x, axis), num_shards=shards)
+        self.engine = RolloutEngine(policy, cfg)
+        self.sampler_dtype = jnp.dtype(cfg.sampler_dtype)
         self.ckpt = Checkpointer(workdir, cfg.checkpoint.keep)
         self.meta: dict[str, Any] = {"rollout_step": 0, "nonfinite_total": 0, "nonfinite_consecutive": 0,
                                      "metrics_lines": 0}
@@ -152,12 +134,12 @@ class _Run:
             out.append(next(self.mixer))
         return out
 
-    def score_all(self, params: Any, ro: Rollouts) -> np.ndarray:
+    def score_all(self, params: Any, ro: RolloutBatch) -> np.ndarray:
         """(B, G, T) log-probs of the rollouts under params, scored in micro-batches."""
-        b, g, t = ro.out.tokens.shape
+        b, g, t = ro.generations.tokens.shape
         out = np.zeros((b, g, t), np.float32)
         for idx in self.micro_indices(np.arange(b)):
-            lp = self.updater.score(params, self.put(make_score_inputs(ro, idx, self.model_config)))
+            lp = self.updater.score(params, self.put(micro_score_inputs(ro, idx, self.model_config)))
             out[idx] = np.asarray(lp).reshape(len(idx), g, t)
         return out
 
@@ -183,25 +165,25 @@ class _Run:
         if not (np.isfinite(ro.rewards[live]).all() and np.isfinite(ro.advantages[live]).all()):
             step = int(self.state.step)
             logging.warning("step %d (rollout %d): non-finite rewards or advantages; updates skipped", step, r)
-            self._count_nonfinite(step, skipped=cfg.train.updates_per_rollout)
-            metrics["nonfinite/skipped"] = float(cfg.train.updates_per_rollout)
+            self._count_nonfinite(step, skipped=cfg.updates_per_rollout)
+            metrics["nonfinite/skipped"] = float(cfg.updates_per_rollout)
             # The skipped updates still count as steps, so schedule, checkpoints and the loop advance.
-            self.state = self.state._replace(step=self.state.step + cfg.train.updates_per_rollout)
+            self.state = self.state._replace(step=self.state.step + cfg.updates_per_rollout)
             return self._finish_rollout(metrics, ro)
 
         t0 = time.perf_counter()
-        old = ro.out.logprobs if not cfg.recompute_old_logprobs else self.score_all(self.state.params, ro)
+        old = ro.generations.logprobs if not cfg.recompute_old_logprobs else self.score_all(self.state.params, ro)
         ref = self.score_all(self.ref_params, ro) if self.ref_params is not None else None
         metrics["time/logprobs_s"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
         per_update = cfg.train.prompts_per_update
         update_metrics: list[dict[str, float]] = []
-        for u in range(cfg.train.updates_per_rollout):
+        for u in range(cfg.updates_per_rollout):
             prompts = np.arange(u * per_update, (u + 1) * per_update)
             batches = [self.put(make_update_batch(ro, idx, old, ref, self.model_config))
                        for idx in self.micro_indices(prompts)]
-            mask = ro.out.mask[prompts]  # (P, G, T)
+            mask = ro.generations.mask[prompts]  # (P, G, T)
             norms = (max(float(mask.sum()), 1.0), max(float((mask.sum(-1) > 0).sum()), 1.0), float(mask.shape[-1]))
             step = int(self.state.step)
             lr = float(self.schedule(step))
@@ -222,8 +204,8 @@ class _Run:
                    "ratio_mean": "loss/ratio_mean", "grad_norm": "optim/grad_norm",
                    "learning_rate": "optim/learning_rate"}.get(k, f"loss/{k}" if "loss" in k else k)
             metrics[key] = float(np.mean(vals))
-        n_tok = float(ro.out.mask.sum())
-        metrics["perf/train_tokens_per_s"] = n_tok * cfg.train.updates_per_rollout / max(metrics["time/update_s"], 1e-9)
+        n_tok = float(ro.generations.mask.sum())
+        metrics["perf/train_tokens_per_s"] = n_tok * cfg.updates_per_rollout / max(metrics["time/update_s"], 1e-9)
         return self._finish_rollout(metrics, ro)
 
     def _count_nonfinite(self, step: int, skipped: int) -> None:
@@ -236,7 +218,7 @@ class _Run:
                 f"(config.train.max_consecutive_nonfinite={limit}); stopping"
             )
 
-    def _finish_rollout(self, metrics: dict[str, float], ro: Rollouts) -> dict[str, float]:
+    def _finish_rollout(self, metrics: dict[str, float], ro: RolloutBatch) -> dict[str, float]:
         self.meta["rollout_step"] += 1
         metrics["nonfinite/total"] = float(self.meta["nonfinite_total"])
         metrics["rollout_step"] = float(self.meta["rollout_step"])
@@ -244,15 +226,15 @@ class _Run:
         self._text(ro)
         return metrics
 
-    def _text(self, ro: Rollouts) -> None:
+    def _text(self, ro: RolloutBatch) -> None:
         lc = self.cfg.log
-        if not lc.text_every_steps or (self.meta["rollout_step"] - 1) % lc.text_every_steps:
+        if lc.text_every_steps is None or (self.meta["rollout_step"] - 1) % lc.text_every_steps:
             return
         for b in range(min(lc.num_text_samples, len(ro.samples))):
             s = ro.samples[b]
             lines = [f"**{s.source}/{s.episode_id} step {s.step_index}** ({s.task}) — {s.instruction}",
                      f"ground truth: `{s.action.to_json()}`"]
-            for g, text in enumerate(ro.texts[b]):
+            for g, text in enumerate(ro.generations.texts[b]):
                 lines.append(f"- R={ro.rewards[b, g]:.3f} A={ro.advantages[b, g]:+.3f} "
                              f"[{ro.parsed[b][g].status.name}] `{text!r}`")
             self.logger.text(int(self.state.step), f"samples/{b}", "\n".join(lines))
@@ -264,7 +246,7 @@ class _Run:
         self.ckpt.save(int(self.state.step), self.state, meta)
 
     def export(self) -> str:
-        model = nnx.merge(self.graphdef, cast(self.state.params, DTYPES[self.cfg.dtype]))
+        model = nnx.merge(self.graphdef, cast(self.state.params, jnp.dtype(self.cfg.dtype)))
         out = os.path.join(self.workdir, "export")
         return str(export_hf(model, self.model_config, out, source_dir=self.cfg.model_path))
 
@@ -288,40 +270,30 @@ def put_batch(tree: Any, mesh: Any) -> Any:
     return UpdateBatch(score(tree.score), split(tree.old_logp), split(tree.ref_logp), split(tree.advantages))
 
 
-def make_score_inputs(ro: Rollouts, idx: np.ndarray, model_config: Any) -> ScoreInputs:
+def micro_score_inputs(ro: RolloutBatch, idx: np.ndarray, model_config: Any) -> ScoreInputs:
     """The scorer inputs of prompts `idx` (sorted) of a rollout batch, with just their images."""
-    inp = ro.inputs
-    pv, grid = split_prompts(inp, idx)
-    return ScoreInputs(
-        prompt_ids=inp.input_ids[idx],
-        prompt_mask=inp.attention_mask[idx],
-        positions=inp.positions[:, idx],
-        start=(inp.n_valid + inp.rope_deltas)[idx].astype(np.int32),
-        pixel_values=pv,
-        vision=None if pv is None else vision_inputs(grid, model_config.vision),
-        tokens=ro.out.tokens[idx],
-        mask=ro.out.mask[idx],
-    )
+    gen = ro.generations
+    return score_inputs(gen.inputs, gen.tokens, gen.mask, index=idx, config=model_config)
 
 
-def make_update_batch(ro: Rollouts, idx: np.ndarray, old: np.ndarray, ref: np.ndarray | None,
+def make_update_batch(ro: RolloutBatch, idx: np.ndarray, old: np.ndarray, ref: np.ndarray | None,
                       model_config: Any) -> UpdateBatch:
     """The UpdateBatch of prompts `idx` of a rollout batch."""
-    g, t = ro.out.tokens.shape[1:]
+    g, t = ro.generations.tokens.shape[1:]
     n = len(idx) * g
     return UpdateBatch(
-        score=make_score_inputs(ro, idx, model_config),
+        score=micro_score_inputs(ro, idx, model_config),
         old_logp=np.asarray(old[idx], np.float32).reshape(n, t),
         ref_logp=None if ref is None else np.asarray(ref[idx], np.float32).reshape(n, t),
         advantages=np.asarray(ro.advantages[idx], np.float32).reshape(n),
     )
 
 
-def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> dict[str, Any]:
+def train_and_evaluate(config: ml_collections.ConfigDict | TrainConfig, workdir: str | os.PathLike) -> dict[str, Any]:
     """Runs (or resumes) GRPO training in `workdir` and returns the final metrics.
 
     Args:
-      config: a ConfigDict shaped like `train.config.default_config()`.
+      config: a ConfigDict shaped like `train.config.default_config()` (or a validated TrainConfig).
       workdir: run directory (config.json, metrics.jsonl, tensorboard/, checkpoints/, export/).
 
     Returns:
@@ -331,11 +303,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
       ValueError: a bad config field (named); FileNotFoundError: the model directory;
       DataError: the datasets; NonFiniteError: too many consecutive non-finite steps.
     """
-    cfg = validate(config)
+    cfg = config if isinstance(config, TrainConfig) else validate(config)
     workdir = os.path.abspath(os.fspath(workdir))
     os.makedirs(workdir, exist_ok=True)
     shd.maybe_initialize_distributed(cfg.mesh.distributed)
-    write_config(workdir, cfg.raw)
+    write_config(workdir, cfg.to_dict())
     run = _Run(cfg, workdir)
     last: dict[str, Any] = {"step": int(run.state.step)}
     every = cfg.checkpoint.every_steps
@@ -356,7 +328,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 bar.update(step - before)
                 bar.set_postfix(reward=f"{metrics.get('reward/total', float('nan')):.3f}",
                                 kl=f"{metrics.get('kl/ref', 0.0):.4f}")
-            if every and step // every > before // every and step < run.total_steps:
+            if every is not None and step // every > before // every and step < run.total_steps:
                 run.save()
         if run.ckpt.latest_step() != int(run.state.step):
             run.save()
@@ -365,7 +337,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             last["export_dir"] = run.export()
         # Traces per jitted function (one per shape bucket is the budget; more means a retrace).
         last["trace_counts"] = {**{f"update/{k}": v for k, v in run.updater.trace_counts.items()},
-                                **{f"sampler/{k}": v for k, v in run.engine.sampler.trace_counts.items()}}
+                                **{f"sampler/{k}": v for k, v in run.engine.policy.sampler.trace_counts.items()}}
     finally:
         if bar is not None:
             bar.close()

@@ -68,7 +68,7 @@ def make_mesh(config: MeshConfig, devices: list | None = None) -> Mesh:
     """A (data, fsdp) mesh over all (or the given) devices.
 
     Args:
-      config: mesh block; data = -1 takes every device left after fsdp.
+      config: mesh block; data = None takes every device left after fsdp.
       devices: defaults to jax.devices().
 
     Returns:
@@ -82,7 +82,7 @@ def make_mesh(config: MeshConfig, devices: list | None = None) -> Mesh:
     fsdp = config.fsdp
     if n % fsdp:
         raise ValueError(f"config.mesh.fsdp={fsdp} does not divide the {n} devices")
-    data = n // fsdp if config.data == -1 else config.data
+    data = n // fsdp if config.data is None else config.data
     if data * fsdp != n:
         raise ValueError(f"config.mesh.data × config.mesh.fsdp = {data}×{fsdp} ≠ {n} devices")
     return Mesh(np.asarray(devices).reshape(data, fsdp), (DATA, FSDP))

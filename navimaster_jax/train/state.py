@@ -9,7 +9,10 @@ Trainable subsets (config.optim.trainable) are labels computed from parameter pa
   language_only        everything under `visual/` is frozen (tower and merger);
   frozen_vision_tower  `visual/patch_embed` and `visual/blocks` are frozen, the merger trains.
 Frozen leaves get `optax.set_to_zero` (no Adam moments are allocated for them) and the update step keeps
-their old values by selection, so they stay bit-identical (x + 0.0 would flip a −0.0).
+their old values by selection, so they stay bit-identical (x + 0.0 would flip a −0.0). The whole optimizer
+is wrapped in `optax.apply_if_finite`: a step with a non-finite gradient becomes a zero update that
+leaves the Adam moments as they were, and `last_step_finite(opt_state)` reports it (the GRPO loop and SFT
+count, log and stop on it; the wrapper itself never gives up).
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from navimaster_jax.train.config import OptimConfig
@@ -105,7 +109,8 @@ def learning_rate_schedule(config: OptimConfig, total_steps: int) -> optax.Sched
 
 
 def make_optimizer(config: OptimConfig, mask: Any, total_steps: int) -> tuple[optax.GradientTransformation, Callable]:
-    """AdamW with global-norm clipping over the trainable leaves; frozen leaves get zero updates.
+    """AdamW with global-norm clipping over the trainable leaves, skipping non-finite steps; frozen leaves
+    get zero updates. The one optimizer builder (the GRPO trainer and SFT).
 
     Args:
       config: the optim block.
@@ -125,7 +130,13 @@ def make_optimizer(config: OptimConfig, mask: Any, total_steps: int) -> tuple[op
     train = optax.chain(*parts)
     labels = jax.tree.map(lambda m: "train" if m else "frozen", mask)
     tx = optax.multi_transform({"train": train, "frozen": optax.set_to_zero()}, labels)
-    return tx, schedule
+    # The loop decides when to stop (train.max_consecutive_nonfinite); the wrapper never gives up.
+    return optax.apply_if_finite(tx, max_consecutive_errors=np.iinfo(np.int32).max), schedule
+
+
+def last_step_finite(opt_state: Any) -> jax.Array:
+    """Whether the optimizer's last step was applied (its gradients were finite), a bool scalar."""
+    return opt_state.last_finite
 
 
 def create_state(params: Any, tx: optax.GradientTransformation, seed: int) -> TrainState:

@@ -10,9 +10,11 @@ micro-batch losses is the full-batch loss and the accumulated gradient is exact,
 Micro-batches are whole prompts (micro_batch_size / G each), so a prompt's images are encoded in the same
 micro-batch as its responses; a host loop, not a scan, because image grids may differ between them.
 
-Non-finite loss or gradients: `_apply` keeps the old params and optimizer state (selected under jit, so
-donation stays possible) and reports `finite = 0`; the caller counts and logs the skip. Frozen leaves
-(state.trainable_mask) are always returned unchanged.
+Non-finite loss or gradients: the optimizer is wrapped in `optax.apply_if_finite` (state.make_optimizer),
+which turns the step into a zero update and keeps its inner state; a non-finite loss poisons the
+gradients so it skips too. `_apply` reports `finite = 0` and the loop counts, logs and, after
+train.max_consecutive_nonfinite skips in a row, stops. Frozen leaves (state.trainable_mask) are always
+returned unchanged (selected, so even a −0.0 stays bit-identical).
 """
 
 from __future__ import annotations
@@ -26,9 +28,9 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
+from navimaster_jax.models.scoring import DEFAULT_CHUNK, ScoreInputs, response_logprobs
 from navimaster_jax.objective import ObjectiveConfig, grpo_loss
-from navimaster_jax.train.logprobs import ScoreInputs, response_logprobs
-from navimaster_jax.train.state import TrainState
+from navimaster_jax.train.state import TrainState, last_step_finite
 
 #: Loss metrics averaged over valid tokens across micro-batches.
 _TOKEN_METRICS = ("clip_fraction", "ratio_mean", "approx_kl", "kl_ref")
@@ -69,7 +71,7 @@ class Updater:
     """
 
     def __init__(self, graphdef: Any, tx: optax.GradientTransformation, objective: ObjectiveConfig, mask: Any,
-                 *, compute_dtype: Any = jnp.float32, chunk: int = 256, state_sharding: Any = None):
+                 *, compute_dtype: Any = jnp.float32, chunk: int = DEFAULT_CHUNK, state_sharding: Any = None):
         self.graphdef, self.tx, self.objective, self.mask, self.chunk = graphdef, tx, objective, mask, chunk
         self.compute_dtype = jnp.dtype(compute_dtype)
         self.trace_counts: collections.Counter[str] = collections.Counter()
@@ -110,18 +112,15 @@ class Updater:
         self.trace_counts["apply"] += 1
         grads, sums = acc["grads"], acc["sums"]
         grad_norm = optax.global_norm(grads)
-        finite = jnp.isfinite(sums["loss"]) & jnp.isfinite(grad_norm)
-        # Zero non-finite gradients before the optimizer so its arithmetic stays finite; the result is
-        # discarded by the selection below anyway.
-        safe = jax.tree.map(lambda g: jnp.where(finite, g, 0.0).astype(g.dtype), grads)
-        updates, opt_state = self.tx.update(safe, state.opt_state, state.params)
+        loss_ok = jnp.isfinite(sums["loss"])
+        grads = jax.tree.map(lambda g: jnp.where(loss_ok, g, jnp.nan).astype(g.dtype), grads)
+        updates, opt_state = self.tx.update(grads, state.opt_state, state.params)  # apply_if_finite inside
         new = optax.apply_updates(state.params, updates)
-        params = jax.tree.map(lambda n, o, m: jnp.where(finite, n, o) if m else o, new, state.params, self.mask)
-        opt_state = jax.tree.map(lambda n, o: jnp.where(finite, n, o), opt_state, state.opt_state)
+        params = jax.tree.map(lambda n, o, m: n if m else o, new, state.params, self.mask)
         tokens = jnp.maximum(sums["tokens"], 1.0)
         metrics = {k: sums[k] / tokens for k in _TOKEN_METRICS}
         metrics.update(loss=sums["loss"], pg_loss=sums["pg_loss"], kl_loss=sums["kl_loss"], grad_norm=grad_norm,
-                       finite=finite.astype(jnp.int32))
+                       finite=last_step_finite(opt_state).astype(jnp.int32))
         return TrainState(state.step + 1, params, opt_state, state.rng), metrics
 
     def _score_impl(self, params, score: ScoreInputs):

@@ -86,7 +86,7 @@ def memory_plan(config: TrainConfig, num_devices: int, model_config: ModelConfig
     """
     mc = model_config or from_hf_dict(QWEN2_5_VL_7B)
     fsdp = config.mesh.fsdp
-    data = num_devices // fsdp if config.mesh.data == -1 else config.mesh.data
+    data = num_devices // fsdp if config.mesh.data is None else config.mesh.data
     if data * fsdp != num_devices:
         raise ValueError(f"config.mesh data×fsdp = {data}×{fsdp} ≠ {num_devices} devices")
     params = _abstract_params(mc)

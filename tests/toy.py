@@ -1,27 +1,35 @@
-"""A toy pointing dataset for smoke runs and tests: plain images with one coloured square.
+"""A toy pointing dataset for tests: plain images with one coloured square, and a stand-in parser.
 
 Each trajectory is one step: "point to the <colour> square" with the ground-truth point at the square's
 centre — embodied affordance samples (moveto, short prompt, no history) and GUI samples (click, the GUI
 prompt with a one-step history) — written in the data/dataset.py format so the GRPO loop reads them
 exactly like collected data.
 
-`toy_parse_response` is a stand-in parser for plumbing runs (config.rollout.parser = "toy_hash"): an
+`toy_parse_response` is a stand-in parser for plumbing runs (config.rollout.parser = "toy_hash", registered
+when this module is imported): an
 untrained stand-in never writes `<think>…</think><answer>…</answer>`, so every reward would be 0 and every
 advantage 0. It maps any text deterministically (crc32) to a click or moveto at a point in [0, 96) × [0, 64)
 of the model frame, so rewards differ within a group and the update has a signal. Never use it for a real
 run.
+
+Run as a script, it registers the parser and then runs another script with the remaining arguments, so a
+test can start `python tests/toy.py experiments/grpo.py --config.rollout.parser=toy_hash …` in a subprocess.
 """
 
 from __future__ import annotations
 
 import os
+import runpy
+import sys
 import zlib
 
 import numpy as np
 
-from navimaster_jax.actions import Action, ActionType, Domain, ParsedResponse, ParseStatus
+from navimaster_jax.actions import Action, ActionType, Domain, ParsedResponse, ParseStatus, register_parser
 from navimaster_jax.data.dataset import INDEX_NAME, DatasetWriter
 from navimaster_jax.data.trajectory import Step, Trajectory
+
+TOY_PARSER = "toy_hash"
 
 COLOURS = {"red": (220, 30, 30), "green": (30, 180, 60), "blue": (40, 60, 220)}
 
@@ -90,3 +98,12 @@ def toy_parse_response(text: str) -> ParsedResponse:
     kind = ActionType.CLICK if h & 1 else ActionType.MOVETO
     point = (float((h >> 1) % 96), float((h >> 8) % 64))
     return ParsedResponse(ParseStatus.OK, Action(kind, point=point), "", "")
+
+
+register_parser(TOY_PARSER, toy_parse_response)
+
+
+if __name__ == "__main__":
+    script, *rest = sys.argv[1:]
+    sys.argv = [script, *rest]
+    runpy.run_path(script, run_name="__main__")

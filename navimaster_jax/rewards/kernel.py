@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navimaster_jax.actions import POINT_ACTIONS, ActionType, Domain, RewardInputs
+from navimaster_jax.actions.space import POINT_ACTIONS, ActionType, Domain
 
 #: Incremented each time a kernel body is traced; tests assert it stays put on repeated calls.
 TRACE_COUNTS: collections.Counter[str] = collections.Counter()
@@ -51,6 +51,42 @@ _ARGLESS_TYPES = (
     ActionType.LOOK_DOWN,
     ActionType.STOP,
 )
+
+
+class RewardInputs(NamedTuple):
+    """Fixed-shape arrays the reward kernel consumes: B prompts (ground truth) × G rollouts (predictions).
+
+    Everything is numpy on the host, built by `inputs.encode_batch` (defined here, as the kernel's input
+    contract, so the kernel needs no parser); padding slots have `valid=False` / `prompt_valid=False` and
+    score 0. Depth values are read on the host from the step's depth map at the predicted and true points (0
+    for GUI screenshots, whose depth map is all zero, and for points outside the image), so the kernel never
+    indexes a variable-size image.
+    """
+
+    # predictions, (B, G)
+    valid: np.ndarray  # bool: a real rollout (not padding)
+    format_ok: np.ndarray  # bool: ParseStatus.OK
+    pred_type: np.ndarray  # int32 ActionType, -1 when unparsed
+    pred_point: np.ndarray  # float32 (B, G, 2): point / start point, 0 when absent
+    pred_end: np.ndarray  # float32 (B, G, 2): scroll end point, 0 when absent
+    pred_has_point: np.ndarray  # bool
+    pred_has_end: np.ndarray  # bool
+    pred_direction: np.ndarray  # int32 Direction (given, or derived from start/end)
+    pred_text_match: np.ndarray  # bool: input_text token-F1 > 0.5 / open_app name match vs ground truth
+    pred_depth: np.ndarray  # float32: depth at pred_point (metres)
+    pred_end_depth: np.ndarray  # float32: depth at pred_end
+    # ground truth, (B,)
+    prompt_valid: np.ndarray  # bool
+    gt_type: np.ndarray  # int32 ActionType
+    gt_point: np.ndarray  # float32 (B, 2)
+    gt_end: np.ndarray  # float32 (B, 2)
+    gt_has_point: np.ndarray  # bool
+    gt_has_end: np.ndarray  # bool
+    gt_direction: np.ndarray  # int32 Direction
+    gt_depth: np.ndarray  # float32
+    gt_end_depth: np.ndarray  # float32
+    image_size: np.ndarray  # float32 (B, 2): (width, height) of the frame the coordinates live in
+    domain: np.ndarray  # int32 Domain
 
 
 class RewardParams(NamedTuple):
@@ -211,19 +247,8 @@ def _params_of(config: RewardConfig) -> RewardParams:
 # ---------------------------------------------------------------------------------------------------
 # The per-example reward.
 
-_PRED_FIELDS = (
-    "valid",
-    "format_ok",
-    "pred_type",
-    "pred_point",
-    "pred_end",
-    "pred_has_point",
-    "pred_has_end",
-    "pred_direction",
-    "pred_text_match",
-    "pred_depth",
-    "pred_end_depth",
-)
+# RewardInputs lists the (B, G) prediction fields first, then the (B,) ground truth from prompt_valid on.
+_PRED_FIELDS = RewardInputs._fields[: RewardInputs._fields.index("prompt_valid")]
 _GT_FIELDS = tuple(f for f in RewardInputs._fields if f not in _PRED_FIELDS)
 _PAIR_FIELDS = frozenset({"pred_point", "pred_end", "gt_point", "gt_end", "image_size"})
 _INT_FIELDS = frozenset({"pred_type", "pred_direction", "gt_type", "gt_direction", "domain"})
@@ -399,7 +424,7 @@ def compute_rewards(inputs: RewardInputs, config: RewardConfig) -> tuple[jax.Arr
     """Rewards of B prompts × G rollouts.
 
     Args:
-      inputs: RewardInputs (host numpy arrays, see actions.py).
+      inputs: RewardInputs (host numpy arrays, from `encode_batch`).
       config: RewardConfig; its variant picks the compiled kernel, its numbers are traced.
 
     Returns:

@@ -1,8 +1,8 @@
 """Ablation sweeps as code: definitions (`sweep_<name>(add)` in a config file), the resumable runner,
 and the report (tables and plots). Entry points: experiments/sweep.py, experiments/sweep_report.py."""
 
-from navimaster_jax.sweeps.report import aggregate, build_report, collect, flatten_results
-from navimaster_jax.sweeps.runner import (
+from navimaster_jax.workflows.sweeps.report import aggregate, build_report, collect, flatten_results
+from navimaster_jax.workflows.sweeps.runner import (
     RunSpec,
     SweepRunError,
     build_config,
@@ -11,7 +11,7 @@ from navimaster_jax.sweeps.runner import (
     run_one,
     run_sweep,
 )
-from navimaster_jax.sweeps.spec import (
+from navimaster_jax.workflows.sweeps.spec import (
     SweepError,
     Variant,
     apply_overrides,

@@ -98,7 +98,7 @@ def claims_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
     """The claims table (claims.md)."""
     lines = ["## The paper's claims on the stand-in", "",
              "Δ = winner − loser (the paper's direction), noise = √(s²/n + s²/n) over seeds; reproduced if Δ > 2·noise, "
-             "contradicted if Δ < −2·noise (navimaster_jax/sweeps/claims.py).", "",
+             "contradicted if Δ < −2·noise (navimaster_jax/workflows/sweeps/claims.py).", "",
              "| claim | metric | winner | loser | Δ | noise | verdict |", "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         if r["verdict"] == "missing":

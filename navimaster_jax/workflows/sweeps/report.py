@@ -27,7 +27,7 @@ import os
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from navimaster_jax.sweeps.runner import RESULTS
+from navimaster_jax.workflows.sweeps.runner import RESULTS
 
 HEADLINE_SUFFIXES = ("/SR", "/GR", "/SPL", "/SR_habitat", "heldout/mean_reward", "train/reward/total")
 _SKIP_KEYS = {"n", "alignment", "timing_s", "seconds", "skipped", "agent", "protocols", "suites", "counts"}
@@ -316,7 +316,7 @@ def build_report(root: str, out_dir: str | None = None, metrics: Sequence[str] |
         pngs = plot_sweep(out_dir, sweep, rows, variants, shown, table, overrides)
         md_all += [md] + [f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in pngs] + [""]
         summary["sweeps"][sweep] = {"variants": variants, "csv": csv_path, "md": md_path, "png": pngs}
-    from navimaster_jax.sweeps.claims import claims_markdown, evaluate_claims
+    from navimaster_jax.workflows.sweeps.claims import claims_markdown, evaluate_claims
 
     summary["claims"] = evaluate_claims(tables)
     claims_md = claims_markdown(summary["claims"])

@@ -7,15 +7,15 @@ Layout under ROOT::
                                                 tensorboard/, checkpoints/, export/)
     ROOT/<sweep>/<variant>/seed_<k>/eval/       the evaluator's results.json, results.md, predictions/
     ROOT/<sweep>/<variant>/seed_<k>/results.json  written LAST: the run is finished (the DONE marker)
-    ROOT/_prep/<fingerprint>/                   stand-in pipeline only: model, data, SFT warm start,
-                                                shared by every variant with the same data settings
+    ROOT/_prep/<fingerprint>/                   the workflow's shared preparation (stand-in: model, data,
+                                                SFT warm start), one per data setting
 
 A run whose results.json exists is skipped; an interrupted one is simply run again, and the trainer
 resumes from its checkpoints in the workdir. Seed k sets `config.seed = base seed + k`.
-Every variant's config is built and validated (train.config.validate) before the first run starts, so
-an unknown field or a bad value fails at once, naming the sweep and the variant.
-With `jobs > 1` runs go to that many subprocesses (sweeps/worker.py), each logging to its workdir's
-sweep.log; with `jobs = 1` they run in this process.
+Every variant's config is built and validated by its workflow (workflows/kinds.py: plain GRPO or the
+stand-in pipeline, chosen once per config) before the first run starts, so an unknown field or a bad value
+fails at once, naming the sweep and the variant. With `jobs > 1` runs go to that many subprocesses
+(sweeps/parallel.py), each logging to its workdir's sweep.log; with `jobs = 1` they run in this process.
 """
 
 from __future__ import annotations
@@ -31,16 +31,15 @@ from typing import Any
 
 import ml_collections
 
-from navimaster_jax.sweeps import spec as spec_mod
-from navimaster_jax.sweeps.spec import SweepError
+from navimaster_jax.workflows.kinds import prep_dir_for, workflow_for
+from navimaster_jax.workflows.sweeps import spec as spec_mod
+from navimaster_jax.workflows.sweeps.parallel import run_parallel
+from navimaster_jax.workflows.sweeps.runs import RESULTS, RunSpec, label, read_results, write_json
+from navimaster_jax.workflows.sweeps.spec import SweepError
 
-RESULTS = "results.json"
-# Fields the shared stand-in preparation (model, data, SFT) depends on; a variant that overrides one of
-# them gets its own preparation directory.
-PREP_FIELDS = ("seed", "pipeline", "sft", "data.max_prompt_length", "data.prompt_buckets", "data.instruction_mode",
-               "data.with_image")
-# ...and, when the SFT warm start follows the data schedule (config.sft.follow_mix_ratio), these too.
-SELECTION_FIELDS = ("data.mix_ratio", "data.total_samples")
+__all__ = ["HELDOUT_PROTOCOL", "RESULTS", "RunSpec", "SweepRunError", "build_config", "build_eval_config", "label",
+           "plan", "read_results", "refresh_heldout", "run_one", "run_sweep", "write_json"]
+
 # Last-row training metrics copied into results.json["train"].
 TRAIN_KEYS = ("step", "reward/total", "reward/total/gui", "reward/total/embodied", "reward/format", "reward/type",
               "reward/grounding", "parse/ok", "kl/ref", "loss/loss")
@@ -56,54 +55,19 @@ class SweepRunError(RuntimeError):
     """One or more runs of a sweep failed (each is named with its log)."""
 
 
-@dataclasses.dataclass(frozen=True)
-class RunSpec:
-    """Everything one run needs; JSON-serialisable so a subprocess can rebuild it."""
-
-    config: str  # "configs/x.py[:arg]"
-    sweep: str
-    variant: str
-    seed: int  # k of seed_<k>
-    overrides: Mapping[str, Any]
-    set_overrides: Mapping[str, Any]  # --set, applied to every variant before its own overrides
-    workdir: str
-    eval_config: str = ""  # "" = the config module's get_eval_config(arg); "none" = no evaluation
-    eval_set: Mapping[str, Any] = dataclasses.field(default_factory=dict)
-    prep: Mapping[str, str] | None = None  # stand-in pipeline: {"standin", "warm", "train", "heldout"}
-
-    @property
-    def where(self) -> str:
-        return f"sweep {self.sweep!r}, variant {self.variant!r}"
-
-
-def is_pipeline(config: ml_collections.ConfigDict) -> bool:
-    """Whether a config is the stand-in pipeline's (configs/standin.py), not a plain trainer config."""
-    return "pipeline" in config and bool(config.pipeline.get("enabled", False))
-
-
 def build_config(run: RunSpec) -> ml_collections.ConfigDict:
     """The run's config: base get_config(arg), --set, the variant's overrides, the seed; validated.
 
     Raises:
       SweepError: unknown field or invalid value (naming the sweep, variant and field).
     """
-    path, arg = spec_mod.split_config_arg(run.config)
-    module = spec_mod.load_module(path)
-    config = module.get_config(arg)
-    config = spec_mod.apply_overrides(config, run.set_overrides, where="--set")
+    config = base_config(run)
     config = spec_mod.apply_overrides(config, run.overrides, where=run.where)
     if "seed" not in config:
         raise SweepError(f"{run.config}: the config has no 'seed' field")
     config.seed = int(config.seed) + int(run.seed)
-    from navimaster_jax.train.config import validate
-
     try:
-        if is_pipeline(config):
-            from navimaster_jax.train.pipeline import grpo_config
-
-            validate(grpo_config(config, "", ""))
-        else:
-            validate(config)
+        workflow_for(config).validate(config)
     except ValueError as e:
         raise SweepError(f"{run.where}: {e}") from None
     return config
@@ -127,23 +91,13 @@ def build_eval_config(run: RunSpec) -> ml_collections.ConfigDict | None:
     return spec_mod.apply_overrides(config, run.eval_set, where="--eval_set")
 
 
-def prep_fingerprint(config: ml_collections.ConfigDict) -> str:
-    """A short hash of the fields the shared stand-in preparation depends on."""
-    flat = config.to_dict()
-    picked = {}
-    follow = bool(config.get("sft", {}).get("follow_mix_ratio", False))
-    for field in PREP_FIELDS + (SELECTION_FIELDS if follow else ()):
-        node: Any = flat
-        for part in field.split("."):
-            node = node.get(part) if isinstance(node, Mapping) else None
-        if field == "pipeline" and isinstance(node, Mapping):
-            node = {k: v for k, v in node.items() if k != "eval"}  # evaluation size: not preparation
-        picked[field] = node
-    if is_pipeline(config):
-        from navimaster_jax.train.pipeline import prep_seed
-
-        picked["seed"] = prep_seed(config)  # the seed the preparation actually uses
-    blob = json.dumps(spec_mod.jsonable(picked), sort_keys=True, default=str)
+def prep_fingerprint(config: ml_collections.ConfigDict) -> str | None:
+    """A short hash of what the workflow's shared preparation depends on (None: nothing to prepare)."""
+    wf = workflow_for(config)
+    key = wf.prep_key(wf.validate(config))
+    if key is None:
+        return None
+    blob = json.dumps(spec_mod.jsonable(key), sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
@@ -195,41 +149,24 @@ def _absolute(config: str) -> str:
     return os.path.abspath(path) + (f":{arg}" if arg else "")
 
 
-def read_results(workdir: str) -> dict[str, Any] | None:
-    """The run's results.json, or None when the run has not finished."""
-    path = os.path.join(workdir, RESULTS)
-    if not os.path.isfile(path):
-        return None
-    with open(path) as f:
-        return json.load(f)
-
-
-def write_json(path: str, obj: Any) -> None:
-    """Writes JSON atomically (temp file + rename)."""
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    with open(path + ".tmp", "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True, default=str)
-    os.replace(path + ".tmp", path)
+def _root(run: RunSpec) -> str:
+    return os.path.dirname(os.path.dirname(os.path.dirname(run.workdir)))
 
 
 def prepare_shared(run: RunSpec, log: Callable[[str], None] = print) -> RunSpec:
-    """Stand-in pipeline: model, datasets and SFT in ROOT/_prep/<fingerprint> (resumable).
+    """The workflow's shared preparation in ROOT/_prep/<fingerprint> (resumable; the stand-in: model, data, SFT).
 
     Returns:
-      The run with `prep` filled in (unchanged for a plain trainer config).
+      The run with `prep` filled in (unchanged when the workflow prepares nothing).
     """
     config = build_config(run)
-    if not is_pipeline(config):
+    fingerprint = prep_fingerprint(config)
+    if fingerprint is None:
         return run
-    from navimaster_jax.train.pipeline import prepare
-
+    wf = workflow_for(config)
     # ROOT/_prep/<fingerprint>: shared by every sweep under the root (the families share the base data).
-    prep_dir = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(run.workdir))), "_prep",
-                            prep_fingerprint(config))
-    out = prepare(config, prep_dir, log)
-    paths = out["paths"]
-    return dataclasses.replace(run, prep={"standin": out["standin"], "warm": out["warm"], "train": paths.train,
-                                          "heldout": paths.heldout, "dir": prep_dir})
+    prep = wf.prepare(wf.validate(config), prep_dir_for(_root(run), fingerprint), log)
+    return dataclasses.replace(run, prep=prep)
 
 
 def run_fingerprint(run: RunSpec, config: ml_collections.ConfigDict) -> str:
@@ -246,7 +183,7 @@ def find_twin(run: RunSpec, fingerprint: str) -> str | None:
     The sweeps share a baseline: θd = 200 px, θh = 1 m, λ = (0.1, 1, 1), dense, 5:5, mixed is the same run in
     nine families; it trains once and the others reuse its results.
     """
-    root = os.path.dirname(os.path.dirname(os.path.dirname(run.workdir)))
+    root = _root(run)
     if not os.path.isdir(root):
         return None
     for sweep in sorted(os.listdir(root)):
@@ -303,25 +240,15 @@ def base_config(run: RunSpec) -> ml_collections.ConfigDict:
 
 def heldout_eval(run: RunSpec, config: ml_collections.ConfigDict, export: str,
                  log: Callable[[str], None]) -> dict[str, Any]:
-    """The stand-in held-out evaluation of a run's export under the base config's reward (HELDOUT_PROTOCOL).
+    """The workflow's held-out evaluation of a run's export under the base config's reward (HELDOUT_PROTOCOL).
 
     Returns:
       {"heldout": metrics, "heldout_protocol": ..., "heldout_reward": the reward block used}.
     """
-    from navimaster_jax.train.pipeline import (
-        evaluate_model,
-        heldout_subset,
-        load_samples,
-        prep_seed,
-        reward_config,
-    )
-
-    samples = heldout_subset(load_samples(config, run.prep["standin"], run.prep["heldout"]),
-                             config.pipeline.eval.num_samples, prep_seed(config))
-    base = base_config(run)
-    reward = reward_config(base)
-    metrics = evaluate_model(config, export, samples, os.path.join(run.workdir, "eval", "heldout.json"), log,
-                             reward=reward)
+    wf, base = workflow_for(config), base_config(run)
+    base_cfg = wf.validate(base)
+    metrics = wf.heldout(wf.validate(config), base_cfg, run.prep, export, os.path.join(run.workdir, "eval",
+                                                                                         "heldout.json"), log)
     return {"heldout": metrics, "heldout_protocol": HELDOUT_PROTOCOL,
             "heldout_reward": spec_mod.jsonable(base.reward.to_dict())}
 
@@ -335,7 +262,7 @@ def refresh_heldout(run: RunSpec, log: Callable[[str], None] = print) -> bool:
     if done is None or done.get("heldout_protocol") == HELDOUT_PROTOCOL or "heldout" not in done:
         return False
     config = build_config(run)
-    if not is_pipeline(config):
+    if not workflow_for(config).has_heldout:
         return False
     twin = done.get("reused_from")
     twin_done = read_results(twin) if twin else None
@@ -372,13 +299,10 @@ def run_one(run: RunSpec, log: Callable[[str], None] = print) -> dict[str, Any]:
     if twin is not None:
         return _reuse(run, twin, fingerprint, log)
     t0 = time.time()
-    train_config = config
-    if is_pipeline(config):
-        if not run.prep:
-            run = prepare_shared(run, log)
-        from navimaster_jax.train.pipeline import grpo_config
-
-        train_config = grpo_config(config, run.prep["warm"], run.prep["train"])
+    wf = workflow_for(config)
+    if run.prep is None and prep_fingerprint(config) is not None:
+        run = prepare_shared(run, log)
+    train_config = wf.train_config(wf.validate(config), run.prep)
     log(f"[sweep] {run.variant}/seed_{run.seed}: training in {run.workdir}")
     last = train_and_evaluate(train_config, run.workdir)
     t_train = time.time() - t0
@@ -391,7 +315,7 @@ def run_one(run: RunSpec, log: Callable[[str], None] = print) -> dict[str, Any]:
     eval_config = build_eval_config(run)
     if eval_config is not None:
         results["eval"] = _evaluate(eval_config, export, os.path.join(run.workdir, "eval"), log)
-    if run.prep:
+    if wf.has_heldout:
         results.update(heldout_eval(run, config, export, log))
     results["seconds"] = {"train": round(t_train, 2), "eval": round(time.time() - t1, 2)}
     write_json(os.path.join(run.workdir, RESULTS), results)
@@ -470,14 +394,7 @@ def run_sweep(runs: Sequence[RunSpec], *, jobs: int = 1, compile_cache: str | No
                 log(f"[sweep] {label(r)}: FAILED\n{traceback.format_exc()}")
                 failed.append(f"{label(r)} (see the traceback above)")
     else:
-        from navimaster_jax.sweeps.worker import run_parallel
-
         failed = run_parallel(prepared, jobs, compile_cache=compile_cache, log=log)
     if failed:
         raise SweepRunError("runs failed: " + "; ".join(failed))
     return {"skipped": skipped, "ran": [label(r) for r in prepared]}
-
-
-def label(run: RunSpec) -> str:
-    """The run's name in logs and summaries: "variant/seed_k"."""
-    return f"{run.variant}/seed_{run.seed}"

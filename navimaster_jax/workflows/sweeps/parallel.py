@@ -1,4 +1,4 @@
-"""Parallel sweep runs: N subprocesses at a time, each `python -m navimaster_jax.sweeps.worker SPEC.json`.
+"""Parallel sweep runs: N subprocesses at a time, each `python -m navimaster_jax.workflows.sweeps.worker SPEC.json`.
 
 The parent writes each run's RunSpec to <workdir>/sweep_run.json and the child's stdout and stderr go to
 <workdir>/sweep.log. A run counts as done only when its process exits 0 AND its results.json exists.
@@ -9,7 +9,6 @@ the same shapes compile once.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import subprocess
 import sys
@@ -17,7 +16,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import IO
 
-from navimaster_jax.sweeps.runner import RunSpec, label, read_results, run_one, write_json
+from navimaster_jax.workflows.sweeps.runs import RunSpec, label, read_results, write_json
 
 
 def spawn(run: RunSpec, env: Mapping[str, str]) -> tuple[subprocess.Popen, IO[str]]:
@@ -26,7 +25,7 @@ def spawn(run: RunSpec, env: Mapping[str, str]) -> tuple[subprocess.Popen, IO[st
     spec_path = os.path.join(run.workdir, "sweep_run.json")
     write_json(spec_path, dataclasses.asdict(run))
     logf = open(os.path.join(run.workdir, "sweep.log"), "a")
-    proc = subprocess.Popen([sys.executable, "-m", "navimaster_jax.sweeps.worker", spec_path],
+    proc = subprocess.Popen([sys.executable, "-m", "navimaster_jax.workflows.sweeps.worker", spec_path],
                             stdout=logf, stderr=subprocess.STDOUT, env=dict(env))
     return proc, logf
 
@@ -65,21 +64,3 @@ def run_parallel(runs: Sequence[RunSpec], jobs: int, *, compile_cache: str | Non
             else:
                 log(f"[sweep] {label(r)}: done")
     return failed
-
-
-def main(argv: Sequence[str]) -> int:
-    """Subprocess entry: runs the RunSpec stored in argv[1]."""
-    if len(argv) != 2:
-        print("usage: python -m navimaster_jax.sweeps.worker SPEC.json", file=sys.stderr)
-        return 2
-    from navimaster_jax.runtime import setup_jax_process
-
-    setup_jax_process()  # a JAX-only process (navimaster_jax/runtime.py)
-    with open(argv[1]) as f:
-        run = RunSpec(**json.load(f))
-    run_one(run)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main(sys.argv))

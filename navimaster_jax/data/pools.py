@@ -1,0 +1,92 @@
+"""Training pools: every sample of some dataset directories, history-truncated, by domain; and the mixer.
+
+`load_pools` reads each directory (data/dataset.py format), turns trajectories into samples with their
+history (samples.py), truncates each history to `max_prompt_length` tokens by dropping the fewest oldest
+steps (appendix E; prompts are measured with the policy's encoder in the frame the model sees) and pools
+the samples by domain. `make_mixer` builds the DataMixer of a ratio / size / stage schedule over them.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections.abc import Sequence
+from typing import Any
+
+from navimaster_jax.actions import Domain
+from navimaster_jax.data import prompts
+from navimaster_jax.data.dataset import read_dataset
+from navimaster_jax.data.mixing import STAGES, DataMixer
+from navimaster_jax.data.samples import Sample, samples_from_trajectory, truncate_history
+
+POOL_NAMES = {Domain.GUI: "gui", Domain.EMBODIED: "embodied"}
+
+
+class DataError(ValueError):
+    """A dataset directory is missing, empty or yields no usable sample (the message names it)."""
+
+
+def load_pools(dataset_dirs: Sequence[str], encoder: Any, *, max_prompt_length: int,
+               instruction_mode: str | None = None) -> tuple[dict[str, list[Sample]], dict[str, int]]:
+    """All samples of the dataset directories, history-truncated, pooled by domain.
+
+    Args:
+      dataset_dirs: dataset roots (config.data.dataset_dirs).
+      encoder: the policy's PromptEncoder (count_tokens and its image processor measure prompts).
+      max_prompt_length: token budget of a prompt (config.data.max_prompt_length).
+      instruction_mode: samples_from_trajectory's mode; None = the dataset's default.
+
+    Returns:
+      ({"gui": [...], "embodied": [...]}, counts: trajectories, samples, rejected).
+
+    Raises:
+      DataError: no directory given, a directory missing, or no sample fits.
+    """
+    if not dataset_dirs:
+        raise DataError("config.data.dataset_dirs is empty: give one or more dataset directories")
+    pools: dict[str, list[Sample]] = {"gui": [], "embodied": []}
+    counts = {"trajectories": 0, "samples": 0, "rejected": 0}
+    for root in dataset_dirs:
+        if not os.path.isdir(root):
+            raise DataError(f"config.data.dataset_dirs: dataset directory not found: {root}")
+        for traj in read_dataset(root):
+            counts["trajectories"] += 1
+            for s in samples_from_trajectory(traj, instruction_mode=instruction_mode):
+                hw = (s.image.shape[0], s.image.shape[1])
+                scale = encoder.image_processor.coordinate_map(*hw).scale_xy
+                fitted = truncate_history(s, functools.partial(_count, encoder, hw), max_prompt_length,
+                                          build=functools.partial(prompts.build_messages, scale=scale))
+                if not isinstance(fitted, Sample):
+                    counts["rejected"] += 1
+                    continue
+                pools[POOL_NAMES[Domain(fitted.domain)]].append(fitted)
+                counts["samples"] += 1
+    if counts["samples"] == 0:
+        raise DataError(
+            f"config.data.dataset_dirs={list(dataset_dirs)}: no usable sample ({counts['trajectories']} "
+            f"trajectories, {counts['rejected']} prompts over data.max_prompt_length={max_prompt_length})"
+        )
+    return pools, counts
+
+
+def _count(encoder: Any, hw: tuple[int, int], messages: list[dict[str, Any]]) -> int:
+    return encoder.count_tokens(messages, [hw])
+
+
+def make_mixer(pools: dict[str, list], ratio: tuple[float, float], *, total: int | None, stages: str,
+               epochs: int, seed: int) -> DataMixer:
+    """The DataMixer of a run over `pools` (config.data's ratio, N, stage schedule and epochs).
+
+    Raises:
+      DataError: the ratio asks for a domain the pools lack, or the mixer refuses the settings.
+    """
+    gui, emb = ratio
+    weights = {"gui": gui, "embodied": emb}
+    for name, w in weights.items():
+        if w > 0 and not pools[name]:
+            raise DataError(f"config.data.mix_ratio={gui:g}:{emb:g} asks for {name} samples but "
+                            f"config.data.dataset_dirs has none")
+    try:
+        return DataMixer(pools, weights, total=total, stages=STAGES[stages], epochs=epochs, seed=seed)
+    except ValueError as e:
+        raise DataError(f"config.data: {e}") from None

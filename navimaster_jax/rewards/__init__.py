@@ -1,0 +1,46 @@
+"""NaviMaster's distance-aware reward: the jitted kernel and the host-side encoding that feeds it.
+
+* `kernel`: RewardConfig, RewardInputs (the kernel's fixed-shape input), `compute_rewards`,
+  `compute_rewards_multi_threshold`, `reward_metrics`, the variants and `TRACE_COUNTS`.
+* `inputs`: RewardTarget and `encode_batch` / `encode_responses`, parsed rollouts → RewardInputs.
+"""
+
+from navimaster_jax.rewards.inputs import RewardTarget, encode_batch, encode_responses
+from navimaster_jax.rewards.kernel import (
+    TRACE_COUNTS,
+    VARIANTS,
+    RewardConfig,
+    RewardInputs,
+    RewardParams,
+    Variant,
+    compute_rewards,
+    compute_rewards_multi_threshold,
+    reward_metrics,
+    reward_one,
+    shape_dense,
+    shape_relative,
+    shape_sparse,
+    shape_stepped,
+    split_inputs,
+)
+
+__all__ = [
+    "TRACE_COUNTS",
+    "VARIANTS",
+    "RewardConfig",
+    "RewardInputs",
+    "RewardParams",
+    "RewardTarget",
+    "Variant",
+    "compute_rewards",
+    "compute_rewards_multi_threshold",
+    "encode_batch",
+    "encode_responses",
+    "reward_metrics",
+    "reward_one",
+    "shape_dense",
+    "shape_relative",
+    "shape_sparse",
+    "shape_stepped",
+    "split_inputs",
+]

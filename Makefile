@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 BENCH_OUT ?= runs/bench
 
-.PHONY: venv run quick test lint bench eval-quick reproduce report clean
+.PHONY: venv run quick test test-fast lint bench eval-quick reproduce report clean
 
 $(STAMP): setup.py
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -14,23 +14,30 @@ $(STAMP): setup.py
 
 venv: $(STAMP)
 
-# The main job: stand-in model -> simulator data -> SFT warm start -> GRPO -> held-out before/after
-# (runs/standin/results.json). About 8-9 minutes on 2 CPU cores; `make quick` is a few-minute smoke run.
+# The main job: the stand-in workflow (workflows/standin.py): stand-in model -> simulator data -> SFT warm
+# start -> GRPO -> held-out before/after (runs/standin/results.json). About 8-9 minutes on 2 CPU cores;
+# `make quick` is a few-minute smoke run. GRPO alone on any trainer config is experiments/grpo.py.
 run: venv
-	$(BIN)/python experiments/grpo.py --config=configs/standin.py --workdir=runs/standin
+	$(BIN)/python experiments/standin.py --config=configs/standin.py --workdir=runs/standin
 
 quick: venv
-	$(BIN)/python experiments/grpo.py --config=configs/standin.py:quick --workdir=runs/standin_quick
+	$(BIN)/python experiments/standin.py --config=configs/standin.py:quick --workdir=runs/standin_quick
 
 # The evaluation runner with the oracle reference agent on every built-in suite (a smoke run).
 eval-quick: venv
 	$(BIN)/python experiments/evaluate.py --config=configs/eval_standin.py:quick --policy=oracle --out=runs/eval_quick
 
+# The whole suite (slow and end-to-end tests included); `make test-fast` skips the tests marked slow or e2e
+# (pytest.ini) and runs the rest on every core (pytest-xdist).
 test: venv
 	$(BIN)/python -m pytest -q tests
 
+test-fast: venv
+	$(BIN)/python -m pytest -q -n auto -m "not slow and not e2e" tests
+
 lint: venv
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 
 bench: venv
 	mkdir -p $(BENCH_OUT)

@@ -65,8 +65,8 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     p = c.pipeline
     p.preset = "tiny" if tiny else "standin"  # models/standin.py preset written into WORKDIR/standin
     p.standin_seed = 0  # weight seed of the stand-in
-    p.gui = {"scale": GUI_SCALE, "resolutions": [(1080, 2400)]}  # read by the gui_sim source
-    p.embodied = standin_embodied(*EMBODIED_WH, episodes_per_scene=3)  # read by the embodied_* sources
+    p.gui.update(scale=GUI_SCALE, resolutions=((1080, 2400),))  # read by the gui_sim source
+    p.embodied.update(standin_embodied(*EMBODIED_WH, episodes_per_scene=3))  # read by the embodied_* sources
     n = {"gui_sim": 40, "embodied_objectnav": 14, "embodied_waypoints": 6, "embodied_affordance": 24}
     if quick or tiny:
         n = {"gui_sim": 3, "embodied_objectnav": 1, "embodied_waypoints": 0, "embodied_affordance": 2}

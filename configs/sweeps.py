@@ -39,6 +39,10 @@ import os
 
 import ml_collections
 
+from navimaster_jax import schema
+from navimaster_jax.train.config import TrainConfig
+from navimaster_jax.workflows.config import StandinConfig
+
 REPORT_STEPS = 20  # GRPO steps per run of the "report" setting (4 prompts × G = 5 each)
 PAPER_THETA_D = 200.0  # the paper's default θd, pixels of ≥1280×720 frames
 ARGS = ("", "report", "quick", "tiny", "paper")
@@ -53,14 +57,19 @@ def _load(name: str):
     return module
 
 
-def _check(arg: str) -> None:
-    if arg not in ARGS:
-        raise ValueError(f"configs/sweeps.py: unknown arg {arg!r}; use one of {list(ARGS)}")
+def _split(arg: str) -> tuple[str, dict[str, str]]:
+    return schema.split_arg(arg, ARGS, "configs/sweeps.py")
 
 
 def get_config(arg: str = "") -> ml_collections.ConfigDict:
-    """The base run config of every variant (see the module docstring for the args)."""
-    _check(arg)
+    """The base run config of every variant: a preset (module docstring), then typed key=value pairs for
+    the base config (e.g. "quick,seed=3")."""
+    preset, pairs = _split(arg)
+    c = _base(preset)
+    return schema.apply_arg(c, pairs, StandinConfig if "pipeline" in c else TrainConfig, where="configs/sweeps.py")
+
+
+def _base(arg: str) -> ml_collections.ConfigDict:
     if arg in ("", "quick"):
         return _load("standin").get_config(arg)
     if arg == "report":
@@ -86,7 +95,7 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
 
 def get_eval_config(arg: str = "") -> ml_collections.ConfigDict | None:
     """The evaluator's config for each run's export (None: only the pipeline's held-out evaluation)."""
-    _check(arg)
+    arg, _ = _split(arg)
     if arg == "report":
         return None
     ev = _load("eval_standin")

@@ -18,7 +18,7 @@ from ml_collections import config_flags
 
 from navimaster_jax.data.dataset import DatasetError
 from navimaster_jax.data.pools import DataError
-from navimaster_jax.runtime import setup_jax_process
+from navimaster_jax.runtime import run_main, setup_jax_process
 from navimaster_jax.train.config import validate
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Config file (configs/*.py[:arg]).", lock_config=True)
@@ -58,4 +58,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    run_main(main)

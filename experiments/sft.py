@@ -15,7 +15,7 @@ import sys
 from absl import app, flags
 from ml_collections import config_flags
 
-from navimaster_jax.runtime import setup_jax_process
+from navimaster_jax.runtime import run_main, setup_jax_process
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/standin.py", "Pipeline config file.")
 _WORKDIR = flags.DEFINE_string("workdir", None, "Run directory.", required=True)
@@ -35,4 +35,4 @@ def main(argv: list[str]) -> None:
 
 
 if __name__ == "__main__":
-    app.run(main)
+    run_main(main)

@@ -16,7 +16,7 @@ from ml_collections import config_flags
 
 from navimaster_jax.data.dataset import DatasetError
 from navimaster_jax.data.pools import DataError
-from navimaster_jax.runtime import setup_jax_process
+from navimaster_jax.runtime import run_main, setup_jax_process
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/standin.py", "Workflow config file (configs/standin.py[:arg]).",
                                           lock_config=True)
@@ -37,4 +37,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    run_main(main)

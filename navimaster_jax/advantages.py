@@ -18,8 +18,6 @@ from __future__ import annotations
 import collections
 import dataclasses
 import functools
-import math
-import numbers
 from collections.abc import Callable
 
 import jax
@@ -27,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from navimaster_jax.actions import Domain
+from navimaster_jax.schema import is_finite_number
 
 #: Incremented each time a kernel body is traced.
 TRACE_COUNTS: collections.Counter[str] = collections.Counter()
@@ -54,7 +53,7 @@ class AdvantageConfig:
             )
         eps = self.eps
         if not (
-            isinstance(eps, numbers.Real) and not isinstance(eps, bool) and math.isfinite(eps) and eps >= 0
+            is_finite_number(eps) and eps >= 0
         ):
             raise ValueError(f"AdvantageConfig.eps must be finite and ≥ 0, got {eps!r}")
         if isinstance(self.std_ddof, bool) or self.std_ddof not in (0, 1):

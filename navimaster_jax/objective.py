@@ -13,12 +13,12 @@ the micro-batch losses: the sum equals the full-batch loss and its gradient exac
 from __future__ import annotations
 
 import dataclasses
-import math
-import numbers
 from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+
+from navimaster_jax.schema import is_finite_number
 
 
 def kl_k1(logp: jax.Array, ref: jax.Array) -> jax.Array:
@@ -68,10 +68,6 @@ AGGREGATIONS: dict[str, Callable[..., jax.Array]] = {
 }
 
 
-def _real(value: object) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
-
-
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class ObjectiveConfig:
     """The policy-loss block of the config.
@@ -95,19 +91,19 @@ class ObjectiveConfig:
     aggregation: str = "token-mean"
 
     def __post_init__(self):
-        if not (_real(self.clip_eps_low) and 0 < self.clip_eps_low < 1):
+        if not (is_finite_number(self.clip_eps_low) and 0 < self.clip_eps_low < 1):
             raise ValueError(f"ObjectiveConfig.clip_eps_low must be in (0, 1), got {self.clip_eps_low!r}")
-        if not (_real(self.clip_eps_high) and self.clip_eps_high > 0):
+        if not (is_finite_number(self.clip_eps_high) and self.clip_eps_high > 0):
             raise ValueError(
                 f"ObjectiveConfig.clip_eps_high must be finite and > 0, got {self.clip_eps_high!r}"
             )
-        if not (_real(self.beta) and self.beta >= 0):
+        if not (is_finite_number(self.beta) and self.beta >= 0):
             raise ValueError(f"ObjectiveConfig.beta must be finite and ≥ 0, got {self.beta!r}")
         if self.kl_estimator not in KL_ESTIMATORS:
             raise ValueError(
                 f"ObjectiveConfig.kl_estimator={self.kl_estimator!r} is unknown; known: {sorted(KL_ESTIMATORS)}"
             )
-        if self.kl_clamp is not None and not (_real(self.kl_clamp) and self.kl_clamp > 0):
+        if self.kl_clamp is not None and not (is_finite_number(self.kl_clamp) and self.kl_clamp > 0):
             raise ValueError(
                 f"ObjectiveConfig.kl_clamp must be None or finite and > 0, got {self.kl_clamp!r}"
             )

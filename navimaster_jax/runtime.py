@@ -20,7 +20,10 @@ and the process peak fell from 914 to 793 MB. A trim costs milliseconds; compila
 from __future__ import annotations
 
 import os
+import re
 import sys
+from collections.abc import Callable
+from typing import Any
 
 
 def block_torch() -> bool:
@@ -70,3 +73,54 @@ def setup_jax_process() -> None:
 def torch_blocked() -> bool:
     """Whether block_torch() is in effect."""
     return "torch" in sys.modules and sys.modules["torch"] is None
+
+
+def run_main(main: Callable[[list[str]], Any]) -> None:
+    """`absl.app.run(main)`, with a config error raised while the flags are parsed printed as one line.
+
+    ml_collections' config flags load the config file (its `get_config(arg)`: an unknown preset or
+    `key=value`) and apply `--config.a.b=v` overrides (an unknown field) while absl parses argv, before
+    `main` runs; those errors would otherwise end in a traceback. They become `error: …` and exit status 1;
+    errors from `main` itself propagate.
+    """
+    from absl import app, flags
+
+    def parse(argv: list[str]) -> list[str]:
+        try:
+            rest = flags.FLAGS(argv)
+            for name in flags.FLAGS:  # a config file that failed to load raises only when its value is used
+                value = flags.FLAGS[name].value
+                if type(value).__name__ == "_ErrorConfig":
+                    value.to_dict()
+        except flags.Error as e:
+            sys.exit(f"error: {_flag_error(str(e))}")
+        except (AttributeError, KeyError) as e:  # an override of a field the config does not have
+            sys.exit(f"error: {_unknown_field(str(e))}")
+        except (ValueError, TypeError, OSError) as e:
+            sys.exit(f"error: {_collapse(str(e))}")
+        return rest
+
+    app.run(main, flags_parser=parse)
+
+
+def _unknown_field(text: str) -> str:
+    """ml_collections' KeyError for `--config.a.b=v` with no field b, as one line naming the flag."""
+    m = re.search(r'Did you mean "([^"]+)" instead of "([^"]+)"', text)
+    key = m.group(2) if m else re.sub(r"[^A-Za-z0-9_]", " ", text).split()[0]
+    flag = next((a.split("=")[0] for a in sys.argv[1:] if f".{key}=" in a or f".{key}." in a.split("=")[0]),
+                f"--config…{key}")
+    return f"{flag}: unknown config field {key!r}" + (f"; did you mean {m.group(1)!r}?" if m else "")
+
+
+def _collapse(text: str) -> str:
+    return " ".join(text.replace("\\n", " ").replace("\\'", "'").split())
+
+
+def _flag_error(text: str) -> str:
+    """absl's message for a flag that failed to parse; a config file's own exception (ml_collections embeds
+    its traceback in the message) is reduced to its last line without the exception's class."""
+    if "Traceback (most recent call last)" not in text:
+        return _collapse(text)
+    last = [line for line in text.splitlines() if line.strip()][-1].strip()
+    head, sep, rest = last.partition(": ")
+    return rest if sep and head.replace(".", "").replace("_", "").isalnum() else last

@@ -24,6 +24,7 @@ import dataclasses
 import difflib
 import functools
 import math
+import numbers
 import re
 import types
 import typing
@@ -39,6 +40,7 @@ __all__ = [
     "block",
     "field_docs",
     "from_config",
+    "is_finite_number",
     "split_arg",
     "to_config_dict",
     "to_dict",
@@ -49,6 +51,11 @@ class ConfigError(ValueError):
     """A config key or value that the schema refuses; the message names the dotted field."""
 
 
+def is_finite_number(value: object) -> bool:
+    """A real number (not a bool) that is finite: the one check every config block's validation uses."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+
+
 def block(cls: type, **overrides: Any) -> Any:
     """A nested block field: the block's defaults, with `overrides` (e.g. block(ObjectiveConfig, kl_clamp=10.0))."""
     return dataclasses.field(default_factory=functools.partial(cls, **overrides))
@@ -56,8 +63,17 @@ def block(cls: type, **overrides: Any) -> Any:
 
 @functools.cache
 def field_docs(cls: type) -> dict[str, str]:
-    """Field name → its doc, read from the ``Attributes:`` section of the class docstring (Google style)."""
-    doc = cls.__doc__ or ""
+    """Field name → its doc, read from the ``Attributes:`` sections of the class's docstring and its bases'
+    (Google style; a subclass documents the fields it adds or redefines)."""
+    out: dict[str, str] = {}
+    for base in reversed(cls.__mro__[1:]):
+        if dataclasses.is_dataclass(base):
+            out.update(field_docs(base))
+    out.update(_own_docs(cls.__doc__ or ""))
+    return out
+
+
+def _own_docs(doc: str) -> dict[str, str]:
     out: dict[str, str] = {}
     lines = doc.splitlines()
     try:
@@ -86,6 +102,7 @@ def field_docs(cls: type) -> dict[str, str]:
     return out
 
 
+@functools.cache
 def _hints(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 
@@ -328,19 +345,24 @@ def parse_value(text: str, tp: Any, path: str) -> Any:
 
 
 def _field_type(cls: type, dotted: str, where: str) -> Any:
+    """The type of a dotted field (a key of a dict-typed field takes the dict's value type)."""
     node, path = cls, "config"
     parts = dotted.split(".")
     for i, part in enumerate(parts):
-        names = [f.name for f in dataclasses.fields(node)]
         path = f"{path}.{part}"
-        if part not in names:
-            raise unknown_key_error(path, part, names)
-        tp = _optional(_hints(node)[part])[1]
-        if i < len(parts) - 1:
-            if not _is_schema(tp):
-                raise ConfigError(f"{where}: {path} is not a block")
-            node = tp
-    return _hints(node)[parts[-1]]
+        if typing.get_origin(node) in (dict, Mapping, typing.Mapping):
+            tp = typing.get_args(node)[1] if typing.get_args(node) else Any
+        else:
+            names = [f.name for f in dataclasses.fields(node)]
+            if part not in names:
+                raise unknown_key_error(path, part, names)
+            tp = _optional(_hints(node)[part])[1]
+        if i == len(parts) - 1:
+            return tp if typing.get_origin(node) in (dict, Mapping, typing.Mapping) else _hints(node)[part]
+        if not (_is_schema(tp) or typing.get_origin(tp) in (dict, Mapping, typing.Mapping)):
+            raise ConfigError(f"{where}: {path} is not a block")
+        node = tp
+    raise AssertionError("unreachable")
 
 
 def apply_arg(config: ml_collections.ConfigDict, pairs: Mapping[str, str], schema: type, *,

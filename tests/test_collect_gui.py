@@ -3,16 +3,16 @@
 import json
 
 import pytest
+from ac_records import AC_ACTIONS, ac_episode
 
 from navimaster_jax.data import collect as col
 from navimaster_jax.data import dataset as ds
 from navimaster_jax.data import gui_sources
-from tests.test_loaders import AC_ACTIONS, _ac_episode
 
 
 def _config(tmp_path, **extra):
     ac = tmp_path / "ac.jsonl"
-    ac.write_text("".join(json.dumps(_ac_episode(eid, AC_ACTIONS[:n])) + "\n" for eid, n in ((11, 3), (12, 2))))
+    ac.write_text("".join(json.dumps(ac_episode(eid, AC_ACTIONS[:n])) + "\n" for eid, n in ((11, 3), (12, 2))))
     c = {
         "seed": 1,
         "sources": {"gui_sim": 2, "android_control": 2},
@@ -51,17 +51,27 @@ def test_gui_sources_with_thoughts_resume_and_table(tmp_path, capsys):
 
 
 def test_gui_source_config_errors(tmp_path):
-    with pytest.raises(ValueError, match=r"config.android_control.path is required"):
-        col.collect({"sources": {"android_control": 1}}, str(tmp_path / "a"), progress=False)
-    with pytest.raises(ValueError, match=r"config.gui: unknown key\(s\) \['zoom'\]"):
+    # Every refusal comes from validating the whole config, before any episode is collected.
+    with pytest.raises(ValueError, match=r"config\.android_control\.path is required for the android_"):
+        col.collect({"sources": {"gui_sim": 1, "android_control": 1}}, str(tmp_path / "a"), progress=False)
+    assert not (tmp_path / "a").exists()
+    with pytest.raises(ValueError, match=r"config\.gui\.zoom: unknown field \(config\.gui has: kinds, "):
         col.collect({"sources": {"gui_sim": 1}, "gui": {"zoom": 2}}, str(tmp_path / "b"), progress=False)
-    with pytest.raises(ValueError, match=r"thoughts\.generator must be template, openai or none"):
+    with pytest.raises(ValueError, match=r"config\.gui\.resolutions\[0\] must be \(width, height\)"):
+        col.collect({"sources": {"gui_sim": 1}, "gui": {"resolutions": ["1080x24"]}}, str(tmp_path / "b"))
+    with pytest.raises(ValueError, match=r"thoughts\.generator must be one of \['template', 'openai'\] or N"):
         col.collect(_config(tmp_path, thoughts={"generator": "gpt"}), str(tmp_path / "c"), progress=False)
-    with pytest.raises(ValueError, match=r"config\.thoughts\.openai"):
+    with pytest.raises(ValueError, match=r"config\.thoughts\.openai\.bogus: unknown field"):
         col.collect(
             _config(tmp_path, thoughts={"generator": "openai", "openai": {"bogus": 1}}), str(tmp_path / "d"),
             progress=False,
         )
+    with pytest.raises(ValueError, match=r"config\.thoughts\.openai\.base_url must be an http\(s\) URL"):
+        col.collect(_config(tmp_path, thoughts={"openai": {"base_url": "ftp://x"}}), str(tmp_path / "e"))
+    with pytest.raises(ValueError, match=r"config\.android_control\.mode must be one of \['high', 'low'\]"):
+        col.collect(_config(tmp_path, android_control={"path": "x", "mode": "mid"}), str(tmp_path / "f"))
+    assert not any((tmp_path / d).exists() for d in "bcdef")
+    assert gui_sources.make_thought_generator({"thoughts": {"generator": "none"}}) is None  # a flag's None
 
 
 def test_gui_sim_source_resumes_identically():
@@ -73,5 +83,7 @@ def test_gui_sim_source_resumes_identically():
     assert again.episode_id == first[1].episode_id and again.instruction == first[1].instruction
     assert [s.action for s in again.steps] == [s.action for s in first[1].steps]
     assert again.steps[0].image.shape == first[1].steps[0].image.shape == (480, 216, 3)
-    with pytest.raises(ValueError, match=r"config.gui: unknown key\(s\) \['scal'\]"):
+    with pytest.raises(ValueError, match=r"config\.gui\.scal: unknown field; did you mean 'scale'"):
         next(gui_sources.gui_sim_source({"gui": {"scal": 0.2}}, 0, 0))
+    named = next(gui_sources.gui_sim_source({"gui": {"scale": 0.2, "resolutions": ["1080x2400"]}}, 3, 1))
+    assert [s.action for s in named.steps] == [s.action for s in first[1].steps]  # a name is its (w, h)

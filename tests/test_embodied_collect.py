@@ -6,6 +6,7 @@ import pathlib
 import pytest
 
 from navimaster_jax.data import collect as col
+from navimaster_jax.data import collect_config
 from navimaster_jax.data import dataset as ds
 from navimaster_jax.envs.embodied.scene import SceneConfig, generate_scene
 
@@ -83,16 +84,23 @@ def test_registration_is_one_line(tmp_path):
 
 
 def test_bad_configs(tmp_path):
-    with pytest.raises(ValueError, match="unknown source 'nope'"):
+    with pytest.raises(ValueError, match=r"config\.sources\.nope: unknown field"):
         col.collect({"sources": {"nope": 1}}, str(tmp_path))
+    assert not (tmp_path / "trajectories.jsonl").exists()  # refused before any work
     bad = _tiny(1)
-    bad["embodied"]["camera"]["fov"] = 90
-    with pytest.raises(ValueError, match=r"config\.embodied\.camera: unknown key\(s\) \['fov'\]"):
+    bad["embodied"]["camera"]["hfov"] = 90
+    with pytest.raises(ValueError, match=r"config\.embodied\.camera\.hfov: unknown field; did you mean 'h"):
         col.embodied_settings(bad)
+    with pytest.raises(ValueError, match=r"config\.embodied\.camera\.hfov: unknown field"):
+        col.collect(bad, str(tmp_path / "b"), progress=False)
     bad = _tiny(1)
     bad["embodied"]["camera"]["width"] = 0
-    with pytest.raises(ValueError, match="width=0"):
+    with pytest.raises(ValueError, match=r"config\.embodied\.camera: .*width=0"):
         col.embodied_settings(bad)
+    bad = _tiny(1)
+    bad["embodied"]["episodes_per_scene"] = 0
+    with pytest.raises(ValueError, match=r"config\.embodied\.episodes_per_scene must be ≥ 1, got 0"):
+        col.collect(bad, str(tmp_path / "c"), progress=False)
     with pytest.raises(ValueError, match="no 'embodied' block"):
         col.embodied_settings({"sources": {}})
 
@@ -113,5 +121,6 @@ def test_quick_config_parses():
     }
     assert set(quick.sources) <= set(col.SOURCES)
     assert mod.get_config("").embodied.camera.width >= 1280  # θd = 200 px needs frames ≥ 1280×720
-    with pytest.raises(ValueError, match="unknown arg"):
-        mod.get_config("huge")
+    assert collect_config.validate(quick).embodied.camera.width == 320
+    with pytest.raises(ValueError, match="unknown config argument 'quik'; did you mean 'quick'"):
+        mod.get_config("quik")

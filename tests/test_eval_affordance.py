@@ -14,7 +14,7 @@ from navimaster_jax.actions import Action, ActionType
 from navimaster_jax.eval import affordance as aff
 from navimaster_jax.eval.agents import CentreAgent, OracleAgent, Response, format_response
 from navimaster_jax.eval.heldout import heldout_affordance_trajectories
-from navimaster_jax.eval.predictions import collect
+from navimaster_jax.eval.predictions import collect_responses
 
 W, H = 80, 60
 
@@ -93,7 +93,7 @@ def test_where2place_loader_and_scores(tmp_path):
     assert [r.record_id for r in recs] == ["10", "11"]
     assert recs[0].question == "Free space left of the cup."  # the dataset's format sentence is dropped
     assert recs[1].mask.name == "01.jpg" and recs[0].mask_mode == "soft"
-    m, scores = aff.affordance_metrics(recs, collect(aff.queries(recs), OracleAgent()))
+    m, scores = aff.affordance_metrics(recs, collect_responses(aff.queries(recs), OracleAgent()))
     assert m["SR"] > 99.0 and m["n"] == 2
     m, scores = aff.affordance_metrics(recs, {"10": moveto(5, 5), "11": moveto(5, 5)})
     assert scores["10"] > 0.95 and scores["11"] == 0.0
@@ -167,6 +167,6 @@ def test_sim_affordance_reference_agents():
     trajs = heldout_affordance_trajectories(3, emb)
     recs = [aff.AffordanceRecord(t.episode_id, "affordance_sim", t.instruction, t.steps[0].image,
                                  t.steps[0].target_mask.astype(np.float32), "binary") for t in trajs]
-    sr = {a.name: aff.affordance_metrics(recs, collect(aff.queries(recs), a))[0]["SR"]
+    sr = {a.name: aff.affordance_metrics(recs, collect_responses(aff.queries(recs), a))[0]["SR"]
           for a in (OracleAgent(), CentreAgent())}
     assert sr["oracle"] == 100.0 and sr["centre"] < 100.0

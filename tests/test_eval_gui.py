@@ -17,7 +17,7 @@ from navimaster_jax.eval import gui, gui_suites
 from navimaster_jax.eval.agents import CentreAgent, OracleAgent, RandomAgent, Response, format_response
 from navimaster_jax.eval.gui import GuiRecord, lenient_type_match, navimaster_f1, score_step, step_metrics
 from navimaster_jax.eval.heldout import EVAL_SEED_BASE, check_training_seed, eval_seed
-from navimaster_jax.eval.predictions import align, collect, load_predictions, save_predictions
+from navimaster_jax.eval.predictions import align, collect_responses, load_predictions, save_predictions
 
 A = ActionType
 SIZE = (1080, 2400)  # diagonal radius 0.14·√(1080² + 2400²) = 368.45 px; ellipse semi-axes 151.2 / 336 px
@@ -227,7 +227,7 @@ def test_reference_agents_step_metrics(sim_suite):
     _, (recs, queries) = sim_suite
     res = {}
     for agent in (OracleAgent(), CentreAgent(), RandomAgent(0)):
-        preds = collect(queries, agent, batch_size=4)
+        preds = collect_responses(queries, agent, batch_size=4)
         res[agent.name] = {p: step_metrics(recs, preds, p) for p in gui.PROTOCOLS}
     for p in gui.PROTOCOLS:
         assert res["oracle"][p]["SR"] == 100.0 and res["oracle"][p]["GR"] == 100.0
@@ -270,9 +270,9 @@ def test_android_control_suite_high_low(tmp_path):
         assert recs[1].image_size == (54, 120)
         task = prompts.task_text(queries[1].sample)
         assert task == ("Set an alarm You need to: Tap add" if mode == "low" else "Set an alarm")
-        preds = collect(queries, OracleAgent())
+        preds = collect_responses(queries, OracleAgent())
         assert step_metrics(recs, preds, "navimaster")["SR"] == 100.0
-        assert step_metrics(recs, collect(queries, CentreAgent()), "os_atlas")["SR"] == 0.0
+        assert step_metrics(recs, collect_responses(queries, CentreAgent()), "os_atlas")["SR"] == 0.0
 
 
 def test_gui_odyssey_suite_scroll_convention(tmp_path):
@@ -295,4 +295,4 @@ def test_gui_odyssey_suite_scroll_convention(tmp_path):
     for proto in gui.PROTOCOLS:
         assert step_metrics(recs[1:], {recs[1].record_id: content}, proto)["SR"] == 100.0
         assert step_metrics(recs[1:], {recs[1].record_id: finger}, proto)["SR"] == 0.0
-        assert step_metrics(recs, collect(queries, OracleAgent()), proto)["SR"] == 100.0
+        assert step_metrics(recs, collect_responses(queries, OracleAgent()), proto)["SR"] == 100.0

@@ -114,14 +114,32 @@ def test_random_agent_scores_less(tmp_path):
 
 
 def test_config_errors(tmp_path):
-    c = _config(tmp_path, "gui_sim,atari")
-    with pytest.raises(ValueError, match=r"unknown suite\(s\) \['atari'\]"):
-        evaluate(c, RandomAgent(), str(tmp_path / "o"), progress=False)
+    # Refused while validating the whole config, before any suite runs (nothing is written).
+    cases = [
+        ("suites", "gui_sim,atari", r"config\.suites names an unknown suite 'atari' \(choose from gui_sim, "),
+        ("suites", "gui_sim,objnav", r"config\.suites names an unknown suite 'objnav'; did you mean 'obj"),
+        ("protocols", "navimaster,gui_r1", r"config\.protocols names an unknown protocol 'gui_r1'"),
+        ("affordance.limit", 0, r"config\.affordance\.limit must be None \(all\) or ≥ 1, got 0"),
+        ("android_control.path", "", r"config\.android_control\.path must be a path, or None"),
+        ("policy.dtype", "fp8", r"config\.policy\.dtype must be one of \['float32', 'bfloat16'\]"),
+        ("embodied.camera.width", "wide", r"config\.embodied\.camera\.width must be an integer, got 'wide'"),
+    ]
+    for field, value, message in cases:
+        c = _config(tmp_path, "gui_sim").to_dict()
+        *parents, leaf = field.split(".")
+        node = c
+        for p in parents:
+            node = node[p]
+        node[leaf] = value
+        with pytest.raises(ValueError, match=message):
+            evaluate(c, RandomAgent(), str(tmp_path / "o"), progress=False)
     c = _config(tmp_path, "gui_sim")
-    c.protocols = "navimaster,gui_r1"
-    with pytest.raises(ValueError, match="gui_r1"):
+    with c.unlocked():
+        c.objectnav.max_step = 3
+    with pytest.raises(ValueError, match=r"config\.objectnav\.max_step: unknown field; did you mean 'max_st"):
         evaluate(c, RandomAgent(), str(tmp_path / "o"), progress=False)
-    with pytest.raises(ValueError, match="unknown arg"):
+    assert not (tmp_path / "o").exists()
+    with pytest.raises(ValueError, match="unknown config argument 'huge'"):
         eval_standin.get_config("huge")
     c = _config(tmp_path, "android_control_high")
     c.android_control.path = str(tmp_path / "missing.json")
@@ -167,3 +185,10 @@ def test_cli_quick_oracle(tmp_path):
     bad = subprocess.run([sys.executable, "experiments/evaluate.py", "--policy=/no/such/dir", f"--out={tmp_path}"],
                          capture_output=True, text=True, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"))
     assert bad.returncode != 0 and "/no/such/dir" in bad.stderr
+    typo = subprocess.run([*cmd[:4], f"--out={tmp_path / 'typo'}", "--config.suites=gui_sm"],
+                          capture_output=True, text=True, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    assert not (tmp_path / "typo").exists()  # refused before any work
+    assert typo.returncode != 0 and typo.stderr.strip().splitlines()[-1] == (
+        "error: config.suites names an unknown suite 'gui_sm'; did you mean 'gui_sim'? (choose from "
+        "gui_sim, gui_sim_loop, android_control_high, android_control_low, gui_odyssey, affordance_sim, "
+        "where2place, robospatial, refspatial, roborefit, objectnav)")

@@ -20,7 +20,7 @@ from navimaster_jax.envs.gui import (
     replay,
     sample_task,
 )
-from navimaster_jax.envs.gui.apps.calculator import evaluate
+from navimaster_jax.envs.gui.apps.calculator import evaluate_expression
 
 RES = ((1080, 2400), (720, 1280), (1080, 1920))
 SCALE = 0.25
@@ -363,8 +363,8 @@ def test_task_round_trips_through_dict(trajectories):
 def test_calculator_matches_python_arithmetic(nums, ops):
     expr = str(nums[0]) + "".join(f"{o}{n}" for o, n in zip(ops, nums[1:]))
     want = eval(expr.replace("x", "*"))  # trusted: digits and + - * only
-    assert evaluate(expr) == str(want)
-    assert evaluate(expr + "+") == "Error" and evaluate("") == "Error"
+    assert evaluate_expression(expr) == str(want)
+    assert evaluate_expression(expr + "+") == "Error" and evaluate_expression("") == "Error"
 
 
 def test_confirm_dialog_is_modal_and_back_cancels_it():

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import base64
-import io
 import json
 
 import numpy as np
 import pytest
+from ac_records import AC_ACTIONS, H, W, ac_episode
 from PIL import Image
 
 from navimaster_jax.actions import ActionType, Direction, Domain
@@ -20,8 +19,6 @@ from navimaster_jax.data.loaders import (
 )
 from navimaster_jax.data.loaders import android_control as ac
 from navimaster_jax.data.loaders import gui_odyssey as go
-
-W, H = 200, 400  # screenshot size of the fixtures (a phone aspect)
 
 
 def _png(path, w=W, h=H, value=0):
@@ -169,43 +166,10 @@ def test_content_direction_rule():
         content_direction_from_finger((3, 3), (3, 3))
 
 
-def _b64png(value, w=W, h=H):
-    buf = io.BytesIO()
-    Image.fromarray(np.full((h, w, 3), value, np.uint8)).save(buf, format="PNG")
-    return base64.b64encode(buf.getvalue()).decode()
-
-
-def _ac_episode(eid, actions, shots=None):
-    n = len(actions) + 1
-    return {
-        "episode_id": eid,
-        "goal": f"goal {eid}",
-        "screenshots": shots if shots is not None else [_b64png(i) for i in range(n)],
-        "screenshot_widths": [W] * n,
-        "screenshot_heights": [H] * n,
-        "actions": [json.dumps(a) if i % 2 == 0 else a for i, a in enumerate(actions)],  # strings and objects
-        "step_instructions": [f"instr {i}" for i in range(len(actions))],
-        "accessibility_trees": ["ignored"] * n,
-    }
-
-
-AC_ACTIONS = [
-    {"action_type": "open_app", "app_name": "Clock"},
-    {"action_type": "click", "x": 54, "y": 221},
-    {"action_type": "scroll", "direction": "down"},
-    {"action_type": "input_text", "text": "Gym"},
-    {"action_type": "long_press", "x": 1, "y": 2},
-    {"action_type": "wait"},
-    {"action_type": "navigate_back"},
-    {"action_type": "navigate_home"},
-    {"action_type": "type", "text": "hi", "x": 5, "y": 6},
-]
-
-
 def test_android_control_conversion(tmp_path):
     f = tmp_path / "ac.jsonl"
     f.write_text(
-        json.dumps(_ac_episode(4242, AC_ACTIONS)) + "\n\n" + json.dumps(_ac_episode(7, AC_ACTIONS[:1])) + "\n"
+        json.dumps(ac_episode(4242, AC_ACTIONS)) + "\n\n" + json.dumps(ac_episode(7, AC_ACTIONS[:1])) + "\n"
     )
     stats = LoadStats()
     trajs = list(load_android_control(f, mode="low", stats=stats))
@@ -235,9 +199,9 @@ def test_android_control_paths_splits_and_missing(tmp_path):
     d = tmp_path / "export"
     for i in range(3):
         _png(d / "shots" / f"9_{i}.png", value=i)
-    ep = _ac_episode(9, AC_ACTIONS[:2], shots=[f"shots/9_{i}.png" for i in range(3)])
+    ep = ac_episode(9, AC_ACTIONS[:2], shots=[f"shots/9_{i}.png" for i in range(3)])
     (d / "a.json").write_text(
-        json.dumps([ep, _ac_episode(10, AC_ACTIONS[:1], shots=["shots/missing.png", "x.png"])])
+        json.dumps([ep, ac_episode(10, AC_ACTIONS[:1], shots=["shots/missing.png", "x.png"])])
     )
     (tmp_path / "splits.json").write_text(json.dumps({"train": [9], "test": [10]}))
     train = ac.split_episode_ids(tmp_path / "splits.json", "train")
@@ -266,7 +230,7 @@ def test_android_control_paths_splits_and_missing(tmp_path):
     ],
 )
 def test_android_control_bad_records(tmp_path, mutate, match):
-    ep = _ac_episode("e1", AC_ACTIONS[1:2])
+    ep = ac_episode("e1", AC_ACTIONS[1:2])
     mutate(ep)
     f = tmp_path / "ep.json"
     f.write_text(json.dumps(ep))

@@ -16,7 +16,7 @@ from flax import nnx
 from safetensors.numpy import load_file, save_file
 
 from navimaster_jax.models import keymap
-from navimaster_jax.models.config import ConfigError, from_hf_dict, to_hf_dict
+from navimaster_jax.models.config import ModelConfigError, from_hf_dict, to_hf_dict
 from navimaster_jax.models.loading import WeightLoadError, export_hf, load_pretrained
 from navimaster_jax.models.positions import get_rope_index
 
@@ -138,7 +138,7 @@ def test_hub_7b_config_and_3b_tied_and_qwen2_vl():
         "patch_size": 14, "spatial_merge_size": 2, "spatial_patch_size": 14, "temporal_patch_size": 2})
     v2 = from_hf_dict(q2).vision
     assert (v2.width, v2.mlp_dim, v2.out_dim, v2.window_size, v2.hidden_act) == (1280, 5120, 3584, None, "quick_gelu")
-    with pytest.raises(ConfigError, match="use_sliding_window"):
+    with pytest.raises(ModelConfigError, match="use_sliding_window"):
         from_hf_dict(dict(HUB_7B, use_sliding_window=True))
     assert from_hf_dict(dict(HUB_7B, num_key_value_heads=None)).text.num_kv_heads == 28
 
@@ -245,7 +245,7 @@ def test_missing_paths(tmp_path):
 def test_bad_config(saved, tmp_path):
     _, _, nested, tensors = saved
     (tmp_path / "config.json").write_text("{not json")
-    with pytest.raises(ConfigError, match=r"config.json: not valid JSON"):
+    with pytest.raises(ModelConfigError, match=r"config.json: not valid JSON"):
         load_pretrained(tmp_path)
     cases = [
         ({"text_config": {k: v for k, v in nested["text_config"].items() if k != "hidden_size"}},
@@ -260,7 +260,7 @@ def test_bad_config(saved, tmp_path):
     ]
     for over, msg in cases:
         write_dir(tmp_path, dict(nested, **over), tensors)
-        with pytest.raises(ConfigError, match=msg):
+        with pytest.raises(ModelConfigError, match=msg):
             load_pretrained(tmp_path)
 
 

@@ -9,13 +9,19 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
+from oracles import full_logprobs, separate_inputs, separate_logprobs
 
 from navimaster_jax.models.policy import Policy
 from navimaster_jax.models.sampling import prepare_prompts
-from navimaster_jax.models.scoring import Scorer, chunked_logprobs, packed_mask, response_logprobs, score_inputs
+from navimaster_jax.models.scoring import (
+    Scorer,
+    chunked_logprobs,
+    packed_mask,
+    response_logprobs,
+    score_inputs,
+)
 from navimaster_jax.models.standin import write_standin
 from navimaster_jax.train.state import path_str
-from oracles import full_logprobs, separate_inputs, separate_logprobs
 
 G, T = 3, 10
 

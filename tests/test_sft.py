@@ -1,4 +1,4 @@
-"""SFT warm start: targets in the model frame, the teacher-forced layout, log-probs vs a full forward, learning."""
+"""SFT warm start: targets in the model frame, the batch layout, the loss against the one-row oracle, learning."""
 
 import dataclasses
 
@@ -7,15 +7,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
+from oracles import separate_inputs, separate_logprobs
 
+from navimaster_jax import schema, sft
 from navimaster_jax.actions import Action, ActionType, Direction, Domain, parse_response
+from navimaster_jax.data.prompts import policy_prompt
 from navimaster_jax.data.samples import Sample
 from navimaster_jax.models import standin
 from navimaster_jax.models.loading import load_pretrained
 from navimaster_jax.models.positions import get_rope_index
 from navimaster_jax.models.processor import CoordinateMap
 from navimaster_jax.models.tokenizer import PromptEncoder
-from navimaster_jax.train import sft
 
 
 @pytest.fixture(scope="module")
@@ -34,22 +36,22 @@ def _sample(i: int, point=(20.0, 30.0)) -> Sample:
                   source="test", episode_id=f"e{i}", step_index=0, thought=f"The spot {i} is free")
 
 
-def test_model_frame_action_hand_computed():
+def test_target_text_in_the_model_frame_hand_computed():
     cmap = CoordinateMap((480, 216), (476, 224))  # (H, W) original → model
-    a = sft.model_frame_action(Action(ActionType.CLICK, point=(108, 354)), cmap)
-    assert a.point == (112.0, round(354 * 476 / 480))  # 108·224/216 = 112; 354·476/480 = 351.05 → 351
-    s = sft.model_frame_action(Action(ActionType.SCROLL, point=(108, 354), end_point=(108, 170)), cmap)
-    assert s.end_point == (112.0, round(170 * 476 / 480)) and s.direction is Direction.DOWN
-    d = sft.model_frame_action(Action(ActionType.SCROLL, direction=Direction.LEFT), cmap)
-    assert d.direction is Direction.LEFT and d.point is None
-    t = sft.model_frame_action(Action(ActionType.INPUT_TEXT, text="hi"), cmap)
-    assert t == Action(ActionType.INPUT_TEXT, text="hi")
+    s = dataclasses.replace(_sample(0), action=Action(ActionType.CLICK, point=(108, 354)))
+    # 108·224/216 = 112; 354·476/480 = 351.05 → 351
+    assert sft.target_text(s, cmap) == '<think>The spot 0 is free</think><answer>[{"action": "click", "point": [112, 351]}]</answer>'
+    scroll = dataclasses.replace(s, action=Action(ActionType.SCROLL, point=(108, 354), end_point=(108, 170)))
+    a = parse_response(sft.target_text(scroll, cmap)).action
+    assert a.end_point == (112.0, round(170 * 476 / 480)) and a.direction is Direction.DOWN
+    bare = dataclasses.replace(s, action=Action(ActionType.SCROLL, direction=Direction.LEFT))
+    assert parse_response(sft.target_text(bare, cmap)).action == Action(ActionType.SCROLL, direction=Direction.LEFT)
 
 
 def test_target_text_parses_back(tiny):
     _, _, _, enc = tiny
     s = _sample(0)
-    _, cmap = sft.sample_messages(s, enc)
+    _, cmap = policy_prompt(s, enc.image_processor)
     text = sft.target_text(s, cmap)
     assert text.startswith("<think>The spot 0 is free</think><answer>[")
     parsed = parse_response(text)
@@ -63,47 +65,43 @@ def test_target_too_long_names_sample(tiny):
         sft.encode_examples(enc, [_sample(0)], max_target_length=4)
 
 
-def test_teacher_forced_layout_matches_decode_positions(tiny):
+def test_batch_layout_matches_decode_positions(tiny):
+    """A batch is P prompts × G = 1 target, right-padded to T; target token s sits at n_valid + s + rope_delta
+    (the sampler's rule)."""
     _, _, cfg, enc = tiny
     ex = sft.encode_examples(enc, [_sample(0), dataclasses.replace(_sample(1), instruction="Go.")], 48)
-    b = sft.teacher_forced_batch(enc, cfg, [e.prompt for e in ex], [e.target for e in ex], response_length=48)
-    L = b.input_ids.shape[1] - 48
-    assert b.input_ids.shape == (2, L + 48) and b.positions.shape == (3, 2, L + 48)
+    b = sft.make_batch(enc, cfg, ex, [0, 1], 48)
+    assert b.tokens.shape == (2, 1, 48) and b.mask.shape == (2, 1, 48)
     for i, e in enumerate(ex):
         n = len(e.target)
-        np.testing.assert_array_equal(b.responses[i, :n], e.target)
-        assert b.response_mask[i].sum() == n and b.attention_mask[i, L:].sum() == n
-    # Prompt positions alone, then response token s at n_valid + s + rope_delta (the sampler's rule).
-    pb = enc.batch([e.prompt for e in ex], L)
+        np.testing.assert_array_equal(b.tokens[i, 0, :n], e.target)
+        assert b.mask[i, 0].sum() == n and (b.tokens[i, 0, n:] == enc.pad_token_id).all()
+    pb = enc.batch([e.prompt for e in ex])
     pos, delta = get_rope_index(pb.input_ids, image_token_id=cfg.image_token_id, image_grid_thw=pb.grid_thw,
                                 attention_mask=pb.attention_mask, spatial_merge_size=cfg.vision.merge_size)
-    np.testing.assert_array_equal(b.positions[:, :, :L], pos)
-    for i, e in enumerate(ex):
-        n, start = len(e.target), pb.attention_mask[i].sum() + delta[i]
-        for axis in range(3):
-            np.testing.assert_array_equal(b.positions[axis, i, L:L + n], start + np.arange(n))
+    np.testing.assert_array_equal(b.positions, pos)
+    np.testing.assert_array_equal(b.start, pb.attention_mask.sum(1) + np.asarray(delta).reshape(-1))
 
 
-def test_response_logprobs_equal_full_forward(tiny):
+@pytest.mark.parametrize("prompt_gradient", [True, False])
+def test_loss_equals_the_one_row_oracle(tiny, prompt_gradient):
+    """The SFT loss = −token-mean log π of the targets after a plain causal forward of [prompt | target]."""
     _, model, cfg, enc = tiny
     ex = sft.encode_examples(enc, [_sample(0), _sample(1)], 48)
-    b = sft.teacher_forced_batch(enc, cfg, [e.prompt for e in ex], [e.target for e in ex], response_length=48)
+    b = sft.make_batch(enc, cfg, ex, [0, 1], 48)
     graphdef, state = nnx.split(model)
+    rows = [int(np.prod(e.prompt.grid_thw, axis=1).sum()) // cfg.vision.merge_size**2 for e in ex]  # image rows
+
+    ref_inputs = separate_inputs(b, rows)
 
     @jax.jit
-    def both(state, b):
+    def both(state, b, ref_inputs):
         m = nnx.merge(graphdef, state)
-        logits, _ = m(b[0], b[2], b[1], m.visual(b[3], b[4]))  # (B, L+T, V): the unchunked reference
-        return sft.response_logprobs(m, b), logits
+        return sft.sft_loss(m, b, prompt_gradient=prompt_gradient)[0], separate_logprobs(m, ref_inputs)
 
-    got, logits = (np.asarray(x) for x in both(state, tuple(b)))
-    frozen = jax.jit(lambda st, b: sft.response_logprobs(nnx.merge(graphdef, st), b, prompt_gradient=False))
-    np.testing.assert_allclose(np.asarray(frozen(state, tuple(b))), got, atol=2e-5)
-    L = b.input_ids.shape[1] - 48
-    logp = jax.nn.log_softmax(np.asarray(logits, np.float32)[:, L - 1:-1], -1)
-    ref = np.take_along_axis(np.asarray(logp), b.responses[..., None], -1)[..., 0] * b.response_mask
-    np.testing.assert_allclose(got, ref, atol=2e-5)
-    assert got[b.response_mask == 0].tolist() == [0.0] * int((b.response_mask == 0).sum())
+    loss, ref = both(state, b, ref_inputs)
+    mask = b.mask.reshape(2, 48)
+    np.testing.assert_allclose(float(loss), -float((np.asarray(ref) * mask).sum() / mask.sum()), rtol=1e-5)
 
 
 def test_sft_lowers_loss_and_raises_target_logprob(tiny):
@@ -137,7 +135,7 @@ def test_train_sft_exports_loadable_model(tiny, tmp_path):
     lines = []
     trained, hist = sft.train_sft(model, cfg, enc, [_sample(0), _sample(1), _sample(2)], c,
                                   out_dir=tmp_path, source_dir=path, log=lines.append)
-    assert len(hist) == 2 and len(lines) == 2
+    assert len(hist) == 2 and [h["step"] for h in hist] == [0, 1]
     assert (tmp_path / "metrics.jsonl").read_text().count("\n") == 2
     reloaded, _ = load_pretrained(tmp_path / "model")
     w = trained.language_model.embed_tokens[...]
@@ -159,18 +157,26 @@ def test_schedule_groups_one_shape_per_batch(tiny):
 
 
 @pytest.mark.parametrize("field,value,match", [
-    ("steps", 0, "config.sft.steps"), ("batch_size", 1.5, "config.sft.batch_size"),
-    ("learning_rate", -1.0, "config.sft.learning_rate"), ("max_grad_norm", 0.0, "max_grad_norm"),
+    ("steps", 0, r"config\.sft\.steps must be ≥ 1"), ("batch_size", 1.5, r"config\.sft\.batch_size must be an integer"),
+    ("learning_rate", -1.0, r"config\.sft\.learning_rate must be > 0"),
+    ("max_grad_norm", 0.0, r"config\.sft\.max_grad_norm must be > 0"),
+    ("stepz", 3, r"config\.sft\.stepz: unknown field; did you mean 'steps'\?"),
 ])
 def test_bad_config_named(field, value, match):
     with pytest.raises(ValueError, match=match):
-        sft.SFTConfig(**{field: value})
+        schema.from_config(sft.SFTConfig, {field: value}, path="config.sft")
+    assert schema.from_config(sft.SFTConfig, {"steps": 3}, path="config.sft").steps == 3
 
 
-def test_unknown_config_key_named():
-    with pytest.raises(ValueError, match=r"config.sft: unknown key\(s\) \['stepz'\]"):
-        sft.SFTConfig.from_config({"enabled": True, "stepz": 3})
-    assert sft.SFTConfig.from_config({"enabled": True, "steps": 3}).steps == 3
+def test_optimizer_is_the_trainers_cosine_schedule():
+    """SFT trains with train/state.make_optimizer: warm-up, then cosine from the peak to 10 % of it."""
+    c = sft.SFTConfig(steps=20, learning_rate=1e-3, warmup_steps=5)
+    o = sft.optim_config(c)
+    assert (o.schedule, o.warmup_steps, o.end_learning_rate) == ("cosine", 5, pytest.approx(1e-4))
+    from navimaster_jax.train.state import learning_rate_schedule
+
+    sched = learning_rate_schedule(o, c.steps)
+    assert float(sched(0)) == 0.0 and float(sched(5)) == pytest.approx(1e-3) and float(sched(20)) == pytest.approx(1e-4)
 
 
 def test_empty_training_set(tiny):

@@ -1,4 +1,5 @@
-"""Stand-in model directories: determinism, the transformers layout, loading through both stacks, tokenizer."""
+"""Stand-in model directories: determinism, the transformers layout, loading through both stacks, tokenizer,
+the make_standin CLI and the workflow's stand-in stage."""
 
 import dataclasses
 import hashlib
@@ -14,8 +15,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from safetensors.numpy import load_file
 
-from navimaster_jax.models import standin
+from navimaster_jax.models import loading, standin
 from navimaster_jax.models.tokenizer import QWEN2_VL_CHAT_TEMPLATE, SPECIAL_TOKENS
+from navimaster_jax.workflows import config as workflow_config
+from navimaster_jax.workflows import standin as workflow
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -36,7 +39,8 @@ def tiny_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def hf_model(tiny_dir):
-    torch = pytest.importorskip("torch")
+    import torch
+
     torch.set_num_threads(2)
     from transformers import Qwen2_5_VLForConditionalGeneration
 
@@ -130,6 +134,10 @@ def test_bad_presets_fail_clearly():
         standin.hf_config(bad)
     with pytest.raises(ValueError, match="vocab_size"):
         standin.build_bpe_tokenizer(100)
+    # The workflow's config offers exactly these presets and names them when given another.
+    assert set(workflow_config.PRESETS) == set(standin.PRESETS)
+    with pytest.raises(ValueError, match=r"preset must be one of \['standin', 'tiny'\], got 'huge'"):
+        workflow_config.PipelineConfig(preset="huge")
 
 
 def test_tokenizer_loads_in_transformers_and_matches(tiny_dir, hf_tokenizer):
@@ -185,7 +193,6 @@ def test_image_processor_files_load_in_transformers(tiny_dir):
 
 
 def test_loads_through_load_pretrained(tiny_dir):
-    loading = pytest.importorskip("navimaster_jax.models.loading")
     _, config = loading.load_pretrained(tiny_dir)
     p = standin.get_preset("tiny")
     assert config.text.vocab_size == p.vocab_size and config.text.hidden_size == p.hidden_size
@@ -208,3 +215,20 @@ def test_make_standin_cli_is_byte_identical_across_processes(tiny_dir, tmp_path)
         [sys.executable, script, "--preset=huge", f"--out={tmp_path}"], env=env, capture_output=True
     )
     assert bad.returncode != 0 and b"preset" in bad.stderr
+
+
+def test_workflow_stage_writes_the_same_standin_once(tiny_dir, tmp_path, monkeypatch):
+    # Stage 1 of the stand-in workflow: the directory write_standin writes (same bytes), via a temporary
+    # directory renamed into place, and a complete one is reused without writing.
+    paths = workflow.Paths(str(tmp_path))
+    out = workflow.ensure_standin(paths, "tiny", 0, log=lambda s: None)
+    assert out == str(tmp_path / "standin") and sorted(os.listdir(tmp_path)) == ["standin"]
+    assert sorted(os.listdir(out)) == sorted(os.listdir(tiny_dir))
+    for name in os.listdir(tiny_dir):
+        assert _digest(os.path.join(out, name)) == _digest(os.path.join(tiny_dir, name)), name
+
+    def no_write(*a, **k):
+        raise AssertionError("a complete stand-in must be reused")
+
+    monkeypatch.setattr(standin, "write_standin", no_write)
+    assert workflow.ensure_standin(paths, "tiny", 0, log=lambda s: None) == out

@@ -15,8 +15,12 @@ import sys
 
 import ml_collections
 import pytest
+from toy import TOY_PARSER, write_toy_dataset
 
 from navimaster_jax.models.standin import write_standin
+from navimaster_jax.train.config import TrainConfig
+from navimaster_jax.train.logger import read_metrics
+from navimaster_jax.workflows.kinds import GRPO, STANDIN, workflow_for
 from navimaster_jax.workflows.sweeps import (
     SweepError,
     SweepRunError,
@@ -32,14 +36,16 @@ from navimaster_jax.workflows.sweeps import (
 )
 from navimaster_jax.workflows.sweeps import report as report_mod
 from navimaster_jax.workflows.sweeps import runner as runner_mod
+from navimaster_jax.workflows.sweeps.runs import read_results, write_json
 from navimaster_jax.workflows.sweeps.spec import split_config_arg
-from navimaster_jax.train.logger import read_metrics
-from navimaster_jax.train.toy import write_toy_dataset
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SWEEPS = os.path.join(ROOT, "configs", "sweeps.py")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 EVAL_SET = {"suites": "affordance_sim"}
+# In-process runs use the toy parser (tests/toy.py, registered by the import above) so that rewards vary
+# within a group; subprocess runs do not have it and keep the real "answer" parser.
+TOY_SET = {"rollout.parser": TOY_PARSER}
 
 
 @pytest.fixture(scope="module")
@@ -51,10 +57,16 @@ def assets(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def tiny_sweep(assets, cache_dir, tmp_path_factory):
+def toy_set(assets):
+    """The --set of the in-process tiny sweeps: the assets and the toy parser."""
+    return {**assets, **TOY_SET}
+
+
+@pytest.fixture(scope="module")
+def tiny_sweep(toy_set, cache_dir, tmp_path_factory):
     root = str(tmp_path_factory.mktemp("sweep_root"))
     # One eval suite (one image shape to compile) keeps the module inside its time budget.
-    runs = plan(f"{SWEEPS}:tiny", "smoke", root, set_overrides=assets, eval_set=EVAL_SET)
+    runs = plan(f"{SWEEPS}:tiny", "smoke", root, set_overrides=toy_set, eval_set=EVAL_SET)
     out = run_sweep(runs, jobs=1)
     return root, runs, out
 
@@ -72,7 +84,7 @@ def test_sweep_definitions_expand_to_paper_values_scaled():
     sparse = {v.name: dict(v.overrides) for v in expand(module, "reward_mode", "")}["sparse"]
     assert sparse == {"reward.variant": "sparse", "reward.sparse_radius": 7.0}
     assert [dict(v.overrides) for v in expand(module, "theta_h")] == [
-        {"reward.theta_h": -1.0}, {"reward.theta_h": 0.1}, {"reward.theta_h": 1.0}, {"reward.theta_h": 10.0}]
+        {"reward.theta_h": None}, {"reward.theta_h": 0.1}, {"reward.theta_h": 1.0}, {"reward.theta_h": 10.0}]
     assert [v.overrides["data.mix_ratio"] for v in expand(module, "data_ratio")] == ["0:10", "1:9", "3:7", "5:5"]
     assert [v.overrides["reward.lambdas"] for v in expand(module, "reward_components")] == [
         (0.1, 1.0, 1.0), (0.0, 1.0, 1.0), (0.1, 0.0, 1.0)]
@@ -152,7 +164,8 @@ def test_unknown_field_fails_before_any_run(tmp_path, monkeypatch):
     root = tmp_path / "root"
     with pytest.raises(SweepError, match=r"sweep 'bad', variant 'typo': unknown config field 'reward.theta_dd'"):
         plan(str(path), "bad", str(root))
-    with pytest.raises(SweepError, match=r"variant 'zero_h': config.reward: .*theta_h"):
+    with pytest.raises(SweepError, match=r"variant 'zero_h': config\.reward\.theta_h must be None \(gate off\) "
+                                         r"or a finite number > 0, got 0\.0"):
         plan(str(path), "badvalue", str(root))
     assert not called and not root.exists()
     # The CLI: one line naming the field, non-zero exit, nothing created.
@@ -187,7 +200,7 @@ def test_plot_axis_of_sweeps():
     assert report_mod.axis_of(ratio, list(ratio)) == ("data.mix_ratio", [0.0, 0.1, 0.3, 0.5])
     theta = {"a": {"reward.theta_d": 35.0}, "b": {"reward.theta_d": 70.0}}
     assert report_mod.axis_of(theta, ["a", "b"]) == ("reward.theta_d", [35.0, 70.0])
-    gate = {"off": {"reward.theta_h": -1.0}, "on": {"reward.theta_h": 1.0}}
+    gate = {"off": {"reward.theta_h": None}, "on": {"reward.theta_h": 1.0}}
     assert report_mod.axis_of(gate, ["off", "on"]) is None  # "off" is no point on a metre axis
     modes = {"dense": {"reward.variant": "dense"}, "sparse": {"reward.variant": "sparse"}}
     assert report_mod.axis_of(modes, ["dense", "sparse"]) is None
@@ -203,6 +216,7 @@ def test_tiny_sweep_end_to_end(tiny_sweep):
         assert run.workdir == os.path.join(root, "smoke", run.variant, "seed_0")
         cfg = json.load(open(os.path.join(run.workdir, "config.json")))
         assert cfg["reward"]["theta_d"] == theta and cfg["model_path"] == runs[0].set_overrides["model_path"]
+        assert cfg["rollout"]["parser"] == TOY_PARSER
         res = json.load(open(os.path.join(run.workdir, "results.json")))
         assert res["overrides"] == {"reward.theta_d": theta} and res["variant"] == run.variant
         assert [r["step"] for r in read_metrics(run.workdir)] == [1, 2] and res["train"]["step"] == 2
@@ -211,9 +225,10 @@ def test_tiny_sweep_end_to_end(tiny_sweep):
         assert os.path.isfile(os.path.join(run.workdir, "export", "config.json"))
     meta = json.load(open(os.path.join(root, "smoke", "sweep.json")))
     assert [v["name"] for v in meta["variants"]] == ["theta_d_100", "theta_d_200"]
+    assert not os.path.exists(os.path.join(root, "_prep"))  # a plain GRPO config prepares nothing
 
 
-def test_rerun_skips_finished_and_resumes_unfinished(tiny_sweep, assets, monkeypatch):
+def test_rerun_skips_finished_and_resumes_unfinished(tiny_sweep, toy_set, monkeypatch):
     root, runs, _ = tiny_sweep
     calls = []
     real = runner_mod.run_one
@@ -223,7 +238,7 @@ def test_rerun_skips_finished_and_resumes_unfinished(tiny_sweep, assets, monkeyp
         return real(run, log)
 
     monkeypatch.setattr(runner_mod, "run_one", counting)
-    again = plan(f"{SWEEPS}:tiny", "smoke", root, set_overrides=assets, eval_set=EVAL_SET)
+    again = plan(f"{SWEEPS}:tiny", "smoke", root, set_overrides=toy_set, eval_set=EVAL_SET)
     assert run_sweep(again, jobs=1) == {"skipped": ["theta_d_100/seed_0", "theta_d_200/seed_0"], "ran": []}
     assert calls == []
     # An unfinished run (no results.json: killed during eval) runs again; the trainer resumes from its
@@ -243,7 +258,7 @@ def test_rerun_skips_finished_and_resumes_unfinished(tiny_sweep, assets, monkeyp
     with open(os.path.join(target, "results.json"), "w") as f:
         json.dump(res, f)
     with pytest.raises(SweepError, match="holds a finished run with overrides"):
-        plan(f"{SWEEPS}:tiny", "smoke", root, set_overrides=assets)
+        plan(f"{SWEEPS}:tiny", "smoke", root, set_overrides=toy_set)
     res["overrides"] = {"reward.theta_d": 200.0}
     with open(os.path.join(target, "results.json"), "w") as f:
         json.dump(res, f)
@@ -275,7 +290,8 @@ def test_report_lists_both_variants(tiny_sweep, tmp_path):
 
 def test_parallel_jobs_report_failed_runs_with_their_logs(assets, tmp_path):
     # Two subprocess runs whose model directory does not exist: both are started, both fail, and the
-    # error names each run and its log (which holds the trainer's message).
+    # error names each run and its log (which holds the trainer's message). The default "answer" parser:
+    # the workers are fresh processes without the toy parser.
     bad = dict(assets, model_path=str(tmp_path / "no_model"))
     runs = plan(f"{SWEEPS}:tiny", "smoke", str(tmp_path / "root"), set_overrides=bad, eval_config="none")
     with pytest.raises(SweepRunError) as err:
@@ -296,10 +312,22 @@ def test_standin_preparation_is_shared_only_between_equal_data_settings(tmp_path
     assert runner_mod.prep_fingerprint(runner_mod.build_config(other)) != fps[("theta_d_100", 0)]
     evals = plan(SWEEPS, "theta_d", str(tmp_path), set_overrides={"pipeline.eval.num_samples": 3})[0]
     assert runner_mod.prep_fingerprint(runner_mod.build_config(evals)) == fps[("theta_d_100", 0)]
-    assert runner_mod.is_pipeline(runner_mod.build_config(runs[0]))
+    # The workflow is chosen once per config: a `pipeline` block makes it the stand-in's; a plain trainer
+    # config (configs/tiny.py) has nothing to prepare.
+    config = runner_mod.build_config(runs[0])
+    assert workflow_for(config) is STANDIN
+    cfg = STANDIN.validate(config)
+    trainer = STANDIN.train_config(cfg, {"warm": "/prep/sft/model", "train": "/prep/data/train"})
+    assert type(trainer) is TrainConfig and trainer.model_path == "/prep/sft/model"
+    assert trainer.data.dataset_dirs == "/prep/data/train" and trainer.reward == cfg.reward
+    with pytest.raises(ValueError, match="needs its preparation"):
+        STANDIN.train_config(cfg, None)
+    tiny = runner_mod.build_config(plan(f"{SWEEPS}:tiny", "smoke", str(tmp_path))[0])
+    assert workflow_for(tiny) is GRPO and runner_mod.prep_fingerprint(tiny) is None
+    assert GRPO.train_config(GRPO.validate(tiny), None) == GRPO.validate(tiny) and not GRPO.has_heldout
 
 
-def test_a_run_with_the_config_of_a_finished_one_reuses_it(tiny_sweep, assets, tmp_path, monkeypatch):
+def test_a_run_with_the_config_of_a_finished_one_reuses_it(tiny_sweep, toy_set, tmp_path, monkeypatch):
     """The shared baseline trains once: another sweep's variant with the same full config (and eval config)
     copies the finished run's results and metrics instead of training again."""
     root, runs, _ = tiny_sweep
@@ -316,7 +344,7 @@ def test_a_run_with_the_config_of_a_finished_one_reuses_it(tiny_sweep, assets, t
         raise AssertionError("a twin of a finished run must not train")
 
     monkeypatch.setattr("navimaster_jax.train.loop.train_and_evaluate", no_training)
-    again = plan(f"{cfg}:tiny", "again", root, set_overrides=assets, eval_set=EVAL_SET)
+    again = plan(f"{cfg}:tiny", "again", root, set_overrides=toy_set, eval_set=EVAL_SET)
     assert run_sweep(again, jobs=1)["ran"] == ["same_as_200/seed_0"]
     res = json.load(open(os.path.join(again[0].workdir, "results.json")))
     twin = json.load(open(os.path.join(runs[1].workdir, "results.json")))
@@ -324,7 +352,7 @@ def test_a_run_with_the_config_of_a_finished_one_reuses_it(tiny_sweep, assets, t
     assert res["fingerprint"] == twin["fingerprint"] and res["train"] == twin["train"]
     assert read_metrics(again[0].workdir) == read_metrics(runs[1].workdir)
     # A different value is a different run: it is not matched to the finished one.
-    other = plan(f"{cfg}:tiny", "again", root, set_overrides={**assets, "reward.lambdas": (0.1, 1.0, 2.0)},
+    other = plan(f"{cfg}:tiny", "again", root, set_overrides={**toy_set, "reward.lambdas": (0.1, 1.0, 2.0)},
                  eval_set=EVAL_SET)[0]
     assert runner_mod.find_twin(other, runner_mod.run_fingerprint(other, runner_mod.build_config(other))) is None
 
@@ -349,13 +377,13 @@ def test_heldout_is_judged_by_the_base_reward_and_refreshed(tmp_path):
     assert runner_mod.build_config(runs[0]).reward.theta_d == 35.0
     assert runner_mod.base_config(runs[0]).reward.theta_d == 70.0
     twin_dir = str(tmp_path / "elsewhere" / "theta_d_200" / "seed_0")
-    runner_mod.write_json(os.path.join(twin_dir, "results.json"), {
+    write_json(os.path.join(twin_dir, "results.json"), {
         "heldout": {"mean_reward": 0.5}, "heldout_protocol": runner_mod.HELDOUT_PROTOCOL,
         "heldout_reward": {"theta_d": 70.0}})
     stale = {"variant": "theta_d_100", "heldout": {"mean_reward": 0.9}, "reused_from": twin_dir}
-    runner_mod.write_json(os.path.join(runs[0].workdir, "results.json"), stale)
+    write_json(os.path.join(runs[0].workdir, "results.json"), stale)
     assert runner_mod.refresh_heldout(runs[0], log=lambda s: None)
-    fresh = runner_mod.read_results(runs[0].workdir)
+    fresh = read_results(runs[0].workdir)
     assert fresh["heldout"] == {"mean_reward": 0.5} and fresh["heldout_protocol"] == runner_mod.HELDOUT_PROTOCOL
     assert fresh["variant"] == "theta_d_100"
     assert not runner_mod.refresh_heldout(runs[0], log=lambda s: None)  # current: nothing to do

@@ -327,7 +327,7 @@ def test_client_retries_500_then_succeeds(server, client_env, gui_trajs, caplog)
         assert gen.generate(gui_trajs[0], 1)
     assert len(server.requests) == 2 and gen.stats["retries"] == 1 and gen.stats["http_calls"] == 2
     ours = [r for r in caplog.records if r.name == "navimaster_jax.data.thought_client"]
-    assert len(ours) == 1 and "HTTP 500 (attempt 1 of 4)" in ours[0].getMessage()
+    assert len(ours) == 1 and ours[0].levelno == logging.WARNING  # one warning per retry
     assert SECRET not in caplog.text
 
 

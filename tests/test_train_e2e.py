@@ -7,7 +7,6 @@ compilation cache (scoped to this module) lets the subprocess reuse the in-proce
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import signal
@@ -18,6 +17,7 @@ import time
 import numpy as np
 import pytest
 from safetensors.numpy import load_file
+from toy import TOY_PARSER, tiny_config, write_toy_dataset
 
 from navimaster_jax.models.loading import load_pretrained
 from navimaster_jax.models.standin import write_standin
@@ -25,18 +25,10 @@ from navimaster_jax.train import loop as loop_mod
 from navimaster_jax.train import rollout as rollout_mod
 from navimaster_jax.train.logger import read_metrics
 from navimaster_jax.train.loop import NonFiniteError, train_and_evaluate
-from navimaster_jax.train.toy import write_toy_dataset
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS = 3
 _TIMING = ("time/", "perf/")
-
-
-def _tiny(arg: str = ""):
-    spec = importlib.util.spec_from_file_location("tiny_cfg", os.path.join(ROOT, "configs", "tiny.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.get_config(arg)
 
 
 @pytest.fixture(scope="module")
@@ -48,16 +40,7 @@ def assets(tmp_path_factory):
 
 
 def _config(assets, **over):
-    c = _tiny()
-    c.model_path, c.data.dataset_dirs = assets
-    c.total_steps = STEPS
-    for k, v in over.items():
-        node = c
-        *parents, leaf = k.split(".")
-        for p in parents:
-            node = node[p]
-        node[leaf] = v
-    return c
+    return tiny_config(*assets, steps=STEPS, **over)
 
 
 @pytest.fixture(scope="module")
@@ -105,10 +88,11 @@ def test_resume_after_sigkill(reference_run, assets, cache_dir, tmp_path):
     workdir = str(tmp_path / "run_b")
     env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache_dir, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
                JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", JAX_PLATFORMS="cpu")
-    cmd = [sys.executable, os.path.join(ROOT, "experiments", "grpo.py"),
+    # tests/toy.py registers the toy parser in the subprocess, then runs experiments/grpo.py.
+    cmd = [sys.executable, os.path.join(ROOT, "tests", "toy.py"), os.path.join(ROOT, "experiments", "grpo.py"),
            f"--config={os.path.join(ROOT, 'configs', 'tiny.py')}", f"--workdir={workdir}",
            f"--config.model_path={assets[0]}", f"--config.data.dataset_dirs={assets[1]}",
-           f"--config.total_steps={STEPS}"]
+           f"--config.total_steps={STEPS}", f"--config.rollout.parser={TOY_PARSER}"]
     proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     first = os.path.join(workdir, "checkpoints", "1")
     deadline = time.time() + 240
@@ -145,7 +129,7 @@ def test_nonfinite_rewards_skip_then_stop(assets, cache_dir, tmp_path, monkeypat
 
     monkeypatch.setattr(rollout_mod, "compute_rewards", poisoned)
     # Two updates of one prompt per rollout step (π_old recomputed by the scorer, as "auto" decides).
-    c = _config(assets, **{"train.max_consecutive_nonfinite": 3, "total_steps": 8, "checkpoint.every_steps": 0,
+    c = _config(assets, **{"train.max_consecutive_nonfinite": 3, "total_steps": 8, "checkpoint.every_steps": None,
                            "train.prompts_per_update": 1})
     with pytest.raises(NonFiniteError, match=r"step 4: 4 consecutive non-finite steps"):
         train_and_evaluate(c, str(tmp_path / "nan"))

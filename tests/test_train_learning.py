@@ -23,13 +23,12 @@ from navimaster_jax.actions import (
 from navimaster_jax.advantages import AdvantageConfig, compute_advantages
 from navimaster_jax.models import load_pretrained
 from navimaster_jax.models.sampling import Sampler, prepare_prompts
+from navimaster_jax.models.scoring import score_inputs
 from navimaster_jax.models.standin import write_standin
 from navimaster_jax.models.tokenizer import PromptEncoder
-from navimaster_jax.models.vision_index import vision_inputs
 from navimaster_jax.objective import ObjectiveConfig
 from navimaster_jax.rewards import RewardConfig, RewardTarget, compute_rewards, encode_batch
 from navimaster_jax.train.config import OptimConfig
-from navimaster_jax.train.logprobs import ScoreInputs
 from navimaster_jax.train.state import create_state, make_optimizer, trainable_mask
 from navimaster_jax.train.update import UpdateBatch, Updater
 
@@ -76,10 +75,7 @@ def test_mean_dense_reward_rises(tmp_path):
         rewards = np.asarray(total)
         means.append(float(rewards.mean()))
         adv = np.asarray(compute_advantages(rewards, np.ones_like(rewards, bool), ri.domain, AdvantageConfig()))
-        score = ScoreInputs(inputs.input_ids, inputs.attention_mask, inputs.positions,
-                            (inputs.n_valid + inputs.rope_deltas).astype(np.int32), inputs.pixel_values,
-                            vision_inputs(inputs.grid_thw, cfg.vision), out.tokens, out.mask)
-        b = UpdateBatch(score, out.logprobs.reshape(G, T), None, adv.reshape(G))
+        b = UpdateBatch(score_inputs(inputs, out.tokens, out.mask), out.logprobs.reshape(G, T), None, adv.reshape(G))
         m = out.mask
         state, metrics = updater.step(state, [b], np.array([m.sum(), G, T], np.float32))
         assert int(metrics["finite"]) == 1

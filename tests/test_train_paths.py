@@ -9,15 +9,16 @@ import os
 
 import numpy as np
 import pytest
-from test_train_e2e import _config  # the tiny trainer config with a model and dataset set
+from toy import tiny_config, write_toy_dataset
 
 from navimaster_jax.actions import Domain
+from navimaster_jax.data.pools import load_pools, make_mixer
+from navimaster_jax.models.policy import load_encoder
 from navimaster_jax.models.standin import write_standin
 from navimaster_jax.train import loop as loop_mod
 from navimaster_jax.train.config import OptimConfig, validate
-from navimaster_jax.train.rollout import RolloutEngine, load_pools
+from navimaster_jax.train.rollout import RolloutEngine
 from navimaster_jax.train.state import learning_rate_schedule
-from navimaster_jax.train.toy import write_toy_dataset
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -33,19 +34,22 @@ def test_chunked_rollouts_equal_one_sampler_call(assets, tmp_path):
     """rollout.micro_batch_prompts = 1 (one sampler call per prompt, the same padded length, seed + i for
     chunk i) gives what one call over all prompts gives; at a near-zero temperature sampling is argmax,
     so tokens and the (untempered) log-probs must match."""
-    cfg = validate(_config(assets, **{"rollout.prompts_per_rollout": 4, "rollout.temperature": 1e-4,
-                                      "train.prompts_per_update": 4, "train.micro_batch_size": 8, "total_steps": 1}))
+    cfg = validate(tiny_config(*assets, **{"rollout.prompts_per_rollout": 4, "rollout.temperature": 1e-4,
+                                           "train.prompts_per_update": 4, "train.micro_batch_size": 8,
+                                           "total_steps": 1}))
     run = loop_mod._Run(cfg, str(tmp_path / "run"))
     samples = run.next_samples()
-    chunked = RolloutEngine(run.engine.sampler, run.encoder,
+    chunked = RolloutEngine(run.engine.policy,
                             dataclasses.replace(cfg, rollout=dataclasses.replace(cfg.rollout, micro_batch_prompts=1)))
-    calls_before = len(run.engine.sampler.prefill_rows)
+    sampler = run.engine.policy.sampler
+    calls_before = len(sampler.prefill_rows)
     whole = run.engine.run(run.state.params, samples, seed=7)
     parts = chunked.run(run.state.params, samples, seed=7)
-    assert run.engine.sampler.prefill_rows[calls_before:] == [4, 1, 1, 1, 1]  # one call, then four
-    np.testing.assert_array_equal(parts.out.tokens, whole.out.tokens)
-    np.testing.assert_array_equal(parts.out.mask, whole.out.mask)
-    np.testing.assert_allclose(parts.out.logprobs, whole.out.logprobs, rtol=1e-5, atol=1e-5)
+    assert sampler.prefill_rows[calls_before:] == [4, 1, 1, 1, 1]  # one call, then four
+    a, b = parts.generations, whole.generations
+    np.testing.assert_array_equal(a.tokens, b.tokens)
+    np.testing.assert_array_equal(a.mask, b.mask)
+    np.testing.assert_allclose(a.logprobs, b.logprobs, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(parts.rewards, whole.rewards)
 
 
@@ -54,15 +58,19 @@ def test_chunked_rollouts_equal_one_sampler_call(assets, tmp_path):
 def test_staged_schedules_train_one_domain_after_the_other(assets, stages, first, second):
     """config.data.stages: all epochs of the first domain, then all of the second (appendix E)."""
     model, _ = assets
-    cfg = validate(_config(assets, **{"data.stages": stages, "data.num_epochs": 2}))
-    from navimaster_jax.models.tokenizer import PromptEncoder
+    cfg = validate(tiny_config(*assets, **{"data.stages": stages, "data.num_epochs": 2}))
+    d = cfg.data
+    pools, _ = load_pools(d.dirs, load_encoder(model, buckets=d.prompt_buckets), max_prompt_length=d.max_prompt_length)
 
-    pools, _ = load_pools(cfg, PromptEncoder.from_pretrained(model, buckets=cfg.data.prompt_buckets))
-    mixer = loop_mod.make_mixer(cfg, pools)
+    def mixer_of(c):
+        return make_mixer(pools, c.data.ratio, total=c.data.total_samples, stages=c.data.stages,
+                          epochs=c.data.num_epochs, seed=c.seed)
+
+    mixer = mixer_of(cfg)
     domains = [next(mixer).domain for _ in range(len(mixer))]
     n_first = 2 * len(mixer.selected["gui" if first is Domain.GUI else "embodied"])
     assert domains[:n_first] == [first] * n_first and set(domains[n_first:]) == {second}
-    mixed = loop_mod.make_mixer(validate(_config(assets)), pools)
+    mixed = mixer_of(validate(tiny_config(*assets)))
     seq = [next(mixed).domain for _ in range(len(mixed))]
     assert seq[: len(seq) // 2].count(Domain.GUI) not in (0, len(seq) // 2)  # the mixed schedule interleaves
 

@@ -37,7 +37,7 @@ def test_make_mesh_errors():
     import jax
 
     n = len(jax.devices())
-    mesh = shd.make_mesh(MeshConfig(data=-1, fsdp=1, distributed="off"))
+    mesh = shd.make_mesh(MeshConfig(data=None, fsdp=1, distributed="off"))
     assert mesh.shape == {"data": n, "fsdp": 1}
     with pytest.raises(ValueError, match=r"config.mesh.data × config.mesh.fsdp"):
         shd.make_mesh(MeshConfig(data=n + 1, fsdp=1, distributed="off"))
@@ -49,7 +49,7 @@ import json, sys
 import jax, jax.numpy as jnp, numpy as np, optax
 from flax import nnx
 sys.path.insert(0, TESTS)
-from test_train_update import make_batch, norms_of
+from batches import make_batch, norms_of
 from navimaster_jax.models import load_pretrained
 from navimaster_jax.models.standin import write_standin
 from navimaster_jax.objective import ObjectiveConfig
@@ -97,7 +97,7 @@ inputs = PrefillInputs(input_ids=ids, positions=np.asarray(pos, np.int32), atten
                        pixel_values=None, vision=None, grid_thw=np.zeros((0, 3), np.int64),
                        images_per_prompt=np.zeros(8, np.int64), image_rows=np.zeros(8, np.int64))
 for name, devices in [("one", jax.devices()[:1]), ("eight", jax.devices())]:
-    mesh = shd.make_mesh(MeshConfig(data=-1, fsdp=1, distributed="off"), devices)
+    mesh = shd.make_mesh(MeshConfig(data=None, fsdp=1, distributed="off"), devices)
     place = lambda x, axis: jax.device_put(x, shd.batch_sharding(mesh, np.ndim(x), axis))
     sampler = Sampler(graphdef, cfg, [5], 0, batch_placement=place, num_shards=shd.num_batch_shards(mesh))
     st = jax.device_put(params, shd.replicated(mesh))

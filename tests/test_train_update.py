@@ -6,132 +6,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from batches import make_batch, norms_of, optim
 from flax import nnx
 
-from navimaster_jax.models import load_pretrained, scoring
-from navimaster_jax.models.positions import get_rope_index
-from navimaster_jax.models.scoring import chunked_logprobs
+from navimaster_jax.models import load_pretrained
 from navimaster_jax.models.standin import write_standin
-from navimaster_jax.models.vision_index import vision_inputs
 from navimaster_jax.objective import ObjectiveConfig
-from navimaster_jax.train.config import OptimConfig
-from navimaster_jax.train.logprobs import ScoreInputs, packed_mask, response_logprobs
 from navimaster_jax.train.state import create_state, make_optimizer, path_str, trainable_mask
 from navimaster_jax.train.update import UpdateBatch, Updater
-
-L, T, G = 24, 4, 2
-GRID = np.array([[1, 4, 4]])  # 16 patches → 4 merged image tokens per prompt
-
-
-def optim(**kw) -> OptimConfig:
-    base = dict(learning_rate=1e-2, schedule="constant", warmup_steps=0, end_learning_rate=0.0, weight_decay=0.01,
-                b1=0.9, b2=0.999, eps=1e-8, max_grad_norm=1.0, trainable="full")
-    return OptimConfig(**{**base, **kw})
 
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):
     m, cfg = load_pretrained(write_standin(str(tmp_path_factory.mktemp("m")), preset="tiny", seed=1))
     return nnx.split(m), cfg
-
-
-def make_batch(cfg, prompts: list[int], seed: int = 0) -> UpdateBatch:
-    """Prompts with one image each, G random responses, fixed advantages; `prompts` picks rows of a pool."""
-    rng = np.random.default_rng(seed)
-    pool = max(4, max(prompts) + 1)
-    ids = rng.integers(10, 900, (pool, L)).astype(np.int32)
-    ids[:, 8:12] = cfg.image_token_id
-    mask = np.ones((pool, L), np.int32)
-    mask[1, :5] = 0  # a left-padded row
-    ids[1, :5] = 0
-    grid = np.repeat(GRID, pool, 0)
-    pos, deltas = get_rope_index(ids, image_token_id=cfg.image_token_id, video_token_id=cfg.video_token_id,
-                                 image_grid_thw=grid, attention_mask=mask, spatial_merge_size=2)
-    pv = rng.normal(size=(pool, 16, cfg.vision.patch_dim)).astype(np.float32)
-    tokens = rng.integers(10, 900, (pool, G, T)).astype(np.int32)
-    rmask = np.ones((pool, G, T), np.int32)
-    rmask[0, 1, 2:] = 0
-    old = rng.normal(-6.5, 0.1, (pool, G, T)).astype(np.float32)
-    adv = np.concatenate([np.array([[1.0, -1.0], [0.5, -0.5], [0.7, -0.7], [-1.0, 1.0]], np.float32),
-                          rng.normal(size=(pool - 4, G)).astype(np.float32)])
-    idx = np.asarray(prompts)
-    n = len(idx) * G
-    score = ScoreInputs(ids[idx], mask[idx], pos[:, idx], (mask.sum(1) + deltas)[idx].astype(np.int32),
-                        pv[idx].reshape(-1, cfg.vision.patch_dim), vision_inputs(grid[idx], cfg.vision),
-                        tokens[idx], rmask[idx])
-    return UpdateBatch(score, old[idx].reshape(n, T), old[idx].reshape(n, T) + 0.05, adv[idx].reshape(n))
-
-
-def norms_of(batches):
-    m = np.concatenate([np.asarray(b.score.mask) for b in batches])
-    return np.array([m.sum(), (m.sum(-1) > 0).sum(), T], np.float32)
-
-
-def test_chunked_logprobs_match_full_log_softmax():
-    rng = np.random.default_rng(0)
-    h = jnp.asarray(rng.normal(size=(3, 7, 8)), jnp.float32)
-    w = jnp.asarray(rng.normal(size=(8, 11)), jnp.float32)
-    tok = jnp.asarray(rng.integers(0, 11, (3, 7)))
-    want = jnp.take_along_axis(jax.nn.log_softmax(h @ w, -1), tok[..., None], -1)[..., 0]
-    for chunk in (1, 3, 7, 100):
-        np.testing.assert_allclose(chunked_logprobs(h, w, tok, chunk), want, rtol=1e-5, atol=1e-5)
-
-
-def separate_sequences(score: ScoreInputs, image_rows: int) -> scoring.ScoreInputs:
-    """The same micro-batch as G separate [prompt | response] rows (models/scoring.py's layout)."""
-    ids, pmask, pos = np.asarray(score.prompt_ids), np.asarray(score.prompt_mask), np.asarray(score.positions)
-    tokens = np.asarray(score.tokens)
-    p, g, t = tokens.shape
-    resp = tokens.reshape(p * g, t)
-    resp_pos = np.broadcast_to((np.repeat(np.asarray(score.start), g)[:, None] + np.arange(t))[None], (3, p * g, t))
-    index = np.concatenate([np.arange(i * image_rows, (i + 1) * image_rows) for i in range(p) for _ in range(g)])
-    return scoring.ScoreInputs(np.concatenate([np.repeat(ids, g, 0), resp], 1),
-                               np.concatenate([np.repeat(pos, g, 1), resp_pos], 2).astype(np.int32),
-                               np.concatenate([np.repeat(pmask, g, 0), np.ones_like(resp)], 1), resp,
-                               score.pixel_values, score.vision, index.astype(np.int32))
-
-
-def test_packed_mask_structure():
-    """Hand-checked: L = 3 (slot 0 padding), G = 2, T = 2 (rollout 1's last token invalid)."""
-    m = packed_mask(np.array([[0, 1, 1]]), np.array([[[1, 1], [1, 0]]]))
-    assert m.group == 2
-    np.testing.assert_array_equal(np.asarray(m.prompt)[0, 0], np.array([
-        [0, 0, 0],  # p0 (a pad query: fully masked, ignored)
-        [0, 1, 0],
-        [0, 1, 1]], bool))
-    #                                     keys: p0 p1 p2 | own s0 s1
-    np.testing.assert_array_equal(np.asarray(m.response)[:, 0], np.array([
-        [[0, 1, 1, 1, 0],   # rollout 0, s0
-         [0, 1, 1, 1, 1]],  # rollout 0, s1
-        [[0, 1, 1, 1, 0],   # rollout 1, s0
-         [0, 1, 1, 1, 0]],  # rollout 1, s1 (its own slot is invalid)
-    ], bool))
-
-
-def test_packed_scorer_matches_separate_sequences(model):
-    """Packed prompt + G responses per row = G separate sequences (the oracle checked against transformers
-    in test_scoring), in value and in every parameter's gradient; left padding, images and an early EOS."""
-    (graphdef, params), cfg = model
-    batch = make_batch(cfg, [0, 1, 2])
-    score, mask = batch.score, np.asarray(batch.score.mask)
-    ref_inputs = separate_sequences(score, image_rows=4)
-    w = np.random.default_rng(3).normal(size=mask.shape).astype(np.float32).reshape(-1, T)
-
-    def packed(prm):
-        return response_logprobs(nnx.merge(graphdef, prm), score, chunk=3)
-
-    def separate(prm):
-        return scoring.response_logprobs(nnx.merge(graphdef, prm), ref_inputs, chunk_size=3)
-
-    m = mask.reshape(-1, T)
-    got, want = jax.jit(packed)(params), jax.jit(separate)(params)
-    np.testing.assert_allclose(np.asarray(got)[m > 0], np.asarray(want)[m > 0], rtol=1e-5, atol=1e-5)
-    assert np.all(np.asarray(got)[m == 0] == 0)
-    g_packed = jax.jit(jax.grad(lambda prm: jnp.sum(packed(prm) * w * m)))(params)
-    g_sep = jax.jit(jax.grad(lambda prm: jnp.sum(separate(prm) * w * m)))(params)
-    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(g_packed)[0], jax.tree.leaves(g_sep)):
-        scale = float(np.abs(b).max()) + 1e-12
-        np.testing.assert_allclose(np.asarray(a) / scale, np.asarray(b) / scale, atol=2e-5, err_msg=path_str(path))
 
 
 def test_trainable_masks_by_path(model):
@@ -210,13 +98,18 @@ def test_frozen_subset_bit_identical_and_nonfinite_skip(model, frozen_updater):
             assert a.tobytes() == b.tobytes(), f"frozen {path_str(p)} changed"
     assert moved > 0 and int(state.step) == 2
 
-    # A NaN advantage makes the loss non-finite: the step is skipped, params and moments kept, step counted.
+    # A NaN advantage makes the loss non-finite: the step is skipped (optax.apply_if_finite), params and Adam
+    # moments kept, the skip counted in the optimizer state and the step counted.
     bad = [b._replace(advantages=np.full_like(b.advantages, np.nan)) for b in batches]  # same shapes
     opt_before = jax.tree.map(np.asarray, state.opt_state)
     state2, m = up.step(state, bad, norms_of(bad))
     assert int(m["finite"]) == 0 and int(state2.step) == 3
     for a, b in zip(jax.tree.leaves(state2.params), jax.tree.leaves(after)):
-        assert np.asarray(a).tobytes() == b.tobytes()
-    for a, b in zip(jax.tree.leaves(state2.opt_state), jax.tree.leaves(opt_before)):
         np.testing.assert_array_equal(np.asarray(a), b)
+    for a, b in zip(jax.tree.leaves(state2.opt_state.inner_state), jax.tree.leaves(opt_before.inner_state)):
+        np.testing.assert_array_equal(np.asarray(a), b)
+    assert int(state2.opt_state.notfinite_count) == 1 and int(state2.opt_state.total_notfinite) == 1
+    assert not bool(state2.opt_state.last_finite)
+    state3, m = up.step(state2, batches, norms_of(batches))  # a finite step applies again and resets the run
+    assert int(m["finite"]) == 1 and int(state3.opt_state.notfinite_count) == 0
     assert up.trace_counts["apply"] == 1  # the skip path does not retrace

@@ -18,6 +18,7 @@ test can start `python tests/toy.py experiments/grpo.py --config.rollout.parser=
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import runpy
 import sys
@@ -30,6 +31,7 @@ from navimaster_jax.data.dataset import INDEX_NAME, DatasetWriter
 from navimaster_jax.data.trajectory import Step, Trajectory
 
 TOY_PARSER = "toy_hash"
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 COLOURS = {"red": (220, 30, 30), "green": (30, 180, 60), "blue": (40, 60, 220)}
 
@@ -98,6 +100,25 @@ def toy_parse_response(text: str) -> ParsedResponse:
     kind = ActionType.CLICK if h & 1 else ActionType.MOVETO
     point = (float((h >> 1) % 96), float((h >> 8) % 64))
     return ParsedResponse(ParseStatus.OK, Action(kind, point=point), "", "")
+
+
+
+def tiny_config(model_dir: str, data_dir: str, steps: int | None = None, **overrides):
+    """configs/tiny.py with a model and dataset set, the toy parser (varying rewards) and dotted overrides."""
+    spec = importlib.util.spec_from_file_location("tiny_cfg", os.path.join(ROOT, "configs", "tiny.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    c = mod.get_config("")
+    c.model_path, c.data.dataset_dirs, c.rollout.parser = model_dir, data_dir, TOY_PARSER
+    if steps is not None:
+        c.total_steps = steps
+    for key, value in overrides.items():
+        *parents, leaf = key.split(".")
+        node = c
+        for p in parents:
+            node = node[p]
+        node[leaf] = value
+    return c
 
 
 register_parser(TOY_PARSER, toy_parse_response)

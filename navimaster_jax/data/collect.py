@@ -5,14 +5,17 @@ start_index + 1, … in order, each with `episode_id = episode_id(name, index)` 
 resume. Adding one is one line: `SOURCES["gui_sim"] = my_generator` (or the `register_source` decorator);
 the table and `episode_id` live in `data/sources.py` and are re-exported here.
 `config.sources` maps source name → how many episodes the dataset should hold; `collect` writes only the
-missing ones (keys (source, episode_id) already on disk are never duplicated).
+missing ones (keys (source, episode_id) already on disk are never duplicated). The whole config is
+validated first (data/collect_config.CollectConfig: unknown keys and bad values fail naming the dotted
+field, before any episode is drawn), and every source receives the validated CollectConfig.
 
 GUI sources ("gui_sim", "gui_odyssey", "android_control") live in `data/gui_sources.py`. When
 `config.thoughts.generator` is set (template | openai), every trajectory gets its reasoning thoughts t_i
 before it is written (paper eq. 4).
 
 Embodied sources ("embodied_objectnav", "embodied_waypoints", "embodied_affordance") read
-`config.embodied` (camera, scene, nav, episode, episodes_per_scene, max_attempts; see configs/collect.py).
+`config.embodied` (collect_config.EmbodiedConfig: camera, scene, nav, episode, visual_target,
+episodes_per_scene, max_attempts; see configs/collect.py).
 Episode i of a source draws everything from `np.random.default_rng([seed, crc32(name), i, attempt])`, and
 its scene is `scene_seed = seed · 100003 + i // episodes_per_scene (+ 7919 · attempt)`, so runs are
 reproducible and a failed attempt (unreachable goal, hidden waypoint) moves on to a fresh scene.
@@ -25,25 +28,25 @@ import dataclasses
 import logging
 import time
 import zlib
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
+from navimaster_jax.data import collect_config, gui_sources
 from navimaster_jax.data import dataset as ds
 from navimaster_jax.data import embodied_episodes as emb
-from navimaster_jax.data import gui_sources
-from navimaster_jax.data.sources import SOURCES, SourceFn, as_dict, episode_id, register_source
+from navimaster_jax.data.collect_config import embodied_settings
+from navimaster_jax.data.sources import SOURCES, SourceFn, episode_id, register_source
 from navimaster_jax.data.trajectory import Trajectory
-from navimaster_jax.data.visual_target import TrajectoryCollectionError, VisualTargetConfig
-from navimaster_jax.envs.embodied.camera import CameraConfig
+from navimaster_jax.data.visual_target import TrajectoryCollectionError
 from navimaster_jax.envs.embodied.navgrid import UnreachableError
-from navimaster_jax.envs.embodied.scene import SceneConfig, generate_scene
-from navimaster_jax.envs.embodied.simulator import ProceduralSimulator, SimConfig
-from navimaster_jax.schema import unknown_key_error
+from navimaster_jax.envs.embodied.scene import generate_scene
+from navimaster_jax.envs.embodied.simulator import ProceduralSimulator
 
-# SOURCES, SourceFn, episode_id and register_source are re-exported from data/sources.py.
+# SOURCES, SourceFn, episode_id and register_source are re-exported from data/sources.py, embodied_settings
+# from data/collect_config.py.
 __all__ = [
     "SOURCES",
     "CollectSummary",
@@ -55,55 +58,6 @@ __all__ = [
 ]
 
 _log = logging.getLogger(__name__)
-
-
-def _build(cls, values: Mapping | None, where: str, **extra):
-    values = dict(values or {})
-    names = sorted({f.name for f in dataclasses.fields(cls)} - set(extra))
-    for key in values:
-        if key not in names:
-            raise unknown_key_error(f"{where}.{key}", key, names)
-    for k, v in values.items():
-        if isinstance(v, list):
-            values[k] = tuple(v)
-    try:
-        return cls(**values, **extra)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{where}: {e}") from None
-
-
-_EMBODIED_KEYS = ("camera", "scene", "nav", "episode", "visual_target", "episodes_per_scene", "max_attempts")
-
-
-def embodied_settings(config: Any, where: str = "config.embodied") -> tuple[SimConfig, emb.EpisodeConfig, int, int]:
-    """Parses `config.embodied` into (SimConfig, EpisodeConfig, episodes_per_scene, max_attempts).
-
-    Args:
-      config: a config (mapping or ConfigDict) with an `embodied` block.
-      where: the block's dotted path in error messages.
-
-    Raises:
-      ValueError: for a missing `embodied` block, unknown keys (named with their path and the nearest valid
-        name) or bad values.
-    """
-    c = as_dict(config)
-    if "embodied" not in c:
-        raise ValueError("config has no 'embodied' block (needed by the embodied_* sources)")
-    e = dict(c["embodied"])
-    for key in e:
-        if key not in _EMBODIED_KEYS:
-            raise unknown_key_error(f"{where}.{key}", key, list(_EMBODIED_KEYS))
-    cam = _build(CameraConfig, e.get("camera"), f"{where}.camera")
-    scene = _build(SceneConfig, e.get("scene"), f"{where}.scene")
-    sim = _build(SimConfig, e.get("nav"), f"{where}.nav", camera=cam, scene=scene)
-    vt = _build(VisualTargetConfig, e.get("visual_target"), f"{where}.visual_target")
-    epi = _build(emb.EpisodeConfig, e.get("episode"), f"{where}.episode", visual_target=vt)
-    per_scene, attempts = int(e.get("episodes_per_scene", 4)), int(e.get("max_attempts", 8))
-    if per_scene < 1 or attempts < 1:
-        raise ValueError(
-            f"{where}: episodes_per_scene and max_attempts must be >= 1, got {per_scene}, {attempts}"
-        )
-    return sim, epi, per_scene, attempts
 
 
 _RECOVERABLE = (emb.EpisodeSamplingError, TrajectoryCollectionError, UnreachableError)
@@ -198,7 +152,8 @@ def collect(config: Any, out_dir: str, *, progress: bool = True) -> CollectSumma
     """Collects `config.sources` (name → episode count) into the dataset at `out_dir`, resuming.
 
     Args:
-      config: ConfigDict/mapping with `seed`, `sources` and the blocks the sources read.
+      config: a CollectConfig, or a ConfigDict / (partial) mapping validated into one (missing keys take the
+        schema's defaults).
       out_dir: dataset directory (created if missing).
       progress: show a tqdm bar and print the action table at the end.
 
@@ -206,17 +161,11 @@ def collect(config: Any, out_dir: str, *, progress: bool = True) -> CollectSumma
       A CollectSummary.
 
     Raises:
-      ValueError: for an unknown source name or a negative count.
+      schema.ConfigError (a ValueError): for an unknown key or source name, or a bad value, before any work.
     """
-    c = as_dict(config)
-    sources = dict(c.get("sources") or {})
-    for name, n in sources.items():
-        if name not in SOURCES:
-            raise ValueError(f"config.sources: unknown source {name!r}; registered: {sorted(SOURCES)}")
-        if int(n) < 0:
-            raise ValueError(f"config.sources.{name}: count must be >= 0, got {n}")
-    seed = int(c.get("seed", 0))
-    thinker = gui_sources.make_thought_generator(config)
+    cfg = collect_config.validate(config)
+    sources, seed = cfg.sources, cfg.seed
+    thinker = gui_sources.make_thought_generator(cfg)
     t0 = time.time()
     written, present = collections.Counter(), {}
     with ds.DatasetWriter(out_dir) as writer:
@@ -228,7 +177,7 @@ def collect(config: Any, out_dir: str, *, progress: bool = True) -> CollectSumma
             missing = sorted(set(range(int(n))) - have[name])
             if not missing:
                 continue
-            for traj in SOURCES[name](config, seed, missing[0]):
+            for traj in SOURCES[name](cfg, seed, missing[0]):
                 idx = _index_of(traj.episode_id, name)
                 if idx >= int(n):
                     break

@@ -1,9 +1,11 @@
 """GUI collection sources for `data/collect.py`: the GUI simulator and dataset directories on disk.
 
-Registered in `collect.SOURCES` (the table of `data/sources.py`) by collect.py, which imports this module:
+Registered in `collect.SOURCES` (the table of `data/sources.py`) by collect.py, which imports this module.
+Each reads its block of the collection config (data/collect_config.py; a plain mapping is validated first,
+missing keys taking the schema's defaults):
   * ``gui_sim``: expert trajectories of the synthetic phone simulator (`envs/gui`); episode i is expert
     trajectory 0 of a seed derived from (seed, i), so episode i never depends on episodes < i. Reads
-    `config.gui` (scale, resolutions, kinds; all optional).
+    `config.gui` (scale, resolutions, kinds).
   * ``gui_odyssey``: episodes of a GUI-Odyssey root (`config.gui_odyssey.root`, optional `.split`).
   * ``android_control``: episodes of an AndroidControl JSON export (`config.android_control.path`,
     `.mode` = high | low).
@@ -15,42 +17,28 @@ already there. Missing screenshots follow `on_missing` (raise by default; `skip`
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 
-from navimaster_jax.data.sources import as_dict, episode_id
+from navimaster_jax.data import collect_config
+from navimaster_jax.data.sources import episode_id
 from navimaster_jax.data.trajectory import Trajectory
 
 _log = logging.getLogger(__name__)
-
-
-def _block(config: Any, name: str, allowed: set[str]) -> dict:
-    c = as_dict(config).get(name) or {}
-    if not isinstance(c, Mapping):
-        raise ValueError(f"config.{name} must be a mapping, got {type(c).__name__}")
-    unknown = sorted(set(c) - allowed)
-    if unknown:
-        raise ValueError(f"config.{name}: unknown key(s) {unknown}; allowed {sorted(allowed)}")
-    return dict(c)
 
 
 def gui_sim_source(config: Any, seed: int, start_index: int) -> Iterator[Trajectory]:
     """Episodes start_index, start_index + 1, … of the GUI simulator (see the module docstring)."""
     from navimaster_jax.envs.gui import generate_expert_trajectories
 
-    c = _block(config, "gui", {"scale", "resolutions", "kinds"})
-    resolutions = [tuple(r) if not isinstance(r, str) else r for r in c.get("resolutions") or [(1080, 2400)]]
-    kinds = c.get("kinds") or None
+    c = collect_config.validate(config).gui
     index = start_index
     while True:
         episode_seed = int(np.random.SeedSequence([seed, 0x6755, index]).generate_state(1)[0] & 0x7FFFFFFF)
-        traj = next(
-            generate_expert_trajectories(
-                1, episode_seed, resolutions=resolutions, scale=float(c.get("scale", 1.0)), kinds=kinds
-            )
-        )
+        traj = next(generate_expert_trajectories(1, episode_seed, resolutions=c.resolutions, scale=c.scale,
+                                                 kinds=c.kinds))
         traj.episode_id = episode_id("gui_sim", index)
         traj.meta = {**traj.meta, "collect_source": "gui_sim", "episode_seed": episode_seed}
         yield traj
@@ -71,15 +59,10 @@ def gui_odyssey_source(config: Any, seed: int, start_index: int) -> Iterator[Tra
     del seed  # the order is the dataset's
     from navimaster_jax.data.loaders import load_gui_odyssey
 
-    c = _block(config, "gui_odyssey", {"root", "split", "on_missing", "appselect"})
-    if not c.get("root"):
+    c = collect_config.validate(config).gui_odyssey
+    if c.root is None:
         raise ValueError("config.gui_odyssey.root is required for the gui_odyssey source")
-    trajs = load_gui_odyssey(
-        c["root"],
-        c.get("split") or None,
-        on_missing=c.get("on_missing", "raise"),
-        appselect=c.get("appselect", "skip_step"),
-    )
+    trajs = load_gui_odyssey(c.root, c.split, on_missing=c.on_missing, appselect=c.appselect)
     yield from _rekeyed("gui_odyssey", trajs, start_index)
 
 
@@ -88,34 +71,26 @@ def android_control_source(config: Any, seed: int, start_index: int) -> Iterator
     del seed
     from navimaster_jax.data.loaders import load_android_control
 
-    c = _block(config, "android_control", {"path", "mode", "on_missing"})
-    if not c.get("path"):
+    c = collect_config.validate(config).android_control
+    if c.path is None:
         raise ValueError("config.android_control.path is required for the android_control source")
-    trajs = load_android_control(c["path"], c.get("mode", "high"), on_missing=c.get("on_missing", "raise"))
+    trajs = load_android_control(c.path, c.mode, on_missing=c.on_missing)
     yield from _rekeyed("android_control", trajs, start_index)
 
 
 def make_thought_generator(config: Any):
-    """The ThoughtGenerator named by `config.thoughts.generator` (template | openai | none), or None.
+    """The ThoughtGenerator named by `config.thoughts.generator` (template | openai), or None (no thoughts).
 
-    `openai` reads `config.thoughts.openai` (OpenAIChatConfig fields: base_url, model, api_key_env,
-    cache_dir, …); GUI-simulator episodes get their final "after" screenshot by replay.
+    `openai` reads `config.thoughts.openai` (OpenAIChatConfig: base_url, model, api_key_env, cache_dir, …);
+    GUI-simulator episodes get their final "after" screenshot by replay.
     """
     from navimaster_jax.data import thoughts as th
 
-    c = _block(config, "thoughts", {"generator", "seed", "openai"})
-    kind = c.get("generator", "none")
-    if kind in (None, "none"):
+    c = collect_config.validate(config).thoughts
+    if c.generator is None:
         return None
-    if kind == "template":
-        return th.TemplateThoughtGenerator(seed=int(c.get("seed", 0)))
-    if kind == "openai":
-        from navimaster_jax.data import thought_client  # imports the openai package only when asked for
+    if c.generator == "template":
+        return th.TemplateThoughtGenerator(seed=c.seed)
+    from navimaster_jax.data import thought_client  # imports the openai package only when asked for
 
-        fields = dict(c.get("openai") or {})
-        try:
-            cfg = thought_client.OpenAIChatConfig(**fields)
-        except TypeError as err:
-            raise ValueError(f"config.thoughts.openai: {err}") from None
-        return thought_client.OpenAIChatThoughtGenerator(cfg, final_frame_fn=th.gui_sim_final_frame)
-    raise ValueError(f"config.thoughts.generator must be template, openai or none, got {kind!r}")
+    return thought_client.OpenAIChatThoughtGenerator(c.openai, final_frame_fn=th.gui_sim_final_frame)

@@ -7,7 +7,7 @@ source, so source modules and the collection driver both depend on it and never 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator
 from typing import Any
 
 from navimaster_jax.data.trajectory import Trajectory
@@ -29,16 +29,3 @@ def register_source(name: str) -> Callable[[SourceFn], SourceFn]:
 def episode_id(name: str, index: int) -> str:
     """The episode id of episode `index` of source `name` (the resume point is parsed back from it)."""
     return f"{name}-{index:06d}"
-
-
-def as_dict(cfg: Any) -> dict:
-    """A ConfigDict or (nested) mapping as plain nested dicts.
-
-    Raises:
-      TypeError: for anything else.
-    """
-    if hasattr(cfg, "to_dict"):
-        return cfg.to_dict()
-    if isinstance(cfg, Mapping):
-        return {k: as_dict(v) if isinstance(v, Mapping) else v for k, v in cfg.items()}
-    raise TypeError(f"expected a ConfigDict or mapping, got {type(cfg).__name__}")

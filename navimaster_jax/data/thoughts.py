@@ -286,7 +286,7 @@ class PolicyThoughtGenerator(ThoughtGenerator):
 
         Args:
           policy: anything with the Policy `generate(messages_list, images_list, *, group_size,
-            max_new_tokens, greedy)` method returning Rollouts with `.texts[b][g]`.
+            max_new_tokens, greedy)` method returning Generations with `.texts[b][g]`.
           max_new_tokens: the thought's token budget.
           final_frame_fn: see the class docstring.
         """

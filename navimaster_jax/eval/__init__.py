@@ -15,7 +15,7 @@ from navimaster_jax.eval.agents import (
 )
 from navimaster_jax.eval.gui import PROTOCOLS, GuiRecord, score_step, step_metrics
 from navimaster_jax.eval.heldout import EVAL_SEED_BASE, check_training_seed, eval_seed
-from navimaster_jax.eval.predictions import align, collect, load_predictions, save_predictions
+from navimaster_jax.eval.predictions import align, collect_responses, load_predictions, save_predictions
 
 __all__ = [
     "EVAL_SEED_BASE",
@@ -30,7 +30,7 @@ __all__ = [
     "Response",
     "align",
     "check_training_seed",
-    "collect",
+    "collect_responses",
     "eval_seed",
     "format_response",
     "load_predictions",

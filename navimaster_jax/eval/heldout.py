@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from navimaster_jax.data import collect as collect_lib
 from navimaster_jax.data import embodied_episodes as emb
+from navimaster_jax.data.collect_config import EmbodiedConfig, load_block
 from navimaster_jax.data.visual_target import TrajectoryCollectionError
 from navimaster_jax.envs.embodied.navgrid import UnreachableError
 from navimaster_jax.envs.embodied.scene import generate_scene
@@ -51,10 +51,11 @@ def check_training_seed(train_seed: int) -> None:
                          f"use a seed in [0, {MAX_TRAIN_SEED}]")
 
 
-def embodied_setup(embodied: Any) -> tuple[SimConfig, emb.EpisodeConfig, int]:
-    """(SimConfig, EpisodeConfig, max_attempts) from an `embodied` block in the data/collect.py format."""
-    sim_cfg, ep_cfg, _, attempts = collect_lib.embodied_settings({"embodied": embodied})
-    return sim_cfg, ep_cfg, attempts
+def embodied_setup(embodied: EmbodiedConfig | Any) -> tuple[SimConfig, emb.EpisodeConfig, int]:
+    """(SimConfig, EpisodeConfig, max_attempts) of an `embodied` block: an EmbodiedConfig, or a ConfigDict /
+    mapping validated into one (data/collect_config.py)."""
+    e = load_block(EmbodiedConfig, embodied, "config.embodied")
+    return e.sim_config(), e.episode_config(), e.max_attempts
 
 
 def heldout_affordance_trajectories(n: int, embodied: Any, seed: int = 0) -> list:

@@ -30,10 +30,10 @@ import numpy as np
 from navimaster_jax.actions import Action, ActionType, Domain, ParseStatus, in_original_frame, parse_response
 from navimaster_jax.data.samples import Sample
 from navimaster_jax.eval.agents import Agent, Query, Response
-from navimaster_jax.eval.predictions import collect
+from navimaster_jax.eval.predictions import collect_responses
 from navimaster_jax.rewards import RewardConfig, RewardTarget, compute_rewards, encode_batch
 
-__all__ = ["SAMPLED_ROWS", "ScoredSample", "evaluate", "is_located", "score", "summarize", "table"]
+__all__ = ["SAMPLED_ROWS", "ScoredSample", "evaluate_heldout", "is_located", "score", "summarize", "table"]
 
 _LOCATED = (ActionType.CLICK, ActionType.LONG_PRESS, ActionType.MOVETO)
 
@@ -118,7 +118,7 @@ def summarize(records: Sequence[ScoredSample]) -> dict[str, float]:
     return out
 
 
-def evaluate(samples: Sequence[Sample], agent: Agent, reward: RewardConfig, *, repeats: int = 1,
+def evaluate_heldout(samples: Sequence[Sample], agent: Agent, reward: RewardConfig, *, repeats: int = 1,
              progress: bool = False) -> tuple[dict[str, float], list[ScoredSample]]:
     """Asks `agent` for every sample (`repeats` answers each) and summarizes.
 
@@ -138,7 +138,7 @@ def evaluate(samples: Sequence[Sample], agent: Agent, reward: RewardConfig, *, r
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
     queries = [Query(f"{i}/{r}", s) for i, s in enumerate(samples) for r in range(repeats)]
-    answers = collect(queries, agent, batch_size=max(len(queries), 1), progress=progress, desc="held-out")
+    answers = collect_responses(queries, agent, batch_size=max(len(queries), 1), progress=progress, desc="held-out")
     repeated = [s for s in samples for _ in range(repeats)]
     records = score(repeated, [answers[q.record_id] for q in queries], reward)
     return summarize(records), records

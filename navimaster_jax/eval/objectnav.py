@@ -98,7 +98,7 @@ def heldout_objectnav_episodes(n: int, embodied: Any, seed: int = 0) -> tuple[Si
 
     Args:
       n: number of episodes.
-      embodied: the `embodied` config block (data/collect.py format).
+      embodied: the `embodied` config block (data/collect_config.EmbodiedConfig, or a mapping of it).
       seed: the evaluation seed.
 
     Returns:

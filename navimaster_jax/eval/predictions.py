@@ -26,14 +26,14 @@ from navimaster_jax.eval.agents import Agent, Query, Response
 __all__ = [
     "Alignment",
     "align",
-    "collect",
+    "collect_responses",
     "load_predictions",
     "parse_prediction",
     "save_predictions",
 ]
 
 
-def collect(queries: Iterable[Query], agent: Agent, batch_size: int = 8, *, progress: bool = False,
+def collect_responses(queries: Iterable[Query], agent: Agent, batch_size: int = 8, *, progress: bool = False,
             desc: str = "", total: int | None = None) -> dict[str, Response]:
     """Asks `agent` for every query, `batch_size` at a time (a lazy iterable is consumed chunk by chunk, so
     images can be loaded per batch).

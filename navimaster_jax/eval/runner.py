@@ -9,7 +9,8 @@ Suites (config.suites, comma-separated):
   affordance_sim         the simulator's affordance samples on held-out scenes
   where2place / robospatial / refspatial / roborefit   dataset roots in config.affordance.<name>
   objectnav              closed-loop ObjectNav on held-out scenes
-A suite whose data path is empty is skipped and listed under results["skipped"] with the reason.
+A suite whose data path is None (not configured) is skipped and listed under results["skipped"] with the
+reason. The config (eval/config.EvalConfig) is validated as a whole before any suite runs.
 
 Step-wise suites write out_dir/predictions/<suite>.jsonl (id-keyed). With `predictions_dir`, a suite
 whose file exists there is scored from it instead of asking the agent (missing / extra ids are reported
@@ -32,37 +33,38 @@ from navimaster_jax.data.loaders import load_android_control, load_gui_odyssey
 from navimaster_jax.eval import affordance as aff
 from navimaster_jax.eval import gui, gui_suites, objectnav, report
 from navimaster_jax.eval.agents import Agent, Response
+from navimaster_jax.eval.config import EvalConfig
+from navimaster_jax.eval.config import validate as validate_config
 from navimaster_jax.eval.heldout import heldout_affordance_trajectories
-from navimaster_jax.eval.predictions import collect, load_predictions, parse_prediction, save_predictions
+from navimaster_jax.eval.predictions import (
+    collect_responses,
+    load_predictions,
+    parse_prediction,
+    save_predictions,
+)
 
 __all__ = ["SUITES", "evaluate"]
 
 
 class _Ctx:
-    def __init__(self, config: Any, agent: Agent, out_dir: str, predictions_dir: str | None, progress: bool):
+    def __init__(self, config: EvalConfig, agent: Agent, out_dir: str, predictions_dir: str | None,
+                 progress: bool):
         self.config, self.agent, self.out_dir = config, agent, out_dir
         self.predictions_dir, self.progress = predictions_dir, progress
-        self.batch_size = int(config.policy.batch_size)
-        self.cases_per_suite = int(config.report.case_study_per_suite)
-        self.protocols = [p.strip() for p in str(config.protocols).split(",") if p.strip()]
-        bad = [p for p in self.protocols if p not in gui.PROTOCOLS]
-        if bad:
-            raise ValueError(f"config.protocols: unknown {bad}; choose from {gui.PROTOCOLS}")
+        self.batch_size = config.policy.batch_size
+        self.cases_per_suite = config.report.case_study_per_suite
+        self.protocols = list(config.protocol_list)
 
     def predictions(self, suite: str, queries, total: int) -> dict[str, Response]:
         if self.predictions_dir:
             path = os.path.join(self.predictions_dir, f"{suite}.jsonl")
             if os.path.isfile(path):
                 return load_predictions(path)
-        preds = collect(queries, self.agent, self.batch_size, progress=self.progress,
+        preds = collect_responses(queries, self.agent, self.batch_size, progress=self.progress,
                         desc=f"{suite} ({self.agent.name})", total=total)
         os.makedirs(os.path.join(self.out_dir, "predictions"), exist_ok=True)
         save_predictions(os.path.join(self.out_dir, "predictions", f"{suite}.jsonl"), preds)
         return preds
-
-
-def _limit(v: Any) -> int | None:
-    return int(v) if v and int(v) > 0 else None
 
 
 def _point(a) -> list[float] | None:
@@ -87,21 +89,20 @@ def _gui_step_suite(ctx: _Ctx, suite: str, trajs, mode: str | None) -> tuple[dic
 
 def _gui_sim_tasks(ctx: _Ctx):
     c = ctx.config.gui_sim
-    return gui_suites.heldout_gui_tasks(int(c.num_tasks), seed=int(ctx.config.seed), resolution=tuple(c.resolution),
-                                        scale=float(c.scale))
+    return gui_suites.heldout_gui_tasks(c.num_tasks, seed=ctx.config.seed, resolution=c.resolution,
+                                        scale=c.scale)
 
 
 def _suite_gui_sim(ctx: _Ctx):
     c = ctx.config.gui_sim
-    trajs = gui_suites.heldout_gui_trajectories(_gui_sim_tasks(ctx), resolution=tuple(c.resolution),
-                                                scale=float(c.scale))
+    trajs = gui_suites.heldout_gui_trajectories(_gui_sim_tasks(ctx), resolution=c.resolution, scale=c.scale)
     return _gui_step_suite(ctx, "gui_sim", trajs, None)
 
 
 def _suite_gui_sim_loop(ctx: _Ctx):
     c = ctx.config.gui_sim
-    metrics, logs = gui_suites.run_closed_loop(ctx.agent, _gui_sim_tasks(ctx), max_steps=int(c.max_steps),
-                                               resolution=tuple(c.resolution), scale=float(c.scale),
+    metrics, logs = gui_suites.run_closed_loop(ctx.agent, _gui_sim_tasks(ctx), max_steps=c.max_steps,
+                                               resolution=c.resolution, scale=c.scale,
                                                batch_size=ctx.batch_size, progress=ctx.progress,
                                                keep_frames=ctx.cases_per_suite)
     cases = [{"suite": "gui_sim_loop", "record_id": str(g["index"]), "image": g["first_frame"],
@@ -110,10 +111,10 @@ def _suite_gui_sim_loop(ctx: _Ctx):
     return metrics, cases
 
 
-def _needs(path: Any, what: str) -> str:
-    if not path:
+def _needs(path: str | None, what: str) -> str:
+    if path is None:
         raise _Skip(f"no {what} configured")
-    return str(path)
+    return path
 
 
 class _Skip(Exception):
@@ -124,7 +125,7 @@ def _android_control(mode: str) -> Callable[[_Ctx], tuple[dict, list[dict]]]:
     def run(ctx: _Ctx):
         c = ctx.config.android_control
         path = _needs(c.path, "config.android_control.path")
-        trajs = list(load_android_control(path, mode, limit=_limit(c.limit_episodes)))
+        trajs = list(load_android_control(path, mode, limit=c.limit_episodes))
         return _gui_step_suite(ctx, f"android_control_{mode}", trajs, mode)
 
     return run
@@ -133,7 +134,7 @@ def _android_control(mode: str) -> Callable[[_Ctx], tuple[dict, list[dict]]]:
 def _suite_gui_odyssey(ctx: _Ctx):
     c = ctx.config.gui_odyssey
     root = _needs(c.root, "config.gui_odyssey.root")
-    trajs = list(load_gui_odyssey(root, c.split or None, limit=_limit(c.limit_episodes)))
+    trajs = list(load_gui_odyssey(root, c.split, limit=c.limit_episodes))
     return _gui_step_suite(ctx, "gui_odyssey", trajs, None)
 
 
@@ -155,8 +156,8 @@ def _affordance_suite(ctx: _Ctx, suite: str, records: list[aff.AffordanceRecord]
 
 
 def _suite_affordance_sim(ctx: _Ctx):
-    n = int(ctx.config.affordance.sim_samples)
-    trajs = heldout_affordance_trajectories(n, ctx.config.embodied.to_dict(), int(ctx.config.seed))
+    c = ctx.config
+    trajs = heldout_affordance_trajectories(c.affordance.sim_samples, c.embodied, c.seed)
     records = [aff.AffordanceRecord(t.episode_id, "affordance_sim", t.instruction, t.steps[0].image,
                                     t.steps[0].target_mask.astype(np.float32), "binary") for t in trajs]
     return _affordance_suite(ctx, "affordance_sim", records)
@@ -165,10 +166,10 @@ def _suite_affordance_sim(ctx: _Ctx):
 def _affordance_dataset(name: str, loader: Callable[..., list]) -> Callable[[_Ctx], tuple[dict, list[dict]]]:
     def run(ctx: _Ctx):
         c = ctx.config.affordance
-        root = _needs(c.get(name, ""), f"config.affordance.{name}")
+        root = _needs(getattr(c, name), f"config.affordance.{name}")
         skipped: list[str] = []
         kw = {"skipped": skipped} if name == "robospatial" else {}
-        metrics, cases = _affordance_suite(ctx, name, loader(root, limit=_limit(c.limit), **kw))
+        metrics, cases = _affordance_suite(ctx, name, loader(root, limit=c.limit, **kw))
         if name == "robospatial":
             metrics["skipped_null_mask"] = len(skipped)
         return metrics, cases
@@ -178,9 +179,8 @@ def _affordance_dataset(name: str, loader: Callable[..., list]) -> Callable[[_Ct
 
 def _suite_objectnav(ctx: _Ctx):
     c = ctx.config.objectnav
-    sim_cfg, eps = objectnav.heldout_objectnav_episodes(int(c.num_episodes), ctx.config.embodied.to_dict(),
-                                                        int(ctx.config.seed))
-    metrics, logs = objectnav.run_objectnav(ctx.agent, sim_cfg, eps, max_steps=int(c.max_steps),
+    sim_cfg, eps = objectnav.heldout_objectnav_episodes(c.num_episodes, ctx.config.embodied, ctx.config.seed)
+    metrics, logs = objectnav.run_objectnav(ctx.agent, sim_cfg, eps, max_steps=c.max_steps,
                                             batch_size=ctx.batch_size, progress=ctx.progress,
                                             keep_frames=ctx.cases_per_suite)
     cases = [{"suite": "objectnav", "record_id": str(g["index"]), "image": g["first_frame"], "truth": g["instruction"],
@@ -189,6 +189,7 @@ def _suite_objectnav(ctx: _Ctx):
     return metrics, cases
 
 
+# Keyed by eval/config.SUITES, in its order (tests/test_configs.py checks the two agree).
 SUITES: dict[str, Callable[[_Ctx], tuple[dict, list[dict]]]] = {
     "gui_sim": _suite_gui_sim,
     "gui_sim_loop": _suite_gui_sim_loop,
@@ -209,7 +210,8 @@ def evaluate(config: Any, agent: Agent, out_dir: str, *, predictions_dir: str | 
     """Runs the configured suites and writes results.json, results.md and case_study.html into `out_dir`.
 
     Args:
-      config: the eval config (configs/eval_standin.py).
+      config: the eval config: an EvalConfig, or a ConfigDict / mapping (configs/eval_standin.py) validated
+        into one before any work.
       agent: the agent to evaluate.
       out_dir: output directory.
       predictions_dir: score existing `<suite>.jsonl` prediction files from here where present.
@@ -218,13 +220,14 @@ def evaluate(config: Any, agent: Agent, out_dir: str, *, predictions_dir: str | 
 
     Returns:
       The results dict (as written to results.json, arrays dropped).
+
+    Raises:
+      schema.ConfigError (a ValueError): an unknown or bad config field, before any suite runs.
     """
-    suites = [s.strip() for s in str(config.suites).split(",") if s.strip()]
-    unknown = [s for s in suites if s not in SUITES]
-    if unknown:
-        raise ValueError(f"config.suites: unknown suite(s) {unknown}; choose from {sorted(SUITES)}")
+    cfg = validate_config(config)
+    suites = list(cfg.suite_list)
     os.makedirs(out_dir, exist_ok=True)
-    ctx = _Ctx(config, agent, out_dir, predictions_dir, progress)
+    ctx = _Ctx(cfg, agent, out_dir, predictions_dir, progress)
     results: dict[str, Any] = {"agent": agent.name, "protocols": ctx.protocols, "suites": suites, "skipped": {},
                                "timing_s": {}}
     cases: list[Mapping[str, Any]] = []

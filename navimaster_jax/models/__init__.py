@@ -12,7 +12,7 @@ The processor, tokenizer and stand-in writers live in their own modules (process
 standin.py) and are imported from there.
 """
 
-from navimaster_jax.models.config import ConfigError, ModelConfig, TextConfig, VisionConfig
+from navimaster_jax.models.config import ModelConfig, ModelConfigError, TextConfig, VisionConfig
 from navimaster_jax.models.loading import WeightLoadError, export_hf, load_pretrained, read_config
 from navimaster_jax.models.positions import decode_positions, get_rope_index
 from navimaster_jax.models.qwen2_5_vl import QwenVL
@@ -20,9 +20,9 @@ from navimaster_jax.models.text import KVCache, init_cache
 from navimaster_jax.models.vision_index import SegmentLayout, VisionInputs, vision_inputs
 
 __all__ = [
-    "ConfigError",
     "KVCache",
     "ModelConfig",
+    "ModelConfigError",
     "QwenVL",
     "SegmentLayout",
     "TextConfig",

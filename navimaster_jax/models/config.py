@@ -20,7 +20,7 @@ from typing import Any
 ARCHS = {"qwen2_5_vl": "Qwen2_5_VLForConditionalGeneration", "qwen2_vl": "Qwen2VLForConditionalGeneration"}
 
 
-class ConfigError(ValueError):
+class ModelConfigError(ValueError):
     """A config.json that is malformed or inconsistent; the message names the field."""
 
 
@@ -90,19 +90,19 @@ class ModelConfig:
     vision_end_token_id: int = 151653
 
     def __post_init__(self):
-        validate(self)
+        _check(self)
 
 
 def _need(d: dict, key: str, where: str) -> Any:
     if key not in d:
-        raise ConfigError(f"config.json: missing field {where}{key}")
+        raise ModelConfigError(f"config.json: missing field {where}{key}")
     return d[key]
 
 
 def _int(d: dict, key: str, where: str, default: Any = dataclasses.MISSING) -> int:
     v = d.get(key, default) if default is not dataclasses.MISSING else _need(d, key, where)
     if isinstance(v, bool) or not isinstance(v, int):
-        raise ConfigError(f"config.json: field {where}{key} must be an integer, got {v!r}")
+        raise ModelConfigError(f"config.json: field {where}{key} must be an integer, got {v!r}")
     return v
 
 
@@ -110,10 +110,10 @@ def _rope(text: dict, root: dict, where: str) -> tuple[float, tuple[int, ...]]:
     """rope_theta and mrope_section from rope_parameters, legacy rope_scaling, or root fields."""
     rp = text.get("rope_parameters") or text.get("rope_scaling") or root.get("rope_scaling") or {}
     if not isinstance(rp, dict):
-        raise ConfigError(f"config.json: field {where}rope_parameters must be an object, got {rp!r}")
+        raise ModelConfigError(f"config.json: field {where}rope_parameters must be an object, got {rp!r}")
     rtype = rp.get("rope_type", rp.get("type", "default"))
     if rtype not in ("default", "mrope"):
-        raise ConfigError(f"config.json: {where}rope_parameters.rope_type={rtype!r} is not supported")
+        raise ModelConfigError(f"config.json: {where}rope_parameters.rope_type={rtype!r} is not supported")
     theta = rp.get("rope_theta", text.get("rope_theta", root.get("rope_theta", 1000000.0)))
     section = tuple(int(s) for s in rp.get("mrope_section", (16, 24, 24)))
     return float(theta), section
@@ -126,11 +126,11 @@ def from_hf_dict(d: dict) -> ModelConfig:
       d: the decoded config.json.
 
     Returns:
-      The validated config. Raises ConfigError naming the field on bad input.
+      The validated config. Raises ModelConfigError naming the field on bad input.
     """
     model_type = d.get("model_type")
     if model_type not in ARCHS:
-        raise ConfigError(f"config.json: field model_type must be one of {sorted(ARCHS)}, got {model_type!r}")
+        raise ModelConfigError(f"config.json: field model_type must be one of {sorted(ARCHS)}, got {model_type!r}")
     nested = isinstance(d.get("text_config"), dict)
     t = d["text_config"] if nested else d
     tw = "text_config." if nested else ""
@@ -152,12 +152,12 @@ def from_hf_dict(d: dict) -> ModelConfig:
         pad_token_id=t.get("pad_token_id", d.get("pad_token_id")),
     )
     if t.get("use_sliding_window", False):
-        raise ConfigError(f"config.json: {tw}use_sliding_window=true is not supported (every layer is full attention)")
+        raise ModelConfigError(f"config.json: {tw}use_sliding_window=true is not supported (every layer is full attention)")
     if t.get("hidden_act", "silu") != "silu":
-        raise ConfigError(f"config.json: field {tw}hidden_act must be 'silu', got {t.get('hidden_act')!r}")
+        raise ModelConfigError(f"config.json: field {tw}hidden_act must be 'silu', got {t.get('hidden_act')!r}")
     v = d.get("vision_config")
     if not isinstance(v, dict):
-        raise ConfigError("config.json: missing field vision_config")
+        raise ModelConfigError("config.json: missing field vision_config")
     vw = "vision_config."
     vrp = v.get("rope_parameters") or {}
     common = dict(
@@ -196,41 +196,41 @@ def from_hf_dict(d: dict) -> ModelConfig:
     return ModelConfig(model_type=model_type, text=text, vision=vision, tie_word_embeddings=tie, **ids)
 
 
-def validate(c: ModelConfig) -> None:
-    """Check the cross-field constraints; raise ConfigError naming the field."""
+def _check(c: ModelConfig) -> None:
+    """Check the cross-field constraints; raise ModelConfigError naming the field."""
     t, v = c.text, c.vision
     for name in ("vocab_size", "hidden_size", "intermediate_size", "num_layers", "num_heads", "num_kv_heads"):
         if getattr(t, name) <= 0:
-            raise ConfigError(f"config.json: text_config.{name} must be positive, got {getattr(t, name)}")
+            raise ModelConfigError(f"config.json: text_config.{name} must be positive, got {getattr(t, name)}")
     if t.hidden_size % t.num_heads:
-        raise ConfigError(f"config.json: text_config.hidden_size={t.hidden_size} is not divisible by "
+        raise ModelConfigError(f"config.json: text_config.hidden_size={t.hidden_size} is not divisible by "
                           f"num_attention_heads={t.num_heads}")
     if t.num_heads % t.num_kv_heads:
-        raise ConfigError(f"config.json: text_config.num_attention_heads={t.num_heads} is not divisible by "
+        raise ModelConfigError(f"config.json: text_config.num_attention_heads={t.num_heads} is not divisible by "
                           f"num_key_value_heads={t.num_kv_heads}")
     if len(t.mrope_section) != 3 or sum(t.mrope_section) != t.head_dim // 2:
-        raise ConfigError(f"config.json: text_config.rope_parameters.mrope_section={list(t.mrope_section)} must "
+        raise ModelConfigError(f"config.json: text_config.rope_parameters.mrope_section={list(t.mrope_section)} must "
                           f"have 3 entries summing to head_dim/2={t.head_dim // 2}")
     if v.width % v.num_heads or (v.width // v.num_heads) % 4:
-        raise ConfigError(f"config.json: vision_config width {v.width} / num_heads {v.num_heads} must give a "
+        raise ModelConfigError(f"config.json: vision_config width {v.width} / num_heads {v.num_heads} must give a "
                           "head_dim divisible by 4 (2-D rotary)")
     if v.out_dim != t.hidden_size:
-        raise ConfigError(f"config.json: vision output size {v.out_dim} (vision_config out_hidden_size/hidden_size) "
+        raise ModelConfigError(f"config.json: vision output size {v.out_dim} (vision_config out_hidden_size/hidden_size) "
                           f"must equal text hidden_size {t.hidden_size}")
     if c.model_type == "qwen2_5_vl":
         if v.hidden_act != "silu":
-            raise ConfigError(f"config.json: vision_config.hidden_act must be 'silu', got {v.hidden_act!r}")
+            raise ModelConfigError(f"config.json: vision_config.hidden_act must be 'silu', got {v.hidden_act!r}")
         if v.window_size is None or v.window_size // v.merge_size // v.patch_size < 1:
-            raise ConfigError(f"config.json: vision_config.window_size={v.window_size} is smaller than one merged "
+            raise ModelConfigError(f"config.json: vision_config.window_size={v.window_size} is smaller than one merged "
                               f"patch ({v.merge_size * v.patch_size} px)")
         bad = [i for i in v.fullatt_block_indexes if not 0 <= i < v.depth]
         if bad:
-            raise ConfigError(f"config.json: vision_config.fullatt_block_indexes {bad} out of range for depth {v.depth}")
+            raise ModelConfigError(f"config.json: vision_config.fullatt_block_indexes {bad} out of range for depth {v.depth}")
     elif v.hidden_act != "quick_gelu":
-        raise ConfigError(f"config.json: vision_config.hidden_act must be 'quick_gelu', got {v.hidden_act!r}")
+        raise ModelConfigError(f"config.json: vision_config.hidden_act must be 'quick_gelu', got {v.hidden_act!r}")
     for name in ("image_token_id", "video_token_id", "vision_start_token_id", "vision_end_token_id"):
         if not 0 <= getattr(c, name) < t.vocab_size:
-            raise ConfigError(f"config.json: {name}={getattr(c, name)} is outside vocab_size {t.vocab_size}")
+            raise ModelConfigError(f"config.json: {name}={getattr(c, name)} is outside vocab_size {t.vocab_size}")
 
 
 def to_hf_dict(c: ModelConfig, dtype: str = "float32") -> dict:
@@ -266,7 +266,7 @@ def to_hf_dict(c: ModelConfig, dtype: str = "float32") -> dict:
                       tokens_per_second=v.tokens_per_second)
     else:
         if v.mlp_dim % v.width:
-            raise ConfigError(f"Qwen2-VL vision mlp_dim {v.mlp_dim} is not a multiple of width {v.width}")
+            raise ModelConfigError(f"Qwen2-VL vision mlp_dim {v.mlp_dim} is not a multiple of width {v.width}")
         vision.update(embed_dim=v.width, hidden_size=v.out_dim, mlp_ratio=v.mlp_dim // v.width)
     return {
         "architectures": [ARCHS[c.model_type]], "model_type": c.model_type, "dtype": dtype,

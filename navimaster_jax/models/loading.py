@@ -30,7 +30,7 @@ from safetensors import safe_open
 from safetensors.numpy import save_file
 
 from navimaster_jax.models import keymap
-from navimaster_jax.models.config import ConfigError, ModelConfig, from_hf_dict, to_hf_dict
+from navimaster_jax.models.config import ModelConfig, ModelConfigError, from_hf_dict, to_hf_dict
 from navimaster_jax.models.qwen2_5_vl import QwenVL
 
 INDEX_FILE = "model.safetensors.index.json"
@@ -51,18 +51,18 @@ class WeightLoadError(ValueError):
 
 
 def read_config(path: str | os.PathLike) -> ModelConfig:
-    """Parse ``path/config.json`` into a ModelConfig (ConfigError / FileNotFoundError name the file)."""
+    """Parse ``path/config.json`` into a ModelConfig (ModelConfigError / FileNotFoundError name the file)."""
     f = Path(path) / "config.json"
     if not f.is_file():
         raise FileNotFoundError(f"{f}: config.json not found")
     try:
         d = json.loads(f.read_text())
     except json.JSONDecodeError as e:
-        raise ConfigError(f"{f}: not valid JSON ({e})") from None
+        raise ModelConfigError(f"{f}: not valid JSON ({e})") from None
     try:
         return from_hf_dict(d)
-    except ConfigError as e:
-        raise ConfigError(f"{f}: {e}") from None
+    except ModelConfigError as e:
+        raise ModelConfigError(f"{f}: {e}") from None
 
 
 def _weight_files(root: Path, problems: list[str]) -> tuple[list[Path], dict[str, str] | None]:
@@ -128,7 +128,7 @@ def load_pretrained(path: str | os.PathLike, dtype: jnp.dtype = jnp.float32) -> 
       dtype: parameter/activation dtype of the built model (jnp.float32 or jnp.bfloat16).
 
     Returns:
-      (model, config). Raises FileNotFoundError / ConfigError / WeightLoadError naming the culprit.
+      (model, config). Raises FileNotFoundError / ModelConfigError / WeightLoadError naming the culprit.
     """
     root = Path(path)
     if not root.is_dir():

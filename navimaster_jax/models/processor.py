@@ -24,6 +24,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
+from einops import rearrange
 from PIL import Image
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
@@ -326,10 +327,10 @@ def patchify(image: np.ndarray, patch_size: int, merge_size: int, temporal_patch
 
     The image is repeated along a new temporal axis of size T (a still image is a 2-frame clip).
     """
-    ch, height, width = image.shape
+    _, height, width = image.shape
     gh, gw = height // patch_size, width // patch_size
-    m, p = merge_size, patch_size
-    x = image.reshape(ch, gh // m, m, p, gw // m, m, p)
-    x = x.transpose(1, 4, 2, 5, 0, 3, 6)  # (gh/m, gw/m, m, m, C, p, p)
-    x = np.broadcast_to(x[:, :, :, :, :, None], (*x.shape[:5], temporal_patch_size, p, p))
-    return x.reshape(gh * gw, ch * temporal_patch_size * p * p), gh, gw
+    # Rows: 2×2 merge blocks in raster order, the m×m patches inside each; columns: channel, time, patch pixels.
+    x = rearrange(image, "c (bh mh p) (bw mw q) -> bh bw mh mw c p q", mh=merge_size, mw=merge_size, p=patch_size,
+                  q=patch_size)
+    x = np.broadcast_to(x[:, :, :, :, :, None], (*x.shape[:5], temporal_patch_size, patch_size, patch_size))
+    return rearrange(x, "bh bw mh mw c t p q -> (bh bw mh mw) (c t p q)"), gh, gw

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from einops import rearrange
 from flax import nnx
 
 from navimaster_jax.models.config import ModelConfig
@@ -32,9 +33,8 @@ class VisionAttention(nnx.Module):
         self.heads = heads
 
     def __call__(self, x: jax.Array, cos: jax.Array, sin: jax.Array, seg: SegmentLayout) -> jax.Array:
-        n, d = x.shape
-        qkv = self.qkv(x).reshape(n, 3, self.heads, d // self.heads)  # rows [q | k | v], head-major
-        q, k, v = qkv[:, 0], qkv[:, 1], qkv[:, 2]  # (N, H, hd)
+        d = x.shape[-1]
+        q, k, v = rearrange(self.qkv(x), "n (three h d) -> three n h d", three=3, h=self.heads)  # (N, H, hd) each
         c, s = cos[:, None, :], sin[:, None, :]  # float32, broadcast over heads
         q = (q.astype(jnp.float32) * c + rotate_half(q.astype(jnp.float32)) * s).astype(x.dtype)
         k = (k.astype(jnp.float32) * c + rotate_half(k.astype(jnp.float32)) * s).astype(x.dtype)
@@ -43,7 +43,7 @@ class VisionAttention(nnx.Module):
         scale = (d // self.heads) ** -0.5
         scores = jnp.einsum("sqhd,skhd->shqk", qb, kb, preferred_element_type=jnp.float32) * scale
         p = masked_softmax(scores, jnp.asarray(seg.valid)[:, None, None, :]).astype(x.dtype)
-        out = jnp.einsum("shqk,skhd->sqhd", p, vb).reshape(-1, d)  # (S·W, D), padding slots included
+        out = rearrange(jnp.einsum("shqk,skhd->sqhd", p, vb), "s q h d -> (s q) (h d)")  # (S·W, D), padding included
         return self.proj(out[jnp.asarray(seg.scatter)])  # back to (N, D), padding dropped
 
 
@@ -91,13 +91,13 @@ class PatchMerger(nnx.Module):
         v = cfg.vision
         norm = RMSNorm if cfg.model_type == "qwen2_5_vl" else LayerNorm
         self.ln_q = norm(v.width, eps=VISION_EPS, dtype=dtype)
-        h = v.width * v.merge_size**2
+        self.unit = v.merge_size**2
+        h = v.width * self.unit
         self.mlp_0 = Dense(h, h, bias=True, dtype=dtype, rngs=rngs)
         self.mlp_2 = Dense(h, v.out_dim, bias=True, dtype=dtype, rngs=rngs)
 
     def __call__(self, x: jax.Array) -> jax.Array:
-        y = self.ln_q(x)
-        y = y.reshape(-1, self.mlp_0.kernel.shape[0])  # (N/4, 4D)
+        y = rearrange(self.ln_q(x), "(n m) d -> n (m d)", m=self.unit)  # (N/4, 4D): each 2×2 block's rows
         return self.mlp_2(jax.nn.gelu(self.mlp_0(y), approximate=False))
 
 
@@ -136,13 +136,11 @@ class VisionTower(nnx.Module):
         """
         w = self.patch_embed.kernel
         x = self.patch_embed(pixel_values.astype(w.dtype))  # (N, D); pixels rounded to the weight dtype
-        n, d = x.shape
-        if self.windowed:
-            x = x.reshape(n // self.unit, self.unit, d)[inputs.window_index].reshape(n, d)
+        if self.windowed:  # window order, whole 2×2 merge units at a time
+            x = rearrange(rearrange(x, "(u m) d -> u m d", m=self.unit)[inputs.window_index], "u m d -> (u m) d")
         half = self.head_dim // 2  # h and w each rotate half the head: hd/4 frequencies each
         inv_freq = 1.0 / (self.rope_theta ** (jnp.arange(0, half, 2, dtype=jnp.float32) / half))
-        freqs = jnp.asarray(inputs.rot_pos, jnp.float32)[:, :, None] * inv_freq  # (N, 2, hd/4)
-        freqs = freqs.reshape(n, -1)
+        freqs = rearrange(jnp.asarray(inputs.rot_pos, jnp.float32)[:, :, None] * inv_freq, "n a f -> n (a f)")  # (N, hd/2)
         emb = jnp.concatenate([freqs, freqs], -1)  # (N, hd)
         cos, sin = jnp.cos(emb), jnp.sin(emb)
         for i, blk in enumerate(self.blocks):

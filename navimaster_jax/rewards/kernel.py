@@ -25,8 +25,6 @@ from __future__ import annotations
 import collections
 import dataclasses
 import functools
-import math
-import numbers
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -35,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from navimaster_jax.actions.space import POINT_ACTIONS, ActionType, Domain
+from navimaster_jax.schema import is_finite_number
 
 #: Incremented each time a kernel body is traced; tests assert it stays put on repeated calls.
 TRACE_COUNTS: collections.Counter[str] = collections.Counter()
@@ -146,7 +145,7 @@ def shape_relative(d: jax.Array, params: RewardParams) -> jax.Array:
     return _linear(d, params.relative_threshold)
 
 
-class Variant(NamedTuple):
+class GroundingVariant(NamedTuple):
     """A grounding variant: the metric, the shaping, and the RewardParams field a threshold sweep varies."""
 
     distance: Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
@@ -154,11 +153,11 @@ class Variant(NamedTuple):
     threshold_field: str
 
 
-VARIANTS: dict[str, Variant] = {
-    "dense": Variant(_pixel_distance, shape_dense, "theta_d"),
-    "sparse": Variant(_pixel_distance, shape_sparse, "sparse_radius"),
-    "stepped": Variant(_pixel_distance, shape_stepped, "theta_d"),
-    "relative": Variant(_normalised_distance, shape_relative, "relative_threshold"),
+VARIANTS: dict[str, GroundingVariant] = {
+    "dense": GroundingVariant(_pixel_distance, shape_dense, "theta_d"),
+    "sparse": GroundingVariant(_pixel_distance, shape_sparse, "sparse_radius"),
+    "stepped": GroundingVariant(_pixel_distance, shape_stepped, "theta_d"),
+    "relative": GroundingVariant(_normalised_distance, shape_relative, "relative_threshold"),
 }
 
 
@@ -166,12 +165,8 @@ VARIANTS: dict[str, Variant] = {
 # Config.
 
 
-def _is_real(value: object) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
-
-
 def _check_positive(name: str, value: float) -> None:
-    if not (_is_real(value) and value > 0):
+    if not (is_finite_number(value) and value > 0):
         raise ValueError(f"RewardConfig.{name} must be a finite number > 0, got {value!r}")
 
 
@@ -206,7 +201,7 @@ class RewardConfig:
         _check_positive("theta_d", self.theta_d)
         _check_positive("sparse_radius", self.sparse_radius)
         _check_positive("relative_threshold", self.relative_threshold)
-        if self.theta_h is not None and not (_is_real(self.theta_h) and self.theta_h > 0):
+        if self.theta_h is not None and not (is_finite_number(self.theta_h) and self.theta_h > 0):
             raise ValueError(
                 f"RewardConfig.theta_h must be None (gate off) or a finite number > 0, got {self.theta_h!r}"
             )
@@ -217,7 +212,7 @@ class RewardConfig:
         if len(lambdas) != 3:
             raise ValueError(f"RewardConfig.lambdas must have 3 entries (λ1, λ2, λ3), got {self.lambdas!r}")
         for i, lam in enumerate(lambdas):
-            if not (_is_real(lam) and lam >= 0):
+            if not (is_finite_number(lam) and lam >= 0):
                 raise ValueError(f"RewardConfig.lambdas[{i}] must be finite and ≥ 0, got {lam!r}")
         object.__setattr__(self, "lambdas", tuple(float(x) for x in lambdas))
 

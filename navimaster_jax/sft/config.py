@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
-import math
+
+from navimaster_jax.schema import is_finite_number
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -39,11 +40,11 @@ class SFTConfig:
         for name in ("steps", "batch_size", "max_target_length", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be ≥ 1, got {getattr(self, name)!r}")
-        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
+        if not (is_finite_number(self.learning_rate) and self.learning_rate > 0):
             raise ValueError(f"learning_rate must be > 0, got {self.learning_rate!r}")
         if self.warmup_steps < 0:
             raise ValueError(f"warmup_steps must be ≥ 0, got {self.warmup_steps!r}")
-        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
+        if not (is_finite_number(self.weight_decay) and self.weight_decay >= 0):
             raise ValueError(f"weight_decay must be ≥ 0, got {self.weight_decay!r}")
-        if not (math.isfinite(self.max_grad_norm) and self.max_grad_norm > 0):
+        if not (is_finite_number(self.max_grad_norm) and self.max_grad_norm > 0):
             raise ValueError(f"max_grad_norm must be > 0, got {self.max_grad_norm!r}")

@@ -7,10 +7,10 @@ Public surface:
 * ``train_and_evaluate(config, workdir) -> dict`` (loop.py): rollout → reward → advantages → update, with
   resume, checkpoints, logging and HF export.
 * Building blocks for other drivers and benchmarks: ``TrainState`` / ``make_optimizer`` /
-  ``trainable_mask`` (state.py), ``Updater`` / ``UpdateBatch`` (update.py), ``ScoreInputs`` /
-  ``response_logprobs`` (logprobs.py), ``RolloutEngine`` / ``load_pools`` (rollout.py), ``make_mesh`` /
-  ``state_shardings`` (sharding.py), ``Checkpointer`` (checkpoint.py), ``MetricsLogger`` (logger.py),
-  ``memory_plan`` (memory_plan.py), ``write_toy_dataset`` (toy.py).
+  ``trainable_mask`` (state.py), ``Updater`` / ``UpdateBatch`` (update.py), ``RolloutEngine`` /
+  ``RolloutBatch`` (rollout.py), ``make_mesh`` / ``state_shardings`` (sharding.py), ``Checkpointer``
+  (checkpoint.py), ``MetricsLogger`` (logger.py). The scorer is ``models.scoring``, the pools
+  ``data.pools``, SFT ``navimaster_jax.sft``, the stand-in workflow and sweeps ``navimaster_jax.workflows``.
 
 Imports are lazy so `import navimaster_jax.train` stays cheap for the config files.
 """
@@ -25,11 +25,9 @@ _EXPORTS = {
     "train_and_evaluate": "loop", "NonFiniteError": "loop",
     "TrainState": "state", "make_optimizer": "state", "trainable_mask": "state", "create_state": "state",
     "Updater": "update", "UpdateBatch": "update",
-    "ScoreInputs": "logprobs", "response_logprobs": "logprobs",
-    "RolloutEngine": "rollout", "Rollouts": "rollout", "load_pools": "rollout", "DataError": "rollout",
+    "RolloutEngine": "rollout", "RolloutBatch": "rollout",
     "make_mesh": "sharding", "state_shardings": "sharding",
     "Checkpointer": "checkpoint", "MetricsLogger": "logger", "read_metrics": "logger",
-    "memory_plan": "memory_plan", "write_toy_dataset": "toy",
 }  # fmt: skip
 __all__ = sorted(_EXPORTS)
 

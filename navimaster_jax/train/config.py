@@ -45,10 +45,12 @@ def _at_least(name: str, value: Any, lo: float) -> None:
 
 
 def _finite(name: str, value: float, lo: float | None = None, *, strict: bool = False, hi: float | None = None):
-    if not math.isfinite(value) or (lo is not None and (value <= lo if strict else value < lo)) or (
-            hi is not None and value > hi):
-        rule = "finite" + ("" if lo is None else f", {'>' if strict else '≥'} {lo}") + ("" if hi is None else f", ≤ {hi}")
-        raise ValueError(f"{name} must be {rule}, got {value!r}")
+    if not schema.is_finite_number(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    if lo is not None and (value <= lo if strict else value < lo):
+        raise ValueError(f"{name} must be {'>' if strict else '≥'} {lo}, got {value!r}")
+    if hi is not None and value > hi:
+        raise ValueError(f"{name} must be ≤ {hi}, got {value!r}")
 
 
 def parse_ratio(value: str) -> tuple[float, float]:

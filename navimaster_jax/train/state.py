@@ -134,9 +134,12 @@ def make_optimizer(config: OptimConfig, mask: Any, total_steps: int) -> tuple[op
     return optax.apply_if_finite(tx, max_consecutive_errors=np.iinfo(np.int32).max), schedule
 
 
-def last_step_finite(opt_state: Any) -> jax.Array:
-    """Whether the optimizer's last step was applied (its gradients were finite), a bool scalar."""
-    return opt_state.last_finite
+def last_step_finite(opt_state: Any, default: Any = True) -> jax.Array:
+    """Whether the optimizer's last step was applied (its gradients were finite), a bool scalar.
+
+    `default` answers for an optimizer without make_optimizer's apply_if_finite wrapper (which skips nothing).
+    """
+    return getattr(opt_state, "last_finite", jnp.asarray(default))
 
 
 def create_state(params: Any, tx: optax.GradientTransformation, seed: int) -> TrainState:

@@ -120,7 +120,7 @@ class Updater:
         tokens = jnp.maximum(sums["tokens"], 1.0)
         metrics = {k: sums[k] / tokens for k in _TOKEN_METRICS}
         metrics.update(loss=sums["loss"], pg_loss=sums["pg_loss"], kl_loss=sums["kl_loss"], grad_norm=grad_norm,
-                       finite=last_step_finite(opt_state).astype(jnp.int32))
+                       finite=last_step_finite(opt_state, loss_ok & jnp.isfinite(grad_norm)).astype(jnp.int32))
         return TrainState(state.step + 1, params, opt_state, state.rng), metrics
 
     def _score_impl(self, params, score: ScoreInputs):

@@ -9,37 +9,25 @@ it hands to the trainer.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
 
 import ml_collections
 
 from navimaster_jax import schema
 from navimaster_jax.data import collect
+from navimaster_jax.data.collect_config import EmbodiedConfig, GuiSimSourceConfig
+from navimaster_jax.models.standin import PRESETS
 from navimaster_jax.sft.config import SFTConfig
 from navimaster_jax.train.config import TrainConfig
-
-PRESETS = ("standin", "tiny")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class StandinSFTConfig(SFTConfig):
-    """The workflow's SFT block: SFTConfig plus whether and on what it runs.
+    """The workflow's SFT block: SFTConfig's fields plus whether, and on which samples, it runs.
 
     Attributes:
       enabled: run the SFT warm start before GRPO (the paper trains R1-Zero style: off).
       follow_mix_ratio: train on the samples GRPO's data schedule selects (data.mix_ratio), so a data-ratio
         ablation changes the data of both stages; False = every train sample.
-      steps: optimizer steps (each one batch).
-      batch_size: sequences per step.
-      learning_rate: peak AdamW learning rate (linear warm-up, then cosine to 10 % of it).
-      warmup_steps: warm-up length in steps.
-      weight_decay: AdamW decoupled weight decay.
-      max_grad_norm: global-norm gradient clipping.
-      max_target_length: T, response slots; the longest target (eos included) must fit.
-      seed: batch order.
-      log_every: steps between printed progress lines.
-      prompt_gradient: differentiate through the prompt and the vision tower; False trains the response
-        slots over a stop-gradient prompt prefill (models/scoring.py), ≈2.5× cheaper on CPU.
     """
 
     enabled: bool = False
@@ -87,8 +75,8 @@ class PipelineConfig:
     Attributes:
       preset: the models/standin.py preset written into WORKDIR/standin (standin | tiny).
       standin_seed: weight seed of the stand-in.
-      gui: the gui_sim source's settings (data/gui_sources.py: scale, resolutions, kinds).
-      embodied: the embodied sources' settings (data/collect.embodied_settings: camera, scene, nav, episode,
+      gui: the gui_sim source (data/collect_config.GuiSimSourceConfig: scale, resolutions, kinds).
+      embodied: the embodied sources (data/collect_config.EmbodiedConfig: camera, scene, nav, episode,
         visual_target, episodes_per_scene, max_attempts).
       train_sources: episodes per collection source in the train split.
       heldout_sources: episodes per source in the held-out split.
@@ -101,8 +89,8 @@ class PipelineConfig:
 
     preset: str = "standin"
     standin_seed: int = 0
-    gui: dict[str, Any] = dataclasses.field(default_factory=dict)
-    embodied: dict[str, Any] = dataclasses.field(default_factory=dict)
+    gui: GuiSimSourceConfig = schema.block(GuiSimSourceConfig)
+    embodied: EmbodiedConfig = schema.block(EmbodiedConfig)
     train_sources: dict[str, int] = dataclasses.field(default_factory=dict)
     heldout_sources: dict[str, int] = dataclasses.field(default_factory=dict)
     heldout_seed_offset: int = 1000
@@ -112,7 +100,7 @@ class PipelineConfig:
 
     def __post_init__(self):
         if self.preset not in PRESETS:
-            raise ValueError(f"preset must be one of {list(PRESETS)}, got {self.preset!r}")
+            raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
         if self.thought_words < 0:
             raise ValueError(f"thought_words must be ≥ 0, got {self.thought_words!r}")
         if self.prep_seed is not None and self.prep_seed < 0:
@@ -123,30 +111,14 @@ class PipelineConfig:
                     raise schema.unknown_key_error(f"config.pipeline.{name}.{source}", source, list(collect.SOURCES))
                 if n < 0:
                     raise ValueError(f"{name}.{source} must be ≥ 0 episodes, got {n!r}")
-        if self.embodied:
-            collect.embodied_settings({"embodied": self.embodied}, where="config.pipeline.embodied")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class StandinConfig(TrainConfig):
-    """The stand-in main job: every TrainConfig field, the SFT warm start and the pipeline.
+    """The stand-in main job: every TrainConfig field (model_path and data.dataset_dirs are set by the
+    workflow), the SFT warm start and the pipeline.
 
     Attributes:
-      seed: every randomness (data order, sampling, init) derives from it.
-      model_path: unused: the workflow writes the stand-in and sets the trainer's model itself.
-      dtype: compute dtype of policy, sampler and reference: float32 | bfloat16.
-      param_dtype: dtype of the trained (master) params and their Adam moments.
-      total_steps: GRPO optimizer steps; None = one pass over the data schedule.
-      data: the training data (dataset_dirs is set by the workflow).
-      rollout: sampling the G responses per prompt.
-      reward: the reward (θd, θh, λ, variant).
-      advantage: rewards → advantages.
-      objective: the clipped GRPO surrogate and the KL term.
-      optim: AdamW, its schedule and the trainable subset.
-      train: the optimizer step's batch.
-      mesh: the device mesh.
-      checkpoint: checkpoints and the final export.
-      log: logging.
       sft: the SFT warm start.
       pipeline: stand-in, data collection and held-out evaluation.
     """

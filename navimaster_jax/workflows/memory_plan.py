@@ -7,7 +7,7 @@ Counts, per device of a (data, fsdp) mesh with the sharding rules of sharding.py
   reference   π_ref in the compute dtype (0 when β = 0);
   grads       the float32 gradient accumulator;
   optimizer   the Adam moments of the trainable leaves;
-  activations one micro-batch's decoder activations in the trainer's packed layout (train/logprobs.py:
+  activations one micro-batch's decoder activations in the trainer's packed layout (models/scoring.py:
               a row = the prompt once + its G responses, N = P·(L + G·T) tokens for P prompts): with
               remat, each layer's input (N × D) is kept plus one layer's working set recomputed in the
               backward pass; without remat every layer's working set is kept. Working set per layer ≈
@@ -109,7 +109,7 @@ def memory_plan(config: TrainConfig, num_devices: int, model_config: ModelConfig
     prompts_mb = max(seqs // g, 1)  # whole prompts per device per micro-batch (micro-batches are whole prompts)
     length, t_new = config.data.max_prompt_length, config.rollout.max_new_tokens
     d, inter, v = t.hidden_size, t.intermediate_size, t.vocab_size
-    # The packed layout (train/logprobs.py): a row is the prompt once + its G responses, attention per block.
+    # The packed layout (models/scoring.py): a row is the prompt once + its G responses, attention per block.
     tokens = prompts_mb * (length + g * t_new)
     score_entries = prompts_mb * t.num_heads * (length * length + g * t_new * (length + t_new))
     scores = 0 if fused_attention else score_entries * (4 + c_bytes)  # f32 logits + probs

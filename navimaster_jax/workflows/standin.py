@@ -223,13 +223,13 @@ class HeldoutEvaluator:
 
     def __call__(self, model_path: str, cache: str | None = None) -> dict[str, float]:
         from navimaster_jax.eval.agents import PolicyAgent
-        from navimaster_jax.eval.heldout_reward import evaluate
+        from navimaster_jax.eval.heldout_reward import evaluate_heldout
         from navimaster_jax.models.policy import Policy
 
         ec, cfg = self.cfg.pipeline.eval, self.cfg
         k, temperature = ec.sampled_per_sample, cfg.rollout.temperature
         key = {"model_path": model_path, "n": len(self.samples), "k": k, "reward": repr(self.reward),
-               "temperature": temperature}
+               "temperature": temperature, "max_new_tokens": ec.max_new_tokens}
         if cache and os.path.isfile(cache):
             with open(cache) as f:
                 stored = json.load(f)
@@ -242,11 +242,11 @@ class HeldoutEvaluator:
         else:
             self.policy.load_weights(model_path)  # the same architecture: nothing recompiles
         greedy = PolicyAgent(self.policy, batch_size=ec.batch_size, max_new_tokens=ec.max_new_tokens, greedy=True)
-        metrics, records = evaluate(self.samples, greedy, self.reward)
+        metrics, records = evaluate_heldout(self.samples, greedy, self.reward)
         if k > 0:
             sampled = PolicyAgent(self.policy, batch_size=ec.batch_size, max_new_tokens=ec.max_new_tokens,
                                   greedy=False, temperature=temperature, seed=cfg.seed * 100_003 + 17)
-            s_metrics, _ = evaluate(self.samples, sampled, self.reward, repeats=k)
+            s_metrics, _ = evaluate_heldout(self.samples, sampled, self.reward, repeats=k)
             metrics.update({f"sampled/{name}": v for name, v in s_metrics.items()})
         metrics["seconds"] = time.time() - t0
         if cache:

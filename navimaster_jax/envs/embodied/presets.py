@@ -5,14 +5,14 @@ from __future__ import annotations
 
 
 def standin_embodied(width: int = 448, height: int = 252, *, episodes_per_scene: int = 3) -> dict:
-    """The `config.embodied` block (see `data/collect.embodied_settings`) of the CPU stand-in.
+    """The `config.embodied` settings (data/collect_config.EmbodiedConfig fields) of the CPU stand-in.
 
     Args:
       width, height: camera frame size in pixels.
       episodes_per_scene: consecutive episodes drawn in one scene.
 
     Returns:
-      A plain dict (ml_collections turns it into a ConfigDict).
+      A plain nested dict; config files `update` their schema-built `embodied` block with it.
     """
     return {
         "camera": {"width": width, "height": height, "hfov_deg": 90.0, "camera_height": 1.25,

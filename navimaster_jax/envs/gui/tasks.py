@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from navimaster_jax.envs.gui.apps.calculator import evaluate
+from navimaster_jax.envs.gui.apps.calculator import evaluate_expression
 from navimaster_jax.envs.gui.apps.settings import SWITCH_PAGE
 from navimaster_jax.envs.gui.layout import Route
 from navimaster_jax.envs.gui.world import DECOY_APPS, MAIN_APPS, SWITCH_NAMES, WorldState
@@ -227,7 +227,7 @@ def sample_task(
                 f"What is {a} {spoken} {b}? Use the Calculator",
             ),
         )
-        task = Task(kind, instr, "Calculator", {"expr": expr, "result": evaluate(expr)}, setup)
+        task = Task(kind, instr, "Calculator", {"expr": expr, "result": evaluate_expression(expr)}, setup)
     else:
         f = world.files[int(rng.integers(len(world.files)))].name
         if kind == "open_file":

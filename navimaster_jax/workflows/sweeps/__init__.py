@@ -1,7 +1,7 @@
 """Ablation sweeps as code: definitions (`sweep_<name>(add)` in a config file), the resumable runner,
 and the report (tables and plots). Entry points: experiments/sweep.py, experiments/sweep_report.py."""
 
-from navimaster_jax.workflows.sweeps.report import aggregate, build_report, collect, flatten_results
+from navimaster_jax.workflows.sweeps.report import aggregate, build_report, collect_results, flatten_results
 from navimaster_jax.workflows.sweeps.runner import (
     RunSpec,
     SweepRunError,
@@ -29,7 +29,7 @@ __all__ = [
     "apply_overrides",
     "build_config",
     "build_report",
-    "collect",
+    "collect_results",
     "expand",
     "flatten_results",
     "load_module",

@@ -66,7 +66,7 @@ def _variant_order(sweep_dir: str) -> tuple[list[str], dict[str, dict[str, Any]]
     return names, overrides
 
 
-def collect(root: str) -> dict[str, list[dict[str, Any]]]:
+def collect_results(root: str) -> dict[str, list[dict[str, Any]]]:
     """Every finished run under root, by sweep: [{"variant", "seed", "overrides", "metrics", "workdir"}]."""
     if not os.path.isdir(root):
         raise FileNotFoundError(f"--root: sweep root not found: {root}")
@@ -295,7 +295,7 @@ def build_report(root: str, out_dir: str | None = None, metrics: Sequence[str] |
     Raises:
       FileNotFoundError: root missing; ValueError: no finished run under root.
     """
-    sweeps = collect(root)
+    sweeps = collect_results(root)
     if not sweeps:
         raise ValueError(f"--root={root}: no finished run (no <sweep>/<variant>/seed_<k>/{RESULTS})")
     out_dir = out_dir or os.path.join(root, "report")

@@ -88,7 +88,14 @@ def build_eval_config(run: RunSpec) -> ml_collections.ConfigDict | None:
         config = fn(arg)
         if config is None:  # the config file's choice: no evaluator (the stand-in held-out eval still runs)
             return None
-    return spec_mod.apply_overrides(config, run.eval_set, where="--eval_set")
+    config = spec_mod.apply_overrides(config, run.eval_set, where="--eval_set")
+    from navimaster_jax.eval.config import validate as validate_eval
+
+    try:
+        validate_eval(config)
+    except ValueError as e:
+        raise SweepError(f"{run.where}: the evaluation config: {e}") from None
+    return config
 
 
 def prep_fingerprint(config: ml_collections.ConfigDict) -> str | None:

@@ -17,7 +17,7 @@ KEYS = (
 OPS = "+-x/"
 
 
-def evaluate(expr: str) -> str:
+def evaluate_expression(expr: str) -> str:
     """Evaluates `expr` (numbers and + - x /, left to right within a precedence level).
 
     Args:
@@ -68,7 +68,7 @@ def press(key: str):
             w.calc_expr, w.calc_done = w.calc_expr[:-1], False
         elif key == "=":
             if w.calc_expr:
-                w.calc_expr, w.calc_done = evaluate(w.calc_expr), True
+                w.calc_expr, w.calc_done = evaluate_expression(w.calc_expr), True
         else:
             # typing a digit right after a result starts a new number; an operator continues from it
             start = "" if (w.calc_done and key not in OPS) or w.calc_expr == "Error" else w.calc_expr

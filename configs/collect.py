@@ -62,13 +62,22 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     c.thoughts.openai.cache_dir = "thought_cache"  # the other openai fields: OpenAIChatConfig's defaults
 
     e = c.embodied
-    e.camera.update(width=320 if quick else 1280, height=180 if quick else 720, hfov_deg=90.0,
-                    camera_height=1.25, base_pitch_deg=25.0, pitch_step_deg=30.0, max_pitch_deg=85.0)
-    e.scene.update(rows=1 if quick else 2, cols=2, room_size=(3.5, 5.0), objects_per_room=(2, 4),
-                   max_boxes=48)
+    e.camera.update(
+        width=320 if quick else 1280,
+        height=180 if quick else 720,
+        hfov_deg=90.0,
+        camera_height=1.25,
+        base_pitch_deg=25.0,
+        pitch_step_deg=30.0,
+        max_pitch_deg=85.0,
+    )
+    e.scene.update(
+        rows=1 if quick else 2, cols=2, room_size=(3.5, 5.0), objects_per_room=(2, 4), max_boxes=48
+    )
     e.nav.update(cell_size=0.1, agent_radius=0.18, agent_height=1.5)
-    e.episode.update(step_length=1.5, view_radius=1.0, min_geodesic=1.5 if quick else 2.0,
-                     affordance_min_pixels=0.004)
+    e.episode.update(
+        step_length=1.5, view_radius=1.0, min_geodesic=1.5 if quick else 2.0, affordance_min_pixels=0.004
+    )
     e.visual_target.update(max_view_actions=4, min_move=0.3)
     e.episodes_per_scene = 3 if quick else 4
     e.max_attempts = 8

@@ -71,12 +71,16 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     if quick or tiny:
         n = {"gui_sim": 3, "embodied_objectnav": 1, "embodied_waypoints": 0, "embodied_affordance": 2}
     p.train_sources = n  # episodes per source in the train split
-    p.heldout_sources = ({"gui_sim": 2, "embodied_objectnav": 1, "embodied_affordance": 1} if quick or tiny else
-                         {"gui_sim": 8, "embodied_objectnav": 3, "embodied_waypoints": 1,
-                          "embodied_affordance": 8})
+    p.heldout_sources = (
+        {"gui_sim": 2, "embodied_objectnav": 1, "embodied_affordance": 1}
+        if quick or tiny
+        else {"gui_sim": 8, "embodied_objectnav": 3, "embodied_waypoints": 1, "embodied_affordance": 8}
+    )
     p.heldout_seed_offset = 1000  # held-out seed = seed + offset: other GUI worlds, other scenes
     p.thought_words = 3  # template thoughts cut to 3 words (0 = whole): short free text, learnable on CPU
-    p.eval.num_samples = 4 if tiny else 8 if quick else None  # held-out samples evaluated (None = all: 82 here)
+    p.eval.num_samples = (
+        4 if tiny else 8 if quick else None
+    )  # held-out samples evaluated (None = all: 82 here)
     p.eval.batch_size = 4 if tiny else 8  # prompts per greedy sampler call
     p.eval.max_new_tokens = 24 if tiny else 48  # greedy response budget (answers are ≈30-40 tokens)
     p.eval.random_init = False  # also evaluate the random stand-in ("init" column)
@@ -102,7 +106,9 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     c.reward.theta_d = THETA_D
     c.objective.beta = 0.0  # no reference forward on CPU; the SFT policy is the only anchor (clip ε = 0.2)
 
-    c.optim.learning_rate = 2e-5  # with 8-prompt updates (above); 1e-4 / 2e-5 with 1-prompt updates degraded SFT
+    c.optim.learning_rate = (
+        2e-5  # with 8-prompt updates (above); 1e-4 / 2e-5 with 1-prompt updates degraded SFT
+    )
     c.optim.schedule = "constant"
     c.optim.weight_decay = 0.0
     c.train.prompts_per_update = c.rollout.prompts_per_rollout

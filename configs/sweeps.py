@@ -66,7 +66,9 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     the base config (e.g. "quick,seed=3")."""
     preset, pairs = _split(arg)
     c = _base(preset)
-    return schema.apply_arg(c, pairs, StandinConfig if "pipeline" in c else TrainConfig, where="configs/sweeps.py")
+    return schema.apply_arg(
+        c, pairs, StandinConfig if "pipeline" in c else TrainConfig, where="configs/sweeps.py"
+    )
 
 
 def _base(arg: str) -> ml_collections.ConfigDict:

@@ -47,7 +47,9 @@ _WARMUP = flags.DEFINE_integer("warmup", 2, "Untimed steps first (ours compiles 
 _NEW = flags.DEFINE_integer("new_tokens", 64, "New tokens per rollout.")
 _GROUP = flags.DEFINE_integer("group", 5, "Rollouts per prompt (G).")
 _THREADS = flags.DEFINE_integer("threads", 2, "torch threads (the spec: 2).")
-_RUNS = flags.DEFINE_integer("runs", 3, "Subprocesses per side, alternating; each figure is the median over them.")
+_RUNS = flags.DEFINE_integer(
+    "runs", 3, "Subprocesses per side, alternating; each figure is the median over them."
+)
 
 SIZE = 224
 THETA_D, LAMBDAS, BETA, CLIP, LR = 70.0, (0.1, 1.0, 1.0), 0.01, 0.2, 1e-6
@@ -64,9 +66,17 @@ def _sample():
     from navimaster_jax.data.trajectory import Step, Trajectory
 
     image = np.random.default_rng(0).integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)
-    step = Step(image=image, action=Action(ActionType.MOVETO, point=(120.0, 150.0)), thought="free floor ahead")
-    return Trajectory("Point to the free space on the floor between the table and the sofa, close to the "
-                      "window.", Domain.EMBODIED, [step], "bench", "bench-0", {"task": "affordance"})
+    step = Step(
+        image=image, action=Action(ActionType.MOVETO, point=(120.0, 150.0)), thought="free floor ahead"
+    )
+    return Trajectory(
+        "Point to the free space on the floor between the table and the sofa, close to the window.",
+        Domain.EMBODIED,
+        [step],
+        "bench",
+        "bench-0",
+        {"task": "affordance"},
+    )
 
 
 def run_ours(model_dir: str, reps: int, warmup: int, new: int, group: int) -> dict:
@@ -83,18 +93,37 @@ def run_ours(model_dir: str, reps: int, warmup: int, new: int, group: int) -> di
     c.dtype = c.param_dtype = "float32"
     c.rollout.group_size, c.rollout.prompts_per_rollout, c.rollout.max_new_tokens = group, 1, new
     c.train.prompts_per_update, c.train.micro_batch_size, c.train.remat = 1, group, False
-    c.reward.theta_d, c.objective.beta, c.optim.learning_rate, c.optim.schedule = THETA_D, BETA, LR, "constant"
-    c.total_steps, c.checkpoint.every_steps, c.log.progress_bar, c.log.text_every_steps = 1000, None, False, None
+    c.reward.theta_d, c.objective.beta, c.optim.learning_rate, c.optim.schedule = (
+        THETA_D,
+        BETA,
+        LR,
+        "constant",
+    )
+    c.total_steps, c.checkpoint.every_steps, c.log.progress_bar, c.log.text_every_steps = (
+        1000,
+        None,
+        False,
+        None,
+    )
     run = loop._Run(validate(c), os.path.join(work, "run"))
     rows = []
     for _ in range(warmup + reps):
         t0 = time.perf_counter()
         m = run.rollout_step()
-        rows.append({"total": time.perf_counter() - t0, "rollout": m["time/rollout_s"], "reward": m["time/reward_s"],
-                     "logprobs": m["time/logprobs_s"], "update": m["time/update_s"],
-                     "tokens": m["response/length_mean"] * group})
+        rows.append(
+            {
+                "total": time.perf_counter() - t0,
+                "rollout": m["time/rollout_s"],
+                "reward": m["time/reward_s"],
+                "logprobs": m["time/logprobs_s"],
+                "update": m["time/update_s"],
+                "tokens": m["response/length_mean"] * group,
+            }
+        )
     timed = rows[warmup:]
-    out = {f"{k}_s": statistics.median(r[k] for r in timed) for k in ("rollout", "reward", "logprobs", "update")}
+    out = {
+        f"{k}_s": statistics.median(r[k] for r in timed) for k in ("rollout", "reward", "logprobs", "update")
+    }
     out["s_per_step"] = statistics.median(r["total"] for r in timed)
     out["compile_s"] = max(0.0, rows[0]["total"] - out["s_per_step"])
     out["new_tokens_mean"] = statistics.mean(r["tokens"] for r in timed) / group
@@ -121,7 +150,7 @@ def _resp_logp(model, batch, n_prompt: int):
     """(G, T) teacher-forced log-probs of the responses: one forward over [prompt ; response]."""
     seq, mask, pv, grid, resp = batch
     logits = model(input_ids=seq, attention_mask=mask, pixel_values=pv, image_grid_thw=grid).logits
-    return logits[:, n_prompt - 1:-1].float().log_softmax(-1).gather(-1, resp[..., None])[..., 0]
+    return logits[:, n_prompt - 1 : -1].float().log_softmax(-1).gather(-1, resp[..., None])[..., 0]
 
 
 def run_torch(model_dir: str, reps: int, warmup: int, new: int, group: int, threads: int) -> dict:
@@ -156,11 +185,23 @@ def run_torch(model_dir: str, reps: int, warmup: int, new: int, group: int, thre
         t0 = time.perf_counter()
         policy.eval()
         with torch.no_grad():
-            out = policy.generate(input_ids=ids, attention_mask=torch.ones_like(ids), pixel_values=pv,
-                                  image_grid_thw=grid, do_sample=True, temperature=1.0, top_k=0, top_p=1.0,
-                                  num_return_sequences=group, min_new_tokens=new, max_new_tokens=new,
-                                  output_logits=True, return_dict_in_generate=True, eos_token_id=eos,
-                                  pad_token_id=enc.pad_token_id)
+            out = policy.generate(
+                input_ids=ids,
+                attention_mask=torch.ones_like(ids),
+                pixel_values=pv,
+                image_grid_thw=grid,
+                do_sample=True,
+                temperature=1.0,
+                top_k=0,
+                top_p=1.0,
+                num_return_sequences=group,
+                min_new_tokens=new,
+                max_new_tokens=new,
+                output_logits=True,
+                return_dict_in_generate=True,
+                eos_token_id=eos,
+                pad_token_id=enc.pad_token_id,
+            )
         seq = out.sequences  # (G, L + T)
         resp = seq[:, n_prompt:]
         old = torch.stack(out.logits, 1).float().log_softmax(-1).gather(-1, resp[..., None])[..., 0]  # (G, T)
@@ -185,10 +226,13 @@ def run_torch(model_dir: str, reps: int, warmup: int, new: int, group: int, thre
         torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
         opt.step()
         t4 = time.perf_counter()
-        rows.append({"total": t4 - t0, "rollout": t1 - t0, "reward": t2 - t1, "logprobs": t3 - t2,
-                     "update": t4 - t3})
+        rows.append(
+            {"total": t4 - t0, "rollout": t1 - t0, "reward": t2 - t1, "logprobs": t3 - t2, "update": t4 - t3}
+        )
     timed = rows[warmup:]
-    res = {f"{k}_s": statistics.median(r[k] for r in timed) for k in ("rollout", "reward", "logprobs", "update")}
+    res = {
+        f"{k}_s": statistics.median(r[k] for r in timed) for k in ("rollout", "reward", "logprobs", "update")
+    }
     res["s_per_step"] = statistics.median(r["total"] for r in timed)
     res["prompt_tokens"] = int(n_prompt)
     res["finite_loss"] = bool(np.isfinite(float(loss.detach())))
@@ -197,8 +241,11 @@ def run_torch(model_dir: str, reps: int, warmup: int, new: int, group: int, thre
 
 def _median_of(results: list[dict]) -> dict:
     """Per numeric field, the median over a side's subprocess runs; the peak RSS of each run is kept too."""
-    out = {k: statistics.median(r[k] for r in results) for k, v in results[0].items() if isinstance(v, int | float)
-           and not isinstance(v, bool)}
+    out = {
+        k: statistics.median(r[k] for r in results)
+        for k, v in results[0].items()
+        if isinstance(v, int | float) and not isinstance(v, bool)
+    }
     out.update({k: v for k, v in results[0].items() if k not in out})
     out["peak_rss_mb_runs"] = [r["peak_rss_mb"] for r in results]
     return out
@@ -208,11 +255,24 @@ def _side(side: str, model_dir: str) -> dict:
     """Runs one side in a subprocess and returns its JSON (with its peak RSS)."""
     with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
         path = f.name
-    cmd = [sys.executable, os.path.abspath(__file__), f"--side={side}", f"--model_dir={model_dir}",
-           f"--result={path}", f"--reps={_REPS.value}", f"--warmup={_WARMUP.value}",
-           f"--new_tokens={_NEW.value}", f"--group={_GROUP.value}", f"--threads={_THREADS.value}"]
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                                                        os.environ.get("PYTHONPATH", "")])}
+    cmd = [
+        sys.executable,
+        os.path.abspath(__file__),
+        f"--side={side}",
+        f"--model_dir={model_dir}",
+        f"--result={path}",
+        f"--reps={_REPS.value}",
+        f"--warmup={_WARMUP.value}",
+        f"--new_tokens={_NEW.value}",
+        f"--group={_GROUP.value}",
+        f"--threads={_THREADS.value}",
+    ]
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(
+            [os.path.dirname(os.path.dirname(os.path.abspath(__file__))), os.environ.get("PYTHONPATH", "")]
+        ),
+    }
     subprocess.run(cmd, check=True, env=env)
     with open(path) as f:
         return json.load(f)
@@ -248,12 +308,18 @@ def main(argv: list[str]) -> None:
     out = {f"ours_{k}": v for k, v in ours.items()} | {f"torch_{k}": v for k, v in torch_.items()}
     out["speedup"] = torch_["s_per_step"] / ours["s_per_step"]
     out["rss_ratio"] = ours["peak_rss_mb"] / torch_["peak_rss_mb"]
-    out.update(group=_GROUP.value, new_tokens=_NEW.value, image=SIZE, reps=_REPS.value, runs=len(runs["ours"]))
+    out.update(
+        group=_GROUP.value, new_tokens=_NEW.value, image=SIZE, reps=_REPS.value, runs=len(runs["ours"])
+    )
     for k in ("rollout", "reward", "logprobs", "update"):
         print(f"{k:<9} ours {ours[f'{k}_s']:.3f}s  torch {torch_[f'{k}_s']:.3f}s")
-    print(f"step      ours {ours['s_per_step']:.3f}s  torch {torch_['s_per_step']:.3f}s  speedup {out['speedup']:.2f}x")
-    print(f"peak RSS  ours {ours['peak_rss_mb']:.0f} MB  torch {torch_['peak_rss_mb']:.0f} MB  (median of "
-          f"{len(runs['ours'])} processes each: ours {ours['peak_rss_mb_runs']}, torch {torch_['peak_rss_mb_runs']})")
+    print(
+        f"step      ours {ours['s_per_step']:.3f}s  torch {torch_['s_per_step']:.3f}s  speedup {out['speedup']:.2f}x"
+    )
+    print(
+        f"peak RSS  ours {ours['peak_rss_mb']:.0f} MB  torch {torch_['peak_rss_mb']:.0f} MB  (median of "
+        f"{len(runs['ours'])} processes each: ours {ours['peak_rss_mb_runs']}, torch {torch_['peak_rss_mb_runs']})"
+    )
     if _JSON.value:
         os.makedirs(os.path.dirname(os.path.abspath(_JSON.value)), exist_ok=True)
         with open(_JSON.value, "w") as f:

@@ -205,7 +205,9 @@ def _well_formed(el: dict) -> bool:
     if act == "open_app":
         return isinstance(el.get("app_name"), str)
     if act == "scroll":
-        return el.get("direction") in DIRS or (_is_pair(el.get("start_point")) and _is_pair(el.get("end_point")))
+        return el.get("direction") in DIRS or (
+            _is_pair(el.get("start_point")) and _is_pair(el.get("end_point"))
+        )
     return act in _ARGLESS
 
 
@@ -273,7 +275,9 @@ def python_reward(text: str, gt: dict, theta_d=200.0, theta_h=1.0, lambdas=(0.1,
     )
 
 
-def python_reward_single_parse(text: str, gt: dict, theta_d=200.0, theta_h=1.0, lambdas=(0.1, 1.0, 1.0)) -> float:
+def python_reward_single_parse(
+    text: str, gt: dict, theta_d=200.0, theta_h=1.0, lambdas=(0.1, 1.0, 1.0)
+) -> float:
     """The same reward with the response decoded once: a leaner per-sample baseline, reported alongside."""
     el = _parse(text)
     if el is None or not _well_formed(el):

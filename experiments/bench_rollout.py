@@ -38,11 +38,13 @@ _GROUP = flags.DEFINE_integer("group", 5, "Rollouts per prompt (G).")
 _NEW = flags.DEFINE_integer("new_tokens", 128, "Forced new tokens.")
 _THREADS = flags.DEFINE_integer("threads", 2, "torch threads of the hf side (the spec: 2).")
 
-_TEXT = ("You are a GUI agent. The screenshot shows the settings app of a phone. Task: turn on Wi-Fi, then "
-         "open the network list and connect to the network named home, entering the password when asked. "
-         "Previous actions: opened settings; scrolled down. Think step by step inside <think></think> and "
-         "answer with one action as JSON inside <answer></answer>, for example click with a point, "
-         "scroll with a direction, input_text with the text, navigate_back, navigate_home or wait.")
+_TEXT = (
+    "You are a GUI agent. The screenshot shows the settings app of a phone. Task: turn on Wi-Fi, then "
+    "open the network list and connect to the network named home, entering the password when asked. "
+    "Previous actions: opened settings; scrolled down. Think step by step inside <think></think> and "
+    "answer with one action as JSON inside <answer></answer>, for example click with a point, "
+    "scroll with a direction, input_text with the text, navigate_back, navigate_home or wait."
+)
 
 
 def _image(size: int):
@@ -76,9 +78,13 @@ def run_ours(model_dir: str, size: int, reps: int, group: int, new: int) -> dict
         times.append(time.perf_counter() - t0)
     assert ro.mask.sum() == group * new, "force_length must yield every token"
     med = statistics.median(times)
-    return {"tokens_per_s": group * new / med, "best_tokens_per_s": group * new / min(times),
-            "compile_s": max(0.0, first - med), "prompt_tokens": int(batch.lengths[0]),
-            "bucket": int(batch.input_ids.shape[1])}
+    return {
+        "tokens_per_s": group * new / med,
+        "best_tokens_per_s": group * new / min(times),
+        "compile_s": max(0.0, first - med),
+        "prompt_tokens": int(batch.lengths[0]),
+        "bucket": int(batch.input_ids.shape[1]),
+    }
 
 
 def run_hf(model_dir: str, size: int, reps: int, group: int, new: int, threads: int = 2) -> dict:
@@ -92,18 +98,28 @@ def run_hf(model_dir: str, size: int, reps: int, group: int, new: int, threads: 
     proc = ip.Qwen2VLImageProcessorPil.from_pretrained(model_dir)
     with open(os.path.join(model_dir, "chat_template.jinja")) as f:
         template = f.read()
-    text = tok.apply_chat_template(_messages(), chat_template=template, tokenize=False, add_generation_prompt=True)
+    text = tok.apply_chat_template(
+        _messages(), chat_template=template, tokenize=False, add_generation_prompt=True
+    )
     img = proc(images=[_image(size)], return_tensors="pt")
     n_img = int(img["image_grid_thw"].prod()) // proc.merge_size**2
     text = text.replace("<|image_pad|>", "<|image_pad|>" * n_img)
     enc = tok(text, return_tensors="pt", add_special_tokens=False)
     image_id = tok.convert_tokens_to_ids("<|image_pad|>")
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(model_dir, dtype=torch.float32).eval()
-    kw = dict(input_ids=enc["input_ids"], attention_mask=enc["attention_mask"],
-              pixel_values=img["pixel_values"], image_grid_thw=img["image_grid_thw"],
-              mm_token_type_ids=(enc["input_ids"] == image_id).long(),
-              do_sample=True, num_return_sequences=group, min_new_tokens=new, max_new_tokens=new,
-              temperature=1.0, pad_token_id=tok.pad_token_id)
+    kw = dict(
+        input_ids=enc["input_ids"],
+        attention_mask=enc["attention_mask"],
+        pixel_values=img["pixel_values"],
+        image_grid_thw=img["image_grid_thw"],
+        mm_token_type_ids=(enc["input_ids"] == image_id).long(),
+        do_sample=True,
+        num_return_sequences=group,
+        min_new_tokens=new,
+        max_new_tokens=new,
+        temperature=1.0,
+        pad_token_id=tok.pad_token_id,
+    )
     with torch.no_grad():
         model.generate(**kw)
         times = []
@@ -113,15 +129,27 @@ def run_hf(model_dir: str, size: int, reps: int, group: int, new: int, threads: 
             out = model.generate(**kw)
             times.append(time.perf_counter() - t0)
     assert out.shape == (group, enc["input_ids"].shape[1] + new), out.shape
-    return {"tokens_per_s": group * new / statistics.median(times), "best_tokens_per_s": group * new / min(times),
-            "prompt_tokens": int(enc["input_ids"].shape[1])}
+    return {
+        "tokens_per_s": group * new / statistics.median(times),
+        "best_tokens_per_s": group * new / min(times),
+        "prompt_tokens": int(enc["input_ids"].shape[1]),
+    }
 
 
 def _subprocess(side: str, size: int, model_dir: str, threads: int = 2) -> dict:
     with tempfile.NamedTemporaryFile("r", suffix=".json") as f:
-        cmd = [sys.executable, os.path.abspath(__file__), f"--side={side}", f"--size={size}",
-               f"--model_dir={model_dir}", f"--result={f.name}", f"--reps={_REPS.value}",
-               f"--group={_GROUP.value}", f"--new_tokens={_NEW.value}", f"--threads={threads}"]
+        cmd = [
+            sys.executable,
+            os.path.abspath(__file__),
+            f"--side={side}",
+            f"--size={size}",
+            f"--model_dir={model_dir}",
+            f"--result={f.name}",
+            f"--reps={_REPS.value}",
+            f"--group={_GROUP.value}",
+            f"--new_tokens={_NEW.value}",
+            f"--threads={threads}",
+        ]
         subprocess.run(cmd, check=True)
         return json.load(open(f.name))
 
@@ -149,21 +177,28 @@ def main(argv):
             sfx = "" if size == 224 else f"_{size}"
             ours, hf = _subprocess("ours", size, model_dir), _subprocess("hf", size, model_dir)
             hf1 = _subprocess("hf", size, model_dir, threads=1)
-            out |= {f"ours_tokens_per_s{sfx}": ours["tokens_per_s"], f"hf_tokens_per_s{sfx}": hf["tokens_per_s"],
-                    f"speedup{sfx}": ours["tokens_per_s"] / hf["tokens_per_s"],
-                    f"ours_peak_rss_mb{sfx}": ours["peak_rss_mb"], f"hf_peak_rss_mb{sfx}": hf["peak_rss_mb"],
-                    f"ours_compile_s{sfx}": ours["compile_s"], f"prompt_tokens{sfx}": ours["prompt_tokens"],
-                    f"hf_prompt_tokens{sfx}": hf["prompt_tokens"], f"bucket{sfx}": ours["bucket"],
-                    # On a shared 2-core VM torch's 2-thread OpenMP barriers can stall badly; the 1-thread
-                    # run shows the strongest transformers figure, and the speedup over it.
-                    f"hf_1thread_tokens_per_s{sfx}": hf1["tokens_per_s"],
-                    f"hf_1thread_peak_rss_mb{sfx}": hf1["peak_rss_mb"],
-                    f"speedup_vs_best_hf{sfx}": ours["tokens_per_s"] / max(hf["tokens_per_s"], hf1["tokens_per_s"]),
-                    # Fastest single call of each side: the least load-disturbed figure on a shared VM.
-                    f"ours_best_tokens_per_s{sfx}": ours["best_tokens_per_s"],
-                    f"hf_best_tokens_per_s{sfx}": max(hf["best_tokens_per_s"], hf1["best_tokens_per_s"]),
-                    f"speedup_best{sfx}": ours["best_tokens_per_s"]
-                    / max(hf["best_tokens_per_s"], hf1["best_tokens_per_s"])}
+            out |= {
+                f"ours_tokens_per_s{sfx}": ours["tokens_per_s"],
+                f"hf_tokens_per_s{sfx}": hf["tokens_per_s"],
+                f"speedup{sfx}": ours["tokens_per_s"] / hf["tokens_per_s"],
+                f"ours_peak_rss_mb{sfx}": ours["peak_rss_mb"],
+                f"hf_peak_rss_mb{sfx}": hf["peak_rss_mb"],
+                f"ours_compile_s{sfx}": ours["compile_s"],
+                f"prompt_tokens{sfx}": ours["prompt_tokens"],
+                f"hf_prompt_tokens{sfx}": hf["prompt_tokens"],
+                f"bucket{sfx}": ours["bucket"],
+                # On a shared 2-core VM torch's 2-thread OpenMP barriers can stall badly; the 1-thread
+                # run shows the strongest transformers figure, and the speedup over it.
+                f"hf_1thread_tokens_per_s{sfx}": hf1["tokens_per_s"],
+                f"hf_1thread_peak_rss_mb{sfx}": hf1["peak_rss_mb"],
+                f"speedup_vs_best_hf{sfx}": ours["tokens_per_s"]
+                / max(hf["tokens_per_s"], hf1["tokens_per_s"]),
+                # Fastest single call of each side: the least load-disturbed figure on a shared VM.
+                f"ours_best_tokens_per_s{sfx}": ours["best_tokens_per_s"],
+                f"hf_best_tokens_per_s{sfx}": max(hf["best_tokens_per_s"], hf1["best_tokens_per_s"]),
+                f"speedup_best{sfx}": ours["best_tokens_per_s"]
+                / max(hf["best_tokens_per_s"], hf1["best_tokens_per_s"]),
+            }
     print(json.dumps(out, indent=2))
     if _JSON.value:
         os.makedirs(os.path.dirname(os.path.abspath(_JSON.value)), exist_ok=True)

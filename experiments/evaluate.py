@@ -24,7 +24,9 @@ from navimaster_jax.eval.runner import evaluate
 from navimaster_jax.runtime import run_main, setup_jax_process
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/eval_standin.py", "Eval config file.")
-_POLICY = flags.DEFINE_string("policy", None, "random | centre | oracle | model or run directory.", required=True)
+_POLICY = flags.DEFINE_string(
+    "policy", None, "random | centre | oracle | model or run directory.", required=True
+)
 _OUT = flags.DEFINE_string("out", None, "Output directory.", required=True)
 _PREDICTIONS = flags.DEFINE_string("predictions", None, "Directory of <suite>.jsonl predictions to rescore.")
 _PROGRESS = flags.DEFINE_bool("progress", True, "Show progress bars.")
@@ -37,9 +39,18 @@ def main(argv: list[str]) -> None:
     try:
         cfg = validate(_CONFIG.value)  # every key and value checked before any work
         p = cfg.policy
-        agent = make_agent(_POLICY.value, seed=cfg.seed, dtype=p.dtype,
-                           policy_kwargs={"batch_size": p.batch_size, "max_new_tokens": p.max_new_tokens,
-                                          "greedy": p.greedy, "temperature": p.temperature, "top_p": p.top_p})
+        agent = make_agent(
+            _POLICY.value,
+            seed=cfg.seed,
+            dtype=p.dtype,
+            policy_kwargs={
+                "batch_size": p.batch_size,
+                "max_new_tokens": p.max_new_tokens,
+                "greedy": p.greedy,
+                "temperature": p.temperature,
+                "top_p": p.top_p,
+            },
+        )
         evaluate(cfg, agent, _OUT.value, predictions_dir=_PREDICTIONS.value, progress=_PROGRESS.value)
     except (ValueError, FileNotFoundError) as e:
         # Configuration and input errors: one line, no traceback (they name the field, file or directory).

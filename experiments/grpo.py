@@ -21,7 +21,9 @@ from navimaster_jax.data.pools import DataError
 from navimaster_jax.runtime import run_main, setup_jax_process
 from navimaster_jax.train.config import validate
 
-_CONFIG = config_flags.DEFINE_config_file("config", None, "Config file (configs/*.py[:arg]).", lock_config=True)
+_CONFIG = config_flags.DEFINE_config_file(
+    "config", None, "Config file (configs/*.py[:arg]).", lock_config=True
+)
 _WORKDIR = flags.DEFINE_string("workdir", None, "Run directory (created; resumed when it has checkpoints).")
 _PLAN = flags.DEFINE_bool("memory_plan", False, "Print the per-device memory plan of the config and exit.")
 _DEVICES = flags.DEFINE_integer("num_devices", 8, "Devices assumed by --memory_plan.")
@@ -36,8 +38,10 @@ def main(argv):
         raise app.UsageError("--config is required")
     try:
         if "pipeline" in config:
-            raise ValueError("this config is the stand-in workflow's (it has a `pipeline` block); run it with "
-                             "experiments/standin.py, or give experiments/grpo.py a trainer config")
+            raise ValueError(
+                "this config is the stand-in workflow's (it has a `pipeline` block); run it with "
+                "experiments/standin.py, or give experiments/grpo.py a trainer config"
+            )
         cfg = validate(config)  # every key and value checked before any work
         if _PLAN.value:
             from navimaster_jax.workflows.memory_plan import format_plan, memory_plan

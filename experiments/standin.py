@@ -18,9 +18,12 @@ from navimaster_jax.data.dataset import DatasetError
 from navimaster_jax.data.pools import DataError
 from navimaster_jax.runtime import run_main, setup_jax_process
 
-_CONFIG = config_flags.DEFINE_config_file("config", "configs/standin.py", "Workflow config file (configs/standin.py[:arg]).",
-                                          lock_config=True)
-_WORKDIR = flags.DEFINE_string("workdir", None, "Run directory (created; resumed when it has outputs).", required=True)
+_CONFIG = config_flags.DEFINE_config_file(
+    "config", "configs/standin.py", "Workflow config file (configs/standin.py[:arg]).", lock_config=True
+)
+_WORKDIR = flags.DEFINE_string(
+    "workdir", None, "Run directory (created; resumed when it has outputs).", required=True
+)
 
 
 def main(argv):

@@ -34,9 +34,13 @@ _ROOT = flags.DEFINE_string("root", None, "Sweep root directory.")
 _SEEDS = flags.DEFINE_integer("seeds", 1, "Seeds per variant (seed_0 .. seed_{n-1}; config.seed + k).")
 _JOBS = flags.DEFINE_integer("jobs", 1, "Runs in parallel (subprocesses); 1 = in this process.")
 _SET = flags.DEFINE_multi_string("set", [], "FIELD=VALUE override of the base config (repeatable).")
-_EVAL = flags.DEFINE_string("eval_config", "", "Eval config file[:arg]; '' = the config's get_eval_config; 'none'.")
+_EVAL = flags.DEFINE_string(
+    "eval_config", "", "Eval config file[:arg]; '' = the config's get_eval_config; 'none'."
+)
 _EVAL_SET = flags.DEFINE_multi_string("eval_set", [], "FIELD=VALUE override of the eval config (repeatable).")
-_CACHE = flags.DEFINE_string("compile_cache", "auto", "XLA compilation cache dir; 'auto' = ROOT/_jax_cache, '' = off.")
+_CACHE = flags.DEFINE_string(
+    "compile_cache", "auto", "XLA compilation cache dir; 'auto' = ROOT/_jax_cache, '' = off."
+)
 _LIST = flags.DEFINE_bool("list", False, "List the sweeps and their variants, then exit.")
 
 
@@ -55,16 +59,24 @@ def main(argv):
             return
         if not _SWEEP.value or not _ROOT.value:
             raise app.UsageError("--sweep and --root are required (or --list)")
-        runs = plan(_CONFIG.value, _SWEEP.value, _ROOT.value, seeds=_SEEDS.value,
-                    set_overrides=dict(parse_assignment(s) for s in _SET.value),
-                    eval_config=_EVAL.value, eval_set=dict(parse_assignment(s) for s in _EVAL_SET.value))
+        runs = plan(
+            _CONFIG.value,
+            _SWEEP.value,
+            _ROOT.value,
+            seeds=_SEEDS.value,
+            set_overrides=dict(parse_assignment(s) for s in _SET.value),
+            eval_config=_EVAL.value,
+            eval_set=dict(parse_assignment(s) for s in _EVAL_SET.value),
+        )
         cache = _CACHE.value
         if cache == "auto":
             import os
 
             cache = os.path.join(_ROOT.value, "_jax_cache")
         out = run_sweep(runs, jobs=_JOBS.value, compile_cache=cache or None)
-        print(f"sweep {_SWEEP.value}: ran {len(out['ran'])}, skipped {len(out['skipped'])} (finished earlier)")
+        print(
+            f"sweep {_SWEEP.value}: ran {len(out['ran'])}, skipped {len(out['skipped'])} (finished earlier)"
+        )
     except (SweepError, FileNotFoundError) as e:
         sys.exit(f"error: {e}")
     except SweepRunError as e:

@@ -14,9 +14,13 @@ from absl import app, flags
 
 from navimaster_jax.workflows.sweeps import build_report
 
-_ROOT = flags.DEFINE_string("root", None, "Sweep root directory (as given to experiments/sweep.py).", required=True)
+_ROOT = flags.DEFINE_string(
+    "root", None, "Sweep root directory (as given to experiments/sweep.py).", required=True
+)
 _OUT = flags.DEFINE_string("out", None, "Output directory (default ROOT/report).")
-_METRICS = flags.DEFINE_list("metrics", [], "Headline metrics for Markdown and plots (default SR/GR/SPL/reward).")
+_METRICS = flags.DEFINE_list(
+    "metrics", [], "Headline metrics for Markdown and plots (default SR/GR/SPL/reward)."
+)
 
 
 def main(argv):

@@ -52,9 +52,7 @@ class AdvantageConfig:
                 f"AdvantageConfig.mode={self.mode!r} is unknown; known modes: {sorted(ADVANTAGE_FNS)}"
             )
         eps = self.eps
-        if not (
-            is_finite_number(eps) and eps >= 0
-        ):
+        if not (is_finite_number(eps) and eps >= 0):
             raise ValueError(f"AdvantageConfig.eps must be finite and ≥ 0, got {eps!r}")
         if isinstance(self.std_ddof, bool) or self.std_ddof not in (0, 1):
             raise ValueError(f"AdvantageConfig.std_ddof must be 0 or 1, got {self.std_ddof!r}")

@@ -33,7 +33,9 @@ def block_torch() -> bool:
     import einops
     import jax.numpy as jnp
 
-    einops.rearrange(jnp.zeros((1,)), "a -> a")  # einops' JAX backend, found while torch is not in sys.modules
+    einops.rearrange(
+        jnp.zeros((1,)), "a -> a"
+    )  # einops' JAX backend, found while torch is not in sys.modules
     sys.modules["torch"] = None  # type: ignore[assignment]  # import → ImportError, find_spec → None
     # transformers' one "PyTorch was not found" advisory is expected here, not news.
     os.environ.setdefault("TRANSFORMERS_NO_ADVISORY_WARNINGS", "1")
@@ -41,7 +43,10 @@ def block_torch() -> bool:
 
 
 # Lowering ends just before the backend compile starts; the backend compile ends before the first run.
-_TRIM_EVENTS = ("/jax/core/compile/jaxpr_to_mlir_module_duration", "/jax/core/compile/backend_compile_duration")
+_TRIM_EVENTS = (
+    "/jax/core/compile/jaxpr_to_mlir_module_duration",
+    "/jax/core/compile/backend_compile_duration",
+)
 _trim_registered = False
 
 
@@ -107,8 +112,10 @@ def _unknown_field(text: str) -> str:
     """ml_collections' KeyError for `--config.a.b=v` with no field b, as one line naming the flag."""
     m = re.search(r'Did you mean "([^"]+)" instead of "([^"]+)"', text)
     key = m.group(2) if m else re.sub(r"[^A-Za-z0-9_]", " ", text).split()[0]
-    flag = next((a.split("=")[0] for a in sys.argv[1:] if f".{key}=" in a or f".{key}." in a.split("=")[0]),
-                f"--config…{key}")
+    flag = next(
+        (a.split("=")[0] for a in sys.argv[1:] if f".{key}=" in a or f".{key}." in a.split("=")[0]),
+        f"--config…{key}",
+    )
     return f"{flag}: unknown config field {key!r}" + (f"; did you mean {m.group(1)!r}?" if m else "")
 
 

@@ -82,7 +82,7 @@ def _own_docs(doc: str) -> dict[str, str]:
         return out
     indent = None
     current = None
-    for line in lines[start + 1:]:
+    for line in lines[start + 1 :]:
         if not line.strip():
             continue
         width = len(line) - len(line.lstrip())
@@ -260,7 +260,9 @@ def from_config(cls: type, config: Any, *, path: str = "config") -> Any:
         if key not in fields:
             raise unknown_key_error(f"{path}.{key}", str(key), list(fields))
     hints = _hints(cls)
-    kwargs = {name: _convert(values[name], hints[name], f"{path}.{name}") for name in fields if name in values}
+    kwargs = {
+        name: _convert(values[name], hints[name], f"{path}.{name}") for name in fields if name in values
+    }
     try:
         return cls(**kwargs)
     except ConfigError:
@@ -274,7 +276,7 @@ def _with_path(msg: str, cls: type, path: str, fields: Mapping[str, Any]) -> str
     if msg.startswith("config."):  # already a full dotted path
         return msg
     if msg.startswith(f"{cls.__name__}."):  # "RewardConfig.theta_h must be …"
-        return f"{path}.{msg[len(cls.__name__) + 1:]}"
+        return f"{path}.{msg[len(cls.__name__) + 1 :]}"
     head = re.split(r"[\s\[=]", msg, maxsplit=1)[0]
     if head in fields:  # "group_size must be …"
         return f"{path}.{msg}"
@@ -305,8 +307,10 @@ def split_arg(arg: str, presets: tuple[str, ...], where: str) -> tuple[str, dict
         else:
             close = difflib.get_close_matches(token, [p for p in presets if p], n=1)
             hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise ConfigError(f"{where}: unknown config argument {token!r}{hint} (presets: "
-                              f"{[p for p in presets if p]}; or key=value pairs)")
+            raise ConfigError(
+                f"{where}: unknown config argument {token!r}{hint} (presets: "
+                f"{[p for p in presets if p]}; or key=value pairs)"
+            )
     return preset, pairs
 
 
@@ -365,9 +369,14 @@ def _field_type(cls: type, dotted: str, where: str) -> Any:
     raise AssertionError("unreachable")
 
 
-def apply_arg(config: ml_collections.ConfigDict, pairs: Mapping[str, str], schema: type, *,
-              knobs: Mapping[str, Callable[[ml_collections.ConfigDict, str], None]] | None = None,
-              where: str = "config") -> ml_collections.ConfigDict:
+def apply_arg(
+    config: ml_collections.ConfigDict,
+    pairs: Mapping[str, str],
+    schema: type,
+    *,
+    knobs: Mapping[str, Callable[[ml_collections.ConfigDict, str], None]] | None = None,
+    where: str = "config",
+) -> ml_collections.ConfigDict:
     """Applies ``key=value`` pairs of a config argument: a knob of the config file, else a dotted field.
 
     Args:
@@ -388,8 +397,10 @@ def apply_arg(config: ml_collections.ConfigDict, pairs: Mapping[str, str], schem
             if "." not in key and knobs:
                 close = difflib.get_close_matches(key, list(knobs), n=1)
                 hint = f"; did you mean {close[0]!r}?" if close else ""
-                raise ConfigError(f"{where}: {key!r} is neither a knob{hint} (knobs: {sorted(knobs)}) nor a "
-                                  f"config field ({e})") from None
+                raise ConfigError(
+                    f"{where}: {key!r} is neither a knob{hint} (knobs: {sorted(knobs)}) nor a "
+                    f"config field ({e})"
+                ) from None
             raise ConfigError(f"{where}: {e}") from None
         value = parse_value(text, tp, f"config.{key}")
         *parents, leaf = key.split(".")

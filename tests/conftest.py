@@ -15,8 +15,11 @@ def cache_dir(tmp_path_factory):
     from navimaster_jax.workflows.sweeps.runner import enable_compile_cache
 
     d = str(tmp_path_factory.mktemp("jaxcache"))
-    old = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs,
-           jax.config.jax_persistent_cache_min_entry_size_bytes)
+    old = (
+        jax.config.jax_compilation_cache_dir,
+        jax.config.jax_persistent_cache_min_compile_time_secs,
+        jax.config.jax_persistent_cache_min_entry_size_bytes,
+    )
     enable_compile_cache(d)
     cc.reset_cache()
     yield d

@@ -47,11 +47,15 @@ def separate_inputs(batch: ScoreInputs, image_rows: Sequence[int]) -> SeparateIn
     resp_pos = np.broadcast_to((start[:, None] + np.arange(t))[None], (3, p * g, t))
     offsets = np.concatenate([[0], np.cumsum(image_rows)]).astype(np.int64)
     index = [np.arange(offsets[i], offsets[i + 1]) for i in range(p) for _ in range(g)]
-    return SeparateInputs(np.concatenate([np.repeat(ids, g, 0), resp], 1).astype(np.int32),
-                          np.concatenate([np.repeat(pos, g, 1), resp_pos], 2).astype(np.int32),
-                          np.concatenate([np.repeat(pmask, g, 0), np.ones_like(resp)], 1).astype(np.int32),
-                          resp.astype(np.int32), batch.pixel_values, batch.vision,
-                          np.concatenate(index).astype(np.int32) if index else np.zeros((0,), np.int32))
+    return SeparateInputs(
+        np.concatenate([np.repeat(ids, g, 0), resp], 1).astype(np.int32),
+        np.concatenate([np.repeat(pos, g, 1), resp_pos], 2).astype(np.int32),
+        np.concatenate([np.repeat(pmask, g, 0), np.ones_like(resp)], 1).astype(np.int32),
+        resp.astype(np.int32),
+        batch.pixel_values,
+        batch.vision,
+        np.concatenate(index).astype(np.int32) if index else np.zeros((0,), np.int32),
+    )
 
 
 def separate_logprobs(model: Any, inputs: SeparateInputs, image_embeds: jax.Array | None = None) -> jax.Array:

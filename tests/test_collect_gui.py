@@ -12,7 +12,9 @@ from navimaster_jax.data import gui_sources
 
 def _config(tmp_path, **extra):
     ac = tmp_path / "ac.jsonl"
-    ac.write_text("".join(json.dumps(ac_episode(eid, AC_ACTIONS[:n])) + "\n" for eid, n in ((11, 3), (12, 2))))
+    ac.write_text(
+        "".join(json.dumps(ac_episode(eid, AC_ACTIONS[:n])) + "\n" for eid, n in ((11, 3), (12, 2)))
+    )
     c = {
         "seed": 1,
         "sources": {"gui_sim": 2, "android_control": 2},
@@ -39,7 +41,9 @@ def test_gui_sources_with_thoughts_resume_and_table(tmp_path, capsys):
         assert all(s.thought and "\n" not in s.thought for s in t.steps)
     assert sum(s1.by_domain["gui"].values()) == sum(len(t) for t in trajs)
     # A rerun with larger counts writes only what is missing, never a duplicate.
-    s2 = col.collect(_config(tmp_path, sources={"gui_sim": 3, "android_control": 2}), str(out), progress=False)
+    s2 = col.collect(
+        _config(tmp_path, sources={"gui_sim": 3, "android_control": 2}), str(out), progress=False
+    )
     assert s2.written == {"gui_sim": 1} and s2.present == {"gui_sim": 2, "android_control": 2}
     keys = [(t.source, t.episode_id) for t in ds.read_dataset(out)]
     assert len(keys) == len(set(keys)) == 5
@@ -63,7 +67,8 @@ def test_gui_source_config_errors(tmp_path):
         col.collect(_config(tmp_path, thoughts={"generator": "gpt"}), str(tmp_path / "c"), progress=False)
     with pytest.raises(ValueError, match=r"config\.thoughts\.openai\.bogus: unknown field"):
         col.collect(
-            _config(tmp_path, thoughts={"generator": "openai", "openai": {"bogus": 1}}), str(tmp_path / "d"),
+            _config(tmp_path, thoughts={"generator": "openai", "openai": {"bogus": 1}}),
+            str(tmp_path / "d"),
             progress=False,
         )
     with pytest.raises(ValueError, match=r"config\.thoughts\.openai\.base_url must be an http\(s\) URL"):

@@ -83,7 +83,7 @@ def _typo(key: str, siblings: list[str]) -> str:
     """`key` with one letter dropped ("grup_size") that is no sibling and whose nearest sibling is `key`."""
     order = sorted(range(len(key)), key=lambda i: abs(i - len(key) // 2))  # middle letters first
     for i in order:
-        cand = key[:i] + key[i + 1:]
+        cand = key[:i] + key[i + 1 :]
         # cutoff 0.6: what schema.unknown_key_error uses
         near = difflib.get_close_matches(cand, siblings, n=1, cutoff=0.6)
         if cand and cand not in siblings and near == [key]:
@@ -187,9 +187,13 @@ def test_schema_defaults_are_the_readers():
 
 # ---- the config-argument parser -------------------------------------------------------------------------
 
-PRESET_TYPOS = [("standin", "quik", "quick"), ("tiny", "nokll", "nokl"),
-                ("navimaster_7b", "public_layot", "public_layout"), ("collect", "quik", "quick"),
-                ("eval_standin", "quik", "quick")]
+PRESET_TYPOS = [
+    ("standin", "quik", "quick"),
+    ("tiny", "nokll", "nokl"),
+    ("navimaster_7b", "public_layot", "public_layout"),
+    ("collect", "quik", "quick"),
+    ("eval_standin", "quik", "quick"),
+]
 
 
 @pytest.mark.parametrize(("file", "typo", "real"), PRESET_TYPOS)
@@ -199,17 +203,30 @@ def test_unknown_preset_is_refused_with_a_suggestion(file, typo, real):
         _module(file).get_config(typo)
 
 
-@pytest.mark.parametrize(("file", "pair", "message"), [
-    ("standin", "rollout.grup_size=3", "config.rollout.grup_size: unknown field; did you mean 'group_size'"),
-    ("standin", "rewrd=sparse", "'rewrd' is neither a knob; did you mean 'reward'"),
-    ("tiny", "optim.learnin_rate=1e-3",
-     "config.optim.learnin_rate: unknown field; did you mean 'learning_rate'"),
-    ("collect", "gui.scal=0.5", "config.gui.scal: unknown field; did you mean 'scale'"),
-    ("collect", "embodied.camra.width=64", "config.embodied.camra: unknown field; did you mean 'camera'"),
-    ("eval_standin", "gui_sim.num_taks=3",
-     "config.gui_sim.num_taks: unknown field; did you mean 'num_tasks'"),
-    ("eval_standin", "seed=x", "config.seed must be an integer, got 'x'"),
-])
+@pytest.mark.parametrize(
+    ("file", "pair", "message"),
+    [
+        (
+            "standin",
+            "rollout.grup_size=3",
+            "config.rollout.grup_size: unknown field; did you mean 'group_size'",
+        ),
+        ("standin", "rewrd=sparse", "'rewrd' is neither a knob; did you mean 'reward'"),
+        (
+            "tiny",
+            "optim.learnin_rate=1e-3",
+            "config.optim.learnin_rate: unknown field; did you mean 'learning_rate'",
+        ),
+        ("collect", "gui.scal=0.5", "config.gui.scal: unknown field; did you mean 'scale'"),
+        ("collect", "embodied.camra.width=64", "config.embodied.camra: unknown field; did you mean 'camera'"),
+        (
+            "eval_standin",
+            "gui_sim.num_taks=3",
+            "config.gui_sim.num_taks: unknown field; did you mean 'num_tasks'",
+        ),
+        ("eval_standin", "seed=x", "config.seed must be an integer, got 'x'"),
+    ],
+)
 def test_unknown_or_bad_pair_is_refused(file, pair, message):
     with pytest.raises(schema.ConfigError) as err:
         _module(file).get_config(f"quick,{pair}" if file != "tiny" else pair)
@@ -221,11 +238,19 @@ def test_unknown_or_bad_pair_is_refused(file, pair, message):
 def test_typed_pairs_are_applied():
     s = schema.from_config(StandinConfig, _module("standin").get_config("quick,reward.theta_h=None,seed=3"))
     assert s.reward.theta_h is None and s.seed == 3 and s.total_steps == 4  # the preset still applies
-    c = schema.from_config(CollectConfig, _module("collect").get_config(
-        "quick,seed=2,gui.scale=0.5,gui.resolutions=1080x2400;720x1280,thoughts.generator=none"))
+    c = schema.from_config(
+        CollectConfig,
+        _module("collect").get_config(
+            "quick,seed=2,gui.scale=0.5,gui.resolutions=1080x2400;720x1280,thoughts.generator=none"
+        ),
+    )
     assert (c.seed, c.gui.scale, c.gui.resolutions) == (2, 0.5, ((1080, 2400), (720, 1280)))
     assert c.thoughts.generator is None and c.embodied.camera.width == 320
-    e = schema.from_config(EvalConfig, _module("eval_standin").get_config(
-        "quick,suites=objectnav,affordance.limit=None,policy.greedy=false,android_control.path=/d/ac.jsonl"))
+    e = schema.from_config(
+        EvalConfig,
+        _module("eval_standin").get_config(
+            "quick,suites=objectnav,affordance.limit=None,policy.greedy=false,android_control.path=/d/ac.jsonl"
+        ),
+    )
     assert e.suite_list == ("objectnav",) and e.affordance.limit is None and e.policy.greedy is False
     assert e.android_control.path == "/d/ac.jsonl" and e.android_control.limit_episodes == 2

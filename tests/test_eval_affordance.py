@@ -75,9 +75,15 @@ def test_predicted_points_parse_fallback_and_scale():
 
 
 def _where2place(root):
-    lines = [{"question_id": 10, "image": "a.png", "text": "Free space left of the cup. Your answer should be "
-              "formatted as a list of tuples, normalized"},
-             {"question_id": 11, "image": "a.png", "text": "Free space right of the cup."}]
+    lines = [
+        {
+            "question_id": 10,
+            "image": "a.png",
+            "text": "Free space left of the cup. Your answer should be "
+            "formatted as a list of tuples, normalized",
+        },
+        {"question_id": 11, "image": "a.png", "text": "Free space right of the cup."},
+    ]
     (root).mkdir(parents=True, exist_ok=True)
     (root / "point_questions.jsonl").write_text("\n".join(json.dumps(x) for x in lines) + "\n")
     _img(root / "images" / "a.png")
@@ -104,10 +110,12 @@ def test_robospatial_null_mask_is_skipped_not_shifted(tmp_path):
     _img(root / "images" / "a.png")
     _mask(root / "masks" / "m0.png", box=(0, 0, 20, 20))
     _mask(root / "masks" / "m2.png", box=(60, 40, 80, 60))
-    items = [{"img": "images/a.png", "question": "Q0", "mask": "masks/m0.png", "category": "context"},
-             {"img": "images/a.png", "question": "Q1", "mask": None, "category": "context"},
-             {"img": "images/a.png", "question": "Q2", "mask": "masks/m2.png", "category": "context"},
-             {"img": "images/a.png", "question": "Q3", "mask": "masks/m2.png", "category": "compatibility"}]
+    items = [
+        {"img": "images/a.png", "question": "Q0", "mask": "masks/m0.png", "category": "context"},
+        {"img": "images/a.png", "question": "Q1", "mask": None, "category": "context"},
+        {"img": "images/a.png", "question": "Q2", "mask": "masks/m2.png", "category": "context"},
+        {"img": "images/a.png", "question": "Q3", "mask": "masks/m2.png", "category": "compatibility"},
+    ]
     (root / "annotations.json").write_text(json.dumps(items))
     skipped: list[str] = []
     recs = aff.load_robospatial(root, skipped=skipped)
@@ -121,9 +129,22 @@ def test_refspatial_three_channel_masks(tmp_path):
     base = tmp_path / "rsb" / "Unseen"
     _img(base / "image" / "3.png")
     _mask(base / "mask" / "3.png", value=255, channels=3)
-    (base / "question.json").write_text(json.dumps([{"id": 3, "object": "x", "prompt": "Point to the box.",
-                                                     "suffix": "Your answer ...", "rgb_path": "image/3.png",
-                                                     "mask_path": "mask/3.png", "category": "location", "step": 2}]))
+    (base / "question.json").write_text(
+        json.dumps(
+            [
+                {
+                    "id": 3,
+                    "object": "x",
+                    "prompt": "Point to the box.",
+                    "suffix": "Your answer ...",
+                    "rgb_path": "image/3.png",
+                    "mask_path": "mask/3.png",
+                    "category": "location",
+                    "step": 2,
+                }
+            ]
+        )
+    )
     recs = aff.load_refspatial(tmp_path / "rsb")
     assert recs[0].record_id == "Unseen/3" and recs[0].question == "Point to the box."
     assert aff.affordance_metrics(recs, {"Unseen/3": moveto(20, 20)})[0]["SR"] == 100.0
@@ -136,8 +157,15 @@ def test_roborefit_binary_threshold(tmp_path):
     root = tmp_path / "rr"
     _img(root / "final_dataset" / "testA" / "image" / "1.png")
     _mask(root / "final_dataset" / "testA" / "mask" / "1.png", value=5)  # faint but > 0: a full hit
-    q = [{"num": 12, "text": "the blue cup", "rgb_path": "final_dataset/testA/image/1.png",
-          "mask_path": "final_dataset/testA/mask/1.png", "bbox": [10, 10, 30, 30]}]
+    q = [
+        {
+            "num": 12,
+            "text": "the blue cup",
+            "rgb_path": "final_dataset/testA/image/1.png",
+            "mask_path": "final_dataset/testA/mask/1.png",
+            "bbox": [10, 10, 30, 30],
+        }
+    ]
     (root / "final_dataset" / "testA" / "roborefit_testA.json").write_text(json.dumps(q))
     recs = aff.load_roborefit(root)
     assert recs[0].record_id == "12" and recs[0].mask_mode == "binary"
@@ -161,12 +189,31 @@ def test_oracle_point_and_off_image_count():
 
 
 def test_sim_affordance_reference_agents():
-    emb = {"camera": {"width": 96, "height": 54, "hfov_deg": 90.0, "camera_height": 1.25, "base_pitch_deg": 25.0},
-           "scene": {"rows": 1, "cols": 2, "room_size": (3.5, 5.0), "objects_per_room": (2, 4), "max_boxes": 48},
-           "episode": {"affordance_min_pixels": 0.004}}
+    emb = {
+        "camera": {
+            "width": 96,
+            "height": 54,
+            "hfov_deg": 90.0,
+            "camera_height": 1.25,
+            "base_pitch_deg": 25.0,
+        },
+        "scene": {"rows": 1, "cols": 2, "room_size": (3.5, 5.0), "objects_per_room": (2, 4), "max_boxes": 48},
+        "episode": {"affordance_min_pixels": 0.004},
+    }
     trajs = heldout_affordance_trajectories(3, emb)
-    recs = [aff.AffordanceRecord(t.episode_id, "affordance_sim", t.instruction, t.steps[0].image,
-                                 t.steps[0].target_mask.astype(np.float32), "binary") for t in trajs]
-    sr = {a.name: aff.affordance_metrics(recs, collect_responses(aff.queries(recs), a))[0]["SR"]
-          for a in (OracleAgent(), CentreAgent())}
+    recs = [
+        aff.AffordanceRecord(
+            t.episode_id,
+            "affordance_sim",
+            t.instruction,
+            t.steps[0].image,
+            t.steps[0].target_mask.astype(np.float32),
+            "binary",
+        )
+        for t in trajs
+    ]
+    sr = {
+        a.name: aff.affordance_metrics(recs, collect_responses(aff.queries(recs), a))[0]["SR"]
+        for a in (OracleAgent(), CentreAgent())
+    }
     assert sr["oracle"] == 100.0 and sr["centre"] < 100.0

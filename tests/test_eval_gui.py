@@ -147,8 +147,12 @@ def _fixture():
         GuiRecord("k1", "b", Action(A.NAVIGATE_BACK), SIZE),  # exact
     ]
     preds = {
-        "c1": click(740, 1200), "c2": click(100, 100), "c3": click(100, 100, A.LONG_PRESS),
-        "l1": click(300, 300, A.LONG_PRESS), "t1": Action(A.INPUT_TEXT, text="a c"), "k1": Action(A.NAVIGATE_BACK),
+        "c1": click(740, 1200),
+        "c2": click(100, 100),
+        "c3": click(100, 100, A.LONG_PRESS),
+        "l1": click(300, 300, A.LONG_PRESS),
+        "t1": Action(A.INPUT_TEXT, text="a c"),
+        "k1": Action(A.NAVIGATE_BACK),
     }
     resp = {k: Response(format_response(v)) for k, v in preds.items()}
     resp["w1"] = Response("<think>x</think><answer>[{'action': 'wait'}]</answer>")  # single quotes: BAD_JSON
@@ -164,8 +168,13 @@ def test_step_metrics_hand_computed():
     oa = step_metrics(recs, resp, "os_atlas")
     # success: c2 l1 k1 = 3/7; GR: click hits {c2} / type-ok clicks {c1, c2}
     assert oa["SR"] == pytest.approx(300 / 7) and oa["GR"] == pytest.approx(50.0) and oa["n_GR"] == 2
-    assert oa["per_type"]["click"] == {"n": 3, "Type": pytest.approx(200 / 3), "SR": pytest.approx(100 / 3),
-                                       "GR": 50.0, "n_GR": 2}
+    assert oa["per_type"]["click"] == {
+        "n": 3,
+        "Type": pytest.approx(200 / 3),
+        "SR": pytest.approx(100 / 3),
+        "GR": 50.0,
+        "n_GR": 2,
+    }
     assert oa["per_type"]["wait"]["SR"] == 0.0
 
 
@@ -258,10 +267,16 @@ def _png(path, w=54, h=120):
 def test_android_control_suite_high_low(tmp_path):
     for i in range(3):
         _png(tmp_path / f"s{i}.png")
-    ep = {"episode_id": 7, "goal": "Set an alarm", "screenshots": ["s0.png", "s1.png", "s2.png"],
-          "actions": [json.dumps({"action_type": "open_app", "app_name": "Clock"}),
-                      json.dumps({"action_type": "click", "x": 27, "y": 100})],
-          "step_instructions": ["Open the Clock app", "Tap add"]}
+    ep = {
+        "episode_id": 7,
+        "goal": "Set an alarm",
+        "screenshots": ["s0.png", "s1.png", "s2.png"],
+        "actions": [
+            json.dumps({"action_type": "open_app", "app_name": "Clock"}),
+            json.dumps({"action_type": "click", "x": 27, "y": 100}),
+        ],
+        "step_instructions": ["Open the Clock app", "Tap add"],
+    }
     (tmp_path / "ac.json").write_text(json.dumps([ep]))
     for mode in ("high", "low"):
         trajs = list(load_android_control(tmp_path / "ac.json", mode))
@@ -280,10 +295,21 @@ def test_gui_odyssey_suite_scroll_convention(tmp_path):
     (tmp_path / "screenshots").mkdir()
     for k in range(3):
         _png(tmp_path / "screenshots" / f"42_{k}.png", 100, 200)
-    ep = {"episode_id": "42", "task_info": {"instruction": "Find the news"}, "step_length": 3, "steps": [
-        {"step": 0, "screenshot": "42_0.png", "action": "CLICK", "info": [[500, 250]]},
-        {"step": 1, "screenshot": "42_1.png", "action": "SCROLL", "info": [[500, 800], [510, 300]]},  # finger up
-        {"step": 2, "screenshot": "42_2.png", "action": "COMPLETE", "info": ""}]}
+    ep = {
+        "episode_id": "42",
+        "task_info": {"instruction": "Find the news"},
+        "step_length": 3,
+        "steps": [
+            {"step": 0, "screenshot": "42_0.png", "action": "CLICK", "info": [[500, 250]]},
+            {
+                "step": 1,
+                "screenshot": "42_1.png",
+                "action": "SCROLL",
+                "info": [[500, 800], [510, 300]],
+            },  # finger up
+            {"step": 2, "screenshot": "42_2.png", "action": "COMPLETE", "info": ""},
+        ],
+    }
     (tmp_path / "annotations" / "42.json").write_text(json.dumps(ep))
     from navimaster_jax.data.loaders import load_gui_odyssey
 

@@ -72,7 +72,9 @@ class Scripted:
             pc = world_to_camera(np.array([step[0], 0.0, step[1]]), q.info["pose"], CAM)
             px = project(pc, CAM)
             assert 0 <= px[0] < CAM.width and 0 <= px[1] < CAM.height, f"{step} not in view: {px}"
-            out.append(Response(format_response(Action(ActionType.MOVETO, point=(float(px[0]), float(px[1]))))))
+            out.append(
+                Response(format_response(Action(ActionType.MOVETO, point=(float(px[0]), float(px[1])))))
+            )
         return out
 
 

@@ -23,10 +23,16 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def _android_control(tmp):
     for i in range(3):
         Image.fromarray(np.full((120, 54, 3), 40 * i, np.uint8)).save(tmp / f"s{i}.png")
-    ep = {"episode_id": 3, "goal": "Open the clock", "screenshots": ["s0.png", "s1.png", "s2.png"],
-          "actions": [json.dumps({"action_type": "open_app", "app_name": "Clock"}),
-                      json.dumps({"action_type": "scroll", "direction": "down"})],
-          "step_instructions": ["Open the Clock app", "Scroll down"]}
+    ep = {
+        "episode_id": 3,
+        "goal": "Open the clock",
+        "screenshots": ["s0.png", "s1.png", "s2.png"],
+        "actions": [
+            json.dumps({"action_type": "open_app", "app_name": "Clock"}),
+            json.dumps({"action_type": "scroll", "direction": "down"}),
+        ],
+        "step_instructions": ["Open the Clock app", "Scroll down"],
+    }
     (tmp / "ac.json").write_text(json.dumps([ep]))
     return str(tmp / "ac.json")
 
@@ -42,14 +48,20 @@ def _config(tmp, suites):
     return c
 
 
-SIM_SUITES = "gui_sim,gui_sim_loop,android_control_high,android_control_low,affordance_sim,objectnav,where2place"
+SIM_SUITES = (
+    "gui_sim,gui_sim_loop,android_control_high,android_control_low,affordance_sim,objectnav,where2place"
+)
 
 
 @pytest.fixture(scope="module")
 def oracle_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("oracle")
     out = str(tmp / "out")
-    return tmp, out, evaluate(_config(tmp, SIM_SUITES), make_agent("oracle"), out, progress=False, log=lambda s: None)
+    return (
+        tmp,
+        out,
+        evaluate(_config(tmp, SIM_SUITES), make_agent("oracle"), out, progress=False, log=lambda s: None),
+    )
 
 
 def test_oracle_scores_100_everywhere(oracle_run):
@@ -73,13 +85,19 @@ def test_report_files(oracle_run):
     for title in ("Table 1", "Table 2", "Table 3", "AC-High GR", "closed loop", "Skipped suites"):
         assert title in md
     row = next(line for line in md.splitlines() if line.startswith("| navimaster |"))
-    assert row == "| navimaster | - | 100.00 | 100.00 | - | 100.00 | 100.00 | 100.00 | 100.00 | 100.00 |"  # no AC click
+    assert (
+        row == "| navimaster | - | 100.00 | 100.00 | - | 100.00 | 100.00 | 100.00 | 100.00 | 100.00 |"
+    )  # no AC click
     assert "| n (steps) | 2 | | | 2 | | |" in md
     page = open(os.path.join(out, "case_study.html")).read()
     imgs = [s.split('"')[0] for s in page.split('src="')[1:]]
     assert imgs and all(os.path.isfile(os.path.join(out, p)) for p in imgs)
     assert {f for f in os.listdir(os.path.join(out, "predictions"))} == {
-        "gui_sim.jsonl", "android_control_high.jsonl", "android_control_low.jsonl", "affordance_sim.jsonl"}
+        "gui_sim.jsonl",
+        "android_control_high.jsonl",
+        "android_control_low.jsonl",
+        "affordance_sim.jsonl",
+    }
 
 
 class _Refuse:
@@ -98,8 +116,14 @@ def test_rescoring_saved_predictions_with_missing_and_extra_ids(oracle_run, tmp_
     pdir = tmp_path / "preds"
     pdir.mkdir()
     (pdir / "gui_sim.jsonl").write_text("\n".join([*lines[1:], extra]) + "\n")
-    res = evaluate(_config(tmp, "gui_sim"), _Refuse(), str(tmp_path / "o"), predictions_dir=str(pdir),
-                   progress=False, log=lambda s: None)
+    res = evaluate(
+        _config(tmp, "gui_sim"),
+        _Refuse(),
+        str(tmp_path / "o"),
+        predictions_dir=str(pdir),
+        progress=False,
+        log=lambda s: None,
+    )
     al = res["gui_sim"]["navimaster"]["alignment"]
     assert al["missing_ids"] == [dropped] and al["extra_ids"] == ["gui_sim/not-an-episode/0"]
     n = res["gui_sim"]["n"]
@@ -107,8 +131,13 @@ def test_rescoring_saved_predictions_with_missing_and_extra_ids(oracle_run, tmp_
 
 
 def test_random_agent_scores_less(tmp_path):
-    res = evaluate(_config(tmp_path, "gui_sim,affordance_sim,objectnav"), RandomAgent(0), str(tmp_path / "o"),
-                   progress=False, log=lambda s: None)
+    res = evaluate(
+        _config(tmp_path, "gui_sim,affordance_sim,objectnav"),
+        RandomAgent(0),
+        str(tmp_path / "o"),
+        progress=False,
+        log=lambda s: None,
+    )
     assert res["gui_sim"]["navimaster"]["SR"] < 50.0 and res["affordance_sim"]["SR"] < 50.0
     assert res["objectnav"]["SR_habitat"] < 50.0
 
@@ -163,7 +192,9 @@ def tiny_model(tmp_path_factory):
 
 
 def test_policy_agent_behind_the_protocol(tiny_model, tmp_path):
-    agent = make_agent(str(tiny_model), policy_kwargs={"batch_size": 2, "max_new_tokens": 6})  # run dir → export/
+    agent = make_agent(
+        str(tiny_model), policy_kwargs={"batch_size": 2, "max_new_tokens": 6}
+    )  # run dir → export/
     assert isinstance(agent, PolicyAgent)
     c = _config(tmp_path, "gui_sim")
     c.gui_sim.num_tasks = 1
@@ -176,19 +207,39 @@ def test_policy_agent_behind_the_protocol(tiny_model, tmp_path):
 
 
 def test_cli_quick_oracle(tmp_path):
-    cmd = [sys.executable, "experiments/evaluate.py", "--config=configs/eval_standin.py:quick", "--policy=oracle",
-           f"--out={tmp_path}", "--config.suites=gui_sim,gui_sim_loop", "--noprogress"]
-    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    cmd = [
+        sys.executable,
+        "experiments/evaluate.py",
+        "--config=configs/eval_standin.py:quick",
+        "--policy=oracle",
+        f"--out={tmp_path}",
+        "--config.suites=gui_sim,gui_sim_loop",
+        "--noprogress",
+    ]
+    r = subprocess.run(
+        cmd, capture_output=True, text=True, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu")
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads((tmp_path / "results.json").read_text())
     assert res["gui_sim"]["navimaster"]["SR"] == 100.0 and res["gui_sim_loop"]["SR"] == 100.0
-    bad = subprocess.run([sys.executable, "experiments/evaluate.py", "--policy=/no/such/dir", f"--out={tmp_path}"],
-                         capture_output=True, text=True, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    bad = subprocess.run(
+        [sys.executable, "experiments/evaluate.py", "--policy=/no/such/dir", f"--out={tmp_path}"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=dict(os.environ, JAX_PLATFORMS="cpu"),
+    )
     assert bad.returncode != 0 and "/no/such/dir" in bad.stderr
-    typo = subprocess.run([*cmd[:4], f"--out={tmp_path / 'typo'}", "--config.suites=gui_sm"],
-                          capture_output=True, text=True, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    typo = subprocess.run(
+        [*cmd[:4], f"--out={tmp_path / 'typo'}", "--config.suites=gui_sm"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=dict(os.environ, JAX_PLATFORMS="cpu"),
+    )
     assert not (tmp_path / "typo").exists()  # refused before any work
     assert typo.returncode != 0 and typo.stderr.strip().splitlines()[-1] == (
         "error: config.suites names an unknown suite 'gui_sm'; did you mean 'gui_sim'? (choose from "
         "gui_sim, gui_sim_loop, android_control_high, android_control_low, gui_odyssey, affordance_sim, "
-        "where2place, robospatial, refspatial, roborefit, objectnav)")
+        "where2place, robospatial, refspatial, roborefit, objectnav)"
+    )

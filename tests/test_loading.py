@@ -93,8 +93,11 @@ def test_three_config_forms_parse_identically(saved):
     nested = saved[2]
     legacy = copy.deepcopy(nested)
     rp = legacy["text_config"].pop("rope_parameters")
-    legacy["text_config"]["rope_scaling"] = {"type": "mrope", "mrope_section": rp["mrope_section"],
-                                             "rope_theta": rp["rope_theta"]}
+    legacy["text_config"]["rope_scaling"] = {
+        "type": "mrope",
+        "mrope_section": rp["mrope_section"],
+        "rope_theta": rp["rope_theta"],
+    }
     flat = flat_form(nested)
     ours = [from_hf_dict(d) for d in (nested, legacy, flat)]
     assert ours[0] == ours[1] == ours[2]
@@ -106,17 +109,49 @@ def test_three_config_forms_parse_identically(saved):
 
 
 HUB_7B = {  # Qwen2.5-VL-7B-Instruct config.json as on the hub (flat text fields, legacy rope_scaling)
-    "architectures": ["Qwen2_5_VLForConditionalGeneration"], "model_type": "qwen2_5_vl", "attention_dropout": 0.0,
-    "bos_token_id": 151643, "eos_token_id": 151645, "vision_start_token_id": 151652, "vision_end_token_id": 151653,
-    "vision_token_id": 151654, "image_token_id": 151655, "video_token_id": 151656, "hidden_act": "silu",
-    "hidden_size": 3584, "initializer_range": 0.02, "intermediate_size": 18944, "max_position_embeddings": 128000,
-    "max_window_layers": 28, "num_attention_heads": 28, "num_hidden_layers": 28, "num_key_value_heads": 4,
-    "rms_norm_eps": 1e-06, "rope_theta": 1000000.0, "sliding_window": 32768, "tie_word_embeddings": False,
-    "torch_dtype": "bfloat16", "use_cache": True, "use_sliding_window": False, "vocab_size": 152064,
-    "vision_config": {"depth": 32, "hidden_act": "silu", "hidden_size": 1280, "intermediate_size": 3420,
-                      "num_heads": 16, "in_chans": 3, "out_hidden_size": 3584, "patch_size": 14,
-                      "spatial_merge_size": 2, "spatial_patch_size": 14, "window_size": 112,
-                      "fullatt_block_indexes": [7, 15, 23, 31], "tokens_per_second": 2, "temporal_patch_size": 2},
+    "architectures": ["Qwen2_5_VLForConditionalGeneration"],
+    "model_type": "qwen2_5_vl",
+    "attention_dropout": 0.0,
+    "bos_token_id": 151643,
+    "eos_token_id": 151645,
+    "vision_start_token_id": 151652,
+    "vision_end_token_id": 151653,
+    "vision_token_id": 151654,
+    "image_token_id": 151655,
+    "video_token_id": 151656,
+    "hidden_act": "silu",
+    "hidden_size": 3584,
+    "initializer_range": 0.02,
+    "intermediate_size": 18944,
+    "max_position_embeddings": 128000,
+    "max_window_layers": 28,
+    "num_attention_heads": 28,
+    "num_hidden_layers": 28,
+    "num_key_value_heads": 4,
+    "rms_norm_eps": 1e-06,
+    "rope_theta": 1000000.0,
+    "sliding_window": 32768,
+    "tie_word_embeddings": False,
+    "torch_dtype": "bfloat16",
+    "use_cache": True,
+    "use_sliding_window": False,
+    "vocab_size": 152064,
+    "vision_config": {
+        "depth": 32,
+        "hidden_act": "silu",
+        "hidden_size": 1280,
+        "intermediate_size": 3420,
+        "num_heads": 16,
+        "in_chans": 3,
+        "out_hidden_size": 3584,
+        "patch_size": 14,
+        "spatial_merge_size": 2,
+        "spatial_patch_size": 14,
+        "window_size": 112,
+        "fullatt_block_indexes": [7, 15, 23, 31],
+        "tokens_per_second": 2,
+        "temporal_patch_size": 2,
+    },
     "rope_scaling": {"type": "mrope", "mrope_section": [16, 24, 24]},
 }
 
@@ -127,17 +162,51 @@ def test_hub_7b_config_and_3b_tied_and_qwen2_vl():
     assert c.text.head_dim == 128 and c.text.mrope_section == (16, 24, 24) and c.text.rope_theta == 1e6
     assert c.text.rms_norm_eps == 1e-6 and not c.tie_word_embeddings
     v = c.vision
-    assert (v.width, v.mlp_dim, v.out_dim, v.head_dim, v.patch_dim, v.window_size) == (1280, 3420, 3584, 80, 1176, 112)
+    assert (v.width, v.mlp_dim, v.out_dim, v.head_dim, v.patch_dim, v.window_size) == (
+        1280,
+        3420,
+        3584,
+        80,
+        1176,
+        112,
+    )
     assert v.fullatt_block_indexes == (7, 15, 23, 31) and v.in_channels == 3
-    three_b = dict(HUB_7B, hidden_size=2048, num_hidden_layers=36, num_attention_heads=16, num_key_value_heads=2,
-                   intermediate_size=11008, vocab_size=151936, tie_word_embeddings=True,
-                   vision_config=dict(HUB_7B["vision_config"], out_hidden_size=2048))
+    three_b = dict(
+        HUB_7B,
+        hidden_size=2048,
+        num_hidden_layers=36,
+        num_attention_heads=16,
+        num_key_value_heads=2,
+        intermediate_size=11008,
+        vocab_size=151936,
+        tie_word_embeddings=True,
+        vision_config=dict(HUB_7B["vision_config"], out_hidden_size=2048),
+    )
     assert from_hf_dict(three_b).tie_word_embeddings
-    q2 = dict(HUB_7B, model_type="qwen2_vl", vision_config={
-        "depth": 32, "embed_dim": 1280, "mlp_ratio": 4, "num_heads": 16, "in_chans": 3, "hidden_size": 3584,
-        "patch_size": 14, "spatial_merge_size": 2, "spatial_patch_size": 14, "temporal_patch_size": 2})
+    q2 = dict(
+        HUB_7B,
+        model_type="qwen2_vl",
+        vision_config={
+            "depth": 32,
+            "embed_dim": 1280,
+            "mlp_ratio": 4,
+            "num_heads": 16,
+            "in_chans": 3,
+            "hidden_size": 3584,
+            "patch_size": 14,
+            "spatial_merge_size": 2,
+            "spatial_patch_size": 14,
+            "temporal_patch_size": 2,
+        },
+    )
     v2 = from_hf_dict(q2).vision
-    assert (v2.width, v2.mlp_dim, v2.out_dim, v2.window_size, v2.hidden_act) == (1280, 5120, 3584, None, "quick_gelu")
+    assert (v2.width, v2.mlp_dim, v2.out_dim, v2.window_size, v2.hidden_act) == (
+        1280,
+        5120,
+        3584,
+        None,
+        "quick_gelu",
+    )
     with pytest.raises(ModelConfigError, match="use_sliding_window"):
         from_hf_dict(dict(HUB_7B, use_sliding_window=True))
     assert from_hf_dict(dict(HUB_7B, num_key_value_heads=None)).text.num_kv_heads == 28
@@ -151,8 +220,14 @@ def test_flat_config_dir_loads_same_weights(saved, base, tmp_path):
 
 def test_in_memory_key_layout(saved, base, tmp_path):
     _, _, nested, tensors = saved
-    renamed = {("model.language_model." + k[6:]) if k.startswith("model.") else
-               ("model." + k) if k.startswith("visual.") else k: v for k, v in tensors.items()}
+    renamed = {
+        ("model.language_model." + k[6:])
+        if k.startswith("model.")
+        else ("model." + k)
+        if k.startswith("visual.")
+        else k: v
+        for k, v in tensors.items()
+    }
     assert any(k.startswith("model.visual.") for k in renamed)
     m, _ = load_pretrained(write_dir(tmp_path, nested, renamed))
     assert_same_params(m, base[0])
@@ -248,13 +323,25 @@ def test_bad_config(saved, tmp_path):
     with pytest.raises(ModelConfigError, match=r"config.json: not valid JSON"):
         load_pretrained(tmp_path)
     cases = [
-        ({"text_config": {k: v for k, v in nested["text_config"].items() if k != "hidden_size"}},
-         "missing field text_config.hidden_size"),
+        (
+            {"text_config": {k: v for k, v in nested["text_config"].items() if k != "hidden_size"}},
+            "missing field text_config.hidden_size",
+        ),
         ({"model_type": "llama"}, "model_type"),
         ({"text_config": dict(nested["text_config"], num_key_value_heads=3)}, "num_key_value_heads=3"),
-        ({"text_config": dict(nested["text_config"], rope_parameters={"rope_type": "default", "mrope_section": [2, 2, 2]})},
-         "mrope_section"),
-        ({"vision_config": dict(nested["vision_config"], fullatt_block_indexes=[7])}, "fullatt_block_indexes"),
+        (
+            {
+                "text_config": dict(
+                    nested["text_config"],
+                    rope_parameters={"rope_type": "default", "mrope_section": [2, 2, 2]},
+                )
+            },
+            "mrope_section",
+        ),
+        (
+            {"vision_config": dict(nested["vision_config"], fullatt_block_indexes=[7])},
+            "fullatt_block_indexes",
+        ),
         ({"vision_config": dict(nested["vision_config"], out_hidden_size=32)}, "out_hidden_size"),
         ({"image_token_id": 1000}, "image_token_id=1000"),
     ]
@@ -298,7 +385,9 @@ def test_config_not_matching_weights(saved, tmp_path):
     with pytest.raises(WeightLoadError, match=r"unexpected tensor model.layers.1.mlp.up_proj.weight"):
         load_pretrained(write_dir(tmp_path / "b", fewer, tensors))
     wider = dict(nested, text_config=dict(nested["text_config"], intermediate_size=64))
-    with pytest.raises(WeightLoadError, match=r"gate_proj.weight has shape \[96, 64\], config.json expects \[64, 64\]"):
+    with pytest.raises(
+        WeightLoadError, match=r"gate_proj.weight has shape \[96, 64\], config.json expects \[64, 64\]"
+    ):
         load_pretrained(write_dir(tmp_path / "c", wider, tensors))
     untied_no_head = {k: v for k, v in tensors.items() if k != "lm_head.weight"}
     with pytest.raises(WeightLoadError, match=r"missing tensor lm_head.weight"):

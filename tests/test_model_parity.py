@@ -25,6 +25,8 @@ def _highest_precision():
     """fp32 parity needs full-precision matmuls (TF32/bf16 passes on GPU/TPU); scoped to this module."""
     with jax.default_matmul_precision("highest"):
         yield
+
+
 REL = 1e-4
 
 
@@ -81,8 +83,14 @@ def _jitted(model):
 
 
 def ours_forward(model, cfg, ids, mask, grids, pv):
-    pos, _ = get_rope_index(ids, image_token_id=O.IMG, video_token_id=O.VID, image_grid_thw=grids,
-                            attention_mask=mask, spatial_merge_size=cfg.vision.merge_size)
+    pos, _ = get_rope_index(
+        ids,
+        image_token_id=O.IMG,
+        video_token_id=O.VID,
+        image_grid_thw=grids,
+        attention_mask=mask,
+        spatial_merge_size=cfg.vision.merge_size,
+    )
     vis = vision_inputs(grids, cfg.vision) if len(grids) else None
     logits, h, layers, emb = _jitted(model)(None if vis is None else pv, vis, ids, pos, mask)
     return np.asarray(logits), h, layers, emb, pos
@@ -131,7 +139,9 @@ def test_text_only_left_padding(q25):
 def test_tied_head(q25_tied):
     hf, model, cfg = q25_tied
     assert cfg.tie_word_embeddings and model.lm_head is None
-    np.testing.assert_array_equal(model.lm_head_weight(), np.asarray(model.language_model.embed_tokens[...]).T)
+    np.testing.assert_array_equal(
+        model.lm_head_weight(), np.asarray(model.language_model.embed_tokens[...]).T
+    )
     ids, mask, grids, pv = O.build_batch([[2, (1, 8, 8), 3]], seed=3)
     check_all(hf, model, cfg, ids, mask, grids, pv)
 
@@ -165,7 +175,7 @@ def test_jit_prefill_and_cached_decode_match_full_forward(q25):
     for t in range(3):
         kv_mask[:, n + t] = 1
         p = decode_positions(mask.sum(1), deltas, t)
-        logits, cache = step(state, cache, new[:, t:t + 1], p, kv_mask, None, n + t)
+        logits, cache = step(state, cache, new[:, t : t + 1], p, kv_mask, None, n + t)
         close(logits[:, 0], ref[:, n + t], what=f"decode step {t}")
     assert traces == [(b, n), (b, 1)]  # one trace for prefill, one for every decode step (index is traced)
 

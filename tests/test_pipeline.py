@@ -28,9 +28,18 @@ from configs import standin as standin_config  # noqa: E402
 
 
 def _sample(action, domain, hw, depth=None, key="k"):
-    return Sample(instruction="do it", history=[], image=np.zeros((*hw, 3), np.uint8), action=action,
-                  domain=domain, task="gui" if domain == Domain.GUI else "navigation", source="t",
-                  episode_id=key, step_index=0, depth=depth)
+    return Sample(
+        instruction="do it",
+        history=[],
+        image=np.zeros((*hw, 3), np.uint8),
+        action=action,
+        domain=domain,
+        task="gui" if domain == Domain.GUI else "navigation",
+        source="t",
+        episode_id=key,
+        step_index=0,
+        depth=depth,
+    )
 
 
 def _answer(d: str) -> str:
@@ -65,7 +74,9 @@ def test_metrics_hand_computed():
     expected = [r_click, 0.0, 2.1, 1.1, 0.1]
     np.testing.assert_allclose([r.reward for r in records], expected, rtol=1e-6)
     assert records[1].status == ParseStatus.NO_TAGS
-    assert records[0].distance == pytest.approx(10.0) and records[3].distance == pytest.approx(math.hypot(30, 15))
+    assert records[0].distance == pytest.approx(10.0) and records[3].distance == pytest.approx(
+        math.hypot(30, 15)
+    )
     assert [r.located for r in records] == [True, False, False, True, True]
     m = heldout.summarize(records)
     assert m["n"] == 5 and m["n/gui"] == 3 and m["n/embodied"] == 2
@@ -88,11 +99,16 @@ def test_score_maps_answers_back_to_the_original_frame():
     # truth, the end 12 px off; the worse endpoint decides the distance. A point that overflows when mapped
     # back is a parse failure scored 0, not a crash.
     gt = Action(ActionType.SCROLL, point=(100, 360), end_point=(100, 120))
-    samples = [_sample(gt, Domain.GUI, (400, 200), key="s"),
-               _sample(Action(ActionType.CLICK, point=(10, 10)), Domain.GUI, (400, 200), key="x")]
-    responses = [Response(_answer('{"action": "scroll", "start_point": [50, 90], "end_point": [50, 33]}'),
-                          (0.5, 0.25)),
-                 Response(_answer('{"action": "click", "point": [1e308, 5]}'), (0.1, 0.1))]
+    samples = [
+        _sample(gt, Domain.GUI, (400, 200), key="s"),
+        _sample(Action(ActionType.CLICK, point=(10, 10)), Domain.GUI, (400, 200), key="x"),
+    ]
+    responses = [
+        Response(
+            _answer('{"action": "scroll", "start_point": [50, 90], "end_point": [50, 33]}'), (0.5, 0.25)
+        ),
+        Response(_answer('{"action": "click", "point": [1e308, 5]}'), (0.1, 0.1)),
+    ]
     scroll, overflow = heldout.score(samples, responses, RewardConfig(theta_d=70.0))
     assert scroll.status == ParseStatus.OK and scroll.located and scroll.type == 1.0
     assert scroll.distance == pytest.approx(12.0)
@@ -139,18 +155,32 @@ def test_evaluate_asks_the_agent_once_and_keeps_order():
 
 
 def test_table_has_the_shared_rows_and_columns():
-    before = {"mean_reward": 0.5, "n": 3, "parse/no_tags": 1, "sampled/mean_reward": 0.25, "sampled/other": 1.0}
+    before = {
+        "mean_reward": 0.5,
+        "n": 3,
+        "parse/no_tags": 1,
+        "sampled/mean_reward": 0.25,
+        "sampled/other": 1.0,
+    }
     after = {"mean_reward": 0.75, "n": 3, "sampled/mean_reward": 0.5, "sampled/other": 2.0}
     head, _, *rows = heldout.table(before, after, extra={"init": {"mean_reward": 0.125}}).splitlines()
     assert head.split() == ["metric", "init", "before", "after"]
-    assert [r.split() for r in rows] == [["mean_reward", "0.1250", "0.5000", "0.7500"],
-                                         ["sampled/mean_reward", "-", "0.2500", "0.5000"]]
+    assert [r.split() for r in rows] == [
+        ["mean_reward", "0.1250", "0.5000", "0.7500"],
+        ["sampled/mean_reward", "-", "0.2500", "0.5000"],
+    ]
 
 
 def test_thoughts_and_navigation_task_label():
     step = Step(image=np.zeros((8, 8, 3), np.uint8), action=Action(ActionType.STOP))
-    traj = Trajectory("find the chair", Domain.EMBODIED, [step], "embodied_sim", "x", {"task": "objectnav",
-                                                                                     "target_category": "chair"})
+    traj = Trajectory(
+        "find the chair",
+        Domain.EMBODIED,
+        [step],
+        "embodied_sim",
+        "x",
+        {"task": "objectnav", "target_category": "chair"},
+    )
     (out,) = workflow.PipelineThoughts(0).annotate([traj])
     assert out.meta["task"] == "navigation" and out.meta["episode_task"] == "objectnav"
     assert out.steps[0].thought and "chair" in out.steps[0].thought
@@ -182,8 +212,11 @@ def test_config_args_and_validation():
     typo = standin_config.get_config("tiny")
     with typo.unlocked():
         typo.pipeline.train_sources["gui_simm"] = 1
-    with pytest.raises(ValueError, match=r"config\.pipeline\.train_sources\.gui_simm: unknown field; did you mean "
-                                         r"'gui_sim'"):
+    with pytest.raises(
+        ValueError,
+        match=r"config\.pipeline\.train_sources\.gui_simm: unknown field; did you mean "
+        r"'gui_sim'",
+    ):
         workflow.load_config(typo)
 
 
@@ -254,19 +287,31 @@ def test_pipeline_tiny_run_and_rerun_skips(tmp_path, monkeypatch):
     res = workflow.run_standin(cfg, str(tmp_path), log=lambda s: None)
     saved = json.loads((tmp_path / "results.json").read_text())
     assert written == [{"train": 3, "heldout": 2}]
-    for key in ("mean_reward", "format_rate", "parse_failure_rate", "type_accuracy", "step_success_rate",
-                "mean_reward/embodied", "n", "sampled/mean_reward"):  # tiny: 1 sampled answer per sample
+    for key in (
+        "mean_reward",
+        "format_rate",
+        "parse_failure_rate",
+        "type_accuracy",
+        "step_success_rate",
+        "mean_reward/embodied",
+        "n",
+        "sampled/mean_reward",
+    ):  # tiny: 1 sampled answer per sample
         assert key in saved["before"] and key in saved["after"] and key in saved["init"], key
     assert saved["before"]["n"] == saved["after"]["n"] == 2 and saved["before"]["sampled/n"] == 2
     assert saved["improved"] == (saved["after"]["mean_reward"] > saved["before"]["mean_reward"])
     assert saved["improvement"]["mean_reward"] == pytest.approx(
-        saved["after"]["mean_reward"] - saved["before"]["mean_reward"])
+        saved["after"]["mean_reward"] - saved["before"]["mean_reward"]
+    )
     assert saved["paths"]["export"].endswith("grpo/export") and os.path.isdir(saved["paths"]["export"])
     assert saved["theta_d"] == cfg.reward.theta_d and saved["num_train_samples"] == 3
     assert res == saved
     assert (tmp_path / "sft" / "model" / "config.json").is_file()
-    models = {"init": str(tmp_path / "standin"), "before": str(tmp_path / "sft" / "model"),
-              "after": str(tmp_path / "grpo" / "export")}
+    models = {
+        "init": str(tmp_path / "standin"),
+        "before": str(tmp_path / "sft" / "model"),
+        "after": str(tmp_path / "grpo" / "export"),
+    }
     for name, model in models.items():
         cached = json.loads((tmp_path / "eval" / f"{name}.json").read_text())
         assert cached["model_path"] == model and cached["metrics"] == saved[name]
@@ -274,16 +319,22 @@ def test_pipeline_tiny_run_and_rerun_skips(tmp_path, monkeypatch):
     assert [m for m, _, _ in evaluated] == list(models.values())
     assert evaluated[0][1] is evaluated[1][1] is evaluated[2][1]
     for model, _, state in evaluated:
-        assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(state), _weights(model), strict=True)), model
-    assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(evaluated[0][2]),
-                                                        jax.tree.leaves(evaluated[1][2])))  # SFT moved them
+        assert all(
+            np.array_equal(a, b) for a, b in zip(jax.tree.leaves(state), _weights(model), strict=True)
+        ), model
+    assert not all(
+        np.array_equal(a, b)
+        for a, b in zip(jax.tree.leaves(evaluated[0][2]), jax.tree.leaves(evaluated[1][2]))
+    )  # SFT moved them
     metrics = (tmp_path / "grpo" / "metrics.jsonl").read_text()
     assert [json.loads(line)["step"] for line in metrics.splitlines()] == [1]
 
     # The rerun redoes no stage: no stand-in written, no episode collected, no SFT, no GRPO step, no eval.
     monkeypatch.setattr("navimaster_jax.models.standin.write_standin", _must_not_run("write a stand-in"))
     monkeypatch.setattr("navimaster_jax.sft.train_sft", _must_not_run("train SFT"))
-    monkeypatch.setattr("navimaster_jax.eval.heldout_reward.evaluate_heldout", _must_not_run("evaluate_heldout"))
+    monkeypatch.setattr(
+        "navimaster_jax.eval.heldout_reward.evaluate_heldout", _must_not_run("evaluate_heldout")
+    )
     again = workflow.run_standin(cfg, str(tmp_path), log=lambda s: None)
     assert written[-1] == {"train": 0, "heldout": 0}
     assert (tmp_path / "grpo" / "metrics.jsonl").read_text() == metrics
@@ -293,11 +344,22 @@ def test_pipeline_tiny_run_and_rerun_skips(tmp_path, monkeypatch):
 def test_make_run_cli_refuses_a_bad_value_before_any_work(tmp_path):
     # experiments/standin.py is `make run`: a bad config value ends the run with one line naming the field
     # (the config is validated before any stage), and no workdir is created.
-    proc = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "standin.py"),
-                           "--config=configs/standin.py:tiny", "--config.reward.theta_h=0.0",
-                           f"--workdir={tmp_path / 'wd'}"], cwd=ROOT, env={**os.environ, "PYTHONPATH": ROOT},
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(ROOT, "experiments", "standin.py"),
+            "--config=configs/standin.py:tiny",
+            "--config.reward.theta_h=0.0",
+            f"--workdir={tmp_path / 'wd'}",
+        ],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": ROOT},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 1, proc.stderr
     assert proc.stderr.strip().splitlines()[-1] == (
-        "error: config.reward.theta_h must be None (gate off) or a finite number > 0, got 0.0"), proc.stderr
+        "error: config.reward.theta_h must be None (gate off) or a finite number > 0, got 0.0"
+    ), proc.stderr
     assert "Traceback" not in proc.stderr and not (tmp_path / "wd").exists()

@@ -24,10 +24,13 @@ def hf_rope_index(hf, ids, mask, img_grids, vid_grids=None, secs=None):
     if secs is not None:
         kw["second_per_grid_ts"] = torch.tensor(secs)
     pos, deltas = hf.get_rope_index(
-        torch.from_numpy(ids), mm_token_type_ids=torch.from_numpy(types),
+        torch.from_numpy(ids),
+        mm_token_type_ids=torch.from_numpy(types),
         image_grid_thw=torch.from_numpy(img_grids) if len(img_grids) else None,
         video_grid_thw=None if vid_grids is None else torch.from_numpy(vid_grids),
-        attention_mask=None if mask is None else torch.from_numpy(mask), **kw)
+        attention_mask=None if mask is None else torch.from_numpy(mask),
+        **kw,
+    )
     return pos.numpy(), deltas.numpy()[:, 0]
 
 
@@ -44,8 +47,9 @@ def test_matches_hf_random_batches(hf_models, rows, use_mask, kind):
         rows = rows[:1]  # without a mask HF counts pads as text: only compare an unpadded row
     ids, mask, grids, _ = O.build_batch(rows)
     m = mask if use_mask else None
-    ours_pos, ours_d = get_rope_index(ids, image_token_id=O.IMG, video_token_id=O.VID, image_grid_thw=grids,
-                                      attention_mask=m)
+    ours_pos, ours_d = get_rope_index(
+        ids, image_token_id=O.IMG, video_token_id=O.VID, image_grid_thw=grids, attention_mask=m
+    )
     ref_pos, ref_d = hf_rope_index(hf_models[kind], ids, m, grids)
     np.testing.assert_array_equal(ours_pos, ref_pos)
     np.testing.assert_array_equal(ours_d, ref_d)
@@ -75,9 +79,16 @@ def test_video_grids_qwen25_temporal_stride(hf_models):
     ids = np.concatenate([ids, [[O.VSTART] + [O.VID] * 12 + [O.VEND, 7]]], 1)  # video grid (3, 4, 4)
     mask = np.ones_like(ids)
     img, vid = np.array([[1, 4, 4]]), np.array([[3, 4, 4]])
-    ours = get_rope_index(ids, image_token_id=O.IMG, video_token_id=O.VID, image_grid_thw=img,
-                          video_grid_thw=vid, attention_mask=mask, tokens_per_second=2,
-                          second_per_grid_ts=np.array([0.75]))
+    ours = get_rope_index(
+        ids,
+        image_token_id=O.IMG,
+        video_token_id=O.VID,
+        image_grid_thw=img,
+        video_grid_thw=vid,
+        attention_mask=mask,
+        tokens_per_second=2,
+        second_per_grid_ts=np.array([0.75]),
+    )
     ref = hf_rope_index(hf_models["qwen2_5_vl"], ids, mask, img, vid, secs=[0.75])
     np.testing.assert_array_equal(ours[0], ref[0])
     np.testing.assert_array_equal(ours[1], ref[1])
@@ -91,7 +102,9 @@ def test_decode_positions_continue_the_prompt():
     emask = np.concatenate([mask, np.ones((2, 3), int)], 1)
     full, _ = get_rope_index(ext, image_token_id=O.IMG, image_grid_thw=grids, attention_mask=emask)
     for t in range(3):
-        np.testing.assert_array_equal(decode_positions(mask.sum(1), d, t)[..., 0], full[:, :, ids.shape[1] + t])
+        np.testing.assert_array_equal(
+            decode_positions(mask.sum(1), d, t)[..., 0], full[:, :, ids.shape[1] + t]
+        )
 
 
 def test_bad_inputs():
@@ -101,7 +114,9 @@ def test_bad_inputs():
     with pytest.raises(ValueError, match="does not match grid"):
         get_rope_index(ids, image_token_id=O.IMG, image_grid_thw=np.array([[1, 4, 6]]))
     with pytest.raises(ValueError, match="attention_mask shape"):
-        get_rope_index(ids, image_token_id=O.IMG, image_grid_thw=np.array([[1, 4, 4]]), attention_mask=ids[:, :3])
+        get_rope_index(
+            ids, image_token_id=O.IMG, image_grid_thw=np.array([[1, 4, 4]]), attention_mask=ids[:, :3]
+        )
     with pytest.raises(ValueError, match=r"\(B, L\)"):
         get_rope_index(ids[0], image_token_id=O.IMG)
 
@@ -118,9 +133,16 @@ def test_window_index_worked_example():
 
 
 @settings(max_examples=25, deadline=None)
-@given(grids=st.lists(st.tuples(st.integers(1, 2), st.integers(1, 9).map(lambda x: 2 * x),
-                                st.integers(1, 9).map(lambda x: 2 * x)), min_size=1, max_size=3),
-       window=st.sampled_from([28, 56, 112]))
+@given(
+    grids=st.lists(
+        st.tuples(
+            st.integers(1, 2), st.integers(1, 9).map(lambda x: 2 * x), st.integers(1, 9).map(lambda x: 2 * x)
+        ),
+        min_size=1,
+        max_size=3,
+    ),
+    window=st.sampled_from([28, 56, 112]),
+)
 def test_vision_indices_match_hf_and_layouts_are_exact(grids, window):
     import torch
     from transformers.vision_utils import (

@@ -34,8 +34,15 @@ def policy(model_dir):
 @pytest.fixture(scope="module")
 def mixed(policy):
     """Two prompts of different lengths, left padded: one with an image, one text only."""
-    msgs = [[{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": "click the blue button"}]}],
-            [{"role": "user", "content": "go back to the home screen, then open the settings app and scroll down to wifi"}]]
+    msgs = [
+        [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": "click the blue button"}]}],
+        [
+            {
+                "role": "user",
+                "content": "go back to the home screen, then open the settings app and scroll down to wifi",
+            }
+        ],
+    ]
     batch = policy.encode(msgs, [[_image(56, 84, 0)], []])
     assert batch.lengths[0] != batch.lengths[1] and (batch.attention_mask == 0).any()
     return batch, prepare_prompts(batch, policy.config)
@@ -43,7 +50,10 @@ def mixed(policy):
 
 @pytest.fixture(scope="module")
 def text_only(policy):
-    msgs = [[{"role": "user", "content": "scroll down"}], [{"role": "user", "content": "type hello into the box"}]]
+    msgs = [
+        [{"role": "user", "content": "scroll down"}],
+        [{"role": "user", "content": "type hello into the box"}],
+    ]
     batch = policy.encode(msgs)
     return batch, prepare_prompts(batch, policy.config)
 
@@ -67,13 +77,21 @@ def _hf_greedy(hf, batch, pad_id, n_new):
 
     kw = {}
     if len(batch.grid_thw):
-        kw = {"pixel_values": torch.from_numpy(batch.pixel_values), "image_grid_thw": torch.from_numpy(batch.grid_thw),
-              "mm_token_type_ids": torch.from_numpy(batch.mm_token_type_ids.astype(np.int64))}
+        kw = {
+            "pixel_values": torch.from_numpy(batch.pixel_values),
+            "image_grid_thw": torch.from_numpy(batch.grid_thw),
+            "mm_token_type_ids": torch.from_numpy(batch.mm_token_type_ids.astype(np.int64)),
+        }
     with torch.no_grad():
-        out = hf.generate(input_ids=torch.from_numpy(batch.input_ids.astype(np.int64)),
-                          attention_mask=torch.from_numpy(batch.attention_mask.astype(np.int64)),
-                          do_sample=False, max_new_tokens=n_new, pad_token_id=pad_id, **kw)
-    new = out[:, batch.input_ids.shape[1]:].numpy()
+        out = hf.generate(
+            input_ids=torch.from_numpy(batch.input_ids.astype(np.int64)),
+            attention_mask=torch.from_numpy(batch.attention_mask.astype(np.int64)),
+            do_sample=False,
+            max_new_tokens=n_new,
+            pad_token_id=pad_id,
+            **kw,
+        )
+    new = out[:, batch.input_ids.shape[1] :].numpy()
     return np.pad(new, ((0, 0), (0, n_new - new.shape[1])), constant_values=pad_id)
 
 
@@ -108,7 +126,9 @@ def test_unfused_weights_path_equals_fused(policy, mixed):
 
     assert policy.sampler.fuse_weights  # the stand-ins are small enough to fuse
     assert fused_weight_bytes(policy.config.text, 4) < 2**20
-    plain = Sampler(policy.graphdef, policy.config, policy.eos_ids, policy.encoder.pad_token_id, fuse_weights=False)
+    plain = Sampler(
+        policy.graphdef, policy.config, policy.eos_ids, policy.encoder.pad_token_id, fuse_weights=False
+    )
     _, inputs = mixed
     a = _gen(policy, inputs, seed=21, temperature=0.9)
     b = plain.generate(policy.state, inputs, group_size=G, max_new_tokens=T, seed=21, temperature=0.9)
@@ -168,8 +188,10 @@ def test_no_retrace_within_a_bucket(policy, mixed, text_only):
     before = dict(policy.sampler.trace_counts)
     for seed, temp in ((1, 0.7), (2, 1.3)):
         _gen(policy, inputs, seed=seed, temperature=temp)
-    msgs = [[{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": "open maps"}]}],
-            [{"role": "user", "content": "wait"}]]
+    msgs = [
+        [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": "open maps"}]}],
+        [{"role": "user", "content": "wait"}],
+    ]
     other = policy.encode(msgs, [[_image(56, 84, 1)], []])  # same bucket, same image grid
     _gen(policy, prepare_prompts(other, policy.config), seed=4, temperature=0.8)
     assert dict(policy.sampler.trace_counts) == before
@@ -197,14 +219,16 @@ def test_sample_tokens_frequencies_follow_the_distribution():
 
     p = np.array([0.6, 0.3, 0.1, 0.0], np.float32)
     logits = jnp.log(jnp.asarray(np.tile(p, (4000, 1))))
-    tok, lp = sample_tokens(logits, jax.random.PRNGKey(0), jnp.float32(1.0), jnp.float32(1.0), greedy=False,
-                            use_top_p=False)
+    tok, lp = sample_tokens(
+        logits, jax.random.PRNGKey(0), jnp.float32(1.0), jnp.float32(1.0), greedy=False, use_top_p=False
+    )
     freq = np.bincount(np.asarray(tok), minlength=4) / 4000
     np.testing.assert_allclose(freq, p, atol=0.03)
     assert freq[3] == 0  # a zero-probability token is never drawn
     np.testing.assert_allclose(np.asarray(lp), np.log(p[np.asarray(tok)]), rtol=1e-5)
-    hot, _ = sample_tokens(logits, jax.random.PRNGKey(0), jnp.float32(0.05), jnp.float32(1.0), greedy=False,
-                           use_top_p=False)
+    hot, _ = sample_tokens(
+        logits, jax.random.PRNGKey(0), jnp.float32(0.05), jnp.float32(1.0), greedy=False, use_top_p=False
+    )
     assert (np.asarray(hot) == 0).mean() > 0.99  # low temperature sharpens towards the mode
 
 
@@ -218,14 +242,23 @@ def test_bad_inputs_fail_clearly(policy, mixed):
         _gen(policy, inputs, group_size=0)
     with pytest.raises(ValueError, match="eos_ids"):
         _gen(policy, inputs, eos_ids=())
-    right = batch._replace(input_ids=batch.input_ids[:, ::-1].copy(), attention_mask=batch.attention_mask[:, ::-1].copy())
+    right = batch._replace(
+        input_ids=batch.input_ids[:, ::-1].copy(), attention_mask=batch.attention_mask[:, ::-1].copy()
+    )
     with pytest.raises(ValueError, match="LEFT padded"):
         prepare_prompts(right, policy.config)
 
 
 def test_policy_generate_texts_and_score(policy):
-    msgs = [[{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": "click the blue button"}]}],
-            [{"role": "user", "content": "go back to the home screen, then open the settings app and scroll down to wifi"}]]
+    msgs = [
+        [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": "click the blue button"}]}],
+        [
+            {
+                "role": "user",
+                "content": "go back to the home screen, then open the settings app and scroll down to wifi",
+            }
+        ],
+    ]
     ro = policy.generate(msgs, [[_image(56, 84, 0)], []], group_size=G, max_new_tokens=T, seed=9)
     assert ro.tokens.shape == ro.logprobs.shape == ro.mask.shape == (2, G, T)
     assert len(ro.texts) == 2 and all(len(t) == G for t in ro.texts)

@@ -34,14 +34,18 @@ def policy(tmp_path_factory):
 @pytest.fixture(scope="module")
 def prompts(policy):
     img = np.random.default_rng(0).integers(0, 256, (84, 56, 3), dtype=np.uint8)
-    msgs = [[{"role": "user", "content": "open the calculator app and type twelve"}],
-            [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": "where is wifi"}]}]]
+    msgs = [
+        [{"role": "user", "content": "open the calculator app and type twelve"}],
+        [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": "where is wifi"}]}],
+    ]
     return prepare_prompts(policy.encode(msgs, [[], [img]]), policy.config)
 
 
 @pytest.fixture(scope="module")
 def sampled(policy, prompts):
-    out = policy.sampler.generate(policy.state, prompts, group_size=G, max_new_tokens=T, temperature=1.0, seed=7)
+    out = policy.sampler.generate(
+        policy.state, prompts, group_size=G, max_new_tokens=T, temperature=1.0, seed=7
+    )
     mask = out.mask.copy()
     mask[1, 2, 6:] = 0  # an early end in the row with the image
     return out._replace(mask=mask)
@@ -62,8 +66,12 @@ def test_chunked_equals_unchunked_values_and_grads(n, t, chunk):
 
         chunked = lambda h, w: chunked_logprobs(h, w, y, chunk)  # noqa: E731
         full = lambda h, w: full_logprobs(h, w, y)  # noqa: E731
-        return (chunked(h, w), full(h, w), jax.grad(loss(chunked), argnums=(0, 1))(h, w),
-                jax.grad(loss(full), argnums=(0, 1))(h, w))
+        return (
+            chunked(h, w),
+            full(h, w),
+            jax.grad(loss(chunked), argnums=(0, 1))(h, w),
+            jax.grad(loss(full), argnums=(0, 1))(h, w),
+        )
 
     v_c, v_f, g_c, g_f = both(h, w)
     np.testing.assert_allclose(v_c, v_f, atol=1e-5)
@@ -83,23 +91,41 @@ def test_packed_mask_structure():
     """Hand-checked: L = 3 (slot 0 padding), G = 2, T = 2 (rollout 1's last token invalid)."""
     m = packed_mask(np.array([[0, 1, 1]]), np.array([[[1, 1], [1, 0]]]))
     assert m.group == 2
-    np.testing.assert_array_equal(np.asarray(m.prompt)[0, 0], np.array([
-        [0, 0, 0],  # p0 (a pad query: fully masked, ignored)
-        [0, 1, 0],
-        [0, 1, 1]], bool))
+    np.testing.assert_array_equal(
+        np.asarray(m.prompt)[0, 0],
+        np.array(
+            [
+                [0, 0, 0],  # p0 (a pad query: fully masked, ignored)
+                [0, 1, 0],
+                [0, 1, 1],
+            ],
+            bool,
+        ),
+    )
     #                                     keys: p0 p1 p2 | own s0 s1
-    np.testing.assert_array_equal(np.asarray(m.response)[:, 0], np.array([
-        [[0, 1, 1, 1, 0],   # rollout 0, s0
-         [0, 1, 1, 1, 1]],  # rollout 0, s1
-        [[0, 1, 1, 1, 0],   # rollout 1, s0
-         [0, 1, 1, 1, 0]],  # rollout 1, s1 (its own slot is invalid)
-    ], bool))
+    np.testing.assert_array_equal(
+        np.asarray(m.response)[:, 0],
+        np.array(
+            [
+                [
+                    [0, 1, 1, 1, 0],  # rollout 0, s0
+                    [0, 1, 1, 1, 1],
+                ],  # rollout 0, s1
+                [
+                    [0, 1, 1, 1, 0],  # rollout 1, s0
+                    [0, 1, 1, 1, 0],
+                ],  # rollout 1, s1 (its own slot is invalid)
+            ],
+            bool,
+        ),
+    )
 
 
 def test_scorer_equals_sampler_logprobs(policy, prompts):
     for temperature, seed in ((1.0, 7), (0.6, 8)):  # untempered log-probs on both sides
-        out = policy.sampler.generate(policy.state, prompts, group_size=G, max_new_tokens=T,
-                                      temperature=temperature, seed=seed)
+        out = policy.sampler.generate(
+            policy.state, prompts, group_size=G, max_new_tokens=T, temperature=temperature, seed=seed
+        )
         lp = policy.scorer.score(policy.state, score_inputs(prompts, out.tokens, out.mask))
         assert lp.shape == (2, G, T)
         np.testing.assert_allclose(lp, out.logprobs, atol=1e-5)
@@ -121,7 +147,9 @@ def test_packed_scorer_equals_separate_rows(policy, prompts, sampled, prompt_gra
     w = np.random.default_rng(3).normal(size=m.shape).astype(np.float32) * m
 
     def packed(prm):
-        return response_logprobs(nnx.merge(graphdef, prm, rest), batch, chunk=3, prompt_gradient=prompt_gradient)
+        return response_logprobs(
+            nnx.merge(graphdef, prm, rest), batch, chunk=3, prompt_gradient=prompt_gradient
+        )
 
     def separate(prm):
         return separate_logprobs(nnx.merge(graphdef, prm, rest), ref)
@@ -134,7 +162,9 @@ def test_packed_scorer_equals_separate_rows(policy, prompts, sampled, prompt_gra
     g_packed, g_sep = _grads(packed, params, w), _grads(separate, params, w)
     for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(g_packed)[0], jax.tree.leaves(g_sep)):
         scale = float(np.abs(b).max()) + 1e-12
-        np.testing.assert_allclose(np.asarray(a) / scale, np.asarray(b) / scale, atol=2e-5, err_msg=path_str(path))
+        np.testing.assert_allclose(
+            np.asarray(a) / scale, np.asarray(b) / scale, atol=2e-5, err_msg=path_str(path)
+        )
 
 
 def test_stop_gradient_prompt_keeps_the_response_path_only(policy, prompts, sampled):
@@ -144,10 +174,15 @@ def test_stop_gradient_prompt_keeps_the_response_path_only(policy, prompts, samp
     batch = score_inputs(prompts, sampled.tokens, sampled.mask)
     w = np.random.default_rng(4).normal(size=(2 * G, T)).astype(np.float32) * sampled.mask.reshape(-1, T)
     full = _grads(lambda p: response_logprobs(nnx.merge(graphdef, p, rest), batch, chunk=4), params, w)
-    stop = _grads(lambda p: response_logprobs(nnx.merge(graphdef, p, rest), batch, chunk=4,
-                                              prompt_gradient=False), params, w)
+    stop = _grads(
+        lambda p: response_logprobs(nnx.merge(graphdef, p, rest), batch, chunk=4, prompt_gradient=False),
+        params,
+        w,
+    )
     lm_full, lm_stop = full["language_model"], stop["language_model"]
-    np.testing.assert_allclose(lm_stop["norm"]["weight"][...], lm_full["norm"]["weight"][...], rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(
+        lm_stop["norm"]["weight"][...], lm_full["norm"]["weight"][...], rtol=1e-4, atol=1e-6
+    )
     assert all(float(jnp.abs(x).max()) == 0 for x in jax.tree.leaves(stop["visual"]))
     assert max(float(jnp.abs(x).max()) for x in jax.tree.leaves(full["visual"])) > 0
     k_full = lm_full["layers"][0]["self_attn"]["k_proj"]["kernel"][...]
@@ -165,7 +200,9 @@ def test_oracle_image_rows_equal_a_repeated_image_forward(policy, prompts, sampl
     def run(state):
         model = nnx.merge(policy.graphdef, state)
         h, _ = model.hidden_states(ref.input_ids, ref.positions, ref.attention_mask, model.visual(pv, vis))
-        return separate_logprobs(model, ref), full_logprobs(h[:, n - 1:n + T - 1], model.lm_head_weight(), ref.targets)
+        return separate_logprobs(model, ref), full_logprobs(
+            h[:, n - 1 : n + T - 1], model.lm_head_weight(), ref.targets
+        )
 
     ours, naive = run(policy.state)
     np.testing.assert_allclose(ours, naive, atol=1e-5)
@@ -206,7 +243,9 @@ def test_prompt_subset_equals_scoring_those_prompts(policy, prompts, sampled):
 
 
 def test_policy_score_is_the_same_scorer(policy):
-    gen = policy.generate([[{"role": "user", "content": "hello there"}]] * 2, group_size=2, max_new_tokens=6, seed=3)
+    gen = policy.generate(
+        [[{"role": "user", "content": "hello there"}]] * 2, group_size=2, max_new_tokens=6, seed=3
+    )
     np.testing.assert_allclose(policy.score(gen), gen.logprobs, atol=1e-5)
 
 

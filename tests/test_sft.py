@@ -31,21 +31,35 @@ def _sample(i: int, point=(20.0, 30.0)) -> Sample:
     # Affordance samples: the shortest template (no history), so the tests stay fast.
     rng = np.random.default_rng(i)
     image = rng.integers(0, 255, (56, 84, 3), dtype=np.uint8)
-    return Sample(instruction=f"Point at the free space {i}.", history=[], image=image,
-                  action=Action(ActionType.MOVETO, point=point), domain=Domain.EMBODIED, task="affordance",
-                  source="test", episode_id=f"e{i}", step_index=0, thought=f"The spot {i} is free")
+    return Sample(
+        instruction=f"Point at the free space {i}.",
+        history=[],
+        image=image,
+        action=Action(ActionType.MOVETO, point=point),
+        domain=Domain.EMBODIED,
+        task="affordance",
+        source="test",
+        episode_id=f"e{i}",
+        step_index=0,
+        thought=f"The spot {i} is free",
+    )
 
 
 def test_target_text_in_the_model_frame_hand_computed():
     cmap = CoordinateMap((480, 216), (476, 224))  # (H, W) original → model
     s = dataclasses.replace(_sample(0), action=Action(ActionType.CLICK, point=(108, 354)))
     # 108·224/216 = 112; 354·476/480 = 351.05 → 351
-    assert sft.target_text(s, cmap) == '<think>The spot 0 is free</think><answer>[{"action": "click", "point": [112, 351]}]</answer>'
+    assert (
+        sft.target_text(s, cmap)
+        == '<think>The spot 0 is free</think><answer>[{"action": "click", "point": [112, 351]}]</answer>'
+    )
     scroll = dataclasses.replace(s, action=Action(ActionType.SCROLL, point=(108, 354), end_point=(108, 170)))
     a = parse_response(sft.target_text(scroll, cmap)).action
     assert a.end_point == (112.0, round(170 * 476 / 480)) and a.direction is Direction.DOWN
     bare = dataclasses.replace(s, action=Action(ActionType.SCROLL, direction=Direction.LEFT))
-    assert parse_response(sft.target_text(bare, cmap)).action == Action(ActionType.SCROLL, direction=Direction.LEFT)
+    assert parse_response(sft.target_text(bare, cmap)).action == Action(
+        ActionType.SCROLL, direction=Direction.LEFT
+    )
 
 
 def test_target_text_parses_back(tiny):
@@ -77,8 +91,13 @@ def test_batch_layout_matches_decode_positions(tiny):
         np.testing.assert_array_equal(b.tokens[i, 0, :n], e.target)
         assert b.mask[i, 0].sum() == n and (b.tokens[i, 0, n:] == enc.pad_token_id).all()
     pb = enc.batch([e.prompt for e in ex])
-    pos, delta = get_rope_index(pb.input_ids, image_token_id=cfg.image_token_id, image_grid_thw=pb.grid_thw,
-                                attention_mask=pb.attention_mask, spatial_merge_size=cfg.vision.merge_size)
+    pos, delta = get_rope_index(
+        pb.input_ids,
+        image_token_id=cfg.image_token_id,
+        image_grid_thw=pb.grid_thw,
+        attention_mask=pb.attention_mask,
+        spatial_merge_size=cfg.vision.merge_size,
+    )
     np.testing.assert_array_equal(b.positions, pos)
     np.testing.assert_array_equal(b.start, pb.attention_mask.sum(1) + np.asarray(delta).reshape(-1))
 
@@ -90,7 +109,9 @@ def test_loss_equals_the_one_row_oracle(tiny, prompt_gradient):
     ex = sft.encode_examples(enc, [_sample(0), _sample(1)], 48)
     b = sft.make_batch(enc, cfg, ex, [0, 1], 48)
     graphdef, state = nnx.split(model)
-    rows = [int(np.prod(e.prompt.grid_thw, axis=1).sum()) // cfg.vision.merge_size**2 for e in ex]  # image rows
+    rows = [
+        int(np.prod(e.prompt.grid_thw, axis=1).sum()) // cfg.vision.merge_size**2 for e in ex
+    ]  # image rows
 
     ref_inputs = separate_inputs(b, rows)
 
@@ -108,8 +129,9 @@ def test_sft_lowers_loss_and_raises_target_logprob(tiny):
     _, model, cfg, enc = tiny
     samples = [_sample(i, point=(20.0 + 5 * i, 30.0)) for i in range(4)]
     # prompt_gradient=False: the stand-in config's mode (test_train_sft_exports covers the full gradient).
-    c = sft.SFTConfig(steps=6, batch_size=4, learning_rate=3e-3, warmup_steps=1, max_target_length=48,
-                      prompt_gradient=False)
+    c = sft.SFTConfig(
+        steps=6, batch_size=4, learning_rate=3e-3, warmup_steps=1, max_target_length=48, prompt_gradient=False
+    )
     ex = sft.encode_examples(enc, samples, 48)
     batch = sft.make_batch(enc, cfg, ex, range(4), 48)
     start = np.asarray(model.language_model.embed_tokens[...]).copy()
@@ -133,8 +155,16 @@ def test_train_sft_exports_loadable_model(tiny, tmp_path):
     path, model, cfg, enc = tiny
     c = sft.SFTConfig(steps=2, batch_size=2, warmup_steps=1, max_target_length=48, log_every=1)
     lines = []
-    trained, hist = sft.train_sft(model, cfg, enc, [_sample(0), _sample(1), _sample(2)], c,
-                                  out_dir=tmp_path, source_dir=path, log=lines.append)
+    trained, hist = sft.train_sft(
+        model,
+        cfg,
+        enc,
+        [_sample(0), _sample(1), _sample(2)],
+        c,
+        out_dir=tmp_path,
+        source_dir=path,
+        log=lines.append,
+    )
     assert len(hist) == 2 and [h["step"] for h in hist] == [0, 1]
     assert (tmp_path / "metrics.jsonl").read_text().count("\n") == 2
     reloaded, _ = load_pretrained(tmp_path / "model")
@@ -146,8 +176,11 @@ def test_train_sft_exports_loadable_model(tiny, tmp_path):
 
 def test_schedule_groups_one_shape_per_batch(tiny):
     _, _, _, enc = tiny
-    ex = sft.encode_examples(enc, [_sample(0), _sample(1), dataclasses.replace(
-        _sample(2), image=np.zeros((112, 56, 3), np.uint8))], 48)
+    ex = sft.encode_examples(
+        enc,
+        [_sample(0), _sample(1), dataclasses.replace(_sample(2), image=np.zeros((112, 56, 3), np.uint8))],
+        48,
+    )
     groups = sft.batch_groups(ex, enc)
     assert sorted(len(v) for v in groups.values()) == [1, 2]
     sched = sft.batch_schedule(groups, 2, 10, seed=0)
@@ -156,12 +189,16 @@ def test_schedule_groups_one_shape_per_batch(tiny):
         assert len({ex[i].prompt.grid_thw.tobytes() for i in b}) == 1
 
 
-@pytest.mark.parametrize("field,value,match", [
-    ("steps", 0, r"config\.sft\.steps must be ≥ 1"), ("batch_size", 1.5, r"config\.sft\.batch_size must be an integer"),
-    ("learning_rate", -1.0, r"config\.sft\.learning_rate must be > 0"),
-    ("max_grad_norm", 0.0, r"config\.sft\.max_grad_norm must be > 0"),
-    ("stepz", 3, r"config\.sft\.stepz: unknown field; did you mean 'steps'\?"),
-])
+@pytest.mark.parametrize(
+    "field,value,match",
+    [
+        ("steps", 0, r"config\.sft\.steps must be ≥ 1"),
+        ("batch_size", 1.5, r"config\.sft\.batch_size must be an integer"),
+        ("learning_rate", -1.0, r"config\.sft\.learning_rate must be > 0"),
+        ("max_grad_norm", 0.0, r"config\.sft\.max_grad_norm must be > 0"),
+        ("stepz", 3, r"config\.sft\.stepz: unknown field; did you mean 'steps'\?"),
+    ],
+)
 def test_bad_config_named(field, value, match):
     with pytest.raises(ValueError, match=match):
         schema.from_config(sft.SFTConfig, {field: value}, path="config.sft")
@@ -176,11 +213,14 @@ def test_optimizer_is_the_trainers_cosine_schedule():
     from navimaster_jax.train.state import learning_rate_schedule
 
     sched = learning_rate_schedule(o, c.steps)
-    assert float(sched(0)) == 0.0 and float(sched(5)) == pytest.approx(1e-3) and float(sched(20)) == pytest.approx(1e-4)
+    assert (
+        float(sched(0)) == 0.0
+        and float(sched(5)) == pytest.approx(1e-3)
+        and float(sched(20)) == pytest.approx(1e-4)
+    )
 
 
 def test_empty_training_set(tiny):
     _, model, cfg, enc = tiny
     with pytest.raises(ValueError, match="no training samples"):
         sft.train_sft(model, cfg, enc, [], sft.SFTConfig())
-

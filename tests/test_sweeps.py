@@ -80,20 +80,48 @@ def test_sweep_definitions_expand_to_paper_values_scaled():
     got = {v.name: dict(v.overrides) for v in expand(module, "theta_d", "")}
     assert got == {f"theta_d_{px}": {"reward.theta_d": px * 0.35} for px in (100, 200, 300, 400)}
     assert [dict(v.overrides) for v in expand(module, "theta_d", "paper")] == [
-        {"reward.theta_d": float(px)} for px in (100, 200, 300, 400)]
+        {"reward.theta_d": float(px)} for px in (100, 200, 300, 400)
+    ]
     sparse = {v.name: dict(v.overrides) for v in expand(module, "reward_mode", "")}["sparse"]
     assert sparse == {"reward.variant": "sparse", "reward.sparse_radius": 7.0}
     assert [dict(v.overrides) for v in expand(module, "theta_h")] == [
-        {"reward.theta_h": None}, {"reward.theta_h": 0.1}, {"reward.theta_h": 1.0}, {"reward.theta_h": 10.0}]
-    assert [v.overrides["data.mix_ratio"] for v in expand(module, "data_ratio")] == ["0:10", "1:9", "3:7", "5:5"]
+        {"reward.theta_h": None},
+        {"reward.theta_h": 0.1},
+        {"reward.theta_h": 1.0},
+        {"reward.theta_h": 10.0},
+    ]
+    assert [v.overrides["data.mix_ratio"] for v in expand(module, "data_ratio")] == [
+        "0:10",
+        "1:9",
+        "3:7",
+        "5:5",
+    ]
     assert [v.overrides["reward.lambdas"] for v in expand(module, "reward_components")] == [
-        (0.1, 1.0, 1.0), (0.0, 1.0, 1.0), (0.1, 0.0, 1.0)]
+        (0.1, 1.0, 1.0),
+        (0.0, 1.0, 1.0),
+        (0.1, 0.0, 1.0),
+    ]
     assert {v.name: v.overrides["data.stages"] for v in expand(module, "data_usage")} == {
-        "mix": "mix", "gui_then_embodied": "gui_then_embodied", "embodied_then_gui": "embodied_then_gui"}
+        "mix": "mix",
+        "gui_then_embodied": "gui_then_embodied",
+        "embodied_then_gui": "embodied_then_gui",
+    }
 
 
-@pytest.mark.parametrize("sweep", ["theta_d", "theta_h", "lambdas", "reward_mode", "threshold", "data_ratio",
-                                   "data_usage", "domains", "reward_components"])
+@pytest.mark.parametrize(
+    "sweep",
+    [
+        "theta_d",
+        "theta_h",
+        "lambdas",
+        "reward_mode",
+        "threshold",
+        "data_ratio",
+        "data_usage",
+        "domains",
+        "reward_components",
+    ],
+)
 def test_every_shipped_sweep_validates_on_the_standin(sweep, tmp_path):
     runs = plan(SWEEPS, sweep, str(tmp_path), seeds=2)
     assert len({r.workdir for r in runs}) == len(runs) and {r.seed for r in runs} == {0, 1}
@@ -128,11 +156,16 @@ def test_expand_rejects_bad_definitions(tmp_path):
         "def sweep_dup(add):\n    add(name='a', x=1)\n    add(name='a', x=2)\n"
         "def sweep_slash(add):\n    add(name='a/b', x=1)\n"
         "def sweep_empty(add):\n    pass\n"
-        "def sweep_key(add):\n    add(name='a', **{'x..y': 1})\n")
+        "def sweep_key(add):\n    add(name='a', **{'x..y': 1})\n"
+    )
     module = load_module(str(path))
-    for sweep, msg in (("dup", "duplicate variant name 'a'"), ("slash", "directory-safe"),
-                       ("empty", "added no variant"), ("key", "not a dotted field name"),
-                       ("nope", r"no sweep_nope\(add\).*'dup', 'empty', 'key', 'slash'")):
+    for sweep, msg in (
+        ("dup", "duplicate variant name 'a'"),
+        ("slash", "directory-safe"),
+        ("empty", "added no variant"),
+        ("key", "not a dotted field name"),
+        ("nope", r"no sweep_nope\(add\).*'dup', 'empty', 'key', 'slash'"),
+    ):
         with pytest.raises(SweepError, match=msg):
             expand(module, sweep)
     with pytest.raises(SweepError, match="config file not found"):
@@ -158,19 +191,35 @@ def test_unknown_field_fails_before_any_run(tmp_path, monkeypatch):
         f"def get_config(arg=''):\n    return tiny.get_config()\n"
         f"def sweep_bad(add):\n    add(name='ok', **{{'reward.theta_d': 100.0}})\n"
         f"    add(name='typo', **{{'reward.theta_dd': 100.0}})\n"
-        f"def sweep_badvalue(add):\n    add(name='zero_h', **{{'reward.theta_h': 0.0}})\n")
+        f"def sweep_badvalue(add):\n    add(name='zero_h', **{{'reward.theta_h': 0.0}})\n"
+    )
     called = []
     monkeypatch.setattr("navimaster_jax.train.loop.train_and_evaluate", lambda *a: called.append(a))
     root = tmp_path / "root"
-    with pytest.raises(SweepError, match=r"sweep 'bad', variant 'typo': unknown config field 'reward.theta_dd'"):
+    with pytest.raises(
+        SweepError, match=r"sweep 'bad', variant 'typo': unknown config field 'reward.theta_dd'"
+    ):
         plan(str(path), "bad", str(root))
-    with pytest.raises(SweepError, match=r"variant 'zero_h': config\.reward\.theta_h must be None \(gate off\) "
-                                         r"or a finite number > 0, got 0\.0"):
+    with pytest.raises(
+        SweepError,
+        match=r"variant 'zero_h': config\.reward\.theta_h must be None \(gate off\) "
+        r"or a finite number > 0, got 0\.0",
+    ):
         plan(str(path), "badvalue", str(root))
     assert not called and not root.exists()
     # The CLI: one line naming the field, non-zero exit, nothing created.
-    proc = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "sweep.py"), f"--config={path}",
-                           "--sweep=bad", f"--root={root}"], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(ROOT, "experiments", "sweep.py"),
+            f"--config={path}",
+            "--sweep=bad",
+            f"--root={root}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode != 0
     assert "error: sweep 'bad', variant 'typo': unknown config field 'reward.theta_dd'" in proc.stderr
     assert not root.exists()
@@ -180,18 +229,34 @@ def test_unknown_field_fails_before_any_run(tmp_path, monkeypatch):
 
 
 def test_flatten_and_aggregate_by_hand():
-    res = {"train": {"reward/total": 0.5, "step": 2, "logged_steps": 2},
-           "eval": {"agent": "x", "suites": ["gui_sim"], "timing_s": {"gui_sim": 1.0},
-                    "gui_sim": {"n": 8, "navimaster": {"SR": 25.0, "GR": None, "n": 8, "alignment": {"missing": 0}},
-                                "ok": True}},
-           "heldout": {"mean_reward": 0.25, "seconds": 3.0}}
-    assert flatten_results(res) == {"train/reward/total": 0.5, "train/step": 2.0,
-                                    "eval/gui_sim/navimaster/SR": 25.0, "heldout/mean_reward": 0.25}
-    rows = [{"variant": "a", "metrics": {"m": 1.0}}, {"variant": "a", "metrics": {"m": 3.0}},
-            {"variant": "b", "metrics": {"m": 2.0}}]
+    res = {
+        "train": {"reward/total": 0.5, "step": 2, "logged_steps": 2},
+        "eval": {
+            "agent": "x",
+            "suites": ["gui_sim"],
+            "timing_s": {"gui_sim": 1.0},
+            "gui_sim": {
+                "n": 8,
+                "navimaster": {"SR": 25.0, "GR": None, "n": 8, "alignment": {"missing": 0}},
+                "ok": True,
+            },
+        },
+        "heldout": {"mean_reward": 0.25, "seconds": 3.0},
+    }
+    assert flatten_results(res) == {
+        "train/reward/total": 0.5,
+        "train/step": 2.0,
+        "eval/gui_sim/navimaster/SR": 25.0,
+        "heldout/mean_reward": 0.25,
+    }
+    rows = [
+        {"variant": "a", "metrics": {"m": 1.0}},
+        {"variant": "a", "metrics": {"m": 3.0}},
+        {"variant": "b", "metrics": {"m": 2.0}},
+    ]
     variants, metrics, table = aggregate(rows)
     assert variants == ["a", "b"] and metrics == ["m"]
-    assert table["a"]["m"] == {"mean": 2.0, "std": pytest.approx(2 ** 0.5), "min": 1.0, "max": 3.0, "n": 2}
+    assert table["a"]["m"] == {"mean": 2.0, "std": pytest.approx(2**0.5), "min": 1.0, "max": 3.0, "n": 2}
     assert table["b"]["m"]["std"] == 0.0 and table["b"]["m"]["n"] == 1
 
 
@@ -338,7 +403,8 @@ def test_a_run_with_the_config_of_a_finished_one_reuses_it(tiny_sweep, toy_set, 
         "_m = importlib.util.module_from_spec(_s)\n_s.loader.exec_module(_m)\n"
         "get_config, get_eval_config = _m.get_config, _m.get_eval_config\n"
         "def sweep_again(add, arg=''):\n"
-        "    add(name='same_as_200', **{'reward.theta_d': 200.0})\n")
+        "    add(name='same_as_200', **{'reward.theta_d': 200.0})\n"
+    )
 
     def no_training(*a, **k):
         raise AssertionError("a twin of a finished run must not train")
@@ -348,19 +414,30 @@ def test_a_run_with_the_config_of_a_finished_one_reuses_it(tiny_sweep, toy_set, 
     assert run_sweep(again, jobs=1)["ran"] == ["same_as_200/seed_0"]
     res = json.load(open(os.path.join(again[0].workdir, "results.json")))
     twin = json.load(open(os.path.join(runs[1].workdir, "results.json")))
-    assert res["reused_from"] == runs[1].workdir and res["variant"] == "same_as_200" and res["sweep"] == "again"
+    assert (
+        res["reused_from"] == runs[1].workdir and res["variant"] == "same_as_200" and res["sweep"] == "again"
+    )
     assert res["fingerprint"] == twin["fingerprint"] and res["train"] == twin["train"]
     assert read_metrics(again[0].workdir) == read_metrics(runs[1].workdir)
     # A different value is a different run: it is not matched to the finished one.
-    other = plan(f"{cfg}:tiny", "again", root, set_overrides={**toy_set, "reward.lambdas": (0.1, 1.0, 2.0)},
-                 eval_set=EVAL_SET)[0]
-    assert runner_mod.find_twin(other, runner_mod.run_fingerprint(other, runner_mod.build_config(other))) is None
+    other = plan(
+        f"{cfg}:tiny",
+        "again",
+        root,
+        set_overrides={**toy_set, "reward.lambdas": (0.1, 1.0, 2.0)},
+        eval_set=EVAL_SET,
+    )[0]
+    assert (
+        runner_mod.find_twin(other, runner_mod.run_fingerprint(other, runner_mod.build_config(other))) is None
+    )
 
 
 def test_sft_follows_the_mix_ratio_in_the_preparation_fingerprint(tmp_path):
     runs = plan(SWEEPS, "data_ratio", str(tmp_path))
     fps = [runner_mod.prep_fingerprint(runner_mod.build_config(r)) for r in runs]
-    assert len(set(fps)) == 4  # each ratio warm-starts from its own SFT (configs/standin.py follows the ratio)
+    assert (
+        len(set(fps)) == 4
+    )  # each ratio warm-starts from its own SFT (configs/standin.py follows the ratio)
     fixed = plan(SWEEPS, "data_ratio", str(tmp_path), set_overrides={"sft.follow_mix_ratio": False})
     assert len({runner_mod.prep_fingerprint(runner_mod.build_config(r)) for r in fixed}) == 1
     # The report setting: one preparation for every seed (pipeline.prep_seed), GRPO seeds differ.
@@ -377,14 +454,21 @@ def test_heldout_is_judged_by_the_base_reward_and_refreshed(tmp_path):
     assert runner_mod.build_config(runs[0]).reward.theta_d == 35.0
     assert runner_mod.base_config(runs[0]).reward.theta_d == 70.0
     twin_dir = str(tmp_path / "elsewhere" / "theta_d_200" / "seed_0")
-    write_json(os.path.join(twin_dir, "results.json"), {
-        "heldout": {"mean_reward": 0.5}, "heldout_protocol": runner_mod.HELDOUT_PROTOCOL,
-        "heldout_reward": {"theta_d": 70.0}})
+    write_json(
+        os.path.join(twin_dir, "results.json"),
+        {
+            "heldout": {"mean_reward": 0.5},
+            "heldout_protocol": runner_mod.HELDOUT_PROTOCOL,
+            "heldout_reward": {"theta_d": 70.0},
+        },
+    )
     stale = {"variant": "theta_d_100", "heldout": {"mean_reward": 0.9}, "reused_from": twin_dir}
     write_json(os.path.join(runs[0].workdir, "results.json"), stale)
     assert runner_mod.refresh_heldout(runs[0], log=lambda s: None)
     fresh = read_results(runs[0].workdir)
-    assert fresh["heldout"] == {"mean_reward": 0.5} and fresh["heldout_protocol"] == runner_mod.HELDOUT_PROTOCOL
+    assert (
+        fresh["heldout"] == {"mean_reward": 0.5} and fresh["heldout_protocol"] == runner_mod.HELDOUT_PROTOCOL
+    )
     assert fresh["variant"] == "theta_d_100"
     assert not runner_mod.refresh_heldout(runs[0], log=lambda s: None)  # current: nothing to do
 
@@ -404,7 +488,10 @@ def test_claims_are_judged_on_seed_spread():
     rows = evaluate_claims({"s": {"a": {"m": st(0.6, 0.01, 2)}, "b": {"m": st(0.5, 0.01, 2)}}}, claims)
     assert [r["verdict"] for r in rows] == ["reproduced", "missing"]
     md = claims_markdown(rows)
-    assert "| a beats b | m | a 0.6000 ± 0.0100 (n=2) | b 0.5000 ± 0.0100 (n=2) | +0.1000 |" in md and "missing" in md
+    assert (
+        "| a beats b | m | a 0.6000 ± 0.0100 (n=2) | b 0.5000 ± 0.0100 (n=2) | +0.1000 |" in md
+        and "missing" in md
+    )
 
 
 def test_moving_average_by_hand():

@@ -43,8 +43,14 @@ def test_none_switches_off_and_sentinels_are_refused():
     t = validate(c)
     assert t.reward.theta_h is None and t.objective.kl_clamp is None and t.optim.max_grad_norm is None
     assert t.checkpoint.every_steps is None and t.log.text_every_steps is None
-    for field, old_sentinel in (("reward.theta_h", -1.0), ("objective.kl_clamp", 0.0), ("optim.max_grad_norm", 0.0),
-                                ("checkpoint.every_steps", 0), ("total_steps", 0), ("mesh.data", -1)):
+    for field, old_sentinel in (
+        ("reward.theta_h", -1.0),
+        ("objective.kl_clamp", 0.0),
+        ("optim.max_grad_norm", 0.0),
+        ("checkpoint.every_steps", 0),
+        ("total_steps", 0),
+        ("mesh.data", -1),
+    ):
         c = default_config()
         *parents, leaf = field.split(".")
         node = c
@@ -67,7 +73,9 @@ def test_config_round_trip_and_field_docs():
         block = todo.pop()
         docs = schema.field_docs(type(block))
         for f in dataclasses.fields(block):
-            assert docs.get(f.name), f"{type(block).__name__}.{f.name} has no doc line in its Attributes section"
+            assert docs.get(f.name), (
+                f"{type(block).__name__}.{f.name} has no doc line in its Attributes section"
+            )
             if dataclasses.is_dataclass(getattr(block, f.name)):
                 todo.append(getattr(block, f.name))
 
@@ -89,7 +97,11 @@ def test_config_round_trip_and_field_docs():
         ("rollout.group_size", "5", "config.rollout.group_size must be an integer, got '5'"),
         ("rollout.parser", "toy", "config.rollout.parser must be one of"),
         ("train.micro_batch_size", 7, "config.train.micro_batch_size must be a divisor of"),
-        ("train.micro_batch_size", 128, "config.train.micro_batch_size must be a multiple of rollout.group_size=5"),
+        (
+            "train.micro_batch_size",
+            128,
+            "config.train.micro_batch_size must be a multiple of rollout.group_size=5",
+        ),
         ("rollout.prompts_per_rollout", 100, "config.rollout.prompts_per_rollout must be a multiple of"),
         ("data.mix_ratio", "5-5", "config.data.mix_ratio must be 'GUI:embodied' weights"),
         ("data.stages", "random", "config.data.stages must be one of"),
@@ -115,7 +127,9 @@ def test_mesh_data_must_hold_whole_prompts():
     c = default_config()
     c.mesh.data = 4
     c.train.micro_batch_size = 10  # 2 prompts over 4 data shards
-    with pytest.raises(ValueError, match=r"config.train.micro_batch_size must be G × a multiple of mesh.data=4"):
+    with pytest.raises(
+        ValueError, match=r"config.train.micro_batch_size must be G × a multiple of mesh.data=4"
+    ):
         validate(c)
 
 
@@ -134,7 +148,11 @@ def test_shipped_configs():
     with pytest.raises(ValueError, match="unknown config argument 'fast'"):
         load_config("navimaster_7b", "fast")
     pairs = validate(load_config("navimaster_7b", "public_layout,reward.theta_d=100,reward.theta_h=None"))
-    assert pairs.reward.theta_d == 100.0 and pairs.reward.theta_h is None and pairs.rollout.prompts_per_rollout == 512
+    assert (
+        pairs.reward.theta_d == 100.0
+        and pairs.reward.theta_h is None
+        and pairs.rollout.prompts_per_rollout == 512
+    )
 
 
 def test_memory_plan_7b_from_shapes_only():
@@ -173,17 +191,32 @@ def test_missing_model_dir_and_dataset(tmp_path):
 
 
 def test_cli_prints_one_line(tmp_path):
-    cmd = [sys.executable, os.path.join(ROOT, "experiments", "grpo.py"),
-           f"--config={os.path.join(ROOT, 'configs', 'tiny.py')}", f"--workdir={tmp_path / 'wd'}",
-           f"--config.model_path={tmp_path / 'missing'}", "--config.rollout.group_size=2"]
-    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    cmd = [
+        sys.executable,
+        os.path.join(ROOT, "experiments", "grpo.py"),
+        f"--config={os.path.join(ROOT, 'configs', 'tiny.py')}",
+        f"--workdir={tmp_path / 'wd'}",
+        f"--config.model_path={tmp_path / 'missing'}",
+        "--config.rollout.group_size=2",
+    ]
+    r = subprocess.run(
+        cmd, capture_output=True, text=True, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu")
+    )
     assert r.returncode == 1
     last = r.stderr.strip().splitlines()[-1]
-    assert last.startswith("error: config.model_path: model directory not found") and "Traceback" not in r.stderr
+    assert (
+        last.startswith("error: config.model_path: model directory not found") and "Traceback" not in r.stderr
+    )
     # The stand-in workflow's config is refused by the GRPO-only entry point, pointing at its own.
-    cmd = [sys.executable, os.path.join(ROOT, "experiments", "grpo.py"),
-           f"--config={os.path.join(ROOT, 'configs', 'standin.py')}:tiny", f"--workdir={tmp_path / 'wd2'}"]
-    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    cmd = [
+        sys.executable,
+        os.path.join(ROOT, "experiments", "grpo.py"),
+        f"--config={os.path.join(ROOT, 'configs', 'standin.py')}:tiny",
+        f"--workdir={tmp_path / 'wd2'}",
+    ]
+    r = subprocess.run(
+        cmd, capture_output=True, text=True, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu")
+    )
     assert r.returncode == 1 and "experiments/standin.py" in r.stderr.strip().splitlines()[-1]
     assert not (tmp_path / "wd2").exists()
 

@@ -59,11 +59,30 @@ def test_end_to_end_workdir(reference_run, assets):
     assert out["step"] == STEPS
     rows = read_metrics(workdir)
     assert [r["step"] for r in rows] == list(range(1, STEPS + 1))
-    for key in ("reward/total", "reward/total/gui", "reward/total/embodied", "reward/format/gui",
-                "reward/grounding/embodied", "parse/ok", "parse/no_tags", "advantage/std", "loss/loss",
-                "loss/pg_loss", "kl/ref", "loss/clip_fraction", "entropy/sampled", "response/length_mean",
-                "optim/learning_rate", "optim/grad_norm", "time/rollout_s", "time/reward_s", "time/logprobs_s",
-                "time/update_s", "perf/train_tokens_per_s", "nonfinite/total"):
+    for key in (
+        "reward/total",
+        "reward/total/gui",
+        "reward/total/embodied",
+        "reward/format/gui",
+        "reward/grounding/embodied",
+        "parse/ok",
+        "parse/no_tags",
+        "advantage/std",
+        "loss/loss",
+        "loss/pg_loss",
+        "kl/ref",
+        "loss/clip_fraction",
+        "entropy/sampled",
+        "response/length_mean",
+        "optim/learning_rate",
+        "optim/grad_norm",
+        "time/rollout_s",
+        "time/reward_s",
+        "time/logprobs_s",
+        "time/update_s",
+        "perf/train_tokens_per_s",
+        "nonfinite/total",
+    ):
         assert any(key in r for r in rows), key
     # The toy parser gives rewards that differ inside groups: there is a learning signal.
     assert any(r["advantage/std"] > 0 for r in rows)
@@ -77,8 +96,10 @@ def test_end_to_end_workdir(reference_run, assets):
     # The export loads through the same loader and differs from the initial weights (params moved).
     model, _ = load_pretrained(out["export_dir"])
     assert model is not None
-    new, old = load_file(os.path.join(out["export_dir"], "model.safetensors")), load_file(
-        os.path.join(assets[0], "model.safetensors"))
+    new, old = (
+        load_file(os.path.join(out["export_dir"], "model.safetensors")),
+        load_file(os.path.join(assets[0], "model.safetensors")),
+    )
     assert set(new) == set(old)
     assert max(float(np.abs(new[k] - old[k]).max()) for k in new) > 1e-4
 
@@ -86,13 +107,25 @@ def test_end_to_end_workdir(reference_run, assets):
 def test_resume_after_sigkill(reference_run, assets, cache_dir, tmp_path):
     ref_dir, ref_out = reference_run
     workdir = str(tmp_path / "run_b")
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache_dir, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", JAX_PLATFORMS="cpu")
+    env = dict(
+        os.environ,
+        JAX_COMPILATION_CACHE_DIR=cache_dir,
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+        JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
+        JAX_PLATFORMS="cpu",
+    )
     # tests/toy.py registers the toy parser in the subprocess, then runs experiments/grpo.py.
-    cmd = [sys.executable, os.path.join(ROOT, "tests", "toy.py"), os.path.join(ROOT, "experiments", "grpo.py"),
-           f"--config={os.path.join(ROOT, 'configs', 'tiny.py')}", f"--workdir={workdir}",
-           f"--config.model_path={assets[0]}", f"--config.data.dataset_dirs={assets[1]}",
-           f"--config.total_steps={STEPS}", f"--config.rollout.parser={TOY_PARSER}"]
+    cmd = [
+        sys.executable,
+        os.path.join(ROOT, "tests", "toy.py"),
+        os.path.join(ROOT, "experiments", "grpo.py"),
+        f"--config={os.path.join(ROOT, 'configs', 'tiny.py')}",
+        f"--workdir={workdir}",
+        f"--config.model_path={assets[0]}",
+        f"--config.data.dataset_dirs={assets[1]}",
+        f"--config.total_steps={STEPS}",
+        f"--config.rollout.parser={TOY_PARSER}",
+    ]
     proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     first = os.path.join(workdir, "checkpoints", "1")
     deadline = time.time() + 240
@@ -100,7 +133,9 @@ def test_resume_after_sigkill(reference_run, assets, cache_dir, tmp_path):
         time.sleep(0.01)
     proc.send_signal(signal.SIGKILL)
     _, err = proc.communicate()
-    assert proc.returncode == -signal.SIGKILL, f"run ended before the kill (rc={proc.returncode}): {err[-2000:]}"
+    assert proc.returncode == -signal.SIGKILL, (
+        f"run ended before the kill (rc={proc.returncode}): {err[-2000:]}"
+    )
     done = [int(s) for s in os.listdir(os.path.join(workdir, "checkpoints")) if s.isdigit()]
     assert 1 <= max(done) < STEPS
 
@@ -129,8 +164,15 @@ def test_nonfinite_rewards_skip_then_stop(assets, cache_dir, tmp_path, monkeypat
 
     monkeypatch.setattr(rollout_mod, "compute_rewards", poisoned)
     # Two updates of one prompt per rollout step (π_old recomputed by the scorer, as "auto" decides).
-    c = _config(assets, **{"train.max_consecutive_nonfinite": 3, "total_steps": 8, "checkpoint.every_steps": None,
-                           "train.prompts_per_update": 1})
+    c = _config(
+        assets,
+        **{
+            "train.max_consecutive_nonfinite": 3,
+            "total_steps": 8,
+            "checkpoint.every_steps": None,
+            "train.prompts_per_update": 1,
+        },
+    )
     with pytest.raises(NonFiniteError, match=r"step 4: 4 consecutive non-finite steps"):
         train_and_evaluate(c, str(tmp_path / "nan"))
     rows = read_metrics(str(tmp_path / "nan"))

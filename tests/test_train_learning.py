@@ -47,16 +47,33 @@ def test_mean_dense_reward_rises(tmp_path):
     img = np.full((56, 84, 3), 128, np.uint8)
     img[10:24, 50:64] = (220, 30, 30)
     target = (57.0, 17.0)
-    msgs = [{"role": "user", "content": [{"type": "image", "image": img},
-                                         {"type": "text", "text": "Point to the red square."}]}]
+    msgs = [
+        {
+            "role": "user",
+            "content": [
+                {"type": "image", "image": img},
+                {"type": "text", "text": "Point to the red square."},
+            ],
+        }
+    ]
     batch = enc([msgs])
     inputs = prepare_prompts(batch, cfg)
     cmap = batch.coords[0][0]
     graphdef, params = nnx.split(model)
     sampler = Sampler(graphdef, cfg, enc.eos_token_ids, enc.pad_token_id)
     mask = trainable_mask(params, "full")
-    optim = OptimConfig(learning_rate=3e-2, schedule="constant", warmup_steps=0, end_learning_rate=0.0,
-                        weight_decay=0.0, b1=0.9, b2=0.999, eps=1e-8, max_grad_norm=1.0, trainable="full")
+    optim = OptimConfig(
+        learning_rate=3e-2,
+        schedule="constant",
+        warmup_steps=0,
+        end_learning_rate=0.0,
+        weight_decay=0.0,
+        b1=0.9,
+        b2=0.999,
+        eps=1e-8,
+        max_grad_norm=1.0,
+        trainable="full",
+    )
     tx, _ = make_optimizer(optim, mask, STEPS)
     updater = Updater(graphdef, tx, ObjectiveConfig(beta=0.0), mask)
     state = create_state(params, tx, seed=0)
@@ -66,16 +83,39 @@ def test_mean_dense_reward_rises(tmp_path):
 
     means = []
     for step in range(STEPS):
-        out = sampler.generate(state.params, inputs, group_size=G, max_new_tokens=T, temperature=1.0,
-                               seed=step, force_length=True)
-        parsed = [[ParsedResponse(ParseStatus.OK, Action(ActionType.MOVETO, point=tuple(
-            cmap.to_original(decode_point(out.tokens[0, g], model_size)))), "", "") for g in range(G)]]
+        out = sampler.generate(
+            state.params,
+            inputs,
+            group_size=G,
+            max_new_tokens=T,
+            temperature=1.0,
+            seed=step,
+            force_length=True,
+        )
+        parsed = [
+            [
+                ParsedResponse(
+                    ParseStatus.OK,
+                    Action(
+                        ActionType.MOVETO,
+                        point=tuple(cmap.to_original(decode_point(out.tokens[0, g], model_size))),
+                    ),
+                    "",
+                    "",
+                )
+                for g in range(G)
+            ]
+        ]
         ri = encode_batch(parsed, [gt])
         total, _ = compute_rewards(ri, reward_cfg)
         rewards = np.asarray(total)
         means.append(float(rewards.mean()))
-        adv = np.asarray(compute_advantages(rewards, np.ones_like(rewards, bool), ri.domain, AdvantageConfig()))
-        b = UpdateBatch(score_inputs(inputs, out.tokens, out.mask), out.logprobs.reshape(G, T), None, adv.reshape(G))
+        adv = np.asarray(
+            compute_advantages(rewards, np.ones_like(rewards, bool), ri.domain, AdvantageConfig())
+        )
+        b = UpdateBatch(
+            score_inputs(inputs, out.tokens, out.mask), out.logprobs.reshape(G, T), None, adv.reshape(G)
+        )
         m = out.mask
         state, metrics = updater.step(state, [b], np.array([m.sum(), G, T], np.float32))
         assert int(metrics["finite"]) == 1

@@ -26,21 +26,34 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 @pytest.fixture(scope="module")
 def assets(tmp_path_factory):
     root = tmp_path_factory.mktemp("paths_assets")
-    return (write_standin(str(root / "model"), preset="tiny", seed=0),
-            write_toy_dataset(str(root / "data"), n_embodied=4, n_gui=4))
+    return (
+        write_standin(str(root / "model"), preset="tiny", seed=0),
+        write_toy_dataset(str(root / "data"), n_embodied=4, n_gui=4),
+    )
 
 
 def test_chunked_rollouts_equal_one_sampler_call(assets, tmp_path):
     """rollout.micro_batch_prompts = 1 (one sampler call per prompt, the same padded length, seed + i for
     chunk i) gives what one call over all prompts gives; at a near-zero temperature sampling is argmax,
     so tokens and the (untempered) log-probs must match."""
-    cfg = validate(tiny_config(*assets, **{"rollout.prompts_per_rollout": 4, "rollout.temperature": 1e-4,
-                                           "train.prompts_per_update": 4, "train.micro_batch_size": 8,
-                                           "total_steps": 1}))
+    cfg = validate(
+        tiny_config(
+            *assets,
+            **{
+                "rollout.prompts_per_rollout": 4,
+                "rollout.temperature": 1e-4,
+                "train.prompts_per_update": 4,
+                "train.micro_batch_size": 8,
+                "total_steps": 1,
+            },
+        )
+    )
     run = loop_mod._Run(cfg, str(tmp_path / "run"))
     samples = run.next_samples()
-    chunked = RolloutEngine(run.engine.policy,
-                            dataclasses.replace(cfg, rollout=dataclasses.replace(cfg.rollout, micro_batch_prompts=1)))
+    chunked = RolloutEngine(
+        run.engine.policy,
+        dataclasses.replace(cfg, rollout=dataclasses.replace(cfg.rollout, micro_batch_prompts=1)),
+    )
     sampler = run.engine.policy.sampler
     calls_before = len(sampler.prefill_rows)
     whole = run.engine.run(run.state.params, samples, seed=7)
@@ -53,18 +66,28 @@ def test_chunked_rollouts_equal_one_sampler_call(assets, tmp_path):
     np.testing.assert_allclose(parts.rewards, whole.rewards)
 
 
-@pytest.mark.parametrize("stages,first,second", [("gui_then_embodied", Domain.GUI, Domain.EMBODIED),
-                                                 ("embodied_then_gui", Domain.EMBODIED, Domain.GUI)])
+@pytest.mark.parametrize(
+    "stages,first,second",
+    [("gui_then_embodied", Domain.GUI, Domain.EMBODIED), ("embodied_then_gui", Domain.EMBODIED, Domain.GUI)],
+)
 def test_staged_schedules_train_one_domain_after_the_other(assets, stages, first, second):
     """config.data.stages: all epochs of the first domain, then all of the second (appendix E)."""
     model, _ = assets
     cfg = validate(tiny_config(*assets, **{"data.stages": stages, "data.num_epochs": 2}))
     d = cfg.data
-    pools, _ = load_pools(d.dirs, load_encoder(model, buckets=d.prompt_buckets), max_prompt_length=d.max_prompt_length)
+    pools, _ = load_pools(
+        d.dirs, load_encoder(model, buckets=d.prompt_buckets), max_prompt_length=d.max_prompt_length
+    )
 
     def mixer_of(c):
-        return make_mixer(pools, c.data.ratio, total=c.data.total_samples, stages=c.data.stages,
-                          epochs=c.data.num_epochs, seed=c.seed)
+        return make_mixer(
+            pools,
+            c.data.ratio,
+            total=c.data.total_samples,
+            stages=c.data.stages,
+            epochs=c.data.num_epochs,
+            seed=c.seed,
+        )
 
     mixer = mixer_of(cfg)
     domains = [next(mixer).domain for _ in range(len(mixer))]
@@ -76,11 +99,29 @@ def test_staged_schedules_train_one_domain_after_the_other(assets, stages, first
 
 
 def test_cosine_schedule_with_warmup_by_hand():
-    cfg = OptimConfig(learning_rate=1e-3, schedule="cosine", warmup_steps=4, end_learning_rate=1e-4,
-                      weight_decay=0.0, b1=0.9, b2=0.999, eps=1e-8, max_grad_norm=1.0, trainable="full")
+    cfg = OptimConfig(
+        learning_rate=1e-3,
+        schedule="cosine",
+        warmup_steps=4,
+        end_learning_rate=1e-4,
+        weight_decay=0.0,
+        b1=0.9,
+        b2=0.999,
+        eps=1e-8,
+        max_grad_norm=1.0,
+        trainable="full",
+    )
     sched = learning_rate_schedule(cfg, total_steps=24)
-    for step, want in [(0, 0.0), (2, 5e-4), (4, 1e-3), (14, 1e-4 + 0.9e-3 * 0.5 * (1 + math.cos(math.pi * 0.5))),
-                       (24, 1e-4), (40, 1e-4)]:
+    for step, want in [
+        (0, 0.0),
+        (2, 5e-4),
+        (4, 1e-3),
+        (14, 1e-4 + 0.9e-3 * 0.5 * (1 + math.cos(math.pi * 0.5))),
+        (24, 1e-4),
+        (40, 1e-4),
+    ]:
         assert float(sched(step)) == pytest.approx(want, rel=1e-5, abs=1e-12), step
-    linear = learning_rate_schedule(dataclasses.replace(cfg, schedule="linear", warmup_steps=0), total_steps=10)
+    linear = learning_rate_schedule(
+        dataclasses.replace(cfg, schedule="linear", warmup_steps=0), total_steps=10
+    )
     assert float(linear(5)) == pytest.approx(5.5e-4) and float(linear(10)) == pytest.approx(1e-4)

@@ -112,8 +112,9 @@ json.dump(results, open(OUT + "/result.json", "w"))
 def test_eight_device_step_equals_one_device(tmp_path):
     script = f"TESTS = {TESTS!r}\nOUT = {str(tmp_path)!r}\n" + SCRIPT
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
-    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT, env=env,
-                       timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT, env=env, timeout=300
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.load(open(tmp_path / "result.json"))
     one, eight = res["one"], res["eight"]

@@ -24,8 +24,11 @@ def model(tmp_path_factory):
 
 def test_trainable_masks_by_path(model):
     (_, params), _ = model
-    for mode, frozen_prefixes in [("full", ()), ("language_only", ("visual/",)),
-                                  ("frozen_vision_tower", ("visual/patch_embed/", "visual/blocks/"))]:
+    for mode, frozen_prefixes in [
+        ("full", ()),
+        ("language_only", ("visual/",)),
+        ("frozen_vision_tower", ("visual/patch_embed/", "visual/blocks/")),
+    ]:
         mask = trainable_mask(params, mode)
         for p, m in jax.tree_util.tree_flatten_with_path(mask)[0]:
             s = path_str(p)
@@ -70,7 +73,9 @@ def test_microbatch_accumulation_is_exact(model, frozen_updater):
     wrong = up.zeros_like_acc(params)
     for b in (only(whole, 0), only(whole, 1)):
         wrong = up._grad(params, wrong, b, norms_of([b]))
-    assert abs(float(wrong["sums"]["loss"]) - float(acc_w["sums"]["loss"])) > 1e-3 * abs(float(acc_w["sums"]["loss"]))
+    assert abs(float(wrong["sums"]["loss"]) - float(acc_w["sums"]["loss"])) > 1e-3 * abs(
+        float(acc_w["sums"]["loss"])
+    )
     assert up.trace_counts["grad"] == 1
 
 
@@ -90,8 +95,9 @@ def test_frozen_subset_bit_identical_and_nonfinite_skip(model, frozen_updater):
         assert int(m["finite"]) == 1
     after = jax.tree.map(np.asarray, state.params)
     moved = 0
-    for (p, a), b, keep in zip(jax.tree_util.tree_flatten_with_path(after)[0], jax.tree.leaves(before),
-                               jax.tree.leaves(mask)):
+    for (p, a), b, keep in zip(
+        jax.tree_util.tree_flatten_with_path(after)[0], jax.tree.leaves(before), jax.tree.leaves(mask)
+    ):
         if keep:
             moved += int(not np.array_equal(a, b))
         else:

@@ -36,7 +36,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COLOURS = {"red": (220, 30, 30), "green": (30, 180, 60), "blue": (40, 60, 220)}
 
 
-def square_image(rng: np.random.Generator, size: tuple[int, int], side: int) -> tuple[np.ndarray, str, tuple[int, int]]:
+def square_image(
+    rng: np.random.Generator, size: tuple[int, int], side: int
+) -> tuple[np.ndarray, str, tuple[int, int]]:
     """(image uint8 (H, W, 3), colour name, centre (x, y)) of a random square on a grey background."""
     h, w = size
     img = np.full((h, w, 3), 128, np.uint8)
@@ -46,8 +48,9 @@ def square_image(rng: np.random.Generator, size: tuple[int, int], side: int) -> 
     return img, name, (x0 + side // 2, y0 + side // 2)
 
 
-def toy_trajectories(n_embodied: int, n_gui: int, *, size: tuple[int, int] = (56, 84), side: int = 14,
-                     seed: int = 0) -> list[Trajectory]:
+def toy_trajectories(
+    n_embodied: int, n_gui: int, *, size: tuple[int, int] = (56, 84), side: int = 14, seed: int = 0
+) -> list[Trajectory]:
     """The toy trajectories (embodied first, then GUI).
 
     Args:
@@ -65,17 +68,38 @@ def toy_trajectories(n_embodied: int, n_gui: int, *, size: tuple[int, int] = (56
     for i in range(n_embodied):
         img, name, c = square_image(rng, size, side)
         depth = np.full(size, 2.0, np.float32)
-        step = Step(image=img, action=Action(ActionType.MOVETO, point=c), thought=f"The {name} square is here.",
-                    depth=depth)
-        out.append(Trajectory(instruction=f"Point to the {name} square.", domain=Domain.EMBODIED, steps=[step],
-                              source="toy_squares", episode_id=f"emb{i}", meta={"task": "affordance"}))
+        step = Step(
+            image=img,
+            action=Action(ActionType.MOVETO, point=c),
+            thought=f"The {name} square is here.",
+            depth=depth,
+        )
+        out.append(
+            Trajectory(
+                instruction=f"Point to the {name} square.",
+                domain=Domain.EMBODIED,
+                steps=[step],
+                source="toy_squares",
+                episode_id=f"emb{i}",
+                meta={"task": "affordance"},
+            )
+        )
     for i in range(n_gui):
         steps = []
         for _ in range(2):
             img, name, c = square_image(rng, size, side)
-            steps.append(Step(image=img, action=Action(ActionType.CLICK, point=c), thought=f"Tap the {name} one."))
-        out.append(Trajectory(instruction="Tap the coloured squares.", domain=Domain.GUI, steps=steps,
-                              source="toy_squares", episode_id=f"gui{i}"))
+            steps.append(
+                Step(image=img, action=Action(ActionType.CLICK, point=c), thought=f"Tap the {name} one.")
+            )
+        out.append(
+            Trajectory(
+                instruction="Tap the coloured squares.",
+                domain=Domain.GUI,
+                steps=steps,
+                source="toy_squares",
+                episode_id=f"gui{i}",
+            )
+        )
     return out
 
 
@@ -100,7 +124,6 @@ def toy_parse_response(text: str) -> ParsedResponse:
     kind = ActionType.CLICK if h & 1 else ActionType.MOVETO
     point = (float((h >> 1) % 96), float((h >> 8) % 64))
     return ParsedResponse(ParseStatus.OK, Action(kind, point=point), "", "")
-
 
 
 def tiny_config(model_dir: str, data_dir: str, steps: int | None = None, **overrides):

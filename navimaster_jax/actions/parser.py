@@ -17,8 +17,15 @@ from typing import Any, NamedTuple
 from navimaster_jax.actions.codec import _BARE_ACTIONS, _NAME_TO_TYPE, DecodeFailure, _decode_element
 from navimaster_jax.actions.space import Action, Direction, to_original_frame
 
-__all__ = ["MAX_ANSWER_CHARS", "PARSERS", "ParseStatus", "ParsedResponse", "in_original_frame", "parse_response",
-           "register_parser"]
+__all__ = [
+    "MAX_ANSWER_CHARS",
+    "PARSERS",
+    "ParseStatus",
+    "ParsedResponse",
+    "in_original_frame",
+    "parse_response",
+    "register_parser",
+]
 
 #: Longest `<answer>` content we hand to json (characters); longer answers are BAD_JSON without decoding.
 MAX_ANSWER_CHARS = 64 * 1024

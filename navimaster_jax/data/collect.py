@@ -124,7 +124,9 @@ class CollectSummary:
     by_action: dict[str, int]  # action name -> steps in the whole dataset
     trajectories: int  # in the whole dataset
     seconds: float
-    by_domain: dict[str, dict[str, int]] = dataclasses.field(default_factory=dict)  # domain -> action -> steps
+    by_domain: dict[str, dict[str, int]] = dataclasses.field(
+        default_factory=dict
+    )  # domain -> action -> steps
 
     def table(self) -> str:
         """A plain-text table of the step counts per action type, per domain and in all."""

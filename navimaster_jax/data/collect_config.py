@@ -68,8 +68,9 @@ def _path_or_none(block: Any, name: str) -> None:
 def _split_or_none(split: str | None) -> None:
     name, _, part = ("x:x" if split is None else split).partition(":")
     if not (name and part):
-        raise ValueError(f"split must look like 'random:train' (file:part), or None for every annotation, "
-                         f"got {split!r}")
+        raise ValueError(
+            f"split must look like 'random:train' (file:part), or None for every annotation, got {split!r}"
+        )
 
 
 def _positive(block: Any, *names: str) -> None:
@@ -128,8 +129,9 @@ class EpisodeSettings:
         if self.min_geodesic < 0:
             raise ValueError(f"min_geodesic must be ≥ 0, got {self.min_geodesic!r}")
         if not 0 <= self.affordance_min_pixels < 1:
-            raise ValueError(f"affordance_min_pixels must be a fraction in [0, 1), "
-                             f"got {self.affordance_min_pixels!r}")
+            raise ValueError(
+                f"affordance_min_pixels must be a fraction in [0, 1), got {self.affordance_min_pixels!r}"
+            )
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -174,11 +176,15 @@ class EmbodiedConfig:
 def _resolution(value: Any, where: str) -> tuple[int, int]:
     if isinstance(value, str) and value in RESOLUTIONS:
         return RESOLUTIONS[value]
-    if (isinstance(value, list | tuple) and len(value) == 2
-            and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value)):
+    if (
+        isinstance(value, list | tuple)
+        and len(value) == 2
+        and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value)
+    ):
         return int(value[0]), int(value[1])
-    raise ValueError(f"{where} must be (width, height) in pixels or one of {sorted(RESOLUTIONS)}, "
-                     f"got {value!r}")
+    raise ValueError(
+        f"{where} must be (width, height) in pixels or one of {sorted(RESOLUTIONS)}, got {value!r}"
+    )
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -270,8 +276,10 @@ class ThoughtsConfig:
         if self.generator is not None and self.generator.lower() == "none":
             object.__setattr__(self, "generator", None)
         if self.generator is not None and self.generator not in THOUGHT_GENERATORS:
-            raise ValueError(f"generator must be one of {list(THOUGHT_GENERATORS)} or None (no thoughts), "
-                             f"got {self.generator!r}")
+            raise ValueError(
+                f"generator must be one of {list(THOUGHT_GENERATORS)} or None (no thoughts), "
+                f"got {self.generator!r}"
+            )
         if self.seed < 0:
             raise ValueError(f"seed must be ≥ 0, got {self.seed!r}")
 
@@ -310,15 +318,19 @@ class CollectConfig:
         for name, n in self.sources.items():
             if name not in SOURCES:
                 if not SOURCES:  # nothing registered: data/collect.py was never imported
-                    raise ValueError(f"config.sources.{name}: no collection source is registered (import "
-                                     "navimaster_jax.data.collect first)")
+                    raise ValueError(
+                        f"config.sources.{name}: no collection source is registered (import "
+                        "navimaster_jax.data.collect first)"
+                    )
                 raise schema.unknown_key_error(f"config.sources.{name}", name, list(SOURCES))
             if n < 0:
                 raise ValueError(f"config.sources.{name} must be ≥ 0 episodes, got {n!r}")
         for name, (block, field) in _DATASET_PATHS.items():
             if self.sources.get(name, 0) > 0 and getattr(getattr(self, block), field) is None:
-                raise ValueError(f"config.{block}.{field} is required for the {name} source "
-                                 f"(config.sources.{name} = {self.sources[name]})")
+                raise ValueError(
+                    f"config.{block}.{field} is required for the {name} source "
+                    f"(config.sources.{name} = {self.sources[name]})"
+                )
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -351,8 +363,9 @@ def validate(config: Any) -> CollectConfig:
     return load_block(CollectConfig, config, "config")
 
 
-def embodied_settings(config: Any,
-                      where: str = "config.embodied") -> tuple[SimConfig, EpisodeConfig, int, int]:
+def embodied_settings(
+    config: Any, where: str = "config.embodied"
+) -> tuple[SimConfig, EpisodeConfig, int, int]:
     """(SimConfig, EpisodeConfig, episodes_per_scene, max_attempts) of a config's `embodied` block.
 
     Args:

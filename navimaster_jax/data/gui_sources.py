@@ -37,8 +37,11 @@ def gui_sim_source(config: Any, seed: int, start_index: int) -> Iterator[Traject
     index = start_index
     while True:
         episode_seed = int(np.random.SeedSequence([seed, 0x6755, index]).generate_state(1)[0] & 0x7FFFFFFF)
-        traj = next(generate_expert_trajectories(1, episode_seed, resolutions=c.resolutions, scale=c.scale,
-                                                 kinds=c.kinds))
+        traj = next(
+            generate_expert_trajectories(
+                1, episode_seed, resolutions=c.resolutions, scale=c.scale, kinds=c.kinds
+            )
+        )
         traj.episode_id = episode_id("gui_sim", index)
         traj.meta = {**traj.meta, "collect_source": "gui_sim", "episode_seed": episode_seed}
         yield traj

@@ -26,8 +26,9 @@ class DataError(ValueError):
     """A dataset directory is missing, empty or yields no usable sample (the message names it)."""
 
 
-def load_pools(dataset_dirs: Sequence[str], encoder: Any, *, max_prompt_length: int,
-               instruction_mode: str | None = None) -> tuple[dict[str, list[Sample]], dict[str, int]]:
+def load_pools(
+    dataset_dirs: Sequence[str], encoder: Any, *, max_prompt_length: int, instruction_mode: str | None = None
+) -> tuple[dict[str, list[Sample]], dict[str, int]]:
     """All samples of the dataset directories, history-truncated, pooled by domain.
 
     Args:
@@ -54,8 +55,12 @@ def load_pools(dataset_dirs: Sequence[str], encoder: Any, *, max_prompt_length: 
             for s in samples_from_trajectory(traj, instruction_mode=instruction_mode):
                 hw = (s.image.shape[0], s.image.shape[1])
                 scale = encoder.image_processor.coordinate_map(*hw).scale_xy
-                fitted = truncate_history(s, functools.partial(_count, encoder, hw), max_prompt_length,
-                                          build=functools.partial(prompts.build_messages, scale=scale))
+                fitted = truncate_history(
+                    s,
+                    functools.partial(_count, encoder, hw),
+                    max_prompt_length,
+                    build=functools.partial(prompts.build_messages, scale=scale),
+                )
                 if not isinstance(fitted, Sample):
                     counts["rejected"] += 1
                     continue
@@ -73,8 +78,15 @@ def _count(encoder: Any, hw: tuple[int, int], messages: list[dict[str, Any]]) ->
     return encoder.count_tokens(messages, [hw])
 
 
-def make_mixer(pools: dict[str, list], ratio: tuple[float, float], *, total: int | None, stages: str,
-               epochs: int, seed: int) -> DataMixer:
+def make_mixer(
+    pools: dict[str, list],
+    ratio: tuple[float, float],
+    *,
+    total: int | None,
+    stages: str,
+    epochs: int,
+    seed: int,
+) -> DataMixer:
     """The DataMixer of a run over `pools` (config.data's ratio, N, stage schedule and epochs).
 
     Raises:
@@ -84,8 +96,10 @@ def make_mixer(pools: dict[str, list], ratio: tuple[float, float], *, total: int
     weights = {"gui": gui, "embodied": emb}
     for name, w in weights.items():
         if w > 0 and not pools[name]:
-            raise DataError(f"config.data.mix_ratio={gui:g}:{emb:g} asks for {name} samples but "
-                            f"config.data.dataset_dirs has none")
+            raise DataError(
+                f"config.data.mix_ratio={gui:g}:{emb:g} asks for {name} samples but "
+                f"config.data.dataset_dirs has none"
+            )
     try:
         return DataMixer(pools, weights, total=total, stages=STAGES[stages], epochs=epochs, seed=seed)
     except ValueError as e:

@@ -126,8 +126,9 @@ def _field(rec, key: str, where: str):
     return rec[key]
 
 
-def load_where2place(root: str | Path, questions: str = "point_questions.jsonl",
-                     limit: int | None = None) -> list[AffordanceRecord]:
+def load_where2place(
+    root: str | Path, questions: str = "point_questions.jsonl", limit: int | None = None
+) -> list[AffordanceRecord]:
     """Where2Place: ROOT/point_questions.jsonl (question_id, image, text), ROOT/images/<image>, and
     ROOT/masks/{line index:02d}.jpg (the dataset indexes masks by the question file's line order)."""
     root = Path(root)
@@ -135,14 +136,26 @@ def load_where2place(root: str | Path, questions: str = "point_questions.jsonl",
     for idx, rec in enumerate(_read_json(root / questions, "Where2Place")):
         where = f"{root / questions} line {idx + 1}"
         rid = str(rec.get("question_id", idx)) if isinstance(rec, Mapping) else str(idx)
-        out.append(AffordanceRecord(rid, "where2place", _clean(str(_field(rec, "text", where))),
-                                    root / "images" / str(_field(rec, "image", where)),
-                                    root / "masks" / f"{idx:02d}.jpg", "soft"))
+        out.append(
+            AffordanceRecord(
+                rid,
+                "where2place",
+                _clean(str(_field(rec, "text", where))),
+                root / "images" / str(_field(rec, "image", where)),
+                root / "masks" / f"{idx:02d}.jpg",
+                "soft",
+            )
+        )
     return out[:limit]
 
 
-def load_robospatial(root: str | Path, annotations: str = "annotations.json", category: str = "context",
-                     limit: int | None = None, skipped: list[str] | None = None) -> list[AffordanceRecord]:
+def load_robospatial(
+    root: str | Path,
+    annotations: str = "annotations.json",
+    category: str = "context",
+    limit: int | None = None,
+    skipped: list[str] | None = None,
+) -> list[AffordanceRecord]:
     """RoboSpatial-Home (NaviMaster's layout): ROOT/annotations.json, a list of {img, question, mask,
     category?}; only `category` rows when the field is present. Rows with a null mask cannot be scored:
     they are left out and their ids appended to `skipped`."""
@@ -158,12 +171,22 @@ def load_robospatial(root: str | Path, annotations: str = "annotations.json", ca
             if skipped is not None:
                 skipped.append(rid)
             continue
-        out.append(AffordanceRecord(rid, "robospatial", _clean(str(_field(rec, "question", where))),
-                                    root / str(_field(rec, "img", where)), root / str(mask), "soft"))
+        out.append(
+            AffordanceRecord(
+                rid,
+                "robospatial",
+                _clean(str(_field(rec, "question", where))),
+                root / str(_field(rec, "img", where)),
+                root / str(mask),
+                "soft",
+            )
+        )
     return out[:limit]
 
 
-def load_refspatial(root: str | Path, split: str = "Unseen", limit: int | None = None) -> list[AffordanceRecord]:
+def load_refspatial(
+    root: str | Path, split: str = "Unseen", limit: int | None = None
+) -> list[AffordanceRecord]:
     """RefSpatial-Bench: ROOT/<split>/question.json, a list of {id, prompt, suffix, rgb_path, mask_path}
     (paths relative to the split folder); NaviMaster evaluates Unseen only."""
     base = Path(root) / split
@@ -171,13 +194,22 @@ def load_refspatial(root: str | Path, split: str = "Unseen", limit: int | None =
     for idx, rec in enumerate(_read_json(base / "question.json", "RefSpatial")):
         where = f"{base / 'question.json'} item {idx}"
         rid = f"{split}/{_field(rec, 'id', where)}"
-        out.append(AffordanceRecord(rid, "refspatial", _clean(str(_field(rec, "prompt", where))),
-                                    base / str(_field(rec, "rgb_path", where)),
-                                    base / str(_field(rec, "mask_path", where)), "soft"))
+        out.append(
+            AffordanceRecord(
+                rid,
+                "refspatial",
+                _clean(str(_field(rec, "prompt", where))),
+                base / str(_field(rec, "rgb_path", where)),
+                base / str(_field(rec, "mask_path", where)),
+                "soft",
+            )
+        )
     return out[:limit]
 
 
-def load_roborefit(root: str | Path, split: str = "testA", limit: int | None = None) -> list[AffordanceRecord]:
+def load_roborefit(
+    root: str | Path, split: str = "testA", limit: int | None = None
+) -> list[AffordanceRecord]:
     """RoboRefIt: ROOT/final_dataset/<split>/roborefit_<split>.json, a list of {text, rgb_path, mask_path,
     num?} with paths relative to ROOT; masks binarised (> 0)."""
     root = Path(root)
@@ -186,9 +218,16 @@ def load_roborefit(root: str | Path, split: str = "testA", limit: int | None = N
     for idx, rec in enumerate(_read_json(qfile, "RoboRefIt")):
         where = f"{qfile} item {idx}"
         rid = str(rec.get("num", idx)) if isinstance(rec, Mapping) else str(idx)
-        out.append(AffordanceRecord(rid, "roborefit", str(_field(rec, "text", where)).strip(),
-                                    root / str(_field(rec, "rgb_path", where)),
-                                    root / str(_field(rec, "mask_path", where)), "binary"))
+        out.append(
+            AffordanceRecord(
+                rid,
+                "roborefit",
+                str(_field(rec, "text", where)).strip(),
+                root / str(_field(rec, "rgb_path", where)),
+                root / str(_field(rec, "mask_path", where)),
+                "binary",
+            )
+        )
     ids = [r.record_id for r in out]
     if len(set(ids)) != len(ids):  # `num` is optional and may repeat: fall back to positions in the file
         out = [dataclasses.replace(r, record_id=str(i)) for i, r in enumerate(out)]
@@ -244,7 +283,9 @@ def mask_score(points: Sequence[tuple[float, float]], mask: np.ndarray, image_si
     return float(np.mean(vals))
 
 
-def affordance_metrics(records: Sequence[AffordanceRecord], preds: Mapping[str, Response]) -> tuple[dict, dict]:
+def affordance_metrics(
+    records: Sequence[AffordanceRecord], preds: Mapping[str, Response]
+) -> tuple[dict, dict]:
     """SR (%) of a benchmark and per-record scores.
 
     Returns:
@@ -265,7 +306,12 @@ def affordance_metrics(records: Sequence[AffordanceRecord], preds: Mapping[str, 
         counts["off_image"] += sum(not (0 <= x < w and 0 <= y < h) for x, y in pts)
         scores[r.record_id] = mask_score(pts, mask, (w, h))
     n = len(records)
-    metrics = {"SR": 100.0 * float(np.mean(list(scores.values()))) if n else None, "n": n,
-               "unparsed": counts["none"], "regex_fallback": counts["regex"], "off_image": counts["off_image"],
-               "alignment": al.report()}
+    metrics = {
+        "SR": 100.0 * float(np.mean(list(scores.values()))) if n else None,
+        "n": n,
+        "unparsed": counts["none"],
+        "regex_fallback": counts["regex"],
+        "off_image": counts["off_image"],
+        "alignment": al.report(),
+    }
     return metrics, scores

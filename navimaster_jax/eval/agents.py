@@ -90,10 +90,22 @@ def _vocabulary(sample: Sample) -> tuple[ActionType, ...]:
     if sample.task == "affordance":
         return (ActionType.MOVETO,)
     if sample.task == "navigation":
-        return (ActionType.MOVETO, ActionType.TURN_LEFT, ActionType.TURN_RIGHT, ActionType.TURN_AROUND,
-                ActionType.LOOK_DOWN, ActionType.STOP)
-    base = (ActionType.CLICK, ActionType.LONG_PRESS, ActionType.INPUT_TEXT, ActionType.SCROLL,
-            ActionType.NAVIGATE_HOME, ActionType.NAVIGATE_BACK)
+        return (
+            ActionType.MOVETO,
+            ActionType.TURN_LEFT,
+            ActionType.TURN_RIGHT,
+            ActionType.TURN_AROUND,
+            ActionType.LOOK_DOWN,
+            ActionType.STOP,
+        )
+    base = (
+        ActionType.CLICK,
+        ActionType.LONG_PRESS,
+        ActionType.INPUT_TEXT,
+        ActionType.SCROLL,
+        ActionType.NAVIGATE_HOME,
+        ActionType.NAVIGATE_BACK,
+    )
     if sample.source in prompts.EXTRA_GUI_ACTION_SOURCES:
         base += (ActionType.OPEN_APP, ActionType.WAIT)
     return base
@@ -176,12 +188,30 @@ class PolicyAgent:
       name: the agent's name in reports.
     """
 
-    def __init__(self, policy: Any, *, batch_size: int = 8, max_new_tokens: int = 256, greedy: bool = True,
-                 temperature: float = 1.0, top_p: float = 1.0, seed: int = 0, name: str = "policy"):
+    def __init__(
+        self,
+        policy: Any,
+        *,
+        batch_size: int = 8,
+        max_new_tokens: int = 256,
+        greedy: bool = True,
+        temperature: float = 1.0,
+        top_p: float = 1.0,
+        seed: int = 0,
+        name: str = "policy",
+    ):
         if batch_size < 1 or max_new_tokens < 1:
-            raise ValueError(f"batch_size and max_new_tokens must be >= 1, got {batch_size}, {max_new_tokens}")
+            raise ValueError(
+                f"batch_size and max_new_tokens must be >= 1, got {batch_size}, {max_new_tokens}"
+            )
         self.policy, self.batch_size, self.max_new_tokens = policy, batch_size, max_new_tokens
-        self.greedy, self.temperature, self.top_p, self.seed, self.name = greedy, temperature, top_p, seed, name
+        self.greedy, self.temperature, self.top_p, self.seed, self.name = (
+            greedy,
+            temperature,
+            top_p,
+            seed,
+            name,
+        )
         self.calls = 0
 
     def act(self, queries: Sequence[Query]) -> list[Response]:
@@ -192,14 +222,23 @@ class PolicyAgent:
         for key in sorted(groups, key=repr):
             idx = groups[key]
             for j in range(0, len(idx), self.batch_size):
-                part = idx[j:j + self.batch_size]
-                built = [prompts.policy_prompt(queries[i].sample, self.policy.encoder.image_processor)
-                         for i in part]
+                part = idx[j : j + self.batch_size]
+                built = [
+                    prompts.policy_prompt(queries[i].sample, self.policy.encoder.image_processor)
+                    for i in part
+                ]
                 msgs = [m for m, _ in built]
                 msgs += [msgs[-1]] * (self.batch_size - len(msgs))
-                gen = self.policy.generate(msgs, None, group_size=1, max_new_tokens=self.max_new_tokens,
-                                          temperature=self.temperature, top_p=self.top_p, greedy=self.greedy,
-                                          seed=self.seed + self.calls)
+                gen = self.policy.generate(
+                    msgs,
+                    None,
+                    group_size=1,
+                    max_new_tokens=self.max_new_tokens,
+                    temperature=self.temperature,
+                    top_p=self.top_p,
+                    greedy=self.greedy,
+                    seed=self.seed + self.calls,
+                )
                 self.calls += 1
                 for k, i in enumerate(part):
                     out[i] = Response(gen.texts[k][0], built[k][1].scale_xy)
@@ -238,8 +277,9 @@ def _checkpoint_as_model(path: str) -> str:
     return export_checkpoint(run, tempfile.mkdtemp(prefix="navimaster_ckpt_"), step)
 
 
-def make_agent(spec: str, *, seed: int = 0, policy_kwargs: dict[str, Any] | None = None,
-               dtype: str = "float32") -> Agent:
+def make_agent(
+    spec: str, *, seed: int = 0, policy_kwargs: dict[str, Any] | None = None, dtype: str = "float32"
+) -> Agent:
     """An agent from a `--policy` value: "random", "centre", "oracle", or a model directory.
 
     A directory is an HF-format model (config.json), a run directory whose `export/` holds one (the
@@ -280,5 +320,6 @@ def make_agent(spec: str, *, seed: int = 0, policy_kwargs: dict[str, Any] | None
     if dtype not in ("float32", "bfloat16"):
         raise ValueError(f"dtype must be 'float32' or 'bfloat16', got {dtype!r}")
     policy = Policy.from_pretrained(path, getattr(jnp, dtype))
-    return PolicyAgent(policy, seed=seed, name=os.path.basename(os.path.normpath(spec)) or "policy",
-                       **(policy_kwargs or {}))
+    return PolicyAgent(
+        policy, seed=seed, name=os.path.basename(os.path.normpath(spec)) or "policy", **(policy_kwargs or {})
+    )

@@ -37,8 +37,19 @@ __all__ = [
 ]
 
 # Every suite the runner knows (eval/runner.SUITES is keyed by these), in the order results list them.
-SUITES = ("gui_sim", "gui_sim_loop", "android_control_high", "android_control_low", "gui_odyssey",
-          "affordance_sim", "where2place", "robospatial", "refspatial", "roborefit", "objectnav")
+SUITES = (
+    "gui_sim",
+    "gui_sim_loop",
+    "android_control_high",
+    "android_control_low",
+    "gui_odyssey",
+    "affordance_sim",
+    "where2place",
+    "robospatial",
+    "refspatial",
+    "roborefit",
+    "objectnav",
+)
 # Affordance benchmarks read from disk: suite name = the field of `affordance` holding its root.
 DATASET_SUITES = ("where2place", "robospatial", "refspatial", "roborefit")
 DTYPES = ("float32", "bfloat16")
@@ -51,8 +62,9 @@ def _names(field: str, value: str, options: tuple[str, ...], what: str) -> tuple
         if name not in options:
             close = difflib.get_close_matches(name, options, n=1)
             hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise ValueError(f"{field} names an unknown {what} {name!r}{hint} "
-                             f"(choose from {', '.join(options)})")
+            raise ValueError(
+                f"{field} names an unknown {what} {name!r}{hint} (choose from {', '.join(options)})"
+            )
     return names
 
 
@@ -163,8 +175,10 @@ class GuiOdysseySuiteConfig:
         _path(self, "root")
         name, _, part = ("x:x" if self.split is None else self.split).partition(":")
         if not (name and part):
-            raise ValueError(f"split must look like 'random:test' (file:part), or None for every annotation, "
-                             f"got {self.split!r}")
+            raise ValueError(
+                f"split must look like 'random:test' (file:part), or None for every annotation, "
+                f"got {self.split!r}"
+            )
         _limit(self, "limit_episodes")
 
 
@@ -262,8 +276,9 @@ class EvalConfig:
         if not self.suite_list:
             raise ValueError(f"suites must name at least one suite (choose from {', '.join(SUITES)})")
         if not self.protocol_list:
-            raise ValueError(f"protocols must name at least one protocol "
-                             f"(choose from {', '.join(PROTOCOLS)})")
+            raise ValueError(
+                f"protocols must name at least one protocol (choose from {', '.join(PROTOCOLS)})"
+            )
 
     @property
     def suite_list(self) -> tuple[str, ...]:

@@ -104,8 +104,12 @@ class StepScore(NamedTuple):
 
 def lenient_type_match(pred: str, gt: str) -> bool:
     """NaviMaster's type rule on action names (see the module docstring)."""
-    return (pred == gt or (pred in _STOP_SET and gt in _STOP_SET) or (pred in _TYPE_SET and gt in _TYPE_SET)
-            or pred[-4:] == gt[-4:])
+    return (
+        pred == gt
+        or (pred in _STOP_SET and gt in _STOP_SET)
+        or (pred in _TYPE_SET and gt in _TYPE_SET)
+        or pred[-4:] == gt[-4:]
+    )
 
 
 def navimaster_f1(pred: str, gt: str) -> float:
@@ -167,7 +171,9 @@ def _navimaster(pred: Action, gt: Action, size) -> StepScore:
         if not type_ok:
             return StepScore(False, False, False, False)
         if pred.point is not None and gt.point is not None:
-            ok = _in_diagonal(pred.point, gt.point, size) and _in_diagonal(pred.end_point, gt.end_point, size, True)
+            ok = _in_diagonal(pred.point, gt.point, size) and _in_diagonal(
+                pred.end_point, gt.end_point, size, True
+            )
         elif pred.point is not None:
             ok = navimaster_swipe_direction(pred.point, pred.end_point) is gt.direction
         else:

@@ -41,8 +41,15 @@ class HeldoutTask:
         self.index, self.sim_seed, self.task, self.use_open_app = index, sim_seed, task, use_open_app
 
 
-def heldout_gui_tasks(n: int, *, seed: int = 0, resolution=(1080, 2400), scale: float = 0.2,
-                      kinds: Sequence[str] | None = None, p_open_app: float = 0.3) -> list[HeldoutTask]:
+def heldout_gui_tasks(
+    n: int,
+    *,
+    seed: int = 0,
+    resolution=(1080, 2400),
+    scale: float = 0.2,
+    kinds: Sequence[str] | None = None,
+    p_open_app: float = 0.3,
+) -> list[HeldoutTask]:
     """`n` tasks on held-out worlds `eval_seed(k, seed)` (the task draw is seeded by the world seed).
 
     Args:
@@ -71,8 +78,9 @@ def _sim(t: HeldoutTask, resolution, scale: float, max_steps: int = 30) -> GuiSi
     return GuiSimulator(t.sim_seed, resolution, scale, max_steps=max_steps)
 
 
-def heldout_gui_trajectories(tasks: Sequence[HeldoutTask], *, resolution=(1080, 2400),
-                             scale: float = 0.2) -> list[Trajectory]:
+def heldout_gui_trajectories(
+    tasks: Sequence[HeldoutTask], *, resolution=(1080, 2400), scale: float = 0.2
+) -> list[Trajectory]:
     """Expert trajectories of the held-out tasks (step-wise ground truth), source "gui_sim"."""
     out = []
     for t in tasks:
@@ -84,8 +92,13 @@ def heldout_gui_trajectories(tasks: Sequence[HeldoutTask], *, resolution=(1080, 
     return out
 
 
-def step_suite(trajs: Iterable[Trajectory], benchmark: str, *, instruction_mode: str | None = None,
-               limit: int | None = None) -> tuple[list[GuiRecord], list[Query]]:
+def step_suite(
+    trajs: Iterable[Trajectory],
+    benchmark: str,
+    *,
+    instruction_mode: str | None = None,
+    limit: int | None = None,
+) -> tuple[list[GuiRecord], list[Query]]:
     """Step records and queries of GUI trajectories (every step is one record).
 
     Args:
@@ -120,9 +133,17 @@ def _expert_action(expert: ExpertSolver, sim: GuiSimulator) -> Action:
         return Action(ActionType.NAVIGATE_BACK)
 
 
-def run_closed_loop(agent: Agent, tasks: Sequence[HeldoutTask], *, max_steps: int = 20, resolution=(1080, 2400),
-                    scale: float = 0.2, batch_size: int = 8, progress: bool = False,
-                    keep_frames: int = 0) -> tuple[dict, list[dict]]:
+def run_closed_loop(
+    agent: Agent,
+    tasks: Sequence[HeldoutTask],
+    *,
+    max_steps: int = 20,
+    resolution=(1080, 2400),
+    scale: float = 0.2,
+    batch_size: int = 8,
+    progress: bool = False,
+    keep_frames: int = 0,
+) -> tuple[dict, list[dict]]:
     """Runs every task in the simulator with the agent deciding each step (episodes advance in lockstep
     batches, so a batched policy sees `batch_size` prompts per call).
 
@@ -144,13 +165,23 @@ def run_closed_loop(agent: Agent, tasks: Sequence[HeldoutTask], *, max_steps: in
     logs: list[dict] = []
     bar = tqdm(total=len(tasks), desc=f"gui closed loop ({agent.name})", disable=not progress, leave=False)
     for j in range(0, len(tasks), batch_size):
-        part = tasks[j:j + batch_size]
+        part = tasks[j : j + batch_size]
         sims = [_sim(t, resolution, scale, max_steps) for t in part]
         obs = [s.reset(t.task) for s, t in zip(sims, part)]
         experts = [ExpertSolver(t.task, t.use_open_app) for t in part]
         hist: list[list] = [[] for _ in part]
-        logs_part = [{"task": t.task.instruction, "index": t.index, "actions": [], "success": False, "steps": 0,
-                      "unparsed": 0, "invalid": 0} for t in part]
+        logs_part = [
+            {
+                "task": t.task.instruction,
+                "index": t.index,
+                "actions": [],
+                "success": False,
+                "steps": 0,
+                "unparsed": 0,
+                "invalid": 0,
+            }
+            for t in part
+        ]
         if keep_frames and len(logs) < keep_frames:
             for k in range(min(keep_frames - len(logs), len(part))):
                 logs_part[k]["first_frame"] = obs[k]
@@ -158,8 +189,17 @@ def run_closed_loop(agent: Agent, tasks: Sequence[HeldoutTask], *, max_steps: in
         while active:
             queries = []
             for i in active:
-                sample = Sample(part[i].task.instruction, list(hist[i]), obs[i], _expert_action(experts[i], sims[i]),
-                                Domain.GUI, "gui", "gui_sim", f"eval-{part[i].index}", len(hist[i]))
+                sample = Sample(
+                    part[i].task.instruction,
+                    list(hist[i]),
+                    obs[i],
+                    _expert_action(experts[i], sims[i]),
+                    Domain.GUI,
+                    "gui",
+                    "gui_sim",
+                    f"eval-{part[i].index}",
+                    len(hist[i]),
+                )
                 queries.append(Query(f"gui_sim_loop/{part[i].index}/{len(hist[i])}", sample))
             responses = agent.act(queries)
             still = []

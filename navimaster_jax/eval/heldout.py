@@ -47,8 +47,10 @@ def eval_seed(k: int, seed: int = 0) -> int:
 def check_training_seed(train_seed: int) -> None:
     """Raises if a training config seed could produce scene seeds in the evaluation range."""
     if not 0 <= train_seed <= MAX_TRAIN_SEED:
-        raise ValueError(f"training seed {train_seed} may reach evaluation scene seeds (>= 2^31); "
-                         f"use a seed in [0, {MAX_TRAIN_SEED}]")
+        raise ValueError(
+            f"training seed {train_seed} may reach evaluation scene seeds (>= 2^31); "
+            f"use a seed in [0, {MAX_TRAIN_SEED}]"
+        )
 
 
 def embodied_setup(embodied: EmbodiedConfig | Any) -> tuple[SimConfig, emb.EpisodeConfig, int]:
@@ -71,9 +73,16 @@ def heldout_affordance_trajectories(n: int, embodied: Any, seed: int = 0) -> lis
         for attempt in range(attempts):
             s = eval_seed(k * 100 + attempt, seed)
             try:
-                out.append(emb.affordance_trajectory(sim, generate_scene(s, sim_cfg.scene),
-                                                     np.random.default_rng([s, 0xAF]), ep_cfg,
-                                                     f"eval-{k}", source="affordance_sim"))
+                out.append(
+                    emb.affordance_trajectory(
+                        sim,
+                        generate_scene(s, sim_cfg.scene),
+                        np.random.default_rng([s, 0xAF]),
+                        ep_cfg,
+                        f"eval-{k}",
+                        source="affordance_sim",
+                    )
+                )
                 break
             except RECOVERABLE:
                 continue

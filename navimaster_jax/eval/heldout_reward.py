@@ -62,7 +62,9 @@ class ScoredSample(NamedTuple):
     located: bool
 
 
-def score(samples: Sequence[Sample], responses: Sequence[Response], reward: RewardConfig) -> list[ScoredSample]:
+def score(
+    samples: Sequence[Sample], responses: Sequence[Response], reward: RewardConfig
+) -> list[ScoredSample]:
     """Scores one response per sample.
 
     Args:
@@ -84,16 +86,29 @@ def score(samples: Sequence[Sample], responses: Sequence[Response], reward: Rewa
     out = []
     for i, s in enumerate(samples):
         measured = comp["measured"][i] > 0
-        out.append(ScoredSample(s.key, s.domain, responses[i].text, parsed[i][0].status, float(total[i]),
-                                float(comp["format"][i]), float(comp["type"][i]), float(comp["grounding"][i]),
-                                float(comp["distance"][i]) if measured else None, is_located(s.action)))
+        out.append(
+            ScoredSample(
+                s.key,
+                s.domain,
+                responses[i].text,
+                parsed[i][0].status,
+                float(total[i]),
+                float(comp["format"][i]),
+                float(comp["type"][i]),
+                float(comp["grounding"][i]),
+                float(comp["distance"][i]) if measured else None,
+                is_located(s.action),
+            )
+        )
     return out
 
 
 def summarize(records: Sequence[ScoredSample]) -> dict[str, float]:
     """Flat metrics (module docstring) overall and per domain present in the records."""
     out: dict[str, float] = {}
-    groups = [("", list(records))] + [(f"/{d.name.lower()}", [r for r in records if r.domain == d]) for d in Domain]
+    groups = [("", list(records))] + [
+        (f"/{d.name.lower()}", [r for r in records if r.domain == d]) for d in Domain
+    ]
     for suffix, rs in groups:
         if not rs and suffix:
             continue
@@ -118,8 +133,9 @@ def summarize(records: Sequence[ScoredSample]) -> dict[str, float]:
     return out
 
 
-def evaluate_heldout(samples: Sequence[Sample], agent: Agent, reward: RewardConfig, *, repeats: int = 1,
-             progress: bool = False) -> tuple[dict[str, float], list[ScoredSample]]:
+def evaluate_heldout(
+    samples: Sequence[Sample], agent: Agent, reward: RewardConfig, *, repeats: int = 1, progress: bool = False
+) -> tuple[dict[str, float], list[ScoredSample]]:
     """Asks `agent` for every sample (`repeats` answers each) and summarizes.
 
     All queries go to the agent in one call, so a PolicyAgent groups them by image shape and prompt kind
@@ -138,18 +154,33 @@ def evaluate_heldout(samples: Sequence[Sample], agent: Agent, reward: RewardConf
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
     queries = [Query(f"{i}/{r}", s) for i, s in enumerate(samples) for r in range(repeats)]
-    answers = collect_responses(queries, agent, batch_size=max(len(queries), 1), progress=progress, desc="held-out")
+    answers = collect_responses(
+        queries, agent, batch_size=max(len(queries), 1), progress=progress, desc="held-out"
+    )
     repeated = [s for s in samples for _ in range(repeats)]
     records = score(repeated, [answers[q.record_id] for q in queries], reward)
     return summarize(records), records
 
 
-SAMPLED_ROWS = tuple(f"sampled/{m}" for m in ("mean_reward", "mean_reward/gui", "mean_reward/embodied", "format_rate",
-                                               "step_success_rate", "grounding_success_rate"))
+SAMPLED_ROWS = tuple(
+    f"sampled/{m}"
+    for m in (
+        "mean_reward",
+        "mean_reward/gui",
+        "mean_reward/embodied",
+        "format_rate",
+        "step_success_rate",
+        "grounding_success_rate",
+    )
+)
 
 
-def table(before: dict[str, float], after: dict[str, float], names: Sequence[str] | None = None,
-          extra: dict[str, dict[str, float]] | None = None) -> str:
+def table(
+    before: dict[str, float],
+    after: dict[str, float],
+    names: Sequence[str] | None = None,
+    extra: dict[str, dict[str, float]] | None = None,
+) -> str:
     """A plain-text before/after table of the shared metric names (optionally more columns first)."""
     cols = {**(extra or {}), "before": before, "after": after}
     keys = names or [k for k in before if k in after and not k.startswith(("n", "parse/", "sampled/"))]

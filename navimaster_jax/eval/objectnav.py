@@ -75,13 +75,24 @@ def spl(success: bool, shortest: float, path: float) -> float:
     return float(success) * shortest / max(shortest, path)
 
 
-def episode_outcome(d_final: float, stopped: bool, shortest: float, path: float, *,
-                    vlmnav_m: float = VLMNAV_SUCCESS_M, habitat_m: float = HABITAT_SUCCESS_M) -> dict[str, float]:
+def episode_outcome(
+    d_final: float,
+    stopped: bool,
+    shortest: float,
+    path: float,
+    *,
+    vlmnav_m: float = VLMNAV_SUCCESS_M,
+    habitat_m: float = HABITAT_SUCCESS_M,
+) -> dict[str, float]:
     """Both success rules and their SPL for one finished episode (see the module docstring)."""
     s_v = d_final < vlmnav_m
     s_h = stopped and d_final < habitat_m
-    return {"success_vlmnav": float(s_v), "spl_vlmnav": spl(s_v, shortest, path),
-            "success_habitat": float(s_h), "spl_habitat": spl(s_h, shortest, path)}
+    return {
+        "success_vlmnav": float(s_v),
+        "spl_vlmnav": spl(s_v, shortest, path),
+        "success_habitat": float(s_h),
+        "spl_habitat": spl(s_h, shortest, path),
+    }
 
 
 def distance_to_goal(sim: ProceduralSimulator, view_points: np.ndarray, point=None) -> float:
@@ -114,8 +125,9 @@ def heldout_objectnav_episodes(n: int, embodied: Any, seed: int = 0) -> tuple[Si
         for attempt in range(attempts):
             s = eval_seed(k * 100 + attempt, seed)
             try:
-                ep = emb.sample_objectnav(sim, generate_scene(s, sim_cfg.scene), np.random.default_rng([s, 0x0B]),
-                                          ep_cfg)
+                ep = emb.sample_objectnav(
+                    sim, generate_scene(s, sim_cfg.scene), np.random.default_rng([s, 0x0B]), ep_cfg
+                )
                 traj = emb.objectnav_trajectory(sim, ep, ep_cfg, f"eval-{k}", source="objectnav_eval")
             except RECOVERABLE:
                 continue
@@ -132,8 +144,16 @@ def _think(text: str) -> str:
     return ""
 
 
-def run_objectnav(agent: Agent, sim_cfg: SimConfig, episodes: Sequence[NavEpisode], *, max_steps: int = 40,
-                  batch_size: int = 8, progress: bool = False, keep_frames: int = 0) -> tuple[dict, list[dict]]:
+def run_objectnav(
+    agent: Agent,
+    sim_cfg: SimConfig,
+    episodes: Sequence[NavEpisode],
+    *,
+    max_steps: int = 40,
+    batch_size: int = 8,
+    progress: bool = False,
+    keep_frames: int = 0,
+) -> tuple[dict, list[dict]]:
     """Runs the episodes closed loop (lockstep batches of `batch_size` episodes, one agent call per step).
 
     Args:
@@ -154,15 +174,26 @@ def run_objectnav(agent: Agent, sim_cfg: SimConfig, episodes: Sequence[NavEpisod
     logs: list[dict] = []
     bar = tqdm(total=len(episodes), desc=f"objectnav ({agent.name})", disable=not progress, leave=False)
     for j in range(0, len(episodes), batch_size):
-        part = episodes[j:j + batch_size]
+        part = episodes[j : j + batch_size]
         sims = [ProceduralSimulator(sim_cfg) for _ in part]
         for s, e in zip(sims, part):
             x, z, yaw = e.episode.start
             scene = e.scene if e.scene is not None else generate_scene(e.episode.scene_seed, sim_cfg.scene)
             s.reset(scene, s.base_pose(x, z, yaw))
         hist: list[list] = [[] for _ in part]
-        logs_part = [{"index": e.index, "instruction": e.instruction, "scene_seed": e.episode.scene_seed,
-                      "actions": [], "stopped": False, "steps": 0, "unparsed": 0, "invalid": 0} for e in part]
+        logs_part = [
+            {
+                "index": e.index,
+                "instruction": e.instruction,
+                "scene_seed": e.episode.scene_seed,
+                "actions": [],
+                "stopped": False,
+                "steps": 0,
+                "unparsed": 0,
+                "invalid": 0,
+            }
+            for e in part
+        ]
         for k in range(min(max(keep_frames - len(logs), 0), len(part))):
             logs_part[k]["first_frame"] = sims[k].observe().rgb
         active = list(range(len(part)))
@@ -172,8 +203,18 @@ def run_objectnav(agent: Agent, sim_cfg: SimConfig, episodes: Sequence[NavEpisod
                 obs, t = sims[i].observe(), logs_part[i]["steps"]
                 plan = part[i].plan
                 oracle = plan[t] if t < len(plan) else Action(ActionType.STOP)
-                sample = Sample(part[i].instruction, list(hist[i]), obs.rgb, oracle, Domain.EMBODIED, "navigation",
-                                "objectnav_eval", f"eval-{part[i].index}", t, depth=obs.depth)
+                sample = Sample(
+                    part[i].instruction,
+                    list(hist[i]),
+                    obs.rgb,
+                    oracle,
+                    Domain.EMBODIED,
+                    "navigation",
+                    "objectnav_eval",
+                    f"eval-{part[i].index}",
+                    t,
+                    depth=obs.depth,
+                )
                 queries.append(Query(f"objectnav/{part[i].index}/{t}", sample, {"pose": obs.pose}))
             still = []
             for i, resp in zip(active, agent.act(queries)):
@@ -197,8 +238,12 @@ def run_objectnav(agent: Agent, sim_cfg: SimConfig, episodes: Sequence[NavEpisod
             active = still
         for s, e, log in zip(sims, part, logs_part):
             d = distance_to_goal(s, e.episode.view_points)
-            log.update(d_final=d, path_length=s.distance_traveled, shortest=e.episode.geodesic_distance,
-                       expert_steps=len(e.plan))
+            log.update(
+                d_final=d,
+                path_length=s.distance_traveled,
+                shortest=e.episode.geodesic_distance,
+                expert_steps=len(e.plan),
+            )
             log.update(episode_outcome(d, log["stopped"], e.episode.geodesic_distance, s.distance_traveled))
         logs += logs_part
         bar.update(len(part))
@@ -211,10 +256,16 @@ def run_objectnav(agent: Agent, sim_cfg: SimConfig, episodes: Sequence[NavEpisod
 
     metrics = {"n": n, "max_steps": max_steps}
     if n:
-        metrics.update(SR=mean("success_vlmnav", 100), SPL=mean("spl_vlmnav", 100),
-                       SR_habitat=mean("success_habitat", 100), SPL_habitat=mean("spl_habitat", 100),
-                       mean_d_final=mean("d_final"), mean_steps=mean("steps"),
-                       stop_rate=100.0 * float(np.mean([g["stopped"] for g in logs])),
-                       unparsed=sum(g["unparsed"] for g in logs), invalid=sum(g["invalid"] for g in logs),
-                       unreachable_end=sum(not math.isfinite(g["d_final"]) for g in logs))
+        metrics.update(
+            SR=mean("success_vlmnav", 100),
+            SPL=mean("spl_vlmnav", 100),
+            SR_habitat=mean("success_habitat", 100),
+            SPL_habitat=mean("spl_habitat", 100),
+            mean_d_final=mean("d_final"),
+            mean_steps=mean("steps"),
+            stop_rate=100.0 * float(np.mean([g["stopped"] for g in logs])),
+            unparsed=sum(g["unparsed"] for g in logs),
+            invalid=sum(g["invalid"] for g in logs),
+            unreachable_end=sum(not math.isfinite(g["d_final"]) for g in logs),
+        )
     return metrics, logs

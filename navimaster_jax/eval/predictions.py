@@ -33,8 +33,15 @@ __all__ = [
 ]
 
 
-def collect_responses(queries: Iterable[Query], agent: Agent, batch_size: int = 8, *, progress: bool = False,
-            desc: str = "", total: int | None = None) -> dict[str, Response]:
+def collect_responses(
+    queries: Iterable[Query],
+    agent: Agent,
+    batch_size: int = 8,
+    *,
+    progress: bool = False,
+    desc: str = "",
+    total: int | None = None,
+) -> dict[str, Response]:
     """Asks `agent` for every query, `batch_size` at a time (a lazy iterable is consumed chunk by chunk, so
     images can be loaded per batch).
 
@@ -79,7 +86,9 @@ def save_predictions(path: str | os.PathLike, preds: Mapping[str, Response]) -> 
     with open(path, "w", encoding="utf-8") as f:
         for rid in sorted(preds):
             r = preds[rid]
-            f.write(json.dumps({"id": rid, "text": r.text, "scale": list(r.scale_xy)}, ensure_ascii=False) + "\n")
+            f.write(
+                json.dumps({"id": rid, "text": r.text, "scale": list(r.scale_xy)}, ensure_ascii=False) + "\n"
+            )
 
 
 def load_predictions(path: str | os.PathLike) -> dict[str, Response]:
@@ -101,11 +110,18 @@ def load_predictions(path: str | os.PathLike) -> dict[str, Response]:
                 d = json.loads(line)
             except json.JSONDecodeError as e:
                 raise ValueError(f"{where}: not JSON ({e})") from None
-            if not isinstance(d, dict) or not isinstance(d.get("id"), str | int) or not isinstance(d.get("text"), str):
+            if (
+                not isinstance(d, dict)
+                or not isinstance(d.get("id"), str | int)
+                or not isinstance(d.get("text"), str)
+            ):
                 raise ValueError(f"{where}: needs 'id' (str) and 'text' (str)")
             scale = d.get("scale", [1.0, 1.0])
-            if (not isinstance(scale, list) or len(scale) != 2
-                    or not all(isinstance(v, int | float) and v > 0 for v in scale)):
+            if (
+                not isinstance(scale, list)
+                or len(scale) != 2
+                or not all(isinstance(v, int | float) and v > 0 for v in scale)
+            ):
                 raise ValueError(f"{where}: 'scale' must be [sx, sy] of positive numbers, got {scale!r}")
             rid = str(d["id"])
             if rid in out:
@@ -130,16 +146,23 @@ class Alignment:
 
     def report(self, limit: int = 10) -> dict[str, object]:
         """Counts and the first `limit` ids of each kind, for results.json."""
-        return {"missing": len(self.missing), "extra": len(self.extra),
-                "missing_ids": self.missing[:limit], "extra_ids": self.extra[:limit]}
+        return {
+            "missing": len(self.missing),
+            "extra": len(self.extra),
+            "missing_ids": self.missing[:limit],
+            "extra_ids": self.extra[:limit],
+        }
 
 
 def align(record_ids: Iterable[str], preds: Mapping[str, Response]) -> Alignment:
     """Matches predictions to records by id (see the module docstring)."""
     ids = list(record_ids)
     known = set(ids)
-    return Alignment({i: preds[i] for i in ids if i in preds}, [i for i in ids if i not in preds],
-                     sorted(i for i in preds if i not in known))
+    return Alignment(
+        {i: preds[i] for i in ids if i in preds},
+        [i for i in ids if i not in preds],
+        sorted(i for i in preds if i not in known),
+    )
 
 
 def parse_prediction(resp: Response | None) -> tuple[ParseStatus | None, Action | None]:

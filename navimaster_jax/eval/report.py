@@ -21,9 +21,17 @@ __all__ = ["AFFORDANCE_SUITES", "GUI_SUITES", "results_markdown", "write_case_st
 
 GUI_SUITES = ("android_control_low", "android_control_high", "gui_odyssey", "gui_sim")
 AFFORDANCE_SUITES = ("roborefit", "where2place", "robospatial", "refspatial", "affordance_sim")
-_TITLES = {"android_control_low": "AC-Low", "android_control_high": "AC-High", "gui_odyssey": "Odyssey",
-           "gui_sim": "GUI-sim", "roborefit": "RoboRefIt", "where2place": "Where2Place",
-           "robospatial": "RoboSpatial", "refspatial": "RefSpatial", "affordance_sim": "Affordance-sim"}
+_TITLES = {
+    "android_control_low": "AC-Low",
+    "android_control_high": "AC-High",
+    "gui_odyssey": "Odyssey",
+    "gui_sim": "GUI-sim",
+    "roborefit": "RoboRefIt",
+    "where2place": "Where2Place",
+    "robospatial": "RoboSpatial",
+    "refspatial": "RefSpatial",
+    "affordance_sim": "Affordance-sim",
+}
 
 
 def _jsonable(x: Any) -> Any:
@@ -55,13 +63,22 @@ def _fmt(v: Any) -> str:
 
 def results_markdown(results: Mapping[str, Any]) -> str:
     """The Markdown report of a results dict (see the module docstring)."""
-    lines = [f"# Evaluation of `{results.get('agent', '?')}`", "",
-             "All rates in percent; n = steps / records / episodes scored.", ""]
+    lines = [
+        f"# Evaluation of `{results.get('agent', '?')}`",
+        "",
+        "All rates in percent; n = steps / records / episodes scored.",
+        "",
+    ]
     gui = [s for s in GUI_SUITES if s in results]
     if gui:
-        lines += ["## Table 1: GUI step metrics (GR / SR / Type)", "",
-                  "| protocol | " + " | ".join(f"{_TITLES[s]} GR | {_TITLES[s]} SR | {_TITLES[s]} Type" for s in gui)
-                  + " |", "|---|" + "---|---|---|" * len(gui)]
+        lines += [
+            "## Table 1: GUI step metrics (GR / SR / Type)",
+            "",
+            "| protocol | "
+            + " | ".join(f"{_TITLES[s]} GR | {_TITLES[s]} SR | {_TITLES[s]} Type" for s in gui)
+            + " |",
+            "|---|" + "---|---|---|" * len(gui),
+        ]
         for proto in results.get("protocols", ("navimaster", "os_atlas")):
             cells = []
             for s in gui:
@@ -72,32 +89,47 @@ def results_markdown(results: Mapping[str, Any]) -> str:
         lines.append("")
     if "gui_sim_loop" in results:
         m = results["gui_sim_loop"]
-        lines += ["## GUI simulator, closed loop (held-out tasks)", "",
-                  "| task SR | mean steps | mean steps (successes) | expert mean steps | n | max steps |",
-                  "|---|---|---|---|---|---|",
-                  f"| {_fmt(m.get('SR'))} | {_fmt(m.get('mean_steps'))} | {_fmt(m.get('mean_steps_success'))} | "
-                  f"{_fmt(m.get('expert_mean_steps'))} | {m.get('n')} | {m.get('max_steps')} |", ""]
+        lines += [
+            "## GUI simulator, closed loop (held-out tasks)",
+            "",
+            "| task SR | mean steps | mean steps (successes) | expert mean steps | n | max steps |",
+            "|---|---|---|---|---|---|",
+            f"| {_fmt(m.get('SR'))} | {_fmt(m.get('mean_steps'))} | {_fmt(m.get('mean_steps_success'))} | "
+            f"{_fmt(m.get('expert_mean_steps'))} | {m.get('n')} | {m.get('max_steps')} |",
+            "",
+        ]
     aff = [s for s in AFFORDANCE_SUITES if s in results]
     if aff:
-        lines += ["## Table 2: spatial affordance (mean mask value at the point)", "",
-                  "| | " + " | ".join(_TITLES[s] for s in aff) + " |", "|---|" + "---|" * len(aff),
-                  "| SR | " + " | ".join(_fmt(results[s].get("SR")) for s in aff) + " |",
-                  "| n | " + " | ".join(str(results[s].get("n")) for s in aff) + " |", ""]
+        lines += [
+            "## Table 2: spatial affordance (mean mask value at the point)",
+            "",
+            "| | " + " | ".join(_TITLES[s] for s in aff) + " |",
+            "|---|" + "---|" * len(aff),
+            "| SR | " + " | ".join(_fmt(results[s].get("SR")) for s in aff) + " |",
+            "| n | " + " | ".join(str(results[s].get("n")) for s in aff) + " |",
+            "",
+        ]
     if "objectnav" in results:
         m = results["objectnav"]
-        lines += ["## Table 3: ObjectNav (held-out procedural scenes)", "",
-                  "| SR (VLMnav, d<0.3 m at end) | SPL (VLMnav) | SR (Habitat, stop & d<0.1 m) | SPL (Habitat) "
-                  "| n | max steps |", "|---|---|---|---|---|---|",
-                  f"| {_fmt(m.get('SR'))} | {_fmt(m.get('SPL'))} | {_fmt(m.get('SR_habitat'))} | "
-                  f"{_fmt(m.get('SPL_habitat'))} | {m.get('n')} | {m.get('max_steps')} |", ""]
+        lines += [
+            "## Table 3: ObjectNav (held-out procedural scenes)",
+            "",
+            "| SR (VLMnav, d<0.3 m at end) | SPL (VLMnav) | SR (Habitat, stop & d<0.1 m) | SPL (Habitat) "
+            "| n | max steps |",
+            "|---|---|---|---|---|---|",
+            f"| {_fmt(m.get('SR'))} | {_fmt(m.get('SPL'))} | {_fmt(m.get('SR_habitat'))} | "
+            f"{_fmt(m.get('SPL_habitat'))} | {m.get('n')} | {m.get('max_steps')} |",
+            "",
+        ]
     skipped = results.get("skipped", {})
     if skipped:
         lines += ["## Skipped suites", ""] + [f"- `{k}`: {v}" for k, v in sorted(skipped.items())] + [""]
     return "\n".join(lines)
 
 
-def _draw(img: np.ndarray, gt: Sequence[float] | None, pred: Sequence[float] | None,
-          mask: np.ndarray | None) -> Image.Image:
+def _draw(
+    img: np.ndarray, gt: Sequence[float] | None, pred: Sequence[float] | None, mask: np.ndarray | None
+) -> Image.Image:
     im = Image.fromarray(np.asarray(img, np.uint8)).convert("RGB")
     if mask is not None:
         m = Image.fromarray((np.asarray(mask) > 0.5).astype(np.uint8) * 90).resize(im.size)
@@ -131,14 +163,21 @@ def write_case_study(out_dir: str | os.PathLike, cases: Sequence[Mapping[str, An
     for k, c in enumerate(cases):
         name = f"{k:03d}_{c['suite']}.png"
         _draw(c["image"], c.get("gt"), c.get("pred"), c.get("mask")).save(os.path.join(img_dir, name))
-        info = "".join(f"<p><b>{html.escape(str(key))}</b>: {html.escape(str(c[key]))}</p>"
-                       for key in ("suite", "record_id", "truth", "score") if c.get(key) is not None)
-        rows.append(f'<div class="case"><img src="case_study/{name}" style="max-height:480px">{info}'
-                    f"<pre>{html.escape(str(c.get('text', '')))}</pre></div>")
-    page = ("<!doctype html><html><head><meta charset='utf-8'><title>case study</title><style>"
-            ".case{display:inline-block;vertical-align:top;width:440px;margin:8px;font:13px sans-serif}"
-            "pre{white-space:pre-wrap}</style></head><body><h1>Case study</h1>"
-            "<p>green circle: ground truth; red cross: prediction</p>" + "".join(rows) + "</body></html>")
+        info = "".join(
+            f"<p><b>{html.escape(str(key))}</b>: {html.escape(str(c[key]))}</p>"
+            for key in ("suite", "record_id", "truth", "score")
+            if c.get(key) is not None
+        )
+        rows.append(
+            f'<div class="case"><img src="case_study/{name}" style="max-height:480px">{info}'
+            f"<pre>{html.escape(str(c.get('text', '')))}</pre></div>"
+        )
+    page = (
+        "<!doctype html><html><head><meta charset='utf-8'><title>case study</title><style>"
+        ".case{display:inline-block;vertical-align:top;width:440px;margin:8px;font:13px sans-serif}"
+        "pre{white-space:pre-wrap}</style></head><body><h1>Case study</h1>"
+        "<p>green circle: ground truth; red cross: prediction</p>" + "".join(rows) + "</body></html>"
+    )
     path = os.path.join(out_dir, "case_study.html")
     with open(path, "w", encoding="utf-8") as f:
         f.write(page)

@@ -47,8 +47,9 @@ __all__ = ["SUITES", "evaluate"]
 
 
 class _Ctx:
-    def __init__(self, config: EvalConfig, agent: Agent, out_dir: str, predictions_dir: str | None,
-                 progress: bool):
+    def __init__(
+        self, config: EvalConfig, agent: Agent, out_dir: str, predictions_dir: str | None, progress: bool
+    ):
         self.config, self.agent, self.out_dir = config, agent, out_dir
         self.predictions_dir, self.progress = predictions_dir, progress
         self.batch_size = config.policy.batch_size
@@ -60,8 +61,14 @@ class _Ctx:
             path = os.path.join(self.predictions_dir, f"{suite}.jsonl")
             if os.path.isfile(path):
                 return load_predictions(path)
-        preds = collect_responses(queries, self.agent, self.batch_size, progress=self.progress,
-                        desc=f"{suite} ({self.agent.name})", total=total)
+        preds = collect_responses(
+            queries,
+            self.agent,
+            self.batch_size,
+            progress=self.progress,
+            desc=f"{suite} ({self.agent.name})",
+            total=total,
+        )
         os.makedirs(os.path.join(self.out_dir, "predictions"), exist_ok=True)
         save_predictions(os.path.join(self.out_dir, "predictions", f"{suite}.jsonl"), preds)
         return preds
@@ -82,15 +89,25 @@ def _gui_step_suite(ctx: _Ctx, suite: str, trajs, mode: str | None) -> tuple[dic
     for q, r in list(zip(queries, records))[: ctx.cases_per_suite]:
         resp = preds.get(r.record_id)
         _, act = parse_prediction(resp)
-        cases.append({"suite": suite, "record_id": r.record_id, "image": q.sample.image, "gt": _point(r.gt),
-                      "pred": _point(act), "truth": r.gt.to_answer(), "text": resp.text if resp else "(missing)"})
+        cases.append(
+            {
+                "suite": suite,
+                "record_id": r.record_id,
+                "image": q.sample.image,
+                "gt": _point(r.gt),
+                "pred": _point(act),
+                "truth": r.gt.to_answer(),
+                "text": resp.text if resp else "(missing)",
+            }
+        )
     return out, cases
 
 
 def _gui_sim_tasks(ctx: _Ctx):
     c = ctx.config.gui_sim
-    return gui_suites.heldout_gui_tasks(c.num_tasks, seed=ctx.config.seed, resolution=c.resolution,
-                                        scale=c.scale)
+    return gui_suites.heldout_gui_tasks(
+        c.num_tasks, seed=ctx.config.seed, resolution=c.resolution, scale=c.scale
+    )
 
 
 def _suite_gui_sim(ctx: _Ctx):
@@ -101,13 +118,28 @@ def _suite_gui_sim(ctx: _Ctx):
 
 def _suite_gui_sim_loop(ctx: _Ctx):
     c = ctx.config.gui_sim
-    metrics, logs = gui_suites.run_closed_loop(ctx.agent, _gui_sim_tasks(ctx), max_steps=c.max_steps,
-                                               resolution=c.resolution, scale=c.scale,
-                                               batch_size=ctx.batch_size, progress=ctx.progress,
-                                               keep_frames=ctx.cases_per_suite)
-    cases = [{"suite": "gui_sim_loop", "record_id": str(g["index"]), "image": g["first_frame"],
-              "truth": g["task"], "score": f"success={g['success']} steps={g['steps']}",
-              "text": "\n".join(g["actions"][:6])} for g in logs if "first_frame" in g]
+    metrics, logs = gui_suites.run_closed_loop(
+        ctx.agent,
+        _gui_sim_tasks(ctx),
+        max_steps=c.max_steps,
+        resolution=c.resolution,
+        scale=c.scale,
+        batch_size=ctx.batch_size,
+        progress=ctx.progress,
+        keep_frames=ctx.cases_per_suite,
+    )
+    cases = [
+        {
+            "suite": "gui_sim_loop",
+            "record_id": str(g["index"]),
+            "image": g["first_frame"],
+            "truth": g["task"],
+            "score": f"success={g['success']} steps={g['steps']}",
+            "text": "\n".join(g["actions"][:6]),
+        }
+        for g in logs
+        if "first_frame" in g
+    ]
     return metrics, cases
 
 
@@ -149,17 +181,36 @@ def _affordance_suite(ctx: _Ctx, suite: str, records: list[aff.AffordanceRecord]
         resp = preds.get(r.record_id)
         img, mask = r.load_image(), r.load_mask()
         gt = aff.oracle_point(mask, (img.shape[1], img.shape[0]))
-        cases.append({"suite": suite, "record_id": r.record_id, "image": img, "mask": mask, "gt": list(gt),
-                      "pred": list(pts[0]) if pts else None, "truth": r.question, "score": scores[r.record_id],
-                      "text": resp.text if resp else "(missing)"})
+        cases.append(
+            {
+                "suite": suite,
+                "record_id": r.record_id,
+                "image": img,
+                "mask": mask,
+                "gt": list(gt),
+                "pred": list(pts[0]) if pts else None,
+                "truth": r.question,
+                "score": scores[r.record_id],
+                "text": resp.text if resp else "(missing)",
+            }
+        )
     return metrics, cases
 
 
 def _suite_affordance_sim(ctx: _Ctx):
     c = ctx.config
     trajs = heldout_affordance_trajectories(c.affordance.sim_samples, c.embodied, c.seed)
-    records = [aff.AffordanceRecord(t.episode_id, "affordance_sim", t.instruction, t.steps[0].image,
-                                    t.steps[0].target_mask.astype(np.float32), "binary") for t in trajs]
+    records = [
+        aff.AffordanceRecord(
+            t.episode_id,
+            "affordance_sim",
+            t.instruction,
+            t.steps[0].image,
+            t.steps[0].target_mask.astype(np.float32),
+            "binary",
+        )
+        for t in trajs
+    ]
     return _affordance_suite(ctx, "affordance_sim", records)
 
 
@@ -180,12 +231,27 @@ def _affordance_dataset(name: str, loader: Callable[..., list]) -> Callable[[_Ct
 def _suite_objectnav(ctx: _Ctx):
     c = ctx.config.objectnav
     sim_cfg, eps = objectnav.heldout_objectnav_episodes(c.num_episodes, ctx.config.embodied, ctx.config.seed)
-    metrics, logs = objectnav.run_objectnav(ctx.agent, sim_cfg, eps, max_steps=c.max_steps,
-                                            batch_size=ctx.batch_size, progress=ctx.progress,
-                                            keep_frames=ctx.cases_per_suite)
-    cases = [{"suite": "objectnav", "record_id": str(g["index"]), "image": g["first_frame"], "truth": g["instruction"],
-              "score": f"d_final={g['d_final']:.2f} m stopped={g['stopped']} steps={g['steps']}",
-              "text": "\n".join(g["actions"][:6])} for g in logs if "first_frame" in g]
+    metrics, logs = objectnav.run_objectnav(
+        ctx.agent,
+        sim_cfg,
+        eps,
+        max_steps=c.max_steps,
+        batch_size=ctx.batch_size,
+        progress=ctx.progress,
+        keep_frames=ctx.cases_per_suite,
+    )
+    cases = [
+        {
+            "suite": "objectnav",
+            "record_id": str(g["index"]),
+            "image": g["first_frame"],
+            "truth": g["instruction"],
+            "score": f"d_final={g['d_final']:.2f} m stopped={g['stopped']} steps={g['steps']}",
+            "text": "\n".join(g["actions"][:6]),
+        }
+        for g in logs
+        if "first_frame" in g
+    ]
     return metrics, cases
 
 
@@ -205,8 +271,15 @@ SUITES: dict[str, Callable[[_Ctx], tuple[dict, list[dict]]]] = {
 }
 
 
-def evaluate(config: Any, agent: Agent, out_dir: str, *, predictions_dir: str | None = None,
-             progress: bool = True, log: Callable[[str], None] = print) -> dict[str, Any]:
+def evaluate(
+    config: Any,
+    agent: Agent,
+    out_dir: str,
+    *,
+    predictions_dir: str | None = None,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
     """Runs the configured suites and writes results.json, results.md and case_study.html into `out_dir`.
 
     Args:
@@ -228,8 +301,13 @@ def evaluate(config: Any, agent: Agent, out_dir: str, *, predictions_dir: str | 
     suites = list(cfg.suite_list)
     os.makedirs(out_dir, exist_ok=True)
     ctx = _Ctx(cfg, agent, out_dir, predictions_dir, progress)
-    results: dict[str, Any] = {"agent": agent.name, "protocols": ctx.protocols, "suites": suites, "skipped": {},
-                               "timing_s": {}}
+    results: dict[str, Any] = {
+        "agent": agent.name,
+        "protocols": ctx.protocols,
+        "suites": suites,
+        "skipped": {},
+        "timing_s": {},
+    }
     cases: list[Mapping[str, Any]] = []
     for s in suites:
         t0 = time.perf_counter()

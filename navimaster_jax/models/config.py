@@ -130,7 +130,9 @@ def from_hf_dict(d: dict) -> ModelConfig:
     """
     model_type = d.get("model_type")
     if model_type not in ARCHS:
-        raise ModelConfigError(f"config.json: field model_type must be one of {sorted(ARCHS)}, got {model_type!r}")
+        raise ModelConfigError(
+            f"config.json: field model_type must be one of {sorted(ARCHS)}, got {model_type!r}"
+        )
     nested = isinstance(d.get("text_config"), dict)
     t = d["text_config"] if nested else d
     tw = "text_config." if nested else ""
@@ -152,9 +154,13 @@ def from_hf_dict(d: dict) -> ModelConfig:
         pad_token_id=t.get("pad_token_id", d.get("pad_token_id")),
     )
     if t.get("use_sliding_window", False):
-        raise ModelConfigError(f"config.json: {tw}use_sliding_window=true is not supported (every layer is full attention)")
+        raise ModelConfigError(
+            f"config.json: {tw}use_sliding_window=true is not supported (every layer is full attention)"
+        )
     if t.get("hidden_act", "silu") != "silu":
-        raise ModelConfigError(f"config.json: field {tw}hidden_act must be 'silu', got {t.get('hidden_act')!r}")
+        raise ModelConfigError(
+            f"config.json: field {tw}hidden_act must be 'silu', got {t.get('hidden_act')!r}"
+        )
     v = d.get("vision_config")
     if not isinstance(v, dict):
         raise ModelConfigError("config.json: missing field vision_config")
@@ -190,9 +196,15 @@ def from_hf_dict(d: dict) -> ModelConfig:
             **common,
         )
     tie = bool(d.get("tie_word_embeddings", False) or (nested and t.get("tie_word_embeddings", False)))
-    ids = {k: _int(d, k, "", default) for k, default in (
-        ("image_token_id", 151655), ("video_token_id", 151656),
-        ("vision_start_token_id", 151652), ("vision_end_token_id", 151653))}
+    ids = {
+        k: _int(d, k, "", default)
+        for k, default in (
+            ("image_token_id", 151655),
+            ("video_token_id", 151656),
+            ("vision_start_token_id", 151652),
+            ("vision_end_token_id", 151653),
+        )
+    }
     return ModelConfig(model_type=model_type, text=text, vision=vision, tie_word_embeddings=tie, **ids)
 
 
@@ -201,36 +213,58 @@ def _check(c: ModelConfig) -> None:
     t, v = c.text, c.vision
     for name in ("vocab_size", "hidden_size", "intermediate_size", "num_layers", "num_heads", "num_kv_heads"):
         if getattr(t, name) <= 0:
-            raise ModelConfigError(f"config.json: text_config.{name} must be positive, got {getattr(t, name)}")
+            raise ModelConfigError(
+                f"config.json: text_config.{name} must be positive, got {getattr(t, name)}"
+            )
     if t.hidden_size % t.num_heads:
-        raise ModelConfigError(f"config.json: text_config.hidden_size={t.hidden_size} is not divisible by "
-                          f"num_attention_heads={t.num_heads}")
+        raise ModelConfigError(
+            f"config.json: text_config.hidden_size={t.hidden_size} is not divisible by "
+            f"num_attention_heads={t.num_heads}"
+        )
     if t.num_heads % t.num_kv_heads:
-        raise ModelConfigError(f"config.json: text_config.num_attention_heads={t.num_heads} is not divisible by "
-                          f"num_key_value_heads={t.num_kv_heads}")
+        raise ModelConfigError(
+            f"config.json: text_config.num_attention_heads={t.num_heads} is not divisible by "
+            f"num_key_value_heads={t.num_kv_heads}"
+        )
     if len(t.mrope_section) != 3 or sum(t.mrope_section) != t.head_dim // 2:
-        raise ModelConfigError(f"config.json: text_config.rope_parameters.mrope_section={list(t.mrope_section)} must "
-                          f"have 3 entries summing to head_dim/2={t.head_dim // 2}")
+        raise ModelConfigError(
+            f"config.json: text_config.rope_parameters.mrope_section={list(t.mrope_section)} must "
+            f"have 3 entries summing to head_dim/2={t.head_dim // 2}"
+        )
     if v.width % v.num_heads or (v.width // v.num_heads) % 4:
-        raise ModelConfigError(f"config.json: vision_config width {v.width} / num_heads {v.num_heads} must give a "
-                          "head_dim divisible by 4 (2-D rotary)")
+        raise ModelConfigError(
+            f"config.json: vision_config width {v.width} / num_heads {v.num_heads} must give a "
+            "head_dim divisible by 4 (2-D rotary)"
+        )
     if v.out_dim != t.hidden_size:
-        raise ModelConfigError(f"config.json: vision output size {v.out_dim} (vision_config out_hidden_size/hidden_size) "
-                          f"must equal text hidden_size {t.hidden_size}")
+        raise ModelConfigError(
+            f"config.json: vision output size {v.out_dim} (vision_config out_hidden_size/hidden_size) "
+            f"must equal text hidden_size {t.hidden_size}"
+        )
     if c.model_type == "qwen2_5_vl":
         if v.hidden_act != "silu":
-            raise ModelConfigError(f"config.json: vision_config.hidden_act must be 'silu', got {v.hidden_act!r}")
+            raise ModelConfigError(
+                f"config.json: vision_config.hidden_act must be 'silu', got {v.hidden_act!r}"
+            )
         if v.window_size is None or v.window_size // v.merge_size // v.patch_size < 1:
-            raise ModelConfigError(f"config.json: vision_config.window_size={v.window_size} is smaller than one merged "
-                              f"patch ({v.merge_size * v.patch_size} px)")
+            raise ModelConfigError(
+                f"config.json: vision_config.window_size={v.window_size} is smaller than one merged "
+                f"patch ({v.merge_size * v.patch_size} px)"
+            )
         bad = [i for i in v.fullatt_block_indexes if not 0 <= i < v.depth]
         if bad:
-            raise ModelConfigError(f"config.json: vision_config.fullatt_block_indexes {bad} out of range for depth {v.depth}")
+            raise ModelConfigError(
+                f"config.json: vision_config.fullatt_block_indexes {bad} out of range for depth {v.depth}"
+            )
     elif v.hidden_act != "quick_gelu":
-        raise ModelConfigError(f"config.json: vision_config.hidden_act must be 'quick_gelu', got {v.hidden_act!r}")
+        raise ModelConfigError(
+            f"config.json: vision_config.hidden_act must be 'quick_gelu', got {v.hidden_act!r}"
+        )
     for name in ("image_token_id", "video_token_id", "vision_start_token_id", "vision_end_token_id"):
         if not 0 <= getattr(c, name) < t.vocab_size:
-            raise ModelConfigError(f"config.json: {name}={getattr(c, name)} is outside vocab_size {t.vocab_size}")
+            raise ModelConfigError(
+                f"config.json: {name}={getattr(c, name)} is outside vocab_size {t.vocab_size}"
+            )
 
 
 def to_hf_dict(c: ModelConfig, dtype: str = "float32") -> dict:
@@ -245,32 +279,61 @@ def to_hf_dict(c: ModelConfig, dtype: str = "float32") -> dict:
     """
     t, v = c.text, c.vision
     text = {
-        "model_type": f"{c.model_type}_text", "vocab_size": t.vocab_size, "hidden_size": t.hidden_size,
-        "intermediate_size": t.intermediate_size, "num_hidden_layers": t.num_layers,
-        "num_attention_heads": t.num_heads, "num_key_value_heads": t.num_kv_heads, "hidden_act": "silu",
-        "rms_norm_eps": t.rms_norm_eps, "max_position_embeddings": t.max_position_embeddings,
-        "rope_parameters": {"rope_type": "default", "mrope_section": list(t.mrope_section),
-                            "rope_theta": t.rope_theta},
-        "use_sliding_window": False, "bos_token_id": t.bos_token_id, "eos_token_id": t.eos_token_id,
+        "model_type": f"{c.model_type}_text",
+        "vocab_size": t.vocab_size,
+        "hidden_size": t.hidden_size,
+        "intermediate_size": t.intermediate_size,
+        "num_hidden_layers": t.num_layers,
+        "num_attention_heads": t.num_heads,
+        "num_key_value_heads": t.num_kv_heads,
+        "hidden_act": "silu",
+        "rms_norm_eps": t.rms_norm_eps,
+        "max_position_embeddings": t.max_position_embeddings,
+        "rope_parameters": {
+            "rope_type": "default",
+            "mrope_section": list(t.mrope_section),
+            "rope_theta": t.rope_theta,
+        },
+        "use_sliding_window": False,
+        "bos_token_id": t.bos_token_id,
+        "eos_token_id": t.eos_token_id,
         "pad_token_id": t.pad_token_id,
     }
     vision = {
-        "model_type": f"{c.model_type}_vision", "depth": v.depth, "num_heads": v.num_heads,
-        "in_channels": v.in_channels, "patch_size": v.patch_size, "temporal_patch_size": v.temporal_patch_size,
-        "spatial_merge_size": v.merge_size, "hidden_act": v.hidden_act,
+        "model_type": f"{c.model_type}_vision",
+        "depth": v.depth,
+        "num_heads": v.num_heads,
+        "in_channels": v.in_channels,
+        "patch_size": v.patch_size,
+        "temporal_patch_size": v.temporal_patch_size,
+        "spatial_merge_size": v.merge_size,
+        "hidden_act": v.hidden_act,
         "rope_parameters": {"rope_type": "axial", "rope_theta": v.rope_theta},
     }
     if c.model_type == "qwen2_5_vl":
-        vision.update(hidden_size=v.width, intermediate_size=v.mlp_dim, out_hidden_size=v.out_dim,
-                      window_size=v.window_size, fullatt_block_indexes=list(v.fullatt_block_indexes),
-                      tokens_per_second=v.tokens_per_second)
+        vision.update(
+            hidden_size=v.width,
+            intermediate_size=v.mlp_dim,
+            out_hidden_size=v.out_dim,
+            window_size=v.window_size,
+            fullatt_block_indexes=list(v.fullatt_block_indexes),
+            tokens_per_second=v.tokens_per_second,
+        )
     else:
         if v.mlp_dim % v.width:
-            raise ModelConfigError(f"Qwen2-VL vision mlp_dim {v.mlp_dim} is not a multiple of width {v.width}")
+            raise ModelConfigError(
+                f"Qwen2-VL vision mlp_dim {v.mlp_dim} is not a multiple of width {v.width}"
+            )
         vision.update(embed_dim=v.width, hidden_size=v.out_dim, mlp_ratio=v.mlp_dim // v.width)
     return {
-        "architectures": [ARCHS[c.model_type]], "model_type": c.model_type, "dtype": dtype,
-        "text_config": text, "vision_config": vision, "tie_word_embeddings": c.tie_word_embeddings,
-        "image_token_id": c.image_token_id, "video_token_id": c.video_token_id,
-        "vision_start_token_id": c.vision_start_token_id, "vision_end_token_id": c.vision_end_token_id,
+        "architectures": [ARCHS[c.model_type]],
+        "model_type": c.model_type,
+        "dtype": dtype,
+        "text_config": text,
+        "vision_config": vision,
+        "tie_word_embeddings": c.tie_word_embeddings,
+        "image_token_id": c.image_token_id,
+        "video_token_id": c.video_token_id,
+        "vision_start_token_id": c.vision_start_token_id,
+        "vision_end_token_id": c.vision_end_token_id,
     }

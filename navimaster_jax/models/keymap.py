@@ -24,26 +24,48 @@ from navimaster_jax.models.config import ModelConfig
 KEY_TABLE: tuple[tuple[str, str, str], ...] = (
     # vision tower (both architectures; fc1/fc2 and the LayerNorm biases only exist in Qwen2-VL)
     ("visual.patch_embed.proj.weight", "visual.patch_embed.kernel", "patch"),
-    ("visual.blocks.{i}.{norm1|norm2}.{weight|bias}", "visual.blocks.{i}.{norm1|norm2}.{weight|bias}", "none"),
+    (
+        "visual.blocks.{i}.{norm1|norm2}.{weight|bias}",
+        "visual.blocks.{i}.{norm1|norm2}.{weight|bias}",
+        "none",
+    ),
     ("visual.blocks.{i}.attn.{qkv|proj}.weight", "visual.blocks.{i}.attn.{qkv|proj}.kernel", "T"),
     ("visual.blocks.{i}.attn.{qkv|proj}.bias", "visual.blocks.{i}.attn.{qkv|proj}.bias", "none"),
-    ("visual.blocks.{i}.mlp.{gate_proj|up_proj|down_proj|fc1|fc2}.weight",
-     "visual.blocks.{i}.mlp.{gate_proj|up_proj|down_proj|fc1|fc2}.kernel", "T"),
-    ("visual.blocks.{i}.mlp.{gate_proj|up_proj|down_proj|fc1|fc2}.bias",
-     "visual.blocks.{i}.mlp.{gate_proj|up_proj|down_proj|fc1|fc2}.bias", "none"),
+    (
+        "visual.blocks.{i}.mlp.{gate_proj|up_proj|down_proj|fc1|fc2}.weight",
+        "visual.blocks.{i}.mlp.{gate_proj|up_proj|down_proj|fc1|fc2}.kernel",
+        "T",
+    ),
+    (
+        "visual.blocks.{i}.mlp.{gate_proj|up_proj|down_proj|fc1|fc2}.bias",
+        "visual.blocks.{i}.mlp.{gate_proj|up_proj|down_proj|fc1|fc2}.bias",
+        "none",
+    ),
     ("visual.merger.ln_q.{weight|bias}", "visual.merger.ln_q.{weight|bias}", "none"),
     ("visual.merger.mlp.{0|2}.weight", "visual.merger.mlp_{0|2}.kernel", "T"),
     ("visual.merger.mlp.{0|2}.bias", "visual.merger.mlp_{0|2}.bias", "none"),
     # language model
     ("model.embed_tokens.weight", "language_model.embed_tokens", "none"),
-    ("model.layers.{i}.self_attn.{q_proj|k_proj|v_proj|o_proj}.weight",
-     "language_model.layers.{i}.self_attn.{q_proj|k_proj|v_proj|o_proj}.kernel", "T"),
-    ("model.layers.{i}.self_attn.{q_proj|k_proj|v_proj}.bias",
-     "language_model.layers.{i}.self_attn.{q_proj|k_proj|v_proj}.bias", "none"),
-    ("model.layers.{i}.mlp.{gate_proj|up_proj|down_proj}.weight",
-     "language_model.layers.{i}.mlp.{gate_proj|up_proj|down_proj}.kernel", "T"),
-    ("model.layers.{i}.{input_layernorm|post_attention_layernorm}.weight",
-     "language_model.layers.{i}.{input_layernorm|post_attention_layernorm}.weight", "none"),
+    (
+        "model.layers.{i}.self_attn.{q_proj|k_proj|v_proj|o_proj}.weight",
+        "language_model.layers.{i}.self_attn.{q_proj|k_proj|v_proj|o_proj}.kernel",
+        "T",
+    ),
+    (
+        "model.layers.{i}.self_attn.{q_proj|k_proj|v_proj}.bias",
+        "language_model.layers.{i}.self_attn.{q_proj|k_proj|v_proj}.bias",
+        "none",
+    ),
+    (
+        "model.layers.{i}.mlp.{gate_proj|up_proj|down_proj}.weight",
+        "language_model.layers.{i}.mlp.{gate_proj|up_proj|down_proj}.kernel",
+        "T",
+    ),
+    (
+        "model.layers.{i}.{input_layernorm|post_attention_layernorm}.weight",
+        "language_model.layers.{i}.{input_layernorm|post_attention_layernorm}.weight",
+        "none",
+    ),
     ("model.norm.weight", "language_model.norm.weight", "none"),
     ("lm_head.weight", "lm_head.kernel", "T"),
 )
@@ -54,7 +76,7 @@ _PLACEHOLDER = re.compile(r"\{([^}]*)\}")
 def _compile(template: str) -> re.Pattern:
     parts, last = [], 0
     for m in _PLACEHOLDER.finditer(template):
-        parts.append(re.escape(template[last:m.start()]))
+        parts.append(re.escape(template[last : m.start()]))
         body = m.group(1)
         parts.append(r"(\d+)" if body == "i" else "(" + "|".join(map(re.escape, body.split("|"))) + ")")
         last = m.end()
@@ -81,9 +103,9 @@ _RULES = tuple(_Rule(h, j, t, _compile(h), _compile(j)) for h, j, t in KEY_TABLE
 def normalize_key(key: str) -> str:
     """Map the transformers-5 in-memory layout onto the saved layout; other keys pass unchanged."""
     if key.startswith("model.language_model."):
-        return "model." + key[len("model.language_model."):]
+        return "model." + key[len("model.language_model.") :]
     if key.startswith("model.visual."):
-        return key[len("model."):]
+        return key[len("model.") :]
     return key
 
 

@@ -22,7 +22,9 @@ class Dense(nnx.Module):
     """y = x @ kernel (+ bias). kernel (in, out)."""
 
     def __init__(self, din: int, dout: int, *, bias: bool, dtype: jnp.dtype, rngs: nnx.Rngs):
-        self.kernel = nnx.Param(jax.random.normal(rngs.params(), (din, dout), jnp.float32).astype(dtype) * 0.02)
+        self.kernel = nnx.Param(
+            jax.random.normal(rngs.params(), (din, dout), jnp.float32).astype(dtype) * 0.02
+        )
         self.bias = nnx.Param(jnp.zeros((dout,), dtype)) if bias else None
 
     def __call__(self, x: jax.Array) -> jax.Array:

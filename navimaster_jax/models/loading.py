@@ -35,9 +35,20 @@ from navimaster_jax.models.qwen2_5_vl import QwenVL
 
 INDEX_FILE = "model.safetensors.index.json"
 SINGLE_FILE = "model.safetensors"
-SIDE_FILES = ("tokenizer.json", "tokenizer_config.json", "vocab.json", "merges.txt", "special_tokens_map.json",
-              "added_tokens.json", "chat_template.json", "chat_template.jinja", "preprocessor_config.json",
-              "video_preprocessor_config.json", "processor_config.json", "generation_config.json")
+SIDE_FILES = (
+    "tokenizer.json",
+    "tokenizer_config.json",
+    "vocab.json",
+    "merges.txt",
+    "special_tokens_map.json",
+    "added_tokens.json",
+    "chat_template.json",
+    "chat_template.jinja",
+    "preprocessor_config.json",
+    "video_preprocessor_config.json",
+    "processor_config.json",
+    "generation_config.json",
+)
 _FLOAT_DTYPES = {"F32", "F16", "BF16", "F64"}
 
 
@@ -85,12 +96,21 @@ def _weight_files(root: Path, problems: list[str]) -> tuple[list[Path], dict[str
         return shards, None
     pickles = sorted(p.name for p in root.glob("*.bin")) + sorted(p.name for p in root.glob("*.pt"))
     if pickles:
-        raise WeightLoadError(root, [f"only pickle weights found ({', '.join(pickles)}); safetensors is required "
-                                     "(convert with transformers' save_pretrained(safe_serialization=True))"])
-    raise WeightLoadError(root, ["no weights: neither model.safetensors nor model.safetensors.index.json exists"])
+        raise WeightLoadError(
+            root,
+            [
+                f"only pickle weights found ({', '.join(pickles)}); safetensors is required "
+                "(convert with transformers' save_pretrained(safe_serialization=True))"
+            ],
+        )
+    raise WeightLoadError(
+        root, ["no weights: neither model.safetensors nor model.safetensors.index.json exists"]
+    )
 
 
-def _scan(root: Path, files: list[Path], wmap: dict | None, problems: list[str]) -> dict[str, tuple[Path, str]]:
+def _scan(
+    root: Path, files: list[Path], wmap: dict | None, problems: list[str]
+) -> dict[str, tuple[Path, str]]:
     """Normalised key → (file, original key), from the file headers only."""
     found: dict[str, tuple[Path, str]] = {}
     for f in files:
@@ -102,7 +122,9 @@ def _scan(root: Path, files: list[Path], wmap: dict | None, problems: list[str])
                         problems.append(f"{f.name}: tensor {key} has non-float dtype {sl.get_dtype()}")
                     nk = keymap.normalize_key(key)
                     if nk in found:
-                        problems.append(f"{f.name}: tensor {key} duplicates {found[nk][1]} in {found[nk][0].name}")
+                        problems.append(
+                            f"{f.name}: tensor {key} duplicates {found[nk][1]} in {found[nk][0].name}"
+                        )
                     found[nk] = (f, key)
                     if wmap is not None and wmap.get(key) != f.name:
                         problems.append(f"{f.name}: tensor {key} is not listed for this file in {INDEX_FILE}")
@@ -158,7 +180,9 @@ def load_pretrained(path: str | os.PathLike, dtype: jnp.dtype = jnp.float32) -> 
         expect = tuple(want[p].get_value().shape)
         if got != expect:
             exp_hf = keymap.hf_shape(expect, transform, cfg)
-            problems.append(f"{f.name}: tensor {key} has shape {list(hf_shape)}, config.json expects {list(exp_hf)}")
+            problems.append(
+                f"{f.name}: tensor {key} has shape {list(hf_shape)}, config.json expects {list(exp_hf)}"
+            )
             continue
         plan[p] = (f, key, transform)
     for p in want:
@@ -183,8 +207,14 @@ def load_pretrained(path: str | os.PathLike, dtype: jnp.dtype = jnp.float32) -> 
     return nnx.merge(graphdef, state), cfg
 
 
-def export_hf(model: QwenVL, config: ModelConfig, out_dir: str | os.PathLike, *,
-              source_dir: str | os.PathLike | None = None, dtype: jnp.dtype | None = None) -> Path:
+def export_hf(
+    model: QwenVL,
+    config: ModelConfig,
+    out_dir: str | os.PathLike,
+    *,
+    source_dir: str | os.PathLike | None = None,
+    dtype: jnp.dtype | None = None,
+) -> Path:
     """Write an HF-format directory that transformers (and load_pretrained) loads.
 
     The files go to a sibling temporary directory that replaces `out_dir` at the end, so an interrupted

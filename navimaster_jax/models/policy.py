@@ -56,8 +56,12 @@ class Generations(NamedTuple):
 _QWEN2_TOKENIZERS = ("Qwen2Tokenizer", "Qwen2TokenizerFast")
 
 
-def load_encoder(path: str | os.PathLike, buckets: Sequence[int] = DEFAULT_BUCKETS, min_pixels: int | None = None,
-                 max_pixels: int | None = None) -> PromptEncoder:
+def load_encoder(
+    path: str | os.PathLike,
+    buckets: Sequence[int] = DEFAULT_BUCKETS,
+    min_pixels: int | None = None,
+    max_pixels: int | None = None,
+) -> PromptEncoder:
     """PromptEncoder for a model directory, without importing torch when the tokenizer is Qwen2's.
 
     ``PromptEncoder.from_pretrained`` goes through ``AutoTokenizer``, whose module imports torch (≈210 MB
@@ -74,13 +78,19 @@ def load_encoder(path: str | os.PathLike, buckets: Sequence[int] = DEFAULT_BUCKE
         with open(cfg_file) as f:
             name = json.load(f).get("tokenizer_class")
     if name not in _QWEN2_TOKENIZERS:
-        return PromptEncoder.from_pretrained(path, buckets=buckets, min_pixels=min_pixels, max_pixels=max_pixels)
+        return PromptEncoder.from_pretrained(
+            path, buckets=buckets, min_pixels=min_pixels, max_pixels=max_pixels
+        )
     from transformers.models.qwen2.tokenization_qwen2 import Qwen2Tokenizer  # torch-free import path
 
     tokenizer = Qwen2Tokenizer.from_pretrained(path)
-    return PromptEncoder(tokenizer, ImageProcessor.from_pretrained(path, min_pixels=min_pixels, max_pixels=max_pixels),
-                         chat_template=tokenizer_lib.load_chat_template(path, tokenizer), buckets=buckets,
-                         eos_ids=tokenizer_lib.eos_token_ids(path, tokenizer))
+    return PromptEncoder(
+        tokenizer,
+        ImageProcessor.from_pretrained(path, min_pixels=min_pixels, max_pixels=max_pixels),
+        chat_template=tokenizer_lib.load_chat_template(path, tokenizer),
+        buckets=buckets,
+        eos_ids=tokenizer_lib.eos_token_ids(path, tokenizer),
+    )
 
 
 class Policy:
@@ -96,8 +106,16 @@ class Policy:
         fuse_weights, trim_memory).
     """
 
-    def __init__(self, graphdef: Any, state: Any, config: ModelConfig, encoder: PromptEncoder, *,
-                 chunk: int = DEFAULT_CHUNK, **sampler_kwargs: Any):
+    def __init__(
+        self,
+        graphdef: Any,
+        state: Any,
+        config: ModelConfig,
+        encoder: PromptEncoder,
+        *,
+        chunk: int = DEFAULT_CHUNK,
+        **sampler_kwargs: Any,
+    ):
         self.graphdef, self.state, self.config, self.encoder = graphdef, state, config, encoder
         self.eos_ids = tuple(encoder.eos_token_ids)
         self.sampler = Sampler(graphdef, config, self.eos_ids, encoder.pad_token_id, **sampler_kwargs)
@@ -110,9 +128,16 @@ class Policy:
         return cls(graphdef, state, config, encoder, **kwargs)
 
     @classmethod
-    def from_pretrained(cls, path: str | os.PathLike, dtype: Any = jnp.float32, *,
-                        buckets: Sequence[int] = DEFAULT_BUCKETS, min_pixels: int | None = None,
-                        max_pixels: int | None = None, **kwargs: Any) -> Policy:
+    def from_pretrained(
+        cls,
+        path: str | os.PathLike,
+        dtype: Any = jnp.float32,
+        *,
+        buckets: Sequence[int] = DEFAULT_BUCKETS,
+        min_pixels: int | None = None,
+        max_pixels: int | None = None,
+        **kwargs: Any,
+    ) -> Policy:
         """Load weights (load_pretrained) and the prompt encoder from one HF-format directory.
 
         Args:
@@ -146,17 +171,30 @@ class Policy:
             raise ValueError(f"{path}: parameter tree differs from the loaded policy's")
         self.state = state
 
-    def encode(self, messages_list: Sequence[Sequence[Mapping[str, Any]]],
-               images_list: Sequence[Sequence[Any]] | None = None) -> PromptBatch:
+    def encode(
+        self,
+        messages_list: Sequence[Sequence[Mapping[str, Any]]],
+        images_list: Sequence[Sequence[Any]] | None = None,
+    ) -> PromptBatch:
         """B conversations → one left-padded, bucketed PromptBatch."""
         return self.encoder(messages_list, images_list)
 
-    def generate(self, messages_list: Sequence[Sequence[Mapping[str, Any]]] | None = None,
-                 images_list: Sequence[Sequence[Any]] | None = None, *,
-                 prompts: PromptBatch | Sequence[EncodedPrompt] | None = None, state: Any = None,
-                 group_size: int = 1, max_new_tokens: int = 256, temperature: float = 1.0, top_p: float = 1.0,
-                 greedy: bool = False, seed: int = 0, force_length: bool = False,
-                 chunk_prompts: int | None = None) -> Generations:
+    def generate(
+        self,
+        messages_list: Sequence[Sequence[Mapping[str, Any]]] | None = None,
+        images_list: Sequence[Sequence[Any]] | None = None,
+        *,
+        prompts: PromptBatch | Sequence[EncodedPrompt] | None = None,
+        state: Any = None,
+        group_size: int = 1,
+        max_new_tokens: int = 256,
+        temperature: float = 1.0,
+        top_p: float = 1.0,
+        greedy: bool = False,
+        seed: int = 0,
+        force_length: bool = False,
+        chunk_prompts: int | None = None,
+    ) -> Generations:
         """Sample ``group_size`` responses per prompt (one vision + prefill pass per prompt).
 
         Args:
@@ -193,14 +231,36 @@ class Policy:
             raise ValueError("chunk_prompts needs prompts= as a list of EncodedPrompt")
         outs = []
         for i in range(0, b, chunk):
-            sub = inputs if chunk == b else prepare_prompts(
-                self.encoder.batch(encoded[i : i + chunk], batch.input_ids.shape[1]), self.config)
-            outs.append(self.sampler.generate(state, sub, group_size=group_size, max_new_tokens=max_new_tokens,
-                                              temperature=temperature, top_p=top_p, greedy=greedy,
-                                              force_length=force_length, seed=seed + i))
-        out = outs[0] if len(outs) == 1 else SampleOutput(
-            np.concatenate([o.tokens for o in outs]), np.concatenate([o.logprobs for o in outs]),
-            np.concatenate([o.mask for o in outs]), max(o.steps for o in outs))
+            sub = (
+                inputs
+                if chunk == b
+                else prepare_prompts(
+                    self.encoder.batch(encoded[i : i + chunk], batch.input_ids.shape[1]), self.config
+                )
+            )
+            outs.append(
+                self.sampler.generate(
+                    state,
+                    sub,
+                    group_size=group_size,
+                    max_new_tokens=max_new_tokens,
+                    temperature=temperature,
+                    top_p=top_p,
+                    greedy=greedy,
+                    force_length=force_length,
+                    seed=seed + i,
+                )
+            )
+        out = (
+            outs[0]
+            if len(outs) == 1
+            else SampleOutput(
+                np.concatenate([o.tokens for o in outs]),
+                np.concatenate([o.logprobs for o in outs]),
+                np.concatenate([o.mask for o in outs]),
+                max(o.steps for o in outs),
+            )
+        )
         texts = [[self.decode(out.tokens[r, g], out.mask[r, g]) for g in range(group_size)] for r in range(b)]
         return Generations(texts, out.tokens, out.logprobs, out.mask, inputs, batch.coords, out.steps)
 

@@ -64,8 +64,10 @@ def get_rope_index(
     types[ids == image_token_id] = 1
     if video_token_id is not None:
         types[ids == video_token_id] = 2
-    grids = {1: iter(np.zeros((0, 3), int) if image_grid_thw is None else np.asarray(image_grid_thw)),
-             2: iter(np.zeros((0, 3), int) if video_grid_thw is None else np.asarray(video_grid_thw))}
+    grids = {
+        1: iter(np.zeros((0, 3), int) if image_grid_thw is None else np.asarray(image_grid_thw)),
+        2: iter(np.zeros((0, 3), int) if video_grid_thw is None else np.asarray(video_grid_thw)),
+    }
     secs = iter([1.0] * n if second_per_grid_ts is None else list(np.asarray(second_per_grid_ts, float)))
     pos = np.zeros((3, b, n), np.int64)
     deltas = np.zeros((b,), np.int64)
@@ -84,8 +86,10 @@ def get_rope_index(
                 raise ValueError(f"more vision token runs than rows in {name}") from None
             lh, lw = h // spatial_merge_size, w // spatial_merge_size
             if e - s != t * lh * lw:
-                raise ValueError(f"row {row}: a run of {e - s} vision tokens does not match grid {(t, h, w)} "
-                                 f"(expects {t * lh * lw}); adjacent images need a separator token")
+                raise ValueError(
+                    f"row {row}: a run of {e - s} vision tokens does not match grid {(t, h, w)} "
+                    f"(expects {t * lh * lw}); adjacent images need a separator token"
+                )
             interval = tokens_per_second * next(secs) if kind == 2 else 1
             tt = (np.arange(t) * interval).astype(np.int64)
             tg, hg, wg = np.meshgrid(tt, np.arange(lh), np.arange(lw), indexing="ij")

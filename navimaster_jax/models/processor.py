@@ -330,7 +330,13 @@ def patchify(image: np.ndarray, patch_size: int, merge_size: int, temporal_patch
     _, height, width = image.shape
     gh, gw = height // patch_size, width // patch_size
     # Rows: 2×2 merge blocks in raster order, the m×m patches inside each; columns: channel, time, patch pixels.
-    x = rearrange(image, "c (bh mh p) (bw mw q) -> bh bw mh mw c p q", mh=merge_size, mw=merge_size, p=patch_size,
-                  q=patch_size)
+    x = rearrange(
+        image,
+        "c (bh mh p) (bw mw q) -> bh bw mh mw c p q",
+        mh=merge_size,
+        mw=merge_size,
+        p=patch_size,
+        q=patch_size,
+    )
     x = np.broadcast_to(x[:, :, :, :, :, None], (*x.shape[:5], temporal_patch_size, patch_size, patch_size))
     return rearrange(x, "bh bw mh mw c t p q -> (bh bw mh mw) (c t p q)"), gh, gw

@@ -46,8 +46,11 @@ class QwenVL(nnx.Module):
         self.visual = VisionTower(config, dtype=dtype, rngs=rngs)
         self.language_model = TextModel(config.text, dtype=dtype, rngs=rngs)
         t = config.text
-        self.lm_head = None if config.tie_word_embeddings else Dense(
-            t.hidden_size, t.vocab_size, bias=False, dtype=dtype, rngs=rngs)
+        self.lm_head = (
+            None
+            if config.tie_word_embeddings
+            else Dense(t.hidden_size, t.vocab_size, bias=False, dtype=dtype, rngs=rngs)
+        )
 
     def encode_images(self, pixel_values: jax.Array, grid_thw: np.ndarray) -> jax.Array:
         """Image embeddings (Σ t·h·w/m², D) for images concatenated along the rows of pixel_values.
@@ -61,8 +64,10 @@ class QwenVL(nnx.Module):
         """
         inputs = vision_inputs(np.asarray(grid_thw), self.config.vision)
         if pixel_values.shape != (inputs.full.scatter.size, self.config.vision.patch_dim):
-            raise ValueError(f"pixel_values shape {tuple(pixel_values.shape)} does not match grid_thw "
-                             f"(expects ({inputs.full.scatter.size}, {self.config.vision.patch_dim}))")
+            raise ValueError(
+                f"pixel_values shape {tuple(pixel_values.shape)} does not match grid_thw "
+                f"(expects ({inputs.full.scatter.size}, {self.config.vision.patch_dim}))"
+            )
         return self.visual(pixel_values, inputs)
 
     def embed(self, input_ids: jax.Array, image_embeds: jax.Array | None = None) -> jax.Array:
@@ -76,14 +81,24 @@ class QwenVL(nnx.Module):
         if not isinstance(is_img, jax.core.Tracer):
             count = int(is_img.sum())
             if count != image_embeds.shape[0]:
-                raise ValueError(f"{count} image tokens in input_ids but {image_embeds.shape[0]} image embeddings")
+                raise ValueError(
+                    f"{count} image tokens in input_ids but {image_embeds.shape[0]} image embeddings"
+                )
         # k-th image-pad slot (row-major over batch, sequence) takes image row k: a gather, static shapes.
         idx = jnp.clip(jnp.cumsum(is_img) - 1, 0, image_embeds.shape[0] - 1)
         rows = jnp.take(image_embeds.astype(x.dtype), idx, axis=0)  # (B·L, D)
         return jnp.where(is_img[:, None], rows, x.reshape(-1, d)).reshape(b, n, d)
 
-    def hidden_states(self, input_ids, positions, attention_mask, image_embeds=None, cache=None,
-                      cache_index=0, return_layers: bool = False):
+    def hidden_states(
+        self,
+        input_ids,
+        positions,
+        attention_mask,
+        image_embeds=None,
+        cache=None,
+        cache_index=0,
+        return_layers: bool = False,
+    ):
         """Final-norm hidden states (B, L, D) and the updated cache; see the module docstring.
 
         With ``return_layers`` a third element lists every decoder layer's output (before the norm).
@@ -94,8 +109,11 @@ class QwenVL(nnx.Module):
             raise ValueError(f"positions must be (3, B, L) = (3, {b}, {n}), got {positions.shape}")
         slots = n if cache is None else cache.k[0].shape[2]
         if attention_mask.shape != (b, slots):
-            raise ValueError(f"attention_mask must be (B, {'L' if cache is None else 'S'}) = ({b}, {slots}), "
-                             f"got {attention_mask.shape}" + ("" if cache is None else " (with a cache it covers every slot)"))
+            raise ValueError(
+                f"attention_mask must be (B, {'L' if cache is None else 'S'}) = ({b}, {slots}), "
+                f"got {attention_mask.shape}"
+                + ("" if cache is None else " (with a cache it covers every slot)")
+            )
         x = self.embed(input_ids, image_embeds)
         return self.language_model(x, positions, attention_mask, cache, cache_index, return_layers)
 
@@ -109,8 +127,15 @@ class QwenVL(nnx.Module):
         """hidden (..., D) -> logits (..., V) in the model dtype."""
         return hidden @ self.lm_head_weight()
 
-    def __call__(self, input_ids, positions, attention_mask, image_embeds=None, cache: KVCache | None = None,
-                 cache_index=0):
+    def __call__(
+        self,
+        input_ids,
+        positions,
+        attention_mask,
+        image_embeds=None,
+        cache: KVCache | None = None,
+        cache_index=0,
+    ):
         """Logits (B, L, V) and the updated cache (None without one)."""
         h, cache = self.hidden_states(input_ids, positions, attention_mask, image_embeds, cache, cache_index)
         return self.logits(h), cache

@@ -101,19 +101,33 @@ def prepare_prompts(batch: PromptBatch, config: ModelConfig) -> PrefillInputs:
         raise ValueError("prompts must be LEFT padded: attention_mask[:, -1] must be 1 for every row")
     grid = np.asarray(batch.grid_thw, np.int64).reshape(-1, 3)
     merge = config.vision.merge_size
-    pos, deltas = get_rope_index(ids, image_token_id=config.image_token_id, video_token_id=config.video_token_id,
-                                 image_grid_thw=grid, attention_mask=mask, spatial_merge_size=merge)
+    pos, deltas = get_rope_index(
+        ids,
+        image_token_id=config.image_token_id,
+        video_token_id=config.video_token_id,
+        image_grid_thw=grid,
+        attention_mask=mask,
+        spatial_merge_size=merge,
+    )
     per_image = (grid[:, 0] * grid[:, 1] * grid[:, 2]) // merge**2
     counts = [len(c) for c in batch.coords] if batch.coords else [0] * len(ids)
     if sum(counts) != len(grid):
         raise ValueError(f"batch.coords lists {sum(counts)} images but grid_thw has {len(grid)} rows")
     bounds = np.concatenate([[0], np.cumsum(counts)]).astype(int)
-    image_rows = np.array([per_image[bounds[i]:bounds[i + 1]].sum() for i in range(len(ids))], np.int64)
+    image_rows = np.array([per_image[bounds[i] : bounds[i + 1]].sum() for i in range(len(ids))], np.int64)
     has_images = len(grid) > 0
-    return PrefillInputs(ids, pos, mask, mask.sum(1).astype(np.int32), deltas,
-                         np.asarray(batch.pixel_values, np.float32) if has_images else None,
-                         vision_inputs(grid, config.vision) if has_images else None, grid,
-                         np.asarray(counts, np.int64), image_rows)
+    return PrefillInputs(
+        ids,
+        pos,
+        mask,
+        mask.sum(1).astype(np.int32),
+        deltas,
+        np.asarray(batch.pixel_values, np.float32) if has_images else None,
+        vision_inputs(grid, config.vision) if has_images else None,
+        grid,
+        np.asarray(counts, np.int64),
+        image_rows,
+    )
 
 
 def top_p_filter(logits: jax.Array, top_p: jax.Array) -> jax.Array:
@@ -129,8 +143,16 @@ def top_p_filter(logits: jax.Array, top_p: jax.Array) -> jax.Array:
     return jnp.where(logits >= threshold, logits, -jnp.inf)
 
 
-def sample_tokens(logits: jax.Array, key: jax.Array, temperature: jax.Array, top_p: jax.Array, *,
-                  greedy: bool, use_top_p: bool, unit_temperature: bool = False) -> tuple[jax.Array, jax.Array]:
+def sample_tokens(
+    logits: jax.Array,
+    key: jax.Array,
+    temperature: jax.Array,
+    top_p: jax.Array,
+    *,
+    greedy: bool,
+    use_top_p: bool,
+    unit_temperature: bool = False,
+) -> tuple[jax.Array, jax.Array]:
     """Draw one token per row and return it with its UNTEMPERED log-prob.
 
     Args:
@@ -236,9 +258,17 @@ class Sampler:
     ``prefill_split`` whether each prefill's output was split over devices (batch_placement used).
     """
 
-    def __init__(self, graphdef: Any, config: ModelConfig, eos_ids: Sequence[int], pad_id: int,
-                 trim_memory: bool = True, fuse_weights: bool | None = None,
-                 batch_placement: Callable[[Any, int], Any] | None = None, num_shards: int = 1):
+    def __init__(
+        self,
+        graphdef: Any,
+        config: ModelConfig,
+        eos_ids: Sequence[int],
+        pad_id: int,
+        trim_memory: bool = True,
+        fuse_weights: bool | None = None,
+        batch_placement: Callable[[Any, int], Any] | None = None,
+        num_shards: int = 1,
+    ):
         if not eos_ids:
             raise ValueError("eos_ids must not be empty")
         self.graphdef = graphdef
@@ -279,16 +309,35 @@ class Sampler:
         logits = jnp.einsum("bd,dv->bv", h[:, -1], model.lm_head_weight(), preferred_element_type=jnp.float32)
         return logits, cache
 
-    def _decode_impl(self, state, cache, mask, first_logits, start_pos, rng, temperature, top_p, eos, *,
-                     group: int, n_new: int, shared: bool, greedy: bool, force_length: bool, use_top_p: bool,
-                     unit_temperature: bool):
+    def _decode_impl(
+        self,
+        state,
+        cache,
+        mask,
+        first_logits,
+        start_pos,
+        rng,
+        temperature,
+        top_p,
+        eos,
+        *,
+        group: int,
+        n_new: int,
+        shared: bool,
+        greedy: bool,
+        force_length: bool,
+        use_top_p: bool,
+        unit_temperature: bool,
+    ):
         self.trace_counts["decode"] += 1
         model = nnx.merge(self.graphdef, state)
         n_rows = start_pos.shape[0]  # N = B·G
         prompt_len = mask.shape[1]
         if shared:
             grow = ((0, 0), (0, 0), (0, group * n_new), (0, 0))  # (B, KV, L, hd) -> (B, KV, L + G·T, hd)
-            caches = KVCache(tuple(jnp.pad(a, grow) for a in cache.k), tuple(jnp.pad(a, grow) for a in cache.v))
+            caches = KVCache(
+                tuple(jnp.pad(a, grow) for a in cache.k), tuple(jnp.pad(a, grow) for a in cache.v)
+            )
             lm = model.language_model
             # Loop invariants, built once per call: the fused projections (a weight copy, small models only),
             # the embedding table, the head and the rotary tables of every step (the three M-RoPE axes are
@@ -296,16 +345,24 @@ class Sampler:
             fused = lm.fused_projections() if self.fuse_weights else None
             embed, head = lm.embed_tokens[...], model.lm_head_weight()
             steps = start_pos[:, None] + jnp.arange(n_new)[None]  # (N, T) position of token s
-            cos_all, sin_all = mrope_cos_sin(self.config.text, jnp.broadcast_to(steps[None], (3, *steps.shape)),
-                                             embed.dtype)  # (N, T, hd)
+            cos_all, sin_all = mrope_cos_sin(
+                self.config.text, jnp.broadcast_to(steps[None], (3, *steps.shape)), embed.dtype
+            )  # (N, T, hd)
             owner, step_of = (jnp.asarray(a) for a in group_slot_tables(prompt_len, group, n_new))
             prompt_ok = jnp.pad(mask.astype(bool), ((0, 0), (0, group * n_new)))  # (B, S)
         else:
             caches = cache
 
         def draw(logits, s):
-            return sample_tokens(logits, jax.random.fold_in(rng, s), temperature, top_p, greedy=greedy,
-                                 use_top_p=use_top_p, unit_temperature=unit_temperature)
+            return sample_tokens(
+                logits,
+                jax.random.fold_in(rng, s),
+                temperature,
+                top_p,
+                greedy=greedy,
+                use_top_p=use_top_p,
+                unit_temperature=unit_temperature,
+            )
 
         logits0 = jnp.repeat(first_logits, group, axis=0) if shared else first_logits  # (N, V)
         tok, lp = draw(logits0, 0)
@@ -326,8 +383,15 @@ class Sampler:
                 allowed = (prompt_ok[:, None] | own[None])[:, None, :, None, :]  # (B, 1, G, 1, S)
                 cos = jax.lax.dynamic_slice_in_dim(cos_all, s - 1, 1, axis=1)  # (N, 1, hd)
                 sin = jax.lax.dynamic_slice_in_dim(sin_all, s - 1, 1, axis=1)
-                h, caches = lm.decode_group(jnp.take(embed, tok, axis=0), cos, sin, caches, allowed,
-                                            prompt_len + (s - 1) * group, fused)  # the model's own layers
+                h, caches = lm.decode_group(
+                    jnp.take(embed, tok, axis=0),
+                    cos,
+                    sin,
+                    caches,
+                    allowed,
+                    prompt_len + (s - 1) * group,
+                    fused,
+                )  # the model's own layers
                 logits = jnp.einsum("nd,dv->nv", h, head, preferred_element_type=jnp.float32)
             else:
                 slots = jnp.arange(prompt_len + n_new)
@@ -351,9 +415,21 @@ class Sampler:
         return out_tok, out_lp, out_mask, steps, caches
 
     # --- host entry point ----------------------------------------------------------------------------
-    def generate(self, state: Any, inputs: PrefillInputs, *, group_size: int = 1, max_new_tokens: int = 128,
-                 temperature: float = 1.0, top_p: float = 1.0, greedy: bool = False, force_length: bool = False,
-                 seed: int = 0, shared_prefix: bool = True, eos_ids: Sequence[int] | None = None) -> SampleOutput:
+    def generate(
+        self,
+        state: Any,
+        inputs: PrefillInputs,
+        *,
+        group_size: int = 1,
+        max_new_tokens: int = 128,
+        temperature: float = 1.0,
+        top_p: float = 1.0,
+        greedy: bool = False,
+        force_length: bool = False,
+        seed: int = 0,
+        shared_prefix: bool = True,
+        eos_ids: Sequence[int] | None = None,
+    ) -> SampleOutput:
         """Generate ``group_size`` continuations of each prompt.
 
         Args:
@@ -402,10 +478,24 @@ class Sampler:
         logits, cache = self._prefill(state, emb, ids, pos, mask, cache_len=cache_len)
         self.prefill_split.append(not logits.sharding.is_fully_replicated)
         decode = self._decode_shared if shared_prefix else self._decode_full
-        out = decode(state, cache, jnp.asarray(mask), logits, jnp.asarray(start), jax.random.PRNGKey(seed),
-                           jnp.float32(temperature), jnp.float32(top_p), jnp.asarray(eos), group=g, n_new=t_new,
-                           shared=shared_prefix, greedy=greedy, force_length=force_length, use_top_p=top_p < 1,
-                           unit_temperature=temperature == 1.0 and not greedy)
+        out = decode(
+            state,
+            cache,
+            jnp.asarray(mask),
+            logits,
+            jnp.asarray(start),
+            jax.random.PRNGKey(seed),
+            jnp.float32(temperature),
+            jnp.float32(top_p),
+            jnp.asarray(eos),
+            group=g,
+            n_new=t_new,
+            shared=shared_prefix,
+            greedy=greedy,
+            force_length=force_length,
+            use_top_p=top_p < 1,
+            unit_temperature=temperature == 1.0 and not greedy,
+        )
         tok, lp, m = (np.asarray(a).reshape(b, g, t_new) for a in out[:3])
         steps = int(out[3])
         del out, cache, logits, emb
@@ -420,7 +510,7 @@ class Sampler:
         grid_bounds = np.concatenate([[0], np.cumsum(inputs.images_per_prompt)]).astype(int)
         pv, grid = [], []
         for i in range(len(inputs.image_rows)):
-            pv += [inputs.pixel_values[patch_bounds[i]:patch_bounds[i + 1]]] * g
-            grid += [inputs.grid_thw[grid_bounds[i]:grid_bounds[i + 1]]] * g
+            pv += [inputs.pixel_values[patch_bounds[i] : patch_bounds[i + 1]]] * g
+            grid += [inputs.grid_thw[grid_bounds[i] : grid_bounds[i + 1]]] * g
         grid = np.concatenate(grid, 0)
         return np.concatenate(pv, 0), vision_inputs(grid, self.config.vision)

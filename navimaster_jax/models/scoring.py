@@ -72,8 +72,14 @@ class ScoreInputs(NamedTuple):
     mask: Any
 
 
-def score_inputs(prompts: PrefillInputs, tokens: np.ndarray, mask: np.ndarray | None = None, *,
-                 index: np.ndarray | None = None, config: ModelConfig | None = None) -> ScoreInputs:
+def score_inputs(
+    prompts: PrefillInputs,
+    tokens: np.ndarray,
+    mask: np.ndarray | None = None,
+    *,
+    index: np.ndarray | None = None,
+    config: ModelConfig | None = None,
+) -> ScoreInputs:
     """The scorer inputs of B prompts and their G responses each, or of a subset of the prompts.
 
     Args:
@@ -95,15 +101,30 @@ def score_inputs(prompts: PrefillInputs, tokens: np.ndarray, mask: np.ndarray | 
         raise ValueError(f"response mask shape {mask.shape} != tokens shape {tokens.shape}")
     start = (prompts.n_valid + prompts.rope_deltas).astype(np.int32)
     if index is None:
-        return ScoreInputs(prompts.input_ids, prompts.attention_mask, prompts.positions, start, prompts.pixel_values,
-                           prompts.vision, tokens.astype(np.int32), mask.astype(np.int32))
+        return ScoreInputs(
+            prompts.input_ids,
+            prompts.attention_mask,
+            prompts.positions,
+            start,
+            prompts.pixel_values,
+            prompts.vision,
+            tokens.astype(np.int32),
+            mask.astype(np.int32),
+        )
     if config is None:
         raise ValueError("score_inputs(index=...) needs the model config to index the images")
     idx = np.asarray(index)
     pv, grid = _prompt_images(prompts, idx)
-    return ScoreInputs(prompts.input_ids[idx], prompts.attention_mask[idx], prompts.positions[:, idx], start[idx], pv,
-                       None if pv is None else vision_inputs(grid, config.vision), tokens[idx].astype(np.int32),
-                       mask[idx].astype(np.int32))
+    return ScoreInputs(
+        prompts.input_ids[idx],
+        prompts.attention_mask[idx],
+        prompts.positions[:, idx],
+        start[idx],
+        pv,
+        None if pv is None else vision_inputs(grid, config.vision),
+        tokens[idx].astype(np.int32),
+        mask[idx].astype(np.int32),
+    )
 
 
 def _prompt_images(inputs: PrefillInputs, index: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
@@ -112,13 +133,14 @@ def _prompt_images(inputs: PrefillInputs, index: np.ndarray) -> tuple[np.ndarray
         return None, np.zeros((0, 3), np.int64)
     img_bounds = np.concatenate([[0], np.cumsum(inputs.images_per_prompt)]).astype(int)
     patch_bounds = np.concatenate([[0], np.cumsum(inputs.grid_thw.prod(axis=1))]).astype(int)
-    rows = [inputs.pixel_values[patch_bounds[img_bounds[i]]:patch_bounds[img_bounds[i + 1]]] for i in index]
-    grid = np.concatenate([inputs.grid_thw[img_bounds[i]:img_bounds[i + 1]] for i in index], 0)
+    rows = [inputs.pixel_values[patch_bounds[img_bounds[i]] : patch_bounds[img_bounds[i + 1]]] for i in index]
+    grid = np.concatenate([inputs.grid_thw[img_bounds[i] : img_bounds[i + 1]] for i in index], 0)
     return (np.concatenate(rows, 0), grid) if len(grid) else (None, grid)
 
 
-def chunked_logprobs(hidden: jax.Array, weight: jax.Array, targets: jax.Array,
-                     chunk_size: int = DEFAULT_CHUNK) -> jax.Array:
+def chunked_logprobs(
+    hidden: jax.Array, weight: jax.Array, targets: jax.Array, chunk_size: int = DEFAULT_CHUNK
+) -> jax.Array:
     """log_softmax(hidden @ weight)[targets] without materialising the (N, T, V) logits; differentiable.
 
     Args:
@@ -171,8 +193,9 @@ def packed_mask(prompt_mask: jax.Array, resp_mask: jax.Array) -> PackedMask:
     return PackedMask(prompt[:, None], response[:, None])
 
 
-def response_logprobs(model: Any, batch: ScoreInputs, *, chunk: int = DEFAULT_CHUNK,
-                      prompt_gradient: bool = True) -> jax.Array:
+def response_logprobs(
+    model: Any, batch: ScoreInputs, *, chunk: int = DEFAULT_CHUNK, prompt_gradient: bool = True
+) -> jax.Array:
     """log π(response token | prompt, earlier tokens) for every response token (module docstring).
 
     Args:
@@ -201,8 +224,12 @@ def _packed_hidden(model: Any, batch: ScoreInputs) -> jax.Array:
     flat = rearrange(jnp.asarray(batch.tokens), "p g t -> p (g t)")
     x_resp = jnp.take(model.language_model.embed_tokens[...], flat, axis=0)  # (P, G·T, D)
     x = jnp.concatenate([x_prompt, x_resp.astype(x_prompt.dtype)], axis=1)  # (P, S, D)
-    resp_pos = jnp.asarray(batch.start)[:, None] + jnp.tile(jnp.arange(t, dtype=jnp.int32), g)[None]  # (P, G·T)
-    pos = jnp.concatenate([jnp.asarray(batch.positions), jnp.broadcast_to(resp_pos[None], (3, p, g * t))], axis=2)
+    resp_pos = (
+        jnp.asarray(batch.start)[:, None] + jnp.tile(jnp.arange(t, dtype=jnp.int32), g)[None]
+    )  # (P, G·T)
+    pos = jnp.concatenate(
+        [jnp.asarray(batch.positions), jnp.broadcast_to(resp_pos[None], (3, p, g * t))], axis=2
+    )
     mask = packed_mask(jnp.asarray(batch.prompt_mask), jnp.asarray(batch.mask))
     hidden, _ = model.language_model(x, pos, None, packed=mask)  # (P, S, D)
     d = hidden.shape[-1]
@@ -229,10 +256,17 @@ def _prefix_hidden(model: Any, batch: ScoreInputs) -> jax.Array:
     _, cache = model.hidden_states(ids[:, : length - 1], pos[:, :, : length - 1], kv_mask, emb, cache, 0)
     cache = jax.tree.map(lambda a: jnp.repeat(jax.lax.stop_gradient(a), g, axis=0), cache)  # (P·G, KV, S, hd)
     last = jnp.repeat(ids[:, length - 1 :], g, axis=0)  # (P·G, 1): the last prompt token, a text token
-    ids2 = jnp.concatenate([last, rearrange(jnp.asarray(batch.tokens), "p g t -> (p g) t")], axis=1)  # (P·G, 1 + T)
+    ids2 = jnp.concatenate(
+        [last, rearrange(jnp.asarray(batch.tokens), "p g t -> (p g) t")], axis=1
+    )  # (P·G, 1 + T)
     start = jnp.repeat(jnp.asarray(batch.start), g)[:, None]  # (P·G, 1)
-    pos2 = jnp.concatenate([jnp.repeat(pos[:, :, length - 1 :], g, axis=1),
-                            jnp.broadcast_to((start + jnp.arange(t))[None], (3, p * g, t))], axis=2)
+    pos2 = jnp.concatenate(
+        [
+            jnp.repeat(pos[:, :, length - 1 :], g, axis=1),
+            jnp.broadcast_to((start + jnp.arange(t))[None], (3, p * g, t)),
+        ],
+        axis=2,
+    )
     mask2 = jnp.concatenate([jnp.repeat(pmask, g, axis=0), rmask.astype(pmask.dtype)], axis=1)  # (P·G, L + T)
     h, _ = model.hidden_states(ids2, pos2, mask2, None, cache, length - 1)
     return h[:, :t]

@@ -59,8 +59,10 @@ class PackedMask(NamedTuple):
 def init_cache(cfg: TextConfig, batch: int, max_len: int, dtype: jnp.dtype = jnp.float32) -> KVCache:
     """A zeroed cache for ``batch`` rows of ``max_len`` slots."""
     shape = (batch, cfg.num_kv_heads, max_len, cfg.head_dim)
-    return KVCache(tuple(jnp.zeros(shape, dtype) for _ in range(cfg.num_layers)),
-                   tuple(jnp.zeros(shape, dtype) for _ in range(cfg.num_layers)))
+    return KVCache(
+        tuple(jnp.zeros(shape, dtype) for _ in range(cfg.num_layers)),
+        tuple(jnp.zeros(shape, dtype) for _ in range(cfg.num_layers)),
+    )
 
 
 def mrope_cos_sin(cfg: TextConfig, positions: jax.Array, dtype: jnp.dtype) -> tuple[jax.Array, jax.Array]:
@@ -72,7 +74,7 @@ def mrope_cos_sin(cfg: TextConfig, positions: jax.Array, dtype: jnp.dtype) -> tu
     inv_freq = 1.0 / (cfg.rope_theta ** (jnp.arange(0, hd, 2, dtype=jnp.float32) / hd))  # (hd/2,)
     freqs = positions.astype(jnp.float32)[..., None] * inv_freq  # (3, B, L, hd/2)
     bounds = [0, *itertools.accumulate(cfg.mrope_section)]
-    f = jnp.concatenate([freqs[c, ..., bounds[c]:bounds[c + 1]] for c in range(3)], -1)  # (B, L, hd/2)
+    f = jnp.concatenate([freqs[c, ..., bounds[c] : bounds[c + 1]] for c in range(3)], -1)  # (B, L, hd/2)
     emb = jnp.concatenate([f, f], -1)
     return jnp.cos(emb).astype(dtype), jnp.sin(emb).astype(dtype)
 
@@ -116,7 +118,9 @@ class Attention(nnx.Module):
         b = jnp.concatenate([bq, bk, bv, _rotate_columns(bq, h), _rotate_columns(bk, kvh)], -1)
         return w, b
 
-    def qkv(self, x: jax.Array, cos: jax.Array, sin: jax.Array, fused: tuple[jax.Array, jax.Array] | None = None):
+    def qkv(
+        self, x: jax.Array, cos: jax.Array, sin: jax.Array, fused: tuple[jax.Array, jax.Array] | None = None
+    ):
         """q (..., H, hd), k and v (..., KV, hd) of x (..., D), RoPE applied to q and k.
 
         cos, sin broadcast against (..., heads, hd) (a head axis of size 1). ``fused`` = fused_qkv(): one
@@ -130,7 +134,11 @@ class Attention(nnx.Module):
             return q * cos + rotate_half(q) * sin, k * cos + rotate_half(k) * sin, v
         w, b = fused
         proj = rearrange(x @ w + b, "... (h d) -> ... h d", h=2 * h + 3 * kvh)  # (..., 2H + 3KV, hd)
-        qk, v, qk_rot = proj[..., : h + kvh, :], proj[..., h + kvh : h + 2 * kvh, :], proj[..., h + 2 * kvh :, :]
+        qk, v, qk_rot = (
+            proj[..., : h + kvh, :],
+            proj[..., h + kvh : h + 2 * kvh, :],
+            proj[..., h + 2 * kvh :, :],
+        )
         qk = qk * cos + qk_rot * sin  # RoPE on q and k at once
         return qk[..., :h, :], qk[..., h:, :], v
 
@@ -144,16 +152,27 @@ class Attention(nnx.Module):
             # layout, GQA grouped inside (head j → kv head j // G, as here). Measured on XLA:CPU (one
             # stand-in layer, 576 tokens): its backward pass is ≈1.5× faster than the einsums below,
             # which keep the cache's (B, KV, S, hd) layout for decoding.
-            out = jax.nn.dot_product_attention(q, k, v, mask=mask.reshape(mask.shape[0], 1, *mask.shape[-2:]),
-                                               scale=hd**-0.5, implementation="xla")
+            out = jax.nn.dot_product_attention(
+                q,
+                k,
+                v,
+                mask=mask.reshape(mask.shape[0], 1, *mask.shape[-2:]),
+                scale=hd**-0.5,
+                implementation="xla",
+            )
             return self.o_proj(rearrange(out, "b l h d -> b l (h d)")), None
         start = (0, 0, cache_index, 0)
         k, v = (rearrange(a, "b l k d -> b k l d") for a in (k, v))  # (B, KV, L, hd): the cache layout
         ck = jax.lax.dynamic_update_slice(cache.k[layer], k.astype(cache.k[layer].dtype), start)
         cv = jax.lax.dynamic_update_slice(cache.v[layer], v.astype(cache.v[layer].dtype), start)
-        cache = KVCache((*cache.k[:layer], ck, *cache.k[layer + 1:]), (*cache.v[:layer], cv, *cache.v[layer + 1:]))
+        cache = KVCache(
+            (*cache.k[:layer], ck, *cache.k[layer + 1 :]), (*cache.v[:layer], cv, *cache.v[layer + 1 :])
+        )
         q = rearrange(q, "b l (k g) d -> b k g l d", k=self.kv_heads)
-        scores = jnp.einsum("bkgld,bksd->bkgls", q, ck.astype(x.dtype), preferred_element_type=jnp.float32) * hd**-0.5
+        scores = (
+            jnp.einsum("bkgld,bksd->bkgls", q, ck.astype(x.dtype), preferred_element_type=jnp.float32)
+            * hd**-0.5
+        )
         p = masked_softmax(scores, mask).astype(x.dtype)  # mask (B, 1, 1, L, S)
         out = jnp.einsum("bkgls,bksd->blkgd", p, cv.astype(x.dtype))  # head j = kv*G + g
         return self.o_proj(rearrange(out, "b l k g d -> b l (k g d)")), cache
@@ -179,15 +198,24 @@ class Attention(nnx.Module):
         q, k, v = self.qkv(x, cos, sin, fused)  # (N, H, hd), (N, KV, hd)
         # Per KV head, the G rollouts' queries / keys sit together.
         q = rearrange(q, "(b g) (k q) d -> b k (g q) d", b=b, k=kvh)
-        ck = jax.lax.dynamic_update_slice(ck, rearrange(k, "(b g) k d -> b k g d", b=b).astype(ck.dtype), (0, 0, slot, 0))
-        cv = jax.lax.dynamic_update_slice(cv, rearrange(v, "(b g) k d -> b k g d", b=b).astype(cv.dtype), (0, 0, slot, 0))
+        ck = jax.lax.dynamic_update_slice(
+            ck, rearrange(k, "(b g) k d -> b k g d", b=b).astype(ck.dtype), (0, 0, slot, 0)
+        )
+        cv = jax.lax.dynamic_update_slice(
+            cv, rearrange(v, "(b g) k d -> b k g d", b=b).astype(cv.dtype), (0, 0, slot, 0)
+        )
         # All G rollouts of a prompt in ONE (G·Q, hd) x (hd, S) matmul per KV head; the mask keeps each
         # rollout on the shared prompt slots plus its own earlier tokens.
-        sc = jnp.einsum("bkqd,bksd->bkqs", q, ck.astype(q.dtype), preferred_element_type=jnp.float32) * hd**-0.5
+        sc = (
+            jnp.einsum("bkqd,bksd->bkqs", q, ck.astype(q.dtype), preferred_element_type=jnp.float32)
+            * hd**-0.5
+        )
         sc = jnp.where(allowed, sc.reshape(b, kvh, g, qn, n_slots), -jnp.inf)  # (B, KV, G, Q, S)
         e = jnp.exp(sc - sc.max(-1, keepdims=True))
         # Normalise after the value product: (G·Q, hd) divisions instead of (G·Q, S).
-        o = jnp.einsum("bkqs,bksd->bkqd", e.reshape(b, kvh, g * qn, n_slots).astype(x.dtype), cv.astype(x.dtype))
+        o = jnp.einsum(
+            "bkqs,bksd->bkqd", e.reshape(b, kvh, g * qn, n_slots).astype(x.dtype), cv.astype(x.dtype)
+        )
         o = o.reshape(b, kvh, g, qn, hd) / e.sum(-1, keepdims=True).astype(x.dtype)
         return self.o_proj(rearrange(o, "b k g q d -> (b g) (k q d)")), (ck, cv)
 
@@ -201,8 +229,9 @@ class Attention(nnx.Module):
         p, length = mask.prompt.shape[0], mask.prompt.shape[-1]
         g = mask.group
         scale = self.head_dim**-0.5
-        h = jax.nn.dot_product_attention(q[:, :length], k[:, :length], v[:, :length], mask=mask.prompt, scale=scale,
-                                         implementation="xla")  # (P, L, H, hd)
+        h = jax.nn.dot_product_attention(
+            q[:, :length], k[:, :length], v[:, :length], mask=mask.prompt, scale=scale, implementation="xla"
+        )  # (P, L, H, hd)
 
         def per_rollout(a):  # (P, G·T, heads, hd) -> (P·G, T, heads, hd)
             return rearrange(a[:, length:], "p (g t) h d -> (p g) t h d", g=g)
@@ -210,8 +239,14 @@ class Attention(nnx.Module):
         def with_prompt(a):  # prompt keys/values repeated for each rollout, then the rollout's own
             return jnp.concatenate([jnp.repeat(a[:, :length], g, axis=0), per_rollout(a)], axis=1)
 
-        r = jax.nn.dot_product_attention(per_rollout(q), with_prompt(k), with_prompt(v), mask=mask.response,
-                                         scale=scale, implementation="xla")  # (P·G, T, H, hd)
+        r = jax.nn.dot_product_attention(
+            per_rollout(q),
+            with_prompt(k),
+            with_prompt(v),
+            mask=mask.response,
+            scale=scale,
+            implementation="xla",
+        )  # (P·G, T, H, hd)
         out = jnp.concatenate([h, rearrange(r, "(p g) t h d -> p (g t) h d", p=p)], axis=1)
         return rearrange(out, "p s h d -> p s (h d)")
 
@@ -253,8 +288,9 @@ class DecoderLayer(nnx.Module):
 
     def decode_group(self, x, cos, sin, kv, allowed, slot, fused: FusedProjections | None = None):
         """The same layer for one group-cache decode step (Attention.decode_group): x (N, D)."""
-        a, kv = self.self_attn.decode_group(self.input_layernorm(x), cos, sin, kv, allowed, slot,
-                                            None if fused is None else fused.qkv)
+        a, kv = self.self_attn.decode_group(
+            self.input_layernorm(x), cos, sin, kv, allowed, slot, None if fused is None else fused.qkv
+        )
         x = x + a
         return x + self.mlp(self.post_attention_layernorm(x), None if fused is None else fused.gate_up), kv
 
@@ -289,8 +325,16 @@ class TextModel(nnx.Module):
         self.layers = nnx.List([DecoderLayer(cfg, dtype=dtype, rngs=rngs) for _ in range(cfg.num_layers)])
         self.norm = RMSNorm(cfg.hidden_size, eps=cfg.rms_norm_eps, dtype=dtype)
 
-    def __call__(self, x, positions, attention_mask, cache=None, cache_index=0, return_layers=False,
-                 packed: PackedMask | None = None):
+    def __call__(
+        self,
+        x,
+        positions,
+        attention_mask,
+        cache=None,
+        cache_index=0,
+        return_layers=False,
+        packed: PackedMask | None = None,
+    ):
         """Decoder over input embeddings.
 
         Args:
@@ -329,10 +373,13 @@ class TextModel(nnx.Module):
     def fused_projections(self) -> tuple[FusedProjections, ...]:
         """Per layer, the decode-time fused q/k/v(+rotated) and gate/up weights (copies of the weights;
         the sampler builds them once per decode call, outside its loop, for models where they are small)."""
-        return tuple(FusedProjections(layer.self_attn.fused_qkv(), layer.mlp.fused_gate_up()) for layer in self.layers)
+        return tuple(
+            FusedProjections(layer.self_attn.fused_qkv(), layer.mlp.fused_gate_up()) for layer in self.layers
+        )
 
-    def decode_group(self, x, cos, sin, cache: KVCache, allowed, slot,
-                     fused: tuple[FusedProjections, ...] | None = None) -> tuple[jax.Array, KVCache]:
+    def decode_group(
+        self, x, cos, sin, cache: KVCache, allowed, slot, fused: tuple[FusedProjections, ...] | None = None
+    ) -> tuple[jax.Array, KVCache]:
         """One group-cache decode step through every layer and the final norm (DecoderLayer.decode_group).
 
         Args:
@@ -348,8 +395,9 @@ class TextModel(nnx.Module):
         """
         ks, vs = [], []
         for i, layer in enumerate(self.layers):
-            x, (k, v) = layer.decode_group(x, cos, sin, (cache.k[i], cache.v[i]), allowed, slot,
-                                           None if fused is None else fused[i])
+            x, (k, v) = layer.decode_group(
+                x, cos, sin, (cache.k[i], cache.v[i]), allowed, slot, None if fused is None else fused[i]
+            )
             ks.append(k)
             vs.append(v)
         return self.norm(x), KVCache(tuple(ks), tuple(vs))

@@ -34,7 +34,9 @@ class VisionAttention(nnx.Module):
 
     def __call__(self, x: jax.Array, cos: jax.Array, sin: jax.Array, seg: SegmentLayout) -> jax.Array:
         d = x.shape[-1]
-        q, k, v = rearrange(self.qkv(x), "n (three h d) -> three n h d", three=3, h=self.heads)  # (N, H, hd) each
+        q, k, v = rearrange(
+            self.qkv(x), "n (three h d) -> three n h d", three=3, h=self.heads
+        )  # (N, H, hd) each
         c, s = cos[:, None, :], sin[:, None, :]  # float32, broadcast over heads
         q = (q.astype(jnp.float32) * c + rotate_half(q.astype(jnp.float32)) * s).astype(x.dtype)
         k = (k.astype(jnp.float32) * c + rotate_half(k.astype(jnp.float32)) * s).astype(x.dtype)
@@ -43,7 +45,9 @@ class VisionAttention(nnx.Module):
         scale = (d // self.heads) ** -0.5
         scores = jnp.einsum("sqhd,skhd->shqk", qb, kb, preferred_element_type=jnp.float32) * scale
         p = masked_softmax(scores, jnp.asarray(seg.valid)[:, None, None, :]).astype(x.dtype)
-        out = rearrange(jnp.einsum("shqk,skhd->sqhd", p, vb), "s q h d -> (s q) (h d)")  # (S·W, D), padding included
+        out = rearrange(
+            jnp.einsum("shqk,skhd->sqhd", p, vb), "s q h d -> (s q) (h d)"
+        )  # (S·W, D), padding included
         return self.proj(out[jnp.asarray(seg.scatter)])  # back to (N, D), padding dropped
 
 
@@ -137,10 +141,14 @@ class VisionTower(nnx.Module):
         w = self.patch_embed.kernel
         x = self.patch_embed(pixel_values.astype(w.dtype))  # (N, D); pixels rounded to the weight dtype
         if self.windowed:  # window order, whole 2×2 merge units at a time
-            x = rearrange(rearrange(x, "(u m) d -> u m d", m=self.unit)[inputs.window_index], "u m d -> (u m) d")
+            x = rearrange(
+                rearrange(x, "(u m) d -> u m d", m=self.unit)[inputs.window_index], "u m d -> (u m) d"
+            )
         half = self.head_dim // 2  # h and w each rotate half the head: hd/4 frequencies each
         inv_freq = 1.0 / (self.rope_theta ** (jnp.arange(0, half, 2, dtype=jnp.float32) / half))
-        freqs = rearrange(jnp.asarray(inputs.rot_pos, jnp.float32)[:, :, None] * inv_freq, "n a f -> n (a f)")  # (N, hd/2)
+        freqs = rearrange(
+            jnp.asarray(inputs.rot_pos, jnp.float32)[:, :, None] * inv_freq, "n a f -> n (a f)"
+        )  # (N, hd/2)
         emb = jnp.concatenate([freqs, freqs], -1)  # (N, hd)
         cos, sin = jnp.cos(emb), jnp.sin(emb)
         for i, blk in enumerate(self.blocks):

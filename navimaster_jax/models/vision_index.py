@@ -49,7 +49,9 @@ def check_grid(grid_thw: np.ndarray, merge: int) -> np.ndarray:
     if g.ndim != 2 or g.shape[1] != 3 or not np.issubdtype(g.dtype, np.integer):
         raise ValueError(f"grid_thw must be an integer array of shape (n_images, 3), got {g.shape} {g.dtype}")
     if (g <= 0).any() or (g[:, 1:] % merge).any():
-        raise ValueError(f"grid_thw rows must be positive with h, w divisible by spatial_merge_size={merge}: {g.tolist()}")
+        raise ValueError(
+            f"grid_thw rows must be positive with h, w divisible by spatial_merge_size={merge}: {g.tolist()}"
+        )
     return g.astype(np.int64)
 
 
@@ -65,7 +67,9 @@ def rotary_positions(grid_thw: np.ndarray, merge: int) -> np.ndarray:
     return np.concatenate(out, 0)
 
 
-def window_index(grid_thw: np.ndarray, merge: int, window_size: int, patch_size: int) -> tuple[np.ndarray, np.ndarray]:
+def window_index(
+    grid_thw: np.ndarray, merge: int, window_size: int, patch_size: int
+) -> tuple[np.ndarray, np.ndarray]:
     """HF ``get_vision_window_index``: merge-block permutation and cumulative window lengths (patch rows).
 
     A whole empty window row/column is padded in when the merged grid is divisible by the window (HF pads

@@ -38,7 +38,9 @@ class SFTExample(NamedTuple):
     key: tuple[str, str, int]
 
 
-def encode_examples(encoder: PromptEncoder, samples: Sequence[Sample], max_target_length: int) -> list[SFTExample]:
+def encode_examples(
+    encoder: PromptEncoder, samples: Sequence[Sample], max_target_length: int
+) -> list[SFTExample]:
     """Prompt + target ids of every sample.
 
     Args:
@@ -56,8 +58,10 @@ def encode_examples(encoder: PromptEncoder, samples: Sequence[Sample], max_targe
         ids = encoder.tokenizer(target_text(s, cmap), add_special_tokens=False)["input_ids"]
         target = np.asarray([*ids, eos], np.int32)
         if len(target) > max_target_length:
-            raise ValueError(f"sample {s.key}: target has {len(target)} tokens > max_target_length "
-                             f"{max_target_length} (raise config.sft.max_target_length)")
+            raise ValueError(
+                f"sample {s.key}: target has {len(target)} tokens > max_target_length "
+                f"{max_target_length} (raise config.sft.max_target_length)"
+            )
         out.append(SFTExample(encoder.encode(messages), target, s.key))
     return out
 
@@ -89,13 +93,18 @@ def batch_schedule(groups: dict[tuple, list[int]], batch_size: int, steps: int, 
     return out
 
 
-def make_batch(encoder: PromptEncoder, config: ModelConfig, examples: Sequence[SFTExample], idx: Sequence[int],
-               max_target_length: int) -> ScoreInputs:
+def make_batch(
+    encoder: PromptEncoder,
+    config: ModelConfig,
+    examples: Sequence[SFTExample],
+    idx: Sequence[int],
+    max_target_length: int,
+) -> ScoreInputs:
     """The scorer batch of examples[idx]: P prompts × 1 target each, targets right-padded to T."""
     chosen = [examples[i] for i in idx]
     tokens = np.full((len(chosen), 1, max_target_length), encoder.pad_token_id, np.int32)  # (P, 1, T)
     mask = np.zeros_like(tokens)
     for row, ex in enumerate(chosen):
-        tokens[row, 0, :len(ex.target)], mask[row, 0, :len(ex.target)] = ex.target, 1
+        tokens[row, 0, : len(ex.target)], mask[row, 0, : len(ex.target)] = ex.target, 1
     prefill = prepare_prompts(encoder.batch([e.prompt for e in chosen]), config)
     return score_inputs(prefill, tokens, mask)

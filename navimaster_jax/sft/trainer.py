@@ -34,13 +34,22 @@ from navimaster_jax.train.state import last_step_finite, make_optimizer
 
 def optim_config(cfg: SFTConfig) -> OptimConfig:
     """The OptimConfig SFT trains with: cosine from the peak to 10 % after cfg.warmup_steps of warm-up."""
-    return OptimConfig(learning_rate=cfg.learning_rate, schedule="cosine", warmup_steps=cfg.warmup_steps,
-                       end_learning_rate=cfg.learning_rate * 0.1, weight_decay=cfg.weight_decay,
-                       max_grad_norm=cfg.max_grad_norm)
+    return OptimConfig(
+        learning_rate=cfg.learning_rate,
+        schedule="cosine",
+        warmup_steps=cfg.warmup_steps,
+        end_learning_rate=cfg.learning_rate * 0.1,
+        weight_decay=cfg.weight_decay,
+        max_grad_norm=cfg.max_grad_norm,
+    )
 
 
-def sft_loss(model: nnx.Module, batch: ScoreInputs, *, prompt_gradient: bool = True,
-             ) -> tuple[jax.Array, dict[str, jax.Array]]:
+def sft_loss(
+    model: nnx.Module,
+    batch: ScoreInputs,
+    *,
+    prompt_gradient: bool = True,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Token-mean cross-entropy over response tokens, and its metrics (loss, mean target log-prob)."""
     logp = response_logprobs(model, batch, prompt_gradient=prompt_gradient)  # (P, T)
     m = jnp.asarray(batch.mask, jnp.float32).reshape(logp.shape)
@@ -103,9 +112,17 @@ class SFTTrainer:
         return nnx.merge(self.graphdef, self.params, self.rest)
 
 
-def train_sft(model: nnx.Module, config: ModelConfig, encoder: PromptEncoder, samples: Sequence[Sample],
-              cfg: SFTConfig, *, out_dir: str | os.PathLike | None = None, source_dir: str | None = None,
-              log: Callable[[str], None] = print) -> tuple[nnx.Module, list[dict[str, Any]]]:
+def train_sft(
+    model: nnx.Module,
+    config: ModelConfig,
+    encoder: PromptEncoder,
+    samples: Sequence[Sample],
+    cfg: SFTConfig,
+    *,
+    out_dir: str | os.PathLike | None = None,
+    source_dir: str | None = None,
+    log: Callable[[str], None] = print,
+) -> tuple[nnx.Module, list[dict[str, Any]]]:
     """Runs SFT and (optionally) exports the result as an HF directory.
 
     Args:
@@ -142,8 +159,10 @@ def train_sft(model: nnx.Module, config: ModelConfig, encoder: PromptEncoder, sa
                 metrics_file.write(json.dumps(m) + "\n")
                 metrics_file.flush()
             if step % cfg.log_every == 0 or step == cfg.steps - 1:
-                log(f"sft step {step:4d}/{cfg.steps}  loss {m['loss']:.4f}  grad_norm {m['grad_norm']:.3f}  "
-                    f"{m['seconds']:.0f}s")
+                log(
+                    f"sft step {step:4d}/{cfg.steps}  loss {m['loss']:.4f}  grad_norm {m['grad_norm']:.3f}  "
+                    f"{m['seconds']:.0f}s"
+                )
     finally:
         if metrics_file is not None:
             metrics_file.close()

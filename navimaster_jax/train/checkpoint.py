@@ -57,9 +57,12 @@ class Checkpointer:
         """
         if self._manager is None:
             ocp = _ocp()
-            options = ocp.CheckpointManagerOptions(max_to_keep=self.keep, create=True,
-                                                   enable_async_checkpointing=False)
-            self._manager = ocp.CheckpointManager(self.directory, options=options, item_names=("state", "meta"))
+            options = ocp.CheckpointManagerOptions(
+                max_to_keep=self.keep, create=True, enable_async_checkpointing=False
+            )
+            self._manager = ocp.CheckpointManager(
+                self.directory, options=options, item_names=("state", "meta")
+            )
         return self._manager
 
     def latest_step(self) -> int | None:
@@ -152,7 +155,9 @@ def export_checkpoint(run_dir: str | os.PathLike, out_dir: str | os.PathLike, st
     with open(cfg_path) as f:
         model_path = json.load(f).get("model_path")
     if not model_path or not os.path.isdir(model_path):
-        raise FileNotFoundError(f"{cfg_path}: model_path {model_path!r} (the run's base model) is not a directory")
+        raise FileNotFoundError(
+            f"{cfg_path}: model_path {model_path!r} (the run's base model) is not a directory"
+        )
     ocp = _ocp()
     manager = ocp.CheckpointManager(os.path.join(run_dir, "checkpoints"), item_names=("state", "meta"))
     step = manager.latest_step() if step is None else int(step)

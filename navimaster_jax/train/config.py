@@ -44,7 +44,9 @@ def _at_least(name: str, value: Any, lo: float) -> None:
         raise ValueError(f"{name} must be ≥ {lo}, got {value!r}")
 
 
-def _finite(name: str, value: float, lo: float | None = None, *, strict: bool = False, hi: float | None = None):
+def _finite(
+    name: str, value: float, lo: float | None = None, *, strict: bool = False, hi: float | None = None
+):
     if not schema.is_finite_number(value):
         raise ValueError(f"{name} must be a finite number, got {value!r}")
     if lo is not None and (value <= lo if strict else value < lo):
@@ -97,11 +99,15 @@ class DataConfig:
         _choice("stages", self.stages, STAGES)
         _at_least("max_prompt_length", self.max_prompt_length, 1)
         if not self.prompt_buckets or min(self.prompt_buckets) <= 0:
-            raise ValueError(f"prompt_buckets must be a non-empty list of positive token counts, got {self.prompt_buckets!r}")
+            raise ValueError(
+                f"prompt_buckets must be a non-empty list of positive token counts, got {self.prompt_buckets!r}"
+            )
         object.__setattr__(self, "prompt_buckets", tuple(sorted(self.prompt_buckets)))
         if max(self.prompt_buckets) < self.max_prompt_length:
-            raise ValueError(f"prompt_buckets must have a largest bucket ≥ max_prompt_length={self.max_prompt_length}, "
-                             f"got {self.prompt_buckets!r}")
+            raise ValueError(
+                f"prompt_buckets must have a largest bucket ≥ max_prompt_length={self.max_prompt_length}, "
+                f"got {self.prompt_buckets!r}"
+            )
 
     @property
     def dirs(self) -> tuple[str, ...]:
@@ -149,9 +155,12 @@ class RolloutConfig:
         _finite("top_p", self.top_p, 0.0, strict=True, hi=1.0)
         _at_least("max_new_tokens", self.max_new_tokens, 1)
         if self.micro_batch_prompts is not None and (
-                self.micro_batch_prompts < 1 or self.prompts_per_rollout % self.micro_batch_prompts):
-            raise ValueError(f"micro_batch_prompts must be None or a divisor of prompts_per_rollout="
-                             f"{self.prompts_per_rollout}, got {self.micro_batch_prompts!r}")
+            self.micro_batch_prompts < 1 or self.prompts_per_rollout % self.micro_batch_prompts
+        ):
+            raise ValueError(
+                f"micro_batch_prompts must be None or a divisor of prompts_per_rollout="
+                f"{self.prompts_per_rollout}, got {self.micro_batch_prompts!r}"
+            )
         _choice("old_logprobs", self.old_logprobs, OLD_LOGPROBS)
         if self.sampler_dtype is not None:
             _choice("sampler_dtype", self.sampler_dtype, DTYPES)
@@ -332,19 +341,27 @@ class TrainConfig:
             _at_least("config.total_steps", self.total_steps, 1)
         r, t = self.rollout, self.train
         if r.prompts_per_rollout % t.prompts_per_update:
-            raise ValueError(f"config.rollout.prompts_per_rollout must be a multiple of train.prompts_per_update="
-                             f"{t.prompts_per_update}, got {r.prompts_per_rollout}")
+            raise ValueError(
+                f"config.rollout.prompts_per_rollout must be a multiple of train.prompts_per_update="
+                f"{t.prompts_per_update}, got {r.prompts_per_rollout}"
+            )
         seqs = t.prompts_per_update * r.group_size
         if seqs % t.micro_batch_size:
-            raise ValueError(f"config.train.micro_batch_size must be a divisor of train.prompts_per_update × "
-                             f"rollout.group_size = {seqs}, got {t.micro_batch_size}")
+            raise ValueError(
+                f"config.train.micro_batch_size must be a divisor of train.prompts_per_update × "
+                f"rollout.group_size = {seqs}, got {t.micro_batch_size}"
+            )
         if t.micro_batch_size % r.group_size:
             # Micro-batches hold whole prompts, so a prompt's images are encoded with its own responses.
-            raise ValueError(f"config.train.micro_batch_size must be a multiple of rollout.group_size="
-                             f"{r.group_size}, got {t.micro_batch_size}")
+            raise ValueError(
+                f"config.train.micro_batch_size must be a multiple of rollout.group_size="
+                f"{r.group_size}, got {t.micro_batch_size}"
+            )
         if self.mesh.data is not None and (t.micro_batch_size // r.group_size) % self.mesh.data:
-            raise ValueError(f"config.train.micro_batch_size must be G × a multiple of mesh.data={self.mesh.data} "
-                             f"(whole prompts per device), got {t.micro_batch_size}")
+            raise ValueError(
+                f"config.train.micro_batch_size must be G × a multiple of mesh.data={self.mesh.data} "
+                f"(whole prompts per device), got {t.micro_batch_size}"
+            )
 
     @property
     def updates_per_rollout(self) -> int:

@@ -73,14 +73,18 @@ class _Run:
             raise FileNotFoundError(f"config.model_path: model directory not found: {cfg.model_path!r}")
         encoder = load_encoder(cfg.model_path, buckets=cfg.data.prompt_buckets)
         d = cfg.data
-        pools, self.data_counts = load_pools(d.dirs, encoder, max_prompt_length=d.max_prompt_length,
-                                             instruction_mode=d.instruction_mode)
-        self.mixer = make_mixer(pools, d.ratio, total=d.total_samples, stages=d.stages, epochs=d.num_epochs,
-                                seed=cfg.seed)
+        pools, self.data_counts = load_pools(
+            d.dirs, encoder, max_prompt_length=d.max_prompt_length, instruction_mode=d.instruction_mode
+        )
+        self.mixer = make_mixer(
+            pools, d.ratio, total=d.total_samples, stages=d.stages, epochs=d.num_epochs, seed=cfg.seed
+        )
         per_rollout = cfg.rollout.prompts_per_rollout
         if len(self.mixer) < per_rollout:
-            raise DataError(f"config.rollout.prompts_per_rollout={per_rollout} > the {len(self.mixer)} samples "
-                            f"of the data schedule (config.data)")
+            raise DataError(
+                f"config.rollout.prompts_per_rollout={per_rollout} > the {len(self.mixer)} samples "
+                f"of the data schedule (config.data)"
+            )
         self.total_steps = cfg.total_steps or (len(self.mixer) // per_rollout) * cfg.updates_per_rollout
 
         model, self.model_config = load_pretrained(cfg.model_path, jnp.dtype(cfg.param_dtype))
@@ -92,9 +96,11 @@ class _Run:
         shards = shd.num_batch_shards(self.mesh)
         self.prompts_per_micro = cfg.train.micro_batch_size // cfg.rollout.group_size
         if self.prompts_per_micro % shards:
-            raise ValueError(f"config.train.micro_batch_size={cfg.train.micro_batch_size} holds "
-                             f"{self.prompts_per_micro} prompts, not a multiple of the {shards} batch shards "
-                             f"(config.mesh data × fsdp)")
+            raise ValueError(
+                f"config.train.micro_batch_size={cfg.train.micro_batch_size} holds "
+                f"{self.prompts_per_micro} prompts, not a multiple of the {shards} batch shards "
+                f"(config.mesh data × fsdp)"
+            )
         self.mask = trainable_mask(params, cfg.optim.trainable)
         self.tx, self.schedule = make_optimizer(cfg.optim, self.mask, self.total_steps)
         state = create_state(params, self.tx, cfg.seed)
@@ -102,28 +108,51 @@ class _Run:
         self.state: TrainState = shd.put_tree(state, self.state_sharding)
         # π_ref = the initial policy, frozen, in the compute dtype; not even built when β = 0.
         # A real copy: the state's buffers are donated to the update, the reference must outlive them.
-        self.ref_params = (shd.put_tree(jax.tree.map(lambda p: jnp.array(p, dtype=compute, copy=True), params),
-                                        self.state_sharding.params) if cfg.needs_reference else None)
+        self.ref_params = (
+            shd.put_tree(
+                jax.tree.map(lambda p: jnp.array(p, dtype=compute, copy=True), params),
+                self.state_sharding.params,
+            )
+            if cfg.needs_reference
+            else None
+        )
         del params, state
-        self.updater = Updater(self.graphdef, self.tx, cfg.objective, self.mask, compute_dtype=compute,
-                               state_sharding=self.state_sharding)
+        self.updater = Updater(
+            self.graphdef,
+            self.tx,
+            cfg.objective,
+            self.mask,
+            compute_dtype=compute,
+            state_sharding=self.state_sharding,
+        )
         # RolloutBatch are data-parallel like the update: each device decodes its share of the prompts.
         mesh = self.mesh
-        policy = Policy(self.graphdef, None, self.model_config, encoder,
-                        batch_placement=lambda x, axis: shd.place_batch(mesh, x, axis), num_shards=shards)
+        policy = Policy(
+            self.graphdef,
+            None,
+            self.model_config,
+            encoder,
+            batch_placement=lambda x, axis: shd.place_batch(mesh, x, axis),
+            num_shards=shards,
+        )
         self.engine = RolloutEngine(policy, cfg)
         self.sampler_dtype = jnp.dtype(cfg.sampler_dtype)
         self.ckpt = Checkpointer(workdir, cfg.checkpoint.keep)
-        self.meta: dict[str, Any] = {"rollout_step": 0, "nonfinite_total": 0, "nonfinite_consecutive": 0,
-                                     "metrics_lines": 0}
+        self.meta: dict[str, Any] = {
+            "rollout_step": 0,
+            "nonfinite_total": 0,
+            "nonfinite_consecutive": 0,
+            "metrics_lines": 0,
+        }
         self.resumed_from = self.ckpt.latest_step()
         if self.resumed_from is not None:
             self.state, meta = self.ckpt.restore(self.state)
             self.meta.update(meta)
             self.mixer.load_state_dict(meta["mixer"])
             logging.info("resumed from %s at step %d", self.ckpt.directory, self.resumed_from)
-        self.logger = MetricsLogger(workdir, keep_lines=self.meta["metrics_lines"] if self.resumed_from is not None
-                                    else None)
+        self.logger = MetricsLogger(
+            workdir, keep_lines=self.meta["metrics_lines"] if self.resumed_from is not None else None
+        )
 
     # --- one rollout step ----------------------------------------------------------------------------
     def next_samples(self) -> list:
@@ -164,7 +193,9 @@ class _Run:
         live = np.asarray(ro.reward_inputs.valid, bool)
         if not (np.isfinite(ro.rewards[live]).all() and np.isfinite(ro.advantages[live]).all()):
             step = int(self.state.step)
-            logging.warning("step %d (rollout %d): non-finite rewards or advantages; updates skipped", step, r)
+            logging.warning(
+                "step %d (rollout %d): non-finite rewards or advantages; updates skipped", step, r
+            )
             self._count_nonfinite(step, skipped=cfg.updates_per_rollout)
             metrics["nonfinite/skipped"] = float(cfg.updates_per_rollout)
             # The skipped updates still count as steps, so schedule, checkpoints and the loop advance.
@@ -172,7 +203,11 @@ class _Run:
             return self._finish_rollout(metrics, ro)
 
         t0 = time.perf_counter()
-        old = ro.generations.logprobs if not cfg.recompute_old_logprobs else self.score_all(self.state.params, ro)
+        old = (
+            ro.generations.logprobs
+            if not cfg.recompute_old_logprobs
+            else self.score_all(self.state.params, ro)
+        )
         ref = self.score_all(self.ref_params, ro) if self.ref_params is not None else None
         metrics["time/logprobs_s"] = time.perf_counter() - t0
 
@@ -181,18 +216,28 @@ class _Run:
         update_metrics: list[dict[str, float]] = []
         for u in range(cfg.updates_per_rollout):
             prompts = np.arange(u * per_update, (u + 1) * per_update)
-            batches = [self.put(make_update_batch(ro, idx, old, ref, self.model_config))
-                       for idx in self.micro_indices(prompts)]
+            batches = [
+                self.put(make_update_batch(ro, idx, old, ref, self.model_config))
+                for idx in self.micro_indices(prompts)
+            ]
             mask = ro.generations.mask[prompts]  # (P, G, T)
-            norms = (max(float(mask.sum()), 1.0), max(float((mask.sum(-1) > 0).sum()), 1.0), float(mask.shape[-1]))
+            norms = (
+                max(float(mask.sum()), 1.0),
+                max(float((mask.sum(-1) > 0).sum()), 1.0),
+                float(mask.shape[-1]),
+            )
             step = int(self.state.step)
             lr = float(self.schedule(step))
             self.state, m = self.updater.step(self.state, batches, norms)
             m = {k: float(v) for k, v in jax.device_get(m).items()}
             m["learning_rate"] = lr
             if not m.pop("finite"):
-                logging.warning("step %d: non-finite loss or gradient (loss=%s, grad_norm=%s); step skipped",
-                                step, m["loss"], m["grad_norm"])
+                logging.warning(
+                    "step %d: non-finite loss or gradient (loss=%s, grad_norm=%s); step skipped",
+                    step,
+                    m["loss"],
+                    m["grad_norm"],
+                )
                 self._count_nonfinite(step, skipped=1)
             else:
                 self.meta["nonfinite_consecutive"] = 0
@@ -200,12 +245,19 @@ class _Run:
         metrics["time/update_s"] = time.perf_counter() - t0
         for k in update_metrics[0]:
             vals = [m[k] for m in update_metrics]
-            key = {"kl_ref": "kl/ref", "approx_kl": "kl/old_vs_new", "clip_fraction": "loss/clip_fraction",
-                   "ratio_mean": "loss/ratio_mean", "grad_norm": "optim/grad_norm",
-                   "learning_rate": "optim/learning_rate"}.get(k, f"loss/{k}" if "loss" in k else k)
+            key = {
+                "kl_ref": "kl/ref",
+                "approx_kl": "kl/old_vs_new",
+                "clip_fraction": "loss/clip_fraction",
+                "ratio_mean": "loss/ratio_mean",
+                "grad_norm": "optim/grad_norm",
+                "learning_rate": "optim/learning_rate",
+            }.get(k, f"loss/{k}" if "loss" in k else k)
             metrics[key] = float(np.mean(vals))
         n_tok = float(ro.generations.mask.sum())
-        metrics["perf/train_tokens_per_s"] = n_tok * cfg.updates_per_rollout / max(metrics["time/update_s"], 1e-9)
+        metrics["perf/train_tokens_per_s"] = (
+            n_tok * cfg.updates_per_rollout / max(metrics["time/update_s"], 1e-9)
+        )
         return self._finish_rollout(metrics, ro)
 
     def _count_nonfinite(self, step: int, skipped: int) -> None:
@@ -232,11 +284,15 @@ class _Run:
             return
         for b in range(min(lc.num_text_samples, len(ro.samples))):
             s = ro.samples[b]
-            lines = [f"**{s.source}/{s.episode_id} step {s.step_index}** ({s.task}) — {s.instruction}",
-                     f"ground truth: `{s.action.to_json()}`"]
+            lines = [
+                f"**{s.source}/{s.episode_id} step {s.step_index}** ({s.task}) — {s.instruction}",
+                f"ground truth: `{s.action.to_json()}`",
+            ]
             for g, text in enumerate(ro.generations.texts[b]):
-                lines.append(f"- R={ro.rewards[b, g]:.3f} A={ro.advantages[b, g]:+.3f} "
-                             f"[{ro.parsed[b][g].status.name}] `{text!r}`")
+                lines.append(
+                    f"- R={ro.rewards[b, g]:.3f} A={ro.advantages[b, g]:+.3f} "
+                    f"[{ro.parsed[b][g].status.name}] `{text!r}`"
+                )
             self.logger.text(int(self.state.step), f"samples/{b}", "\n".join(lines))
 
     # --- checkpoints and export ------------------------------------------------------------------------
@@ -254,6 +310,7 @@ class _Run:
 def put_batch(tree: Any, mesh: Any) -> Any:
     """An UpdateBatch / ScoreInputs on the mesh: prompt-major arrays split, images replicated (sharding.put_global:
     on several hosts each process transfers only its own devices' shards)."""
+
     def split(x, axis=0):
         return None if x is None else shd.place_batch(mesh, x, axis)
 
@@ -261,9 +318,16 @@ def put_batch(tree: Any, mesh: Any) -> Any:
         return None if x is None else shd.put_global(x, shd.replicated(mesh))
 
     def score(s: ScoreInputs) -> ScoreInputs:
-        return ScoreInputs(split(s.prompt_ids), split(s.prompt_mask), split(s.positions, 1), split(s.start),
-                           rep(s.pixel_values), None if s.vision is None else jax.tree.map(rep, s.vision),
-                           split(s.tokens), split(s.mask))
+        return ScoreInputs(
+            split(s.prompt_ids),
+            split(s.prompt_mask),
+            split(s.positions, 1),
+            split(s.start),
+            rep(s.pixel_values),
+            None if s.vision is None else jax.tree.map(rep, s.vision),
+            split(s.tokens),
+            split(s.mask),
+        )
 
     if isinstance(tree, ScoreInputs):
         return score(tree)
@@ -276,8 +340,9 @@ def micro_score_inputs(ro: RolloutBatch, idx: np.ndarray, model_config: Any) -> 
     return score_inputs(gen.inputs, gen.tokens, gen.mask, index=idx, config=model_config)
 
 
-def make_update_batch(ro: RolloutBatch, idx: np.ndarray, old: np.ndarray, ref: np.ndarray | None,
-                      model_config: Any) -> UpdateBatch:
+def make_update_batch(
+    ro: RolloutBatch, idx: np.ndarray, old: np.ndarray, ref: np.ndarray | None, model_config: Any
+) -> UpdateBatch:
     """The UpdateBatch of prompts `idx` of a rollout batch."""
     g, t = ro.generations.tokens.shape[1:]
     n = len(idx) * g
@@ -289,7 +354,9 @@ def make_update_batch(ro: RolloutBatch, idx: np.ndarray, old: np.ndarray, ref: n
     )
 
 
-def train_and_evaluate(config: ml_collections.ConfigDict | TrainConfig, workdir: str | os.PathLike) -> dict[str, Any]:
+def train_and_evaluate(
+    config: ml_collections.ConfigDict | TrainConfig, workdir: str | os.PathLike
+) -> dict[str, Any]:
     """Runs (or resumes) GRPO training in `workdir` and returns the final metrics.
 
     Args:
@@ -326,8 +393,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict | TrainConfig, workdir:
             last = {"step": step, **metrics}
             if bar is not None:
                 bar.update(step - before)
-                bar.set_postfix(reward=f"{metrics.get('reward/total', float('nan')):.3f}",
-                                kl=f"{metrics.get('kl/ref', 0.0):.4f}")
+                bar.set_postfix(
+                    reward=f"{metrics.get('reward/total', float('nan')):.3f}",
+                    kl=f"{metrics.get('kl/ref', 0.0):.4f}",
+                )
             if every is not None and step // every > before // every and step < run.total_steps:
                 run.save()
         if run.ckpt.latest_step() != int(run.state.step):
@@ -336,8 +405,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict | TrainConfig, workdir:
         if cfg.checkpoint.export_hf and jax.process_index() == 0:
             last["export_dir"] = run.export()
         # Traces per jitted function (one per shape bucket is the budget; more means a retrace).
-        last["trace_counts"] = {**{f"update/{k}": v for k, v in run.updater.trace_counts.items()},
-                                **{f"sampler/{k}": v for k, v in run.engine.policy.sampler.trace_counts.items()}}
+        last["trace_counts"] = {
+            **{f"update/{k}": v for k, v in run.updater.trace_counts.items()},
+            **{f"sampler/{k}": v for k, v in run.engine.policy.sampler.trace_counts.items()},
+        }
     finally:
         if bar is not None:
             bar.close()

@@ -79,21 +79,33 @@ class RolloutEngine:
         t0 = time.perf_counter()
         built = [prompts.policy_prompt(s, encoder.image_processor) for s in samples]
         encoded = [encoder.encode(messages) for messages, _ in built]
-        gen = self.policy.generate(prompts=encoded, state=params, group_size=rc.group_size,
-                                   max_new_tokens=rc.max_new_tokens, temperature=rc.temperature, top_p=rc.top_p,
-                                   seed=seed, chunk_prompts=rc.micro_batch_prompts)
+        gen = self.policy.generate(
+            prompts=encoded,
+            state=params,
+            group_size=rc.group_size,
+            max_new_tokens=rc.max_new_tokens,
+            temperature=rc.temperature,
+            top_p=rc.top_p,
+            seed=seed,
+            chunk_prompts=rc.micro_batch_prompts,
+        )
         t1 = time.perf_counter()
-        parsed = [[in_original_frame(self.parse(t), cmap.scale_xy) for t in group]
-                  for group, (_, cmap) in zip(gen.texts, built)]
-        inputs_r = encode_batch(parsed, [RewardTarget.of(s) for s in samples], batch_size=len(samples),
-                                group_size=rc.group_size)
+        parsed = [
+            [in_original_frame(self.parse(t), cmap.scale_xy) for t in group]
+            for group, (_, cmap) in zip(gen.texts, built)
+        ]
+        inputs_r = encode_batch(
+            parsed, [RewardTarget.of(s) for s in samples], batch_size=len(samples), group_size=rc.group_size
+        )
         total, comps = compute_rewards(inputs_r, self.config.reward)
         rewards = np.asarray(total, np.float32)
         comps = {k: np.asarray(v) for k, v in comps.items()}
         live = np.asarray(inputs_r.valid, bool) & np.asarray(inputs_r.prompt_valid, bool)[:, None]
         finite = bool(np.isfinite(rewards[live]).all())
         if finite:
-            adv = np.asarray(compute_advantages(rewards, live, inputs_r.domain, self.config.advantage), np.float32)
+            adv = np.asarray(
+                compute_advantages(rewards, live, inputs_r.domain, self.config.advantage), np.float32
+            )
         else:
             adv = np.full_like(rewards, np.nan)
         t2 = time.perf_counter()

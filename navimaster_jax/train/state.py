@@ -76,7 +76,9 @@ def trainable_mask(params: Any, trainable: str) -> Any:
       The mask pytree (same structure, Python bool leaves).
     """
     if trainable not in FROZEN_PATTERNS:
-        raise ValueError(f"config.optim.trainable must be one of {sorted(FROZEN_PATTERNS)}, got {trainable!r}")
+        raise ValueError(
+            f"config.optim.trainable must be one of {sorted(FROZEN_PATTERNS)}, got {trainable!r}"
+        )
     patterns = [re.compile(p) for p in FROZEN_PATTERNS[trainable]]
     return jax.tree_util.tree_map_with_path(
         lambda p, _: not any(r.search(path_str(p)) for r in patterns), params
@@ -108,7 +110,9 @@ def learning_rate_schedule(config: OptimConfig, total_steps: int) -> optax.Sched
     return optax.join_schedules([optax.linear_schedule(0.0, peak, warm), main], [warm])
 
 
-def make_optimizer(config: OptimConfig, mask: Any, total_steps: int) -> tuple[optax.GradientTransformation, Callable]:
+def make_optimizer(
+    config: OptimConfig, mask: Any, total_steps: int
+) -> tuple[optax.GradientTransformation, Callable]:
     """AdamW with global-norm clipping over the trainable leaves, skipping non-finite steps; frozen leaves
     get zero updates. The one optimizer builder (the GRPO trainer and SFT).
 

@@ -70,8 +70,17 @@ class Updater:
         layout of the update so donated buffers keep their mesh layout step after step.
     """
 
-    def __init__(self, graphdef: Any, tx: optax.GradientTransformation, objective: ObjectiveConfig, mask: Any,
-                 *, compute_dtype: Any = jnp.float32, chunk: int = DEFAULT_CHUNK, state_sharding: Any = None):
+    def __init__(
+        self,
+        graphdef: Any,
+        tx: optax.GradientTransformation,
+        objective: ObjectiveConfig,
+        mask: Any,
+        *,
+        compute_dtype: Any = jnp.float32,
+        chunk: int = DEFAULT_CHUNK,
+        state_sharding: Any = None,
+    ):
         self.graphdef, self.tx, self.objective, self.mask, self.chunk = graphdef, tx, objective, mask, chunk
         self.compute_dtype = jnp.dtype(compute_dtype)
         self.trace_counts: collections.Counter[str] = collections.Counter()
@@ -93,8 +102,17 @@ class Updater:
         model = nnx.merge(self.graphdef, cast(params, self.compute_dtype))
         logp = response_logprobs(model, batch.score, chunk=self.chunk)  # (N, T)
         mask = jnp.asarray(batch.score.mask).reshape(logp.shape)
-        loss, metrics = grpo_loss(logp, batch.old_logp, batch.ref_logp, batch.advantages, mask, self.objective,
-                                  num_tokens=norms[0], num_seqs=norms[1], max_len=norms[2])
+        loss, metrics = grpo_loss(
+            logp,
+            batch.old_logp,
+            batch.ref_logp,
+            batch.advantages,
+            mask,
+            self.objective,
+            num_tokens=norms[0],
+            num_seqs=norms[1],
+            max_len=norms[2],
+        )
         return loss, metrics
 
     def _grad_impl(self, params, acc, batch: UpdateBatch, norms):
@@ -119,19 +137,28 @@ class Updater:
         params = jax.tree.map(lambda n, o, m: n if m else o, new, state.params, self.mask)
         tokens = jnp.maximum(sums["tokens"], 1.0)
         metrics = {k: sums[k] / tokens for k in _TOKEN_METRICS}
-        metrics.update(loss=sums["loss"], pg_loss=sums["pg_loss"], kl_loss=sums["kl_loss"], grad_norm=grad_norm,
-                       finite=last_step_finite(opt_state, loss_ok & jnp.isfinite(grad_norm)).astype(jnp.int32))
+        metrics.update(
+            loss=sums["loss"],
+            pg_loss=sums["pg_loss"],
+            kl_loss=sums["kl_loss"],
+            grad_norm=grad_norm,
+            finite=last_step_finite(opt_state, loss_ok & jnp.isfinite(grad_norm)).astype(jnp.int32),
+        )
         return TrainState(state.step + 1, params, opt_state, state.rng), metrics
 
     def _score_impl(self, params, score: ScoreInputs):
         self.trace_counts["score"] += 1
-        return response_logprobs(nnx.merge(self.graphdef, cast(params, self.compute_dtype)), score, chunk=self.chunk)
+        return response_logprobs(
+            nnx.merge(self.graphdef, cast(params, self.compute_dtype)), score, chunk=self.chunk
+        )
 
     # --- host entry points ---------------------------------------------------------------------------
     def _zeros_impl(self, params):
         names = (*_TOKEN_METRICS, "loss", "pg_loss", "kl_loss", "tokens")
-        return {"grads": jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), params),
-                "sums": {k: jnp.zeros((), jnp.float32) for k in names}}
+        return {
+            "grads": jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), params),
+            "sums": {k: jnp.zeros((), jnp.float32) for k in names},
+        }
 
     def zeros_like_acc(self, params) -> dict[str, Any]:
         """A fresh accumulator: float32 zero gradients like params and zero metric sums, laid out exactly

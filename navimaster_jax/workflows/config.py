@@ -108,7 +108,9 @@ class PipelineConfig:
         for name in ("train_sources", "heldout_sources"):
             for source, n in getattr(self, name).items():
                 if source not in collect.SOURCES:
-                    raise schema.unknown_key_error(f"config.pipeline.{name}.{source}", source, list(collect.SOURCES))
+                    raise schema.unknown_key_error(
+                        f"config.pipeline.{name}.{source}", source, list(collect.SOURCES)
+                    )
                 if n < 0:
                     raise ValueError(f"{name}.{source} must be ≥ 0 episodes, got {n!r}")
 
@@ -137,7 +139,9 @@ def default_config() -> ml_collections.ConfigDict:
     return schema.to_config_dict(StandinConfig())
 
 
-def train_config(cfg: StandinConfig, model_path: str, dataset_dir: str, *, seed: int | None = None) -> TrainConfig:
+def train_config(
+    cfg: StandinConfig, model_path: str, dataset_dir: str, *, seed: int | None = None
+) -> TrainConfig:
     """The GRPO run the workflow hands to the trainer: the shared fields, with model and data set."""
     base = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(TrainConfig)}
     base.update(model_path=model_path, data=dataclasses.replace(cfg.data, dataset_dirs=dataset_dir))

@@ -39,8 +39,9 @@ class GrpoWorkflow:
     def train_config(self, cfg: TrainConfig, prep: Mapping[str, str] | None) -> TrainConfig:
         return cfg
 
-    def heldout(self, cfg: TrainConfig, base: TrainConfig, prep: Mapping[str, str], export: str, cache: str,
-                log: Log) -> dict[str, float]:
+    def heldout(
+        self, cfg: TrainConfig, base: TrainConfig, prep: Mapping[str, str], export: str, cache: str, log: Log
+    ) -> dict[str, float]:
         raise NotImplementedError("a plain GRPO config has no held-out evaluation")
 
 
@@ -51,7 +52,13 @@ class StandinWorkflow:
     has_heldout = True
     # Fields the shared preparation (model, data, SFT) depends on; a variant that overrides one of them gets
     # its own preparation directory...
-    PREP_FIELDS = ("pipeline", "sft", "data.max_prompt_length", "data.prompt_buckets", "data.instruction_mode")
+    PREP_FIELDS = (
+        "pipeline",
+        "sft",
+        "data.max_prompt_length",
+        "data.prompt_buckets",
+        "data.instruction_mode",
+    )
     # ...and, when the SFT warm start follows the data schedule (config.sft.follow_mix_ratio), these too.
     SELECTION_FIELDS = ("data.mix_ratio", "data.total_samples")
 
@@ -77,8 +84,13 @@ class StandinWorkflow:
 
         out = prepare(cfg, prep_dir, log)
         paths = out["paths"]
-        return {"standin": out["standin"], "warm": out["warm"], "train": paths.train, "heldout": paths.heldout,
-                "dir": prep_dir}
+        return {
+            "standin": out["standin"],
+            "warm": out["warm"],
+            "train": paths.train,
+            "heldout": paths.heldout,
+            "dir": prep_dir,
+        }
 
     def train_config(self, cfg, prep: Mapping[str, str] | None) -> TrainConfig:
         from navimaster_jax.workflows.config import train_config
@@ -87,12 +99,15 @@ class StandinWorkflow:
             raise ValueError("the stand-in workflow's run needs its preparation (prepare first)")
         return train_config(cfg, prep["warm"], prep["train"])
 
-    def heldout(self, cfg, base, prep: Mapping[str, str], export: str, cache: str, log: Log) -> dict[str, float]:
+    def heldout(
+        self, cfg, base, prep: Mapping[str, str], export: str, cache: str, log: Log
+    ) -> dict[str, float]:
         """The export's held-out metrics, scored with the BASE config's reward (sweeps/runner.HELDOUT_PROTOCOL)."""
         from navimaster_jax.workflows.standin import HeldoutEvaluator, heldout_subset, load_samples
 
-        samples = heldout_subset(load_samples(cfg, prep["standin"], prep["heldout"]), cfg.pipeline.eval.num_samples,
-                                 cfg.prep_seed)
+        samples = heldout_subset(
+            load_samples(cfg, prep["standin"], prep["heldout"]), cfg.pipeline.eval.num_samples, cfg.prep_seed
+        )
         return HeldoutEvaluator(cfg, samples, base.reward, log)(export, cache)
 
 

@@ -69,8 +69,13 @@ def _abstract_params(mc: ModelConfig) -> Any:
     return nnx.state(nnx.eval_shape(lambda: QwenVL(mc, dtype=jnp.float32, rngs=nnx.Rngs(0))))
 
 
-def memory_plan(config: TrainConfig, num_devices: int, model_config: ModelConfig | None = None, *,
-                fused_attention: bool = False) -> dict[str, float]:
+def memory_plan(
+    config: TrainConfig,
+    num_devices: int,
+    model_config: ModelConfig | None = None,
+    *,
+    fused_attention: bool = False,
+) -> dict[str, float]:
     """GiB per device of each memory item (module docstring) and their sum.
 
     Args:
@@ -91,14 +96,17 @@ def memory_plan(config: TrainConfig, num_devices: int, model_config: ModelConfig
         raise ValueError(f"config.mesh data×fsdp = {data}×{fsdp} ≠ {num_devices} devices")
     params = _abstract_params(mc)
     specs = jax.tree_util.tree_map_with_path(
-        lambda p, x: shd.param_spec(shd.path_str(p), tuple(x.shape), fsdp), params)
+        lambda p, x: shd.param_spec(shd.path_str(p), tuple(x.shape), fsdp), params
+    )
     mesh_shape = {shd.DATA: data, shd.FSDP: fsdp}
     mask = trainable_mask(params, config.optim.trainable)
     trainable = jax.tree.map(lambda x, m: x if m else jax.ShapeDtypeStruct((0,), x.dtype), params, mask)
     p_bytes, c_bytes = _BYTES[config.param_dtype], _BYTES[config.dtype]
     out = {
         "params": _per_device_bytes(params, specs, mesh_shape, p_bytes),
-        "compute": 0 if config.param_dtype == config.dtype else _per_device_bytes(params, specs, mesh_shape, c_bytes),
+        "compute": 0
+        if config.param_dtype == config.dtype
+        else _per_device_bytes(params, specs, mesh_shape, c_bytes),
         "reference": _per_device_bytes(params, specs, mesh_shape, c_bytes) if config.needs_reference else 0,
         "grads": _per_device_bytes(params, specs, mesh_shape, 4),
         "optimizer": 2 * _per_device_bytes(trainable, specs, mesh_shape, p_bytes),
@@ -106,7 +114,9 @@ def memory_plan(config: TrainConfig, num_devices: int, model_config: ModelConfig
     t = mc.text
     seqs = config.train.micro_batch_size // (data * fsdp) or 1  # sequences per device per micro-batch
     g = config.rollout.group_size
-    prompts_mb = max(seqs // g, 1)  # whole prompts per device per micro-batch (micro-batches are whole prompts)
+    prompts_mb = max(
+        seqs // g, 1
+    )  # whole prompts per device per micro-batch (micro-batches are whole prompts)
     length, t_new = config.data.max_prompt_length, config.rollout.max_new_tokens
     d, inter, v = t.hidden_size, t.intermediate_size, t.vocab_size
     # The packed layout (models/scoring.py): a row is the prompt once + its G responses, attention per block.
@@ -119,8 +129,11 @@ def memory_plan(config: TrainConfig, num_devices: int, model_config: ModelConfig
     prompts = max(config.rollout.micro_batch_prompts or config.rollout.prompts_per_rollout, 1)
     prompts_dev = max(prompts // (data * fsdp), 1)
     kv_slot = 2 * t.num_layers * t.num_kv_heads * t.head_dim * c_bytes
-    out["kv_cache"] = prompts_dev * kv_slot * (config.data.max_prompt_length
-                                              + config.rollout.group_size * config.rollout.max_new_tokens)
+    out["kv_cache"] = (
+        prompts_dev
+        * kv_slot
+        * (config.data.max_prompt_length + config.rollout.group_size * config.rollout.max_new_tokens)
+    )
     gib = {k: v / GIB for k, v in out.items()}
     gib["total"] = sum(gib.values())
     gib["num_params"] = float(sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params)))
@@ -133,6 +146,8 @@ def format_plan(plan: dict[str, float]) -> str:
     rows = ["| item | GiB / device |", "| --- | ---: |"]
     for k in ("params", "compute", "reference", "grads", "optimizer", "activations", "kv_cache", "total"):
         rows.append(f"| {k} | {plan[k]:.2f} |")
-    rows.append(f"\n{plan['num_params'] / 1e9:.2f} B parameters; mesh data={plan['mesh_data']:.0f} "
-                f"fsdp={plan['mesh_fsdp']:.0f}")
+    rows.append(
+        f"\n{plan['num_params'] / 1e9:.2f} B parameters; mesh data={plan['mesh_data']:.0f} "
+        f"fsdp={plan['mesh_fsdp']:.0f}"
+    )
     return "\n".join(rows)

@@ -69,7 +69,7 @@ class PipelineThoughts(TemplateThoughtGenerator):
 
     def generate(self, trajectory: Trajectory, step_index: int) -> str:
         text = super().generate(trajectory, step_index)
-        return " ".join(text.split()[:self.max_words]) if self.max_words else text
+        return " ".join(text.split()[: self.max_words]) if self.max_words else text
 
     def iter_annotate(self, trajectories):
         for traj in super().iter_annotate(trajectories):
@@ -94,16 +94,28 @@ class Paths:
     workdir: str
 
     def __getattr__(self, name: str) -> str:
-        rel = {"standin": "standin", "raw_train": "data/raw_train", "raw_heldout": "data/raw_heldout",
-               "train": "data/train", "heldout": "data/heldout", "sft": "sft", "warm": "sft/model",
-               "grpo": "grpo", "export": "grpo/export", "eval": "eval", "results": "results.json"}
+        rel = {
+            "standin": "standin",
+            "raw_train": "data/raw_train",
+            "raw_heldout": "data/raw_heldout",
+            "train": "data/train",
+            "heldout": "data/heldout",
+            "sft": "sft",
+            "warm": "sft/model",
+            "grpo": "grpo",
+            "export": "grpo/export",
+            "eval": "eval",
+            "results": "results.json",
+        }
         if name not in rel:
             raise AttributeError(name)
         return os.path.join(self.workdir, rel[name])
 
 
 def _complete_model(path: str) -> bool:
-    return os.path.isfile(os.path.join(path, "config.json")) and os.path.isfile(os.path.join(path, "model.safetensors"))
+    return os.path.isfile(os.path.join(path, "config.json")) and os.path.isfile(
+        os.path.join(path, "model.safetensors")
+    )
 
 
 def ensure_standin(paths: Paths, preset: str, seed: int, log: Log = print) -> str:
@@ -138,12 +150,17 @@ def ensure_datasets(cfg: StandinConfig, paths: Paths, log: Log = print) -> dict[
     pc = cfg.pipeline
     out = {}
     seed0 = cfg.prep_seed
-    for split, sources, seed in (("train", pc.train_sources, seed0),
-                                 ("heldout", pc.heldout_sources, seed0 + pc.heldout_seed_offset)):
+    for split, sources, seed in (
+        ("train", pc.train_sources, seed0),
+        ("heldout", pc.heldout_sources, seed0 + pc.heldout_seed_offset),
+    ):
         raw, final = getattr(paths, f"raw_{split}"), getattr(paths, split)
         t0 = time.time()
-        collect_mod.collect({"seed": seed, "sources": dict(sources), "embodied": pc.embodied, "gui": pc.gui}, raw,
-                            progress=False)
+        collect_mod.collect(
+            {"seed": seed, "sources": dict(sources), "embodied": pc.embodied, "gui": pc.gui},
+            raw,
+            progress=False,
+        )
         out[split] = _annotate(raw, final, seed0, pc.thought_words)
         log(f"[data] {split}: {out[split]} new annotated trajectories in {time.time() - t0:.1f}s -> {final}")
     return out
@@ -157,8 +174,12 @@ def _encoder(cfg: StandinConfig, model_path: str):
 
 def load_samples(cfg: StandinConfig, model_path: str, dataset_dir: str) -> list[Sample]:
     """The samples of a dataset exactly as the GRPO loop builds them (history truncated), GUI first."""
-    pools, _ = load_pools((dataset_dir,), _encoder(cfg, model_path), max_prompt_length=cfg.data.max_prompt_length,
-                          instruction_mode=cfg.data.instruction_mode)
+    pools, _ = load_pools(
+        (dataset_dir,),
+        _encoder(cfg, model_path),
+        max_prompt_length=cfg.data.max_prompt_length,
+        instruction_mode=cfg.data.instruction_mode,
+    )
     return pools["gui"] + pools["embodied"]
 
 
@@ -168,10 +189,16 @@ def mix_selection(cfg: StandinConfig, model_path: str, dataset_dir: str) -> list
     What the SFT warm start trains on with `config.sft.follow_mix_ratio`: a data-ratio ablation then
     changes the data of both stages (a "without GUI" run has seen no GUI sample at all), not GRPO alone.
     """
-    pools, _ = load_pools((dataset_dir,), _encoder(cfg, model_path), max_prompt_length=cfg.data.max_prompt_length,
-                          instruction_mode=cfg.data.instruction_mode)
+    pools, _ = load_pools(
+        (dataset_dir,),
+        _encoder(cfg, model_path),
+        max_prompt_length=cfg.data.max_prompt_length,
+        instruction_mode=cfg.data.instruction_mode,
+    )
     d = cfg.data
-    mixer = make_mixer(pools, d.ratio, total=d.total_samples, stages=d.stages, epochs=d.num_epochs, seed=cfg.prep_seed)
+    mixer = make_mixer(
+        pools, d.ratio, total=d.total_samples, stages=d.stages, epochs=d.num_epochs, seed=cfg.prep_seed
+    )
     return [pools[name][i] for name in ("gui", "embodied") for i in sorted(mixer.selected.get(name, ()))]
 
 
@@ -184,7 +211,9 @@ def heldout_subset(samples: list[Sample], n: int | None, seed: int) -> list[Samp
     return [samples[i] for i in idx]
 
 
-def ensure_sft(cfg: StandinConfig, paths: Paths, model_path: str, train: list[Sample], log: Log = print) -> str:
+def ensure_sft(
+    cfg: StandinConfig, paths: Paths, model_path: str, train: list[Sample], log: Log = print
+) -> str:
     """SFT from ``model_path`` into ``paths.warm`` unless it exists; returns the model to start GRPO from."""
     from navimaster_jax.models.loading import load_pretrained
     from navimaster_jax.sft import train_sft
@@ -197,8 +226,16 @@ def ensure_sft(cfg: StandinConfig, paths: Paths, model_path: str, train: list[Sa
         return paths.warm
     model, mcfg = load_pretrained(model_path)
     log(f"[sft] {cfg.sft.steps} steps × {cfg.sft.batch_size} sequences on {len(train)} samples")
-    train_sft(model, mcfg, _encoder(cfg, model_path), train, cfg.sft.sft(), out_dir=paths.sft, source_dir=model_path,
-              log=log)
+    train_sft(
+        model,
+        mcfg,
+        _encoder(cfg, model_path),
+        train,
+        cfg.sft.sft(),
+        out_dir=paths.sft,
+        source_dir=model_path,
+        log=log,
+    )
     return paths.warm
 
 
@@ -216,8 +253,9 @@ class HeldoutEvaluator:
       log: progress printer.
     """
 
-    def __init__(self, cfg: StandinConfig, samples: list[Sample], reward: RewardConfig | None = None,
-                 log: Log = print):
+    def __init__(
+        self, cfg: StandinConfig, samples: list[Sample], reward: RewardConfig | None = None, log: Log = print
+    ):
         self.cfg, self.samples, self.reward, self.log = cfg, samples, reward or cfg.reward, log
         self.policy = None
 
@@ -228,8 +266,14 @@ class HeldoutEvaluator:
 
         ec, cfg = self.cfg.pipeline.eval, self.cfg
         k, temperature = ec.sampled_per_sample, cfg.rollout.temperature
-        key = {"model_path": model_path, "n": len(self.samples), "k": k, "reward": repr(self.reward),
-               "temperature": temperature, "max_new_tokens": ec.max_new_tokens}
+        key = {
+            "model_path": model_path,
+            "n": len(self.samples),
+            "k": k,
+            "reward": repr(self.reward),
+            "temperature": temperature,
+            "max_new_tokens": ec.max_new_tokens,
+        }
         if cache and os.path.isfile(cache):
             with open(cache) as f:
                 stored = json.load(f)
@@ -241,11 +285,19 @@ class HeldoutEvaluator:
             self.policy = Policy.from_pretrained(model_path, jnp.float32, buckets=cfg.data.prompt_buckets)
         else:
             self.policy.load_weights(model_path)  # the same architecture: nothing recompiles
-        greedy = PolicyAgent(self.policy, batch_size=ec.batch_size, max_new_tokens=ec.max_new_tokens, greedy=True)
+        greedy = PolicyAgent(
+            self.policy, batch_size=ec.batch_size, max_new_tokens=ec.max_new_tokens, greedy=True
+        )
         metrics, records = evaluate_heldout(self.samples, greedy, self.reward)
         if k > 0:
-            sampled = PolicyAgent(self.policy, batch_size=ec.batch_size, max_new_tokens=ec.max_new_tokens,
-                                  greedy=False, temperature=temperature, seed=cfg.seed * 100_003 + 17)
+            sampled = PolicyAgent(
+                self.policy,
+                batch_size=ec.batch_size,
+                max_new_tokens=ec.max_new_tokens,
+                greedy=False,
+                temperature=temperature,
+                seed=cfg.seed * 100_003 + 17,
+            )
             s_metrics, _ = evaluate_heldout(self.samples, sampled, self.reward, repeats=k)
             metrics.update({f"sampled/{name}": v for name, v in s_metrics.items()})
         metrics["seconds"] = time.time() - t0
@@ -256,8 +308,10 @@ class HeldoutEvaluator:
                 json.dump({**key, "metrics": metrics, "examples": examples}, f, indent=2)
             os.replace(cache + ".tmp", cache)
         extra = f"  sampled ×{k} {metrics['sampled/mean_reward']:.4f}" if k > 0 else ""
-        self.log(f"[eval] {model_path}: mean_reward {metrics['mean_reward']:.4f}  format "
-                 f"{metrics['format_rate']:.3f}{extra}  ({metrics['seconds']:.0f}s)")
+        self.log(
+            f"[eval] {model_path}: mean_reward {metrics['mean_reward']:.4f}  format "
+            f"{metrics['format_rate']:.3f}{extra}  ({metrics['seconds']:.0f}s)"
+        )
         return metrics
 
 
@@ -289,14 +343,19 @@ def prepare(config: Any, workdir: str, log: Log = print) -> dict[str, Any]:
     sft_samples = train
     if cfg.sft.follow_mix_ratio:
         sft_samples = mix_selection(cfg, standin, paths.train)
-        log(f"[sft] follows data.mix_ratio={cfg.data.mix_ratio}: {len(sft_samples)} of the {len(train)} samples")
+        log(
+            f"[sft] follows data.mix_ratio={cfg.data.mix_ratio}: {len(sft_samples)} of the {len(train)} samples"
+        )
     warm = ensure_sft(cfg, paths, standin, sft_samples, log)
     return {"paths": paths, "standin": standin, "warm": warm, "train": train, "heldout": heldout}
 
 
 def _improvement(before: dict[str, float], after: dict[str, float]) -> dict[str, float]:
-    return {k: after[k] - before[k] for k in before
-            if k in after and isinstance(before[k], float) and not k.startswith(("seconds", "n"))}
+    return {
+        k: after[k] - before[k]
+        for k in before
+        if k in after and isinstance(before[k], float) and not k.startswith(("seconds", "n"))
+    }
 
 
 def run_standin(config: Any, workdir: str, log: Log = print) -> dict[str, Any]:
@@ -309,7 +368,11 @@ def run_standin(config: Any, workdir: str, log: Log = print) -> dict[str, Any]:
     paths, heldout = prep["paths"], prep["heldout"]
     t_prep = time.time() - t0
     evaluator = HeldoutEvaluator(cfg, heldout, log=log)
-    init = evaluator(prep["standin"], os.path.join(paths.eval, "init.json")) if cfg.pipeline.eval.random_init else None
+    init = (
+        evaluator(prep["standin"], os.path.join(paths.eval, "init.json"))
+        if cfg.pipeline.eval.random_init
+        else None
+    )
     before = evaluator(prep["warm"], os.path.join(paths.eval, "before.json"))
     t1 = time.time()
     export = run_grpo(cfg, paths, prep["warm"], log)
@@ -321,9 +384,17 @@ def run_standin(config: Any, workdir: str, log: Log = print) -> dict[str, Any]:
         "improvement": _improvement(before, after),
         "improved": bool(after["mean_reward"] > before["mean_reward"]),
         "theta_d": cfg.reward.theta_d,
-        "paths": {"workdir": paths.workdir, "standin": prep["standin"], "sft": paths.sft, "grpo": paths.grpo,
-                  "export": export, "train_data": paths.train, "heldout_data": paths.heldout,
-                  "tensorboard": paths.grpo, "metrics": os.path.join(paths.grpo, "metrics.jsonl")},
+        "paths": {
+            "workdir": paths.workdir,
+            "standin": prep["standin"],
+            "sft": paths.sft,
+            "grpo": paths.grpo,
+            "export": export,
+            "train_data": paths.train,
+            "heldout_data": paths.heldout,
+            "tensorboard": paths.grpo,
+            "metrics": os.path.join(paths.grpo, "metrics.jsonl"),
+        },
         "seconds": {"prepare": t_prep, "grpo": t_grpo, "total": time.time() - t0},
         "num_train_samples": len(prep["train"]),
     }
@@ -334,5 +405,7 @@ def run_standin(config: Any, workdir: str, log: Log = print) -> dict[str, Any]:
     os.replace(paths.results + ".tmp", paths.results)
     extra = {"init": init} if init is not None else None
     log("\nheld-out (greedy), before = SFT warm start, after = GRPO:\n" + table(before, after, extra=extra))
-    log(f"\nresults: {paths.results}\nlogs: {paths.grpo} (metrics.jsonl, TensorBoard events), SFT: {paths.sft}")
+    log(
+        f"\nresults: {paths.results}\nlogs: {paths.grpo} (metrics.jsonl, TensorBoard events), SFT: {paths.sft}"
+    )
     return results

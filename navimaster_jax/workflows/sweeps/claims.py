@@ -34,20 +34,62 @@ class Claim(NamedTuple):
 
 CLAIMS: tuple[Claim, ...] = (
     Claim("dense beats sparse (Fig. 4c)", "reward_mode", "dense", ("sparse",), "heldout/mean_reward"),
-    Claim("dense beats sparse on grounding (Fig. 4c)", "reward_mode", "dense", ("sparse",),
-          "heldout/grounding_success_rate"),
-    Claim("dense rises faster than sparse (Fig. 4d; training reward, each under its own reward)", "reward_mode",
-          "dense", ("sparse",), "train/reward/total_mean"),
-    Claim("θd = 200 px is the best of 100-400 (Table 11)", "theta_d", "theta_d_200",
-          ("theta_d_100", "theta_d_300", "theta_d_400"), "heldout/mean_reward"),
-    Claim("a strict θh = 0.1 m hurts (Table 12)", "theta_h", "theta_h_1", ("theta_h_0.1",), "heldout/mean_reward"),
-    Claim("absolute beats relative threshold (Table 10)", "threshold", "absolute", ("relative",),
-          "heldout/mean_reward"),
-    Claim("mixed beats GUI-only on GUI (Table 8)", "domains", "mixed", ("wo_embodied",), "heldout/mean_reward/gui"),
-    Claim("mixed beats embodied-only on embodied (Table 8)", "domains", "mixed", ("wo_gui",),
-          "heldout/mean_reward/embodied"),
-    Claim("5:5 is the best GUI:embodied ratio (Fig. 5a)", "data_ratio", "ratio_5_5",
-          ("ratio_0_10", "ratio_1_9", "ratio_3_7"), "heldout/mean_reward"),
+    Claim(
+        "dense beats sparse on grounding (Fig. 4c)",
+        "reward_mode",
+        "dense",
+        ("sparse",),
+        "heldout/grounding_success_rate",
+    ),
+    Claim(
+        "dense rises faster than sparse (Fig. 4d; training reward, each under its own reward)",
+        "reward_mode",
+        "dense",
+        ("sparse",),
+        "train/reward/total_mean",
+    ),
+    Claim(
+        "θd = 200 px is the best of 100-400 (Table 11)",
+        "theta_d",
+        "theta_d_200",
+        ("theta_d_100", "theta_d_300", "theta_d_400"),
+        "heldout/mean_reward",
+    ),
+    Claim(
+        "a strict θh = 0.1 m hurts (Table 12)",
+        "theta_h",
+        "theta_h_1",
+        ("theta_h_0.1",),
+        "heldout/mean_reward",
+    ),
+    Claim(
+        "absolute beats relative threshold (Table 10)",
+        "threshold",
+        "absolute",
+        ("relative",),
+        "heldout/mean_reward",
+    ),
+    Claim(
+        "mixed beats GUI-only on GUI (Table 8)",
+        "domains",
+        "mixed",
+        ("wo_embodied",),
+        "heldout/mean_reward/gui",
+    ),
+    Claim(
+        "mixed beats embodied-only on embodied (Table 8)",
+        "domains",
+        "mixed",
+        ("wo_gui",),
+        "heldout/mean_reward/embodied",
+    ),
+    Claim(
+        "5:5 is the best GUI:embodied ratio (Fig. 5a)",
+        "data_ratio",
+        "ratio_5_5",
+        ("ratio_0_10", "ratio_1_9", "ratio_3_7"),
+        "heldout/mean_reward",
+    ),
 )
 
 
@@ -68,8 +110,9 @@ def _fmt(s: Mapping[str, float]) -> str:
     return f"{s['mean']:.4f} ± {s['std']:.4f} (n={s['n']})"
 
 
-def evaluate_claims(tables: Mapping[str, Mapping[str, Mapping[str, Mapping[str, float]]]],
-                    claims: Sequence[Claim] = CLAIMS) -> list[dict[str, Any]]:
+def evaluate_claims(
+    tables: Mapping[str, Mapping[str, Mapping[str, Mapping[str, float]]]], claims: Sequence[Claim] = CLAIMS
+) -> list[dict[str, Any]]:
     """One row per (claim, loser): {"claim", "sweep", "metric", "winner", "loser", stats, verdict, Δ, noise}.
 
     Args:
@@ -89,22 +132,37 @@ def evaluate_claims(tables: Mapping[str, Mapping[str, Mapping[str, Mapping[str, 
                 rows.append({**row, "verdict": "missing", "delta": float("nan"), "noise": float("nan")})
                 continue
             verdict, delta, noise = judge(a, b)
-            rows.append({**row, "winner_stats": dict(a), "loser_stats": dict(b), "verdict": verdict, "delta": delta,
-                         "noise": noise})
+            rows.append(
+                {
+                    **row,
+                    "winner_stats": dict(a),
+                    "loser_stats": dict(b),
+                    "verdict": verdict,
+                    "delta": delta,
+                    "noise": noise,
+                }
+            )
     return rows
 
 
 def claims_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
     """The claims table (claims.md)."""
-    lines = ["## The paper's claims on the stand-in", "",
-             "Δ = winner − loser (the paper's direction), noise = √(s²/n + s²/n) over seeds; reproduced if Δ > 2·noise, "
-             "contradicted if Δ < −2·noise (navimaster_jax/workflows/sweeps/claims.py).", "",
-             "| claim | metric | winner | loser | Δ | noise | verdict |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "## The paper's claims on the stand-in",
+        "",
+        "Δ = winner − loser (the paper's direction), noise = √(s²/n + s²/n) over seeds; reproduced if Δ > 2·noise, "
+        "contradicted if Δ < −2·noise (navimaster_jax/workflows/sweeps/claims.py).",
+        "",
+        "| claim | metric | winner | loser | Δ | noise | verdict |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for r in rows:
         if r["verdict"] == "missing":
             lines.append(f"| {r['claim']} | {r['metric']} | {r['winner']} | {r['loser']} | – | – | missing |")
             continue
         noise = "–" if math.isnan(r["noise"]) else f"{r['noise']:.4f}"
-        lines.append(f"| {r['claim']} | {r['metric']} | {r['winner']} {_fmt(r['winner_stats'])} | "
-                     f"{r['loser']} {_fmt(r['loser_stats'])} | {r['delta']:+.4f} | {noise} | {r['verdict']} |")
+        lines.append(
+            f"| {r['claim']} | {r['metric']} | {r['winner']} {_fmt(r['winner_stats'])} | "
+            f"{r['loser']} {_fmt(r['loser_stats'])} | {r['delta']:+.4f} | {noise} | {r['verdict']} |"
+        )
     return "\n".join(lines) + "\n"

@@ -25,13 +25,23 @@ def spawn(run: RunSpec, env: Mapping[str, str]) -> tuple[subprocess.Popen, IO[st
     spec_path = os.path.join(run.workdir, "sweep_run.json")
     write_json(spec_path, dataclasses.asdict(run))
     logf = open(os.path.join(run.workdir, "sweep.log"), "a")
-    proc = subprocess.Popen([sys.executable, "-m", "navimaster_jax.workflows.sweeps.worker", spec_path],
-                            stdout=logf, stderr=subprocess.STDOUT, env=dict(env))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "navimaster_jax.workflows.sweeps.worker", spec_path],
+        stdout=logf,
+        stderr=subprocess.STDOUT,
+        env=dict(env),
+    )
     return proc, logf
 
 
-def run_parallel(runs: Sequence[RunSpec], jobs: int, *, compile_cache: str | None = None,
-                 log: Callable[[str], None] = print, poll_s: float = 0.5) -> list[str]:
+def run_parallel(
+    runs: Sequence[RunSpec],
+    jobs: int,
+    *,
+    compile_cache: str | None = None,
+    log: Callable[[str], None] = print,
+    poll_s: float = 0.5,
+) -> list[str]:
     """Runs every run, at most `jobs` at once; returns the failed ones as "variant/seed_k (exit, log)".
 
     Args:
@@ -43,8 +53,11 @@ def run_parallel(runs: Sequence[RunSpec], jobs: int, *, compile_cache: str | Non
     """
     env = dict(os.environ)
     if compile_cache:
-        env.update(JAX_COMPILATION_CACHE_DIR=compile_cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-                   JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+        env.update(
+            JAX_COMPILATION_CACHE_DIR=compile_cache,
+            JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+            JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
+        )
     queue, active, failed = list(runs), [], []
     while queue or active:
         while queue and len(active) < jobs:
@@ -59,7 +72,9 @@ def run_parallel(runs: Sequence[RunSpec], jobs: int, *, compile_cache: str | Non
             logf.close()
             active.remove(item)
             if proc.returncode != 0 or read_results(r.workdir) is None:
-                failed.append(f"{label(r)} (exit {proc.returncode}, log {os.path.join(r.workdir, 'sweep.log')})")
+                failed.append(
+                    f"{label(r)} (exit {proc.returncode}, log {os.path.join(r.workdir, 'sweep.log')})"
+                )
                 log(f"[sweep] {label(r)}: FAILED (exit {proc.returncode})")
             else:
                 log(f"[sweep] {label(r)}: done")

@@ -54,8 +54,11 @@ def flatten_results(results: Mapping[str, Any]) -> dict[str, float]:
 
 
 def _variant_order(sweep_dir: str) -> tuple[list[str], dict[str, dict[str, Any]]]:
-    names = sorted(d for d in os.listdir(sweep_dir)
-                   if not d.startswith(("_", ".")) and os.path.isdir(os.path.join(sweep_dir, d)) and d != "report")
+    names = sorted(
+        d
+        for d in os.listdir(sweep_dir)
+        if not d.startswith(("_", ".")) and os.path.isdir(os.path.join(sweep_dir, d)) and d != "report"
+    )
     overrides: dict[str, dict[str, Any]] = {}
     meta = os.path.join(sweep_dir, "sweep.json")
     if os.path.isfile(meta):
@@ -79,17 +82,25 @@ def collect_results(root: str) -> dict[str, list[dict[str, Any]]]:
         rows = []
         for name in names:
             vdir = os.path.join(sweep_dir, name)
-            seeds = sorted((d for d in os.listdir(vdir) if d.startswith("seed_") and d[5:].isdigit()),
-                           key=lambda d: int(d[5:]))
+            seeds = sorted(
+                (d for d in os.listdir(vdir) if d.startswith("seed_") and d[5:].isdigit()),
+                key=lambda d: int(d[5:]),
+            )
             for sd in seeds:
                 path = os.path.join(vdir, sd, RESULTS)
                 if not os.path.isfile(path):
                     continue
                 with open(path) as f:
                     res = json.load(f)
-                rows.append({"variant": name, "seed": int(sd[5:]), "workdir": os.path.join(vdir, sd),
-                             "overrides": res.get("overrides", overrides.get(name, {})),
-                             "metrics": flatten_results(res)})
+                rows.append(
+                    {
+                        "variant": name,
+                        "seed": int(sd[5:]),
+                        "workdir": os.path.join(vdir, sd),
+                        "overrides": res.get("overrides", overrides.get(name, {})),
+                        "metrics": flatten_results(res),
+                    }
+                )
         if rows:
             sweeps[sweep] = rows
     return sweeps
@@ -129,7 +140,9 @@ def headline(metrics: Sequence[str], wanted: Sequence[str] | None = None) -> lis
     return picked or list(metrics)
 
 
-def write_csv(path: str, variants: Sequence[str], metrics: Sequence[str], table: Mapping[str, Mapping]) -> None:
+def write_csv(
+    path: str, variants: Sequence[str], metrics: Sequence[str], table: Mapping[str, Mapping]
+) -> None:
     """One row per variant, columns <metric>_{mean,std,min,max,n}."""
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
@@ -138,16 +151,30 @@ def write_csv(path: str, variants: Sequence[str], metrics: Sequence[str], table:
             row = [v]
             for m in metrics:
                 st = table[v].get(m)
-                row += ["", "", "", "", 0] if st is None else [f"{st[s]:.6g}" for s in ("mean", "std", "min", "max")] + [
-                    st["n"]]
+                row += (
+                    ["", "", "", "", 0]
+                    if st is None
+                    else [f"{st[s]:.6g}" for s in ("mean", "std", "min", "max")] + [st["n"]]
+                )
             w.writerow(row)
 
 
-def markdown_table(sweep: str, variants: Sequence[str], metrics: Sequence[str], table: Mapping[str, Mapping],
-                   overrides: Mapping[str, Mapping[str, Any]]) -> str:
+def markdown_table(
+    sweep: str,
+    variants: Sequence[str],
+    metrics: Sequence[str],
+    table: Mapping[str, Mapping],
+    overrides: Mapping[str, Mapping[str, Any]],
+) -> str:
     """The headline metrics as a Markdown table, "mean ± std (n)" per cell."""
-    lines = [f"## {sweep}", "", "mean ± std over seeds (sample std, ddof = 1; 0 with one seed), n = seeds", "",
-             "| variant | overrides | " + " | ".join(metrics) + " |", "|" + " --- |" * (len(metrics) + 2)]
+    lines = [
+        f"## {sweep}",
+        "",
+        "mean ± std over seeds (sample std, ddof = 1; 0 with one seed), n = seeds",
+        "",
+        "| variant | overrides | " + " | ".join(metrics) + " |",
+        "|" + " --- |" * (len(metrics) + 2),
+    ]
     for v in variants:
         ov = ", ".join(f"{k}={_short(x)}" for k, x in (overrides.get(v) or {}).items())
         cells = []
@@ -159,15 +186,22 @@ def markdown_table(sweep: str, variants: Sequence[str], metrics: Sequence[str], 
 
 
 def _short(x: Any) -> str:
-    return ",".join(f"{y:g}" if isinstance(y, float) else str(y) for y in x) if isinstance(x, list | tuple) else (
-        f"{x:g}" if isinstance(x, float) else str(x))
+    return (
+        ",".join(f"{y:g}" if isinstance(y, float) else str(y) for y in x)
+        if isinstance(x, list | tuple)
+        else (f"{x:g}" if isinstance(x, float) else str(x))
+    )
 
 
-def axis_of(overrides: Mapping[str, Mapping[str, Any]], variants: Sequence[str]) -> tuple[str, list[float]] | None:
+def axis_of(
+    overrides: Mapping[str, Mapping[str, Any]], variants: Sequence[str]
+) -> tuple[str, list[float]] | None:
     """The swept field and its numeric x per variant, when one field varies and every value is a number
     or a "GUI:embodied" ratio (x = GUI share); None otherwise (a categorical sweep)."""
     keys = {k for v in variants for k in (overrides.get(v) or {})}
-    varying = [k for k in sorted(keys) if len({json.dumps(overrides.get(v, {}).get(k)) for v in variants}) > 1]
+    varying = [
+        k for k in sorted(keys) if len({json.dumps(overrides.get(v, {}).get(k)) for v in variants}) > 1
+    ]
     if len(varying) != 1:
         return None
     key, xs = varying[0], []
@@ -218,13 +252,24 @@ def _reward_curves(rows: Sequence[Mapping[str, Any]], variants: Sequence[str], k
                     per_step.setdefault(int(m["step"]), []).append(float(m[key]))
         if per_step:
             steps = sorted(per_step)
-            curves[v] = (steps, [sum(per_step[s]) / len(per_step[s]) for s in steps],
-                         [min(per_step[s]) for s in steps], [max(per_step[s]) for s in steps])
+            curves[v] = (
+                steps,
+                [sum(per_step[s]) / len(per_step[s]) for s in steps],
+                [min(per_step[s]) for s in steps],
+                [max(per_step[s]) for s in steps],
+            )
     return curves
 
 
-def plot_sweep(out_dir: str, sweep: str, rows: Sequence[Mapping[str, Any]], variants: Sequence[str],
-               metrics: Sequence[str], table: Mapping[str, Mapping], overrides: Mapping[str, Mapping]) -> list[str]:
+def plot_sweep(
+    out_dir: str,
+    sweep: str,
+    rows: Sequence[Mapping[str, Any]],
+    variants: Sequence[str],
+    metrics: Sequence[str],
+    table: Mapping[str, Mapping],
+    overrides: Mapping[str, Mapping],
+) -> list[str]:
     """Writes the sweep's PNGs (Agg backend); returns their paths."""
     import matplotlib
 
@@ -240,11 +285,18 @@ def plot_sweep(out_dir: str, sweep: str, rows: Sequence[Mapping[str, Any]], vari
         for v, (steps, mean, lo, hi) in curves.items():
             (line,) = ax.plot(steps, moving_average(mean, SMOOTH), label=v)
             ax.plot(steps, mean, color=line.get_color(), alpha=0.25, linewidth=0.8)
-            ax.fill_between(steps, moving_average(lo, SMOOTH), moving_average(hi, SMOOTH), color=line.get_color(),
-                            alpha=0.15)
-        ax.set(xlabel="optimizer step",
-               ylabel=f"reward/total, {SMOOTH}-step moving average\n(mean over seeds, min–max band)",
-               title=f"{sweep}: training reward curves (each under its own reward)")
+            ax.fill_between(
+                steps,
+                moving_average(lo, SMOOTH),
+                moving_average(hi, SMOOTH),
+                color=line.get_color(),
+                alpha=0.15,
+            )
+        ax.set(
+            xlabel="optimizer step",
+            ylabel=f"reward/total, {SMOOTH}-step moving average\n(mean over seeds, min–max band)",
+            title=f"{sweep}: training reward curves (each under its own reward)",
+        )
         ax.legend(fontsize=8)
         fig.tight_layout()
         paths.append(os.path.join(out_dir, f"{sweep}_reward_curves.png"))
@@ -261,18 +313,25 @@ def plot_sweep(out_dir: str, sweep: str, rows: Sequence[Mapping[str, Any]], vari
         for ax, m in zip(axes.flat, shown):
             pts = [(x, table[v][m]) for x, v in zip(xs, variants) if m in table[v]]
             order = sorted(range(len(pts)), key=lambda i: pts[i][0])
-            ax.errorbar([pts[i][0] for i in order], [pts[i][1]["mean"] for i in order],
-                        yerr=[pts[i][1]["std"] for i in order], marker="o", capsize=3)
+            ax.errorbar(
+                [pts[i][0] for i in order],
+                [pts[i][1]["mean"] for i in order],
+                yerr=[pts[i][1]["std"] for i in order],
+                marker="o",
+                capsize=3,
+            )
             ax.set_xticks(xs)
             ax.set_xticklabels(variants, rotation=30, ha="right", fontsize=7)
             ax.set_title(m, fontsize=8)
             if axis:
                 ax.set_xlabel(axis[0] + (" (GUI share)" if axis[0].endswith("mix_ratio") else ""), fontsize=8)
-        for ax in list(axes.flat)[len(shown):]:
+        for ax in list(axes.flat)[len(shown) :]:
             ax.axis("off")
         field = axis[0] if axis else None
-        fig.suptitle(f"{sweep}: metrics vs {field}" if field else f"{sweep}: metrics per variant (mean ± std)",
-                     fontsize=10)
+        fig.suptitle(
+            f"{sweep}: metrics vs {field}" if field else f"{sweep}: metrics per variant (mean ± std)",
+            fontsize=10,
+        )
         fig.tight_layout()
         name = f"{sweep}_vs_{field.split('.')[-1]}.png" if field else f"{sweep}_metrics.png"
         paths.append(os.path.join(out_dir, name))
@@ -281,7 +340,9 @@ def plot_sweep(out_dir: str, sweep: str, rows: Sequence[Mapping[str, Any]], vari
     return paths
 
 
-def build_report(root: str, out_dir: str | None = None, metrics: Sequence[str] | None = None) -> dict[str, Any]:
+def build_report(
+    root: str, out_dir: str | None = None, metrics: Sequence[str] | None = None
+) -> dict[str, Any]:
     """Tables and plots of every sweep under root.
 
     Args:

@@ -37,12 +37,35 @@ from navimaster_jax.workflows.sweeps.parallel import run_parallel
 from navimaster_jax.workflows.sweeps.runs import RESULTS, RunSpec, label, read_results, write_json
 from navimaster_jax.workflows.sweeps.spec import SweepError
 
-__all__ = ["HELDOUT_PROTOCOL", "RESULTS", "RunSpec", "SweepRunError", "build_config", "build_eval_config", "label",
-           "plan", "read_results", "refresh_heldout", "run_one", "run_sweep", "write_json"]
+__all__ = [
+    "HELDOUT_PROTOCOL",
+    "RESULTS",
+    "RunSpec",
+    "SweepRunError",
+    "build_config",
+    "build_eval_config",
+    "label",
+    "plan",
+    "read_results",
+    "refresh_heldout",
+    "run_one",
+    "run_sweep",
+    "write_json",
+]
 
 # Last-row training metrics copied into results.json["train"].
-TRAIN_KEYS = ("step", "reward/total", "reward/total/gui", "reward/total/embodied", "reward/format", "reward/type",
-              "reward/grounding", "parse/ok", "kl/ref", "loss/loss")
+TRAIN_KEYS = (
+    "step",
+    "reward/total",
+    "reward/total/gui",
+    "reward/total/embodied",
+    "reward/format",
+    "reward/type",
+    "reward/grounding",
+    "parse/ok",
+    "kl/ref",
+    "loss/loss",
+)
 
 
 # How the stand-in held-out evaluation scores every run: with the BASE config's reward (θd, θh, λ, variant of
@@ -108,8 +131,16 @@ def prep_fingerprint(config: ml_collections.ConfigDict) -> str | None:
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
-def plan(config: str, sweep: str, root: str, *, seeds: int = 1, set_overrides: Mapping[str, Any] | None = None,
-         eval_config: str = "", eval_set: Mapping[str, Any] | None = None) -> list[RunSpec]:
+def plan(
+    config: str,
+    sweep: str,
+    root: str,
+    *,
+    seeds: int = 1,
+    set_overrides: Mapping[str, Any] | None = None,
+    eval_config: str = "",
+    eval_set: Mapping[str, Any] | None = None,
+) -> list[RunSpec]:
     """Expands a sweep into run specs and validates every config (and the eval config) before any run.
 
     Args:
@@ -135,19 +166,34 @@ def plan(config: str, sweep: str, root: str, *, seeds: int = 1, set_overrides: M
     config = _absolute(config)
     if eval_config and eval_config != "none":
         eval_config = _absolute(eval_config)
-    runs = [RunSpec(config=config, sweep=sweep, variant=v.name, seed=k, overrides=dict(v.overrides),
-                    set_overrides=dict(set_overrides or {}), eval_config=eval_config, eval_set=dict(eval_set or {}),
-                    workdir=os.path.join(os.path.abspath(root), sweep, v.name, f"seed_{k}"))
-            for v in variants for k in range(seeds)]
+    runs = [
+        RunSpec(
+            config=config,
+            sweep=sweep,
+            variant=v.name,
+            seed=k,
+            overrides=dict(v.overrides),
+            set_overrides=dict(set_overrides or {}),
+            eval_config=eval_config,
+            eval_set=dict(eval_set or {}),
+            workdir=os.path.join(os.path.abspath(root), sweep, v.name, f"seed_{k}"),
+        )
+        for v in variants
+        for k in range(seeds)
+    ]
     for run in runs:
         build_config(run)
     if runs:
         build_eval_config(runs[0])
     for run in runs:  # a finished run of a changed definition must not pass for the new one
         done = read_results(run.workdir)
-        if done is not None and spec_mod.jsonable(done.get("overrides")) != spec_mod.jsonable(dict(run.overrides)):
-            raise SweepError(f"{run.where}: {run.workdir} holds a finished run with overrides "
-                             f"{done.get('overrides')}, not {dict(run.overrides)}; remove it or rename the variant")
+        if done is not None and spec_mod.jsonable(done.get("overrides")) != spec_mod.jsonable(
+            dict(run.overrides)
+        ):
+            raise SweepError(
+                f"{run.where}: {run.workdir} holds a finished run with overrides "
+                f"{done.get('overrides')}, not {dict(run.overrides)}; remove it or rename the variant"
+            )
     return runs
 
 
@@ -179,8 +225,11 @@ def prepare_shared(run: RunSpec, log: Callable[[str], None] = print) -> RunSpec:
 def run_fingerprint(run: RunSpec, config: ml_collections.ConfigDict) -> str:
     """A hash of everything that decides a run's outcome: its full config (seed included) and eval config."""
     ev = build_eval_config(run)
-    blob = json.dumps(spec_mod.jsonable({"config": config.to_dict(), "eval": None if ev is None else ev.to_dict()}),
-                      sort_keys=True, default=str)
+    blob = json.dumps(
+        spec_mod.jsonable({"config": config.to_dict(), "eval": None if ev is None else ev.to_dict()}),
+        sort_keys=True,
+        default=str,
+    )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -216,8 +265,14 @@ def _reuse(run: RunSpec, twin: str, fingerprint: str, log: Callable[[str], None]
         if os.path.isfile(os.path.join(twin, name)):
             shutil.copyfile(os.path.join(twin, name), os.path.join(run.workdir, name))
     results = dict(read_results(twin) or {})
-    results.update(sweep=run.sweep, variant=run.variant, seed=run.seed,
-                   overrides=spec_mod.jsonable(dict(run.overrides)), fingerprint=fingerprint, reused_from=twin)
+    results.update(
+        sweep=run.sweep,
+        variant=run.variant,
+        seed=run.seed,
+        overrides=spec_mod.jsonable(dict(run.overrides)),
+        fingerprint=fingerprint,
+        reused_from=twin,
+    )
     write_json(os.path.join(run.workdir, RESULTS), results)
     log(f"[sweep] {run.variant}/seed_{run.seed}: same config as {twin}: reused its results")
     return results
@@ -245,8 +300,9 @@ def base_config(run: RunSpec) -> ml_collections.ConfigDict:
     return spec_mod.apply_overrides(config, run.set_overrides, where="--set")
 
 
-def heldout_eval(run: RunSpec, config: ml_collections.ConfigDict, export: str,
-                 log: Callable[[str], None]) -> dict[str, Any]:
+def heldout_eval(
+    run: RunSpec, config: ml_collections.ConfigDict, export: str, log: Callable[[str], None]
+) -> dict[str, Any]:
     """The workflow's held-out evaluation of a run's export under the base config's reward (HELDOUT_PROTOCOL).
 
     Returns:
@@ -254,10 +310,19 @@ def heldout_eval(run: RunSpec, config: ml_collections.ConfigDict, export: str,
     """
     wf, base = workflow_for(config), base_config(run)
     base_cfg = wf.validate(base)
-    metrics = wf.heldout(wf.validate(config), base_cfg, run.prep, export, os.path.join(run.workdir, "eval",
-                                                                                         "heldout.json"), log)
-    return {"heldout": metrics, "heldout_protocol": HELDOUT_PROTOCOL,
-            "heldout_reward": spec_mod.jsonable(base.reward.to_dict())}
+    metrics = wf.heldout(
+        wf.validate(config),
+        base_cfg,
+        run.prep,
+        export,
+        os.path.join(run.workdir, "eval", "heldout.json"),
+        log,
+    )
+    return {
+        "heldout": metrics,
+        "heldout_protocol": HELDOUT_PROTOCOL,
+        "heldout_reward": spec_mod.jsonable(base.reward.to_dict()),
+    }
 
 
 def refresh_heldout(run: RunSpec, log: Callable[[str], None] = print) -> bool:
@@ -277,7 +342,9 @@ def refresh_heldout(run: RunSpec, log: Callable[[str], None] = print) -> bool:
         update = {k: twin_done[k] for k in ("heldout", "heldout_protocol", "heldout_reward")}
     else:
         run = prepare_shared(run, log) if not run.prep else run
-        log(f"[sweep] {label(run)}: re-evaluating held-out samples under the base reward ({HELDOUT_PROTOCOL})")
+        log(
+            f"[sweep] {label(run)}: re-evaluating held-out samples under the base reward ({HELDOUT_PROTOCOL})"
+        )
         update = heldout_eval(run, config, done.get("export") or os.path.join(run.workdir, "export"), log)
     done.update(update)
     write_json(os.path.join(run.workdir, RESULTS), done)
@@ -314,10 +381,17 @@ def run_one(run: RunSpec, log: Callable[[str], None] = print) -> dict[str, Any]:
     last = train_and_evaluate(train_config, run.workdir)
     t_train = time.time() - t0
     export = last.get("export_dir") or os.path.join(run.workdir, "export")
-    results: dict[str, Any] = {"sweep": run.sweep, "variant": run.variant, "seed": run.seed,
-                               "config_seed": int(config.seed), "config": run.config,
-                               "overrides": spec_mod.jsonable(dict(run.overrides)),
-                               "train": _train_summary(run.workdir), "export": export, "fingerprint": fingerprint}
+    results: dict[str, Any] = {
+        "sweep": run.sweep,
+        "variant": run.variant,
+        "seed": run.seed,
+        "config_seed": int(config.seed),
+        "config": run.config,
+        "overrides": spec_mod.jsonable(dict(run.overrides)),
+        "train": _train_summary(run.workdir),
+        "export": export,
+        "fingerprint": fingerprint,
+    }
     t1 = time.time()
     eval_config = build_eval_config(run)
     if eval_config is not None:
@@ -330,16 +404,25 @@ def run_one(run: RunSpec, log: Callable[[str], None] = print) -> dict[str, Any]:
     return results
 
 
-def _evaluate(eval_config: ml_collections.ConfigDict, export: str, out_dir: str,
-              log: Callable[[str], None]) -> dict[str, Any]:
+def _evaluate(
+    eval_config: ml_collections.ConfigDict, export: str, out_dir: str, log: Callable[[str], None]
+) -> dict[str, Any]:
     from navimaster_jax.eval.agents import make_agent
     from navimaster_jax.eval.runner import evaluate
 
     p = eval_config.policy
-    agent = make_agent(export, seed=int(eval_config.seed), dtype=str(p.dtype),
-                       policy_kwargs={"batch_size": int(p.batch_size), "max_new_tokens": int(p.max_new_tokens),
-                                      "greedy": bool(p.greedy), "temperature": float(p.temperature),
-                                      "top_p": float(p.top_p)})
+    agent = make_agent(
+        export,
+        seed=int(eval_config.seed),
+        dtype=str(p.dtype),
+        policy_kwargs={
+            "batch_size": int(p.batch_size),
+            "max_new_tokens": int(p.max_new_tokens),
+            "greedy": bool(p.greedy),
+            "temperature": float(p.temperature),
+            "top_p": float(p.top_p),
+        },
+    )
     return evaluate(eval_config, agent, out_dir, progress=False, log=log)
 
 
@@ -353,8 +436,13 @@ def enable_compile_cache(path: str) -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
-def run_sweep(runs: Sequence[RunSpec], *, jobs: int = 1, compile_cache: str | None = None,
-              log: Callable[[str], None] = print) -> dict[str, list[str]]:
+def run_sweep(
+    runs: Sequence[RunSpec],
+    *,
+    jobs: int = 1,
+    compile_cache: str | None = None,
+    log: Callable[[str], None] = print,
+) -> dict[str, list[str]]:
     """Runs the planned runs, skipping finished ones; N at a time in subprocesses when jobs > 1.
 
     Args:
@@ -375,10 +463,16 @@ def run_sweep(runs: Sequence[RunSpec], *, jobs: int = 1, compile_cache: str | No
         os.makedirs(os.path.dirname(os.path.dirname(runs[0].workdir)), exist_ok=True)
         sweep_dir = os.path.dirname(os.path.dirname(runs[0].workdir))
         variants = {r.variant: spec_mod.jsonable(dict(r.overrides)) for r in runs}
-        write_json(os.path.join(sweep_dir, "sweep.json"),
-                    {"sweep": runs[0].sweep, "config": runs[0].config, "seeds": sorted({r.seed for r in runs}),
-                     "set": spec_mod.jsonable(dict(runs[0].set_overrides)),
-                     "variants": [{"name": n, "overrides": o} for n, o in variants.items()]})
+        write_json(
+            os.path.join(sweep_dir, "sweep.json"),
+            {
+                "sweep": runs[0].sweep,
+                "config": runs[0].config,
+                "seeds": sorted({r.seed for r in runs}),
+                "set": spec_mod.jsonable(dict(runs[0].set_overrides)),
+                "variants": [{"name": n, "overrides": o} for n, o in variants.items()],
+            },
+        )
     skipped = [label(r) for r in runs if read_results(r.workdir) is not None]
     pending = [r for r in runs if read_results(r.workdir) is None]
     for name in skipped:

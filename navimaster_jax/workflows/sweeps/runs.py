@@ -24,7 +24,9 @@ class RunSpec:
     workdir: str
     eval_config: str = ""  # "" = the config module's get_eval_config(arg); "none" = no evaluation
     eval_set: Mapping[str, Any] = dataclasses.field(default_factory=dict)
-    prep: Mapping[str, str] | None = None  # the workflow's shared preparation (stand-in: standin, warm, train, heldout)
+    prep: Mapping[str, str] | None = (
+        None  # the workflow's shared preparation (stand-in: standin, warm, train, heldout)
+    )
 
     @property
     def where(self) -> str:

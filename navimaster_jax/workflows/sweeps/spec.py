@@ -88,7 +88,9 @@ def load_module(path: str) -> types.ModuleType:
 
 def sweep_names(module: types.ModuleType) -> list[str]:
     """The sweeps a config module defines (its `sweep_<name>` functions), sorted."""
-    return sorted(k[len("sweep_"):] for k, v in vars(module).items() if k.startswith("sweep_") and callable(v))
+    return sorted(
+        k[len("sweep_") :] for k, v in vars(module).items() if k.startswith("sweep_") and callable(v)
+    )
 
 
 def expand(module: types.ModuleType, sweep: str, arg: str = "") -> list[Variant]:
@@ -109,19 +111,25 @@ def expand(module: types.ModuleType, sweep: str, arg: str = "") -> list[Variant]
     """
     fn = getattr(module, f"sweep_{sweep}", None)
     if not callable(fn):
-        raise SweepError(f"--sweep={sweep!r}: {module.__file__} has no sweep_{sweep}(add); "
-                         f"it defines {sweep_names(module)}")
+        raise SweepError(
+            f"--sweep={sweep!r}: {module.__file__} has no sweep_{sweep}(add); "
+            f"it defines {sweep_names(module)}"
+        )
     variants: list[Variant] = []
 
     def add(*, name: str, **overrides: Any) -> None:
         if not isinstance(name, str) or not _NAME.match(name) or name.startswith("_"):
-            raise SweepError(f"sweep {sweep!r}: variant name {name!r} must be a directory-safe name "
-                             f"(letters, digits, _ . -), not starting with '_'")
+            raise SweepError(
+                f"sweep {sweep!r}: variant name {name!r} must be a directory-safe name "
+                f"(letters, digits, _ . -), not starting with '_'"
+            )
         if any(v.name == name for v in variants):
             raise SweepError(f"sweep {sweep!r}: duplicate variant name {name!r}")
         for key in overrides:
             if not re.match(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*$", key):
-                raise SweepError(f"sweep {sweep!r}, variant {name!r}: override {key!r} is not a dotted field name")
+                raise SweepError(
+                    f"sweep {sweep!r}, variant {name!r}: override {key!r} is not a dotted field name"
+                )
         variants.append(Variant(name, dict(overrides)))
 
     try:
@@ -153,8 +161,9 @@ def parse_assignment(text: str) -> tuple[str, Any]:
     return key.strip(), value
 
 
-def apply_overrides(config: ml_collections.ConfigDict, overrides: Mapping[str, Any], *,
-                    where: str = "") -> ml_collections.ConfigDict:
+def apply_overrides(
+    config: ml_collections.ConfigDict, overrides: Mapping[str, Any], *, where: str = ""
+) -> ml_collections.ConfigDict:
     """A copy of `config` with each dotted field set; unknown fields are refused.
 
     Args:
@@ -175,13 +184,17 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: Mapping[str, A
         node = out
         for i, part in enumerate(parents):
             if not isinstance(node, ml_collections.ConfigDict) or part not in node:
-                raise SweepError(f"{prefix}unknown config field {key!r} (no block "
-                                 f"{'.'.join(parents[: i + 1])!r} in the base config)")
+                raise SweepError(
+                    f"{prefix}unknown config field {key!r} (no block "
+                    f"{'.'.join(parents[: i + 1])!r} in the base config)"
+                )
             node = node[part]
         if not isinstance(node, ml_collections.ConfigDict) or leaf not in node:
             known = sorted(node.keys()) if isinstance(node, ml_collections.ConfigDict) else []
-            raise SweepError(f"{prefix}unknown config field {key!r}" + (f"; {'.'.join(parents) or 'the config'} "
-                                                                       f"has {known}" if known else ""))
+            raise SweepError(
+                f"{prefix}unknown config field {key!r}"
+                + (f"; {'.'.join(parents) or 'the config'} has {known}" if known else "")
+            )
         if isinstance(value, list):
             value = tuple(value)  # JSON round trips turn tuples into lists
         old = node[leaf]

@@ -57,7 +57,7 @@ def trim_after_compiles() -> bool:
         return False
     import jax
 
-    from navimaster_jax.models.sampling import release_host_memory
+    from navimaster_jax.models.host_memory import release_host_memory
 
     def listener(event: str, duration: float, **kwargs) -> None:
         del duration, kwargs
@@ -131,3 +131,13 @@ def _flag_error(text: str) -> str:
     last = [line for line in text.splitlines() if line.strip()][-1].strip()
     head, sep, rest = last.partition(": ")
     return rest if sep and head.replace(".", "").replace("_", "").isalnum() else last
+
+
+def enable_compile_cache(path: str) -> None:
+    """A persistent XLA compilation cache in `path`, so processes that compile the same shapes do it once."""
+    import jax
+
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

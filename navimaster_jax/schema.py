@@ -64,11 +64,14 @@ def block(cls: type, **overrides: Any) -> Any:
 @functools.cache
 def field_docs(cls: type) -> dict[str, str]:
     """Field name → its doc, read from the ``Attributes:`` sections of the class's docstring and its bases'
-    (Google style; a subclass documents the fields it adds or redefines)."""
+    (Google style; a subclass documents the fields it adds or redefines). A block whose fields mirror
+    another class's names that class in `FIELD_DOCS_FROM` instead of repeating its docs."""
     out: dict[str, str] = {}
     for base in reversed(cls.__mro__[1:]):
         if dataclasses.is_dataclass(base):
             out.update(field_docs(base))
+    for source in getattr(cls, "FIELD_DOCS_FROM", ()):  # a block mirroring another class's fields
+        out.update(field_docs(source))
     out.update(_own_docs(cls.__doc__ or ""))
     return out
 

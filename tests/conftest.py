@@ -12,7 +12,7 @@ def cache_dir(tmp_path_factory):
     previous settings are restored afterwards. Subprocesses get it through JAX_COMPILATION_CACHE_DIR."""
     from jax._src import compilation_cache as cc
 
-    from navimaster_jax.workflows.sweeps.runner import enable_compile_cache
+    from navimaster_jax.runtime import enable_compile_cache
 
     d = str(tmp_path_factory.mktemp("jaxcache"))
     old = (

@@ -721,7 +721,10 @@ def test_layering_of_actions_and_rewards() -> None:
         "actions/codec.py": {"navimaster_jax.actions.space"},
         "actions/parser.py": {"navimaster_jax.actions.space", "navimaster_jax.actions.codec"},
         "actions/__init__.py": {f"navimaster_jax.actions.{m}" for m in ("space", "codec", "parser")},
-        "rewards/kernel.py": {"navimaster_jax.actions.space"},
+        "rewards/kernel.py": {
+            "navimaster_jax.actions.space",
+            "navimaster_jax.schema",
+        },  # the finite-number check
         "rewards/inputs.py": {
             "navimaster_jax.actions",
             "navimaster_jax.rewards.kernel",
@@ -736,7 +739,7 @@ def test_layering_of_actions_and_rewards() -> None:
         got = _imported(pkg / rel)
         project = {m for m in got if m.split(".")[0] == "navimaster_jax"}
         assert project <= allowed, (rel, project - allowed)
-        if rel == "rewards/kernel.py":  # the kernel: jax, numpy and the action enums only
+        if rel == "rewards/kernel.py":  # the kernel: jax, numpy, the action enums (and schema's number check)
             other = {m.split(".")[0] for m in got - project} - set(sys.stdlib_module_names) - {"__future__"}
             assert other <= {"jax", "numpy"}, other
 

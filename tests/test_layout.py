@@ -19,7 +19,7 @@ LAYERS = {
     "actions": (),
     **{k: ("actions", *KERNELS, "schema") for k in KERNELS},  # schema: the one finite-number check
     "models": (),
-    "runtime": ("models",),  # the compiler-heap trim reuses models.sampling.release_host_memory
+    "runtime": ("models",),  # the compiler-heap trim reuses models.host_memory.release_host_memory
     "envs": ("actions", "data.trajectory"),  # simulators emit Step / Trajectory directly
     "data": ("actions", "envs", "schema", "text_match"),
     "train": ("actions", *KERNELS, "models", "envs", "data", "schema"),

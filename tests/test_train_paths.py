@@ -13,8 +13,8 @@ from toy import tiny_config, write_toy_dataset
 
 from navimaster_jax.actions import Domain
 from navimaster_jax.data.pools import load_pools, make_mixer
-from navimaster_jax.models.policy import load_encoder
 from navimaster_jax.models.standin import write_standin
+from navimaster_jax.models.tokenizer import PromptEncoder
 from navimaster_jax.train import loop as loop_mod
 from navimaster_jax.train.config import OptimConfig, validate
 from navimaster_jax.train.rollout import RolloutEngine
@@ -76,7 +76,9 @@ def test_staged_schedules_train_one_domain_after_the_other(assets, stages, first
     cfg = validate(tiny_config(*assets, **{"data.stages": stages, "data.num_epochs": 2}))
     d = cfg.data
     pools, _ = load_pools(
-        d.dirs, load_encoder(model, buckets=d.prompt_buckets), max_prompt_length=d.max_prompt_length
+        d.dirs,
+        PromptEncoder.from_pretrained(model, buckets=d.prompt_buckets),
+        max_prompt_length=d.max_prompt_length,
     )
 
     def mixer_of(c):

@@ -208,11 +208,7 @@ def _decode_element(d: Mapping[str, Any], strict: bool) -> Action | tuple[Decode
                     ad["text"] = None
                     return a
         p = _pair(v, strict)
-        if p is None:
-            return _BADC, (
-                f"field 'point' must be [x, y] with finite numbers, got {_short(v)}" if strict else ""
-            )
-        return _fast_action(t, p, None, _NONE, None)
+        return _fast_action(t, p, None, _NONE, None) if p is not None else _bad_point(v, strict)
     if t is _INPUT_TEXT:
         text = d.get("text")
         if type(text) is not str:
@@ -220,13 +216,9 @@ def _decode_element(d: Mapping[str, Any], strict: bool) -> Action | tuple[Decode
                 f"field 'text' of input_text must be a string, got {_short(text)}" if strict else ""
             )
         v = d.get("point")  # optional; null counts as absent
-        p = None
-        if v is not None:
-            p = _pair(v, strict)
-            if p is None:
-                return _BADC, (
-                    f"field 'point' must be [x, y] with finite numbers, got {_short(v)}" if strict else ""
-                )
+        p = None if v is None else _pair(v, strict)
+        if v is not None and p is None:
+            return _bad_point(v, strict)
         return _fast_action(t, p, None, _NONE, text)
     if t is _SCROLL:
         return _decode_scroll(d, strict)
@@ -238,6 +230,11 @@ def _decode_element(d: Mapping[str, Any], strict: bool) -> Action | tuple[Decode
             )
         return _fast_action(t, None, None, _NONE, app)
     return _BARE_ACTIONS[t]
+
+
+def _bad_point(v: Any, strict: bool) -> tuple[DecodeFailure, str]:
+    """The failure of a 'point' that is not two finite numbers (the message only in strict mode)."""
+    return _BADC, (f"field 'point' must be [x, y] with finite numbers, got {_short(v)}" if strict else "")
 
 
 def _decode_scroll(d: Mapping[str, Any], strict: bool) -> Action | tuple[DecodeFailure, str]:

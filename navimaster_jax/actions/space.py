@@ -283,22 +283,10 @@ def to_model_frame(action: Action, scale_xy: tuple[float, float]) -> Action:
 def _check_frame_args(action: Any, scale_xy: Any, fn: str) -> tuple[float, float]:
     if not isinstance(action, Action):
         raise ValueError(f"{fn}: action must be an Action, got {type(action).__name__}")
-    try:
-        sx, sy = scale_xy
-    except (TypeError, ValueError):
-        raise ValueError(f"{fn}: scale_xy must be a pair (sx, sy), got {_short(scale_xy)}") from None
-    out = []
-    for c in (sx, sy):
-        f = math.nan
-        if not isinstance(c, (bool, np.bool_)) and isinstance(c, numbers.Real):
-            try:
-                f = float(c)
-            except OverflowError:
-                pass
-        if not (math.isfinite(f) and f > 0):
-            raise ValueError(f"{fn}: scale_xy must hold finite numbers > 0, got {_short(scale_xy)}")
-        out.append(f)
-    return out[0], out[1]
+    sx, sy = _number_pair(scale_xy, f"{fn}: scale_xy")
+    if not (sx > 0 and sy > 0):
+        raise ValueError(f"{fn}: scale_xy must hold numbers > 0, got {_short(scale_xy)}")
+    return sx, sy
 
 
 def _remap(action: Action, conv: Any, fn: str) -> Action:
@@ -333,22 +321,25 @@ def _coerce_enum(enum_cls: type[enum.IntEnum], v: Any, field: str) -> Any:
 
 
 def _coerce_point(v: Any, field: str) -> tuple[float, float] | None:
-    if v is None:
-        return None
+    return None if v is None else _number_pair(v, f"Action.{field}")
+
+
+def _number_pair(v: Any, what: str) -> tuple[float, float]:
+    """Two finite real numbers (not bools) as floats; ValueError naming `what` otherwise."""
     try:
         x, y = v
     except (TypeError, ValueError):
-        raise ValueError(f"Action.{field} must be an (x, y) pair, got {_short(v)}") from None
+        raise ValueError(f"{what} must be an (x, y) pair, got {_short(v)}") from None
     out = []
     for c in (x, y):
         if isinstance(c, (bool, np.bool_)) or not isinstance(c, numbers.Real):
-            raise ValueError(f"Action.{field} must hold numbers, got {_short(v)}")
+            raise ValueError(f"{what} must hold numbers, got {_short(v)}")
         try:
             f = float(c)
         except OverflowError:
             f = math.inf
         if not math.isfinite(f):
-            raise ValueError(f"Action.{field} must be finite, got {_short(v)}")
+            raise ValueError(f"{what} must be finite, got {_short(v)}")
         out.append(f)
     return (out[0], out[1])
 

@@ -108,15 +108,10 @@ class NavSettings:
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class EpisodeSettings:
-    """Episode sampling settings (`embodied.episode`: EpisodeConfig's own fields, its defaults; metres).
+    """Episode sampling settings (`embodied.episode`): EpisodeConfig's own fields and defaults, in metres
+    (their docs are EpisodeConfig's)."""
 
-    Attributes:
-      step_length: waypoint spacing for Algorithm 1 (within the camera's view range).
-      view_radius: view points lie within this distance of the instance footprint.
-      min_geodesic: start-to-goal geodesic distance lower bound.
-      affordance_min_pixels: fraction of the image a target mask must cover at least.
-      affordance_region: free floor within this distance of the reference object counts for relations.
-    """
+    FIELD_DOCS_FROM = (EpisodeConfig,)
 
     step_length: float = EpisodeConfig.step_length
     view_radius: float = EpisodeConfig.view_radius

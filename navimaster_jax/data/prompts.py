@@ -25,7 +25,7 @@ from __future__ import annotations
 import json
 from typing import Any, Literal
 
-from navimaster_jax.actions import Action
+from navimaster_jax.actions import EMBODIED_ACTIONS, GUI_ACTIONS, Action, ActionType
 from navimaster_jax.data.trajectory import Sample
 
 IMAGE_PLACEHOLDER = "<image>"
@@ -265,3 +265,19 @@ def policy_prompt(sample: Sample, image_processor: Any) -> tuple[list[dict[str, 
     """
     cmap = image_processor.coordinate_map(*sample.image.shape[:2])
     return build_messages(sample, scale=cmap.scale_xy, with_image=True), cmap
+
+
+def prompt_actions(sample: Sample) -> tuple[ActionType, ...]:
+    """The action types the sample's prompt template offers, in vocabulary order: moveto for affordance
+    questions, the embodied actions for navigation, the GUI actions for GUI prompts (open_app and wait only
+    for EXTRA_GUI_ACTION_SOURCES)."""
+    if sample.task == "affordance":
+        return (ActionType.MOVETO,)
+    if sample.task == "navigation":
+        return tuple(sorted(EMBODIED_ACTIONS))
+    offered = (
+        GUI_ACTIONS
+        if sample.source in EXTRA_GUI_ACTION_SOURCES
+        else GUI_ACTIONS - {ActionType.OPEN_APP, ActionType.WAIT}
+    )
+    return tuple(sorted(offered))

@@ -69,6 +69,8 @@ def samples_from_trajectory(traj: Trajectory, *, instruction_mode: str | None = 
         raise ValueError(f"instruction_mode must be 'high' or 'low', got {mode!r}")
     kind = task_kind(traj)
     pairs = [(s.thought, s.action) for s in traj.steps]
+    episode = dict(instruction=traj.instruction, domain=traj.domain, task=kind, source=traj.source,
+                   episode_id=traj.episode_id)  # fmt: skip
     out = []
     for i, s in enumerate(traj.steps):
         step_instr = s.meta.get("step_instruction") if mode == "low" else None
@@ -76,24 +78,10 @@ def samples_from_trajectory(traj: Trajectory, *, instruction_mode: str | None = 
             raise ValueError(
                 f"trajectory {traj.episode_id!r} step {i}: low mode needs meta['step_instruction']"
             )
-        out.append(
-            Sample(
-                instruction=traj.instruction,
-                history=pairs[:i] if kind != "affordance" else [],
-                image=s.image,
-                action=s.action,
-                domain=traj.domain,
-                task=kind,
-                source=traj.source,
-                episode_id=traj.episode_id,
-                step_index=i,
-                thought=s.thought,
-                depth=s.depth,
-                target_box=s.target_box,
-                target_mask=s.target_mask,
-                step_instruction=step_instr,
-            )
-        )
+        history = pairs[:i] if kind != "affordance" else []
+        step = dict(image=s.image, action=s.action, thought=s.thought, depth=s.depth, target_box=s.target_box,
+                    target_mask=s.target_mask)  # fmt: skip
+        out.append(Sample(**episode, **step, history=history, step_index=i, step_instruction=step_instr))
     return out
 
 

@@ -85,32 +85,6 @@ def format_response(action: Action, thought: str = "") -> str:
     return f"<think>{thought}</think><answer>{action.to_answer()}</answer>"
 
 
-def _vocabulary(sample: Sample) -> tuple[ActionType, ...]:
-    """The action types the sample's prompt offers (prompts.py templates)."""
-    if sample.task == "affordance":
-        return (ActionType.MOVETO,)
-    if sample.task == "navigation":
-        return (
-            ActionType.MOVETO,
-            ActionType.TURN_LEFT,
-            ActionType.TURN_RIGHT,
-            ActionType.TURN_AROUND,
-            ActionType.LOOK_DOWN,
-            ActionType.STOP,
-        )
-    base = (
-        ActionType.CLICK,
-        ActionType.LONG_PRESS,
-        ActionType.INPUT_TEXT,
-        ActionType.SCROLL,
-        ActionType.NAVIGATE_HOME,
-        ActionType.NAVIGATE_BACK,
-    )
-    if sample.source in prompts.EXTRA_GUI_ACTION_SOURCES:
-        base += (ActionType.OPEN_APP, ActionType.WAIT)
-    return base
-
-
 class RandomAgent:
     """Uniform random action type and points; deterministic in (seed, record id).
 
@@ -127,7 +101,7 @@ class RandomAgent:
         rng = np.random.default_rng([self.seed, zlib.crc32(q.record_id.encode())])
         s = q.sample
         h, w = s.image.shape[:2]
-        vocab = _vocabulary(s)
+        vocab = prompts.prompt_actions(s)
         t = vocab[int(rng.integers(len(vocab)))]
 
         def pt() -> tuple[float, float]:

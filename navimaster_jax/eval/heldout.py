@@ -27,6 +27,7 @@ __all__ = [
     "MAX_TRAIN_SEED",
     "RECOVERABLE",
     "check_training_seed",
+    "draw_heldout",
     "embodied_setup",
     "eval_seed",
     "heldout_affordance_trajectories",
@@ -60,11 +61,15 @@ def embodied_setup(embodied: EmbodiedConfig | Any) -> tuple[SimConfig, emb.Episo
     return e.sim_config(), e.episode_config(), e.max_attempts
 
 
-def heldout_affordance_trajectories(n: int, embodied: Any, seed: int = 0) -> list:
-    """`n` one-step affordance samples (`affordance_trajectory`) on held-out scenes (one per scene).
+def draw_heldout(n: int, embodied: Any, seed: int, what: str, draw: Any) -> tuple[Any, list]:
+    """`n` items on held-out scenes, one scene each: item k tries the scene seeds eval_seed(k·100 + attempt)
+    until `draw(sim, scene, rng, episode_config, k, scene_seed)` succeeds (a RECOVERABLE error moves on).
+
+    Returns:
+      (the SimConfig, the items).
 
     Raises:
-      RuntimeError: when a sample cannot be drawn after max_attempts scenes.
+      RuntimeError: naming `what` and k when an item finds no valid scene in max_attempts tries.
     """
     sim_cfg, ep_cfg, attempts = embodied_setup(embodied)
     sim = ProceduralSimulator(sim_cfg)
@@ -73,19 +78,24 @@ def heldout_affordance_trajectories(n: int, embodied: Any, seed: int = 0) -> lis
         for attempt in range(attempts):
             s = eval_seed(k * 100 + attempt, seed)
             try:
-                out.append(
-                    emb.affordance_trajectory(
-                        sim,
-                        generate_scene(s, sim_cfg.scene),
-                        np.random.default_rng([s, 0xAF]),
-                        ep_cfg,
-                        f"eval-{k}",
-                        source="affordance_sim",
-                    )
-                )
+                out.append(draw(sim, generate_scene(s, sim_cfg.scene), ep_cfg, k, s))
                 break
             except RECOVERABLE:
                 continue
         else:
-            raise RuntimeError(f"held-out affordance sample {k}: no valid scene in {attempts} attempts")
-    return out
+            raise RuntimeError(f"held-out {what} {k}: no valid scene in {attempts} attempts")
+    return sim_cfg, out
+
+
+def heldout_affordance_trajectories(n: int, embodied: Any, seed: int = 0) -> list:
+    """`n` one-step affordance samples (`affordance_trajectory`) on held-out scenes (one per scene).
+
+    Raises:
+      RuntimeError: when a sample cannot be drawn after max_attempts scenes.
+    """
+
+    def draw(sim, scene, ep_cfg, k, s):
+        rng = np.random.default_rng([s, 0xAF])
+        return emb.affordance_trajectory(sim, scene, rng, ep_cfg, f"eval-{k}", source="affordance_sim")
+
+    return draw_heldout(n, embodied, seed, "affordance sample", draw)[1]

@@ -36,7 +36,7 @@ from navimaster_jax.data.samples import Sample
 from navimaster_jax.envs.embodied.scene import CATEGORY_NAMES, Scene, generate_scene
 from navimaster_jax.envs.embodied.simulator import ProceduralSimulator, SimConfig
 from navimaster_jax.eval.agents import Agent, Query
-from navimaster_jax.eval.heldout import RECOVERABLE, embodied_setup, eval_seed
+from navimaster_jax.eval.heldout import draw_heldout
 from navimaster_jax.eval.predictions import parse_prediction
 
 __all__ = [
@@ -118,24 +118,13 @@ def heldout_objectnav_episodes(n: int, embodied: Any, seed: int = 0) -> tuple[Si
     Raises:
       RuntimeError: when an episode finds no valid scene in max_attempts tries.
     """
-    sim_cfg, ep_cfg, attempts = embodied_setup(embodied)
-    sim = ProceduralSimulator(sim_cfg)
-    out = []
-    for k in range(n):
-        for attempt in range(attempts):
-            s = eval_seed(k * 100 + attempt, seed)
-            try:
-                ep = emb.sample_objectnav(
-                    sim, generate_scene(s, sim_cfg.scene), np.random.default_rng([s, 0x0B]), ep_cfg
-                )
-                traj = emb.objectnav_trajectory(sim, ep, ep_cfg, f"eval-{k}", source="objectnav_eval")
-            except RECOVERABLE:
-                continue
-            out.append(NavEpisode(k, ep, [st.action for st in traj.steps]))
-            break
-        else:
-            raise RuntimeError(f"held-out ObjectNav episode {k}: no valid scene in {attempts} attempts")
-    return sim_cfg, out
+
+    def draw(sim, scene, ep_cfg, k, s):
+        ep = emb.sample_objectnav(sim, scene, np.random.default_rng([s, 0x0B]), ep_cfg)
+        traj = emb.objectnav_trajectory(sim, ep, ep_cfg, f"eval-{k}", source="objectnav_eval")
+        return NavEpisode(k, ep, [st.action for st in traj.steps])
+
+    return draw_heldout(n, embodied, seed, "ObjectNav episode", draw)
 
 
 def _think(text: str) -> str:

@@ -128,19 +128,19 @@ def _suite_gui_sim_loop(ctx: _Ctx):
         progress=ctx.progress,
         keep_frames=ctx.cases_per_suite,
     )
-    cases = [
-        {
-            "suite": "gui_sim_loop",
-            "record_id": str(g["index"]),
-            "image": g["first_frame"],
-            "truth": g["task"],
-            "score": f"success={g['success']} steps={g['steps']}",
-            "text": "\n".join(g["actions"][:6]),
-        }
+    return metrics, _episode_cases(
+        "gui_sim_loop", logs, "task", lambda g: f"success={g['success']} steps={g['steps']}"
+    )
+
+
+def _episode_cases(suite: str, logs: list[dict], truth: str, score) -> list[dict]:
+    """Case-study rows of the closed-loop episodes that kept their first frame (the first six actions)."""
+    return [
+        {"suite": suite, "record_id": str(g["index"]), "image": g["first_frame"], "truth": g[truth],
+         "score": score(g), "text": "\n".join(g["actions"][:6])}
         for g in logs
         if "first_frame" in g
-    ]
-    return metrics, cases
+    ]  # fmt: skip
 
 
 def _needs(path: str | None, what: str) -> str:
@@ -240,19 +240,12 @@ def _suite_objectnav(ctx: _Ctx):
         progress=ctx.progress,
         keep_frames=ctx.cases_per_suite,
     )
-    cases = [
-        {
-            "suite": "objectnav",
-            "record_id": str(g["index"]),
-            "image": g["first_frame"],
-            "truth": g["instruction"],
-            "score": f"d_final={g['d_final']:.2f} m stopped={g['stopped']} steps={g['steps']}",
-            "text": "\n".join(g["actions"][:6]),
-        }
-        for g in logs
-        if "first_frame" in g
-    ]
-    return metrics, cases
+    return metrics, _episode_cases(
+        "objectnav",
+        logs,
+        "instruction",
+        lambda g: f"d_final={g['d_final']:.2f} m stopped={g['stopped']} steps={g['steps']}",
+    )
 
 
 # Keyed by eval/config.SUITES, in its order (tests/test_configs.py checks the two agree).

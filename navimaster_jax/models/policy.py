@@ -22,7 +22,6 @@ Parameters live in ``policy.state`` (``nnx.split(model)[1]``); ``policy.state = 
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
@@ -32,10 +31,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from navimaster_jax.models import tokenizer as tokenizer_lib
 from navimaster_jax.models.config import ModelConfig
 from navimaster_jax.models.loading import load_pretrained
-from navimaster_jax.models.processor import CoordinateMap, ImageProcessor
+from navimaster_jax.models.processor import CoordinateMap
 from navimaster_jax.models.sampling import PrefillInputs, SampleOutput, Sampler, prepare_prompts
 from navimaster_jax.models.scoring import DEFAULT_CHUNK, Scorer, score_inputs
 from navimaster_jax.models.tokenizer import DEFAULT_BUCKETS, EncodedPrompt, PromptBatch, PromptEncoder
@@ -51,46 +49,6 @@ class Generations(NamedTuple):
     inputs: PrefillInputs  # the prompts as the sampler saw them (reused by score())
     coords: tuple[tuple[CoordinateMap, ...], ...]  # [B][image] original <-> model pixel maps
     steps: int  # decode steps run (the longest response)
-
-
-_QWEN2_TOKENIZERS = ("Qwen2Tokenizer", "Qwen2TokenizerFast")
-
-
-def load_encoder(
-    path: str | os.PathLike,
-    buckets: Sequence[int] = DEFAULT_BUCKETS,
-    min_pixels: int | None = None,
-    max_pixels: int | None = None,
-) -> PromptEncoder:
-    """PromptEncoder for a model directory, without importing torch when the tokenizer is Qwen2's.
-
-    ``PromptEncoder.from_pretrained`` goes through ``AutoTokenizer``, whose module imports torch (≈210 MB
-    of RSS in a rollout worker that never uses it). Qwen2.5-VL / Qwen2-VL checkouts and the stand-ins
-    declare ``Qwen2Tokenizer``, which AutoTokenizer resolves to anyway, so load that class directly and
-    assemble the same encoder (chat template, eos ids, image processor); other tokenizers fall back.
-    """
-    path = os.fspath(path)
-    if not os.path.isdir(path):
-        raise FileNotFoundError(f"model directory not found: {path}")
-    cfg_file = os.path.join(path, "tokenizer_config.json")
-    name = None
-    if os.path.isfile(cfg_file):
-        with open(cfg_file) as f:
-            name = json.load(f).get("tokenizer_class")
-    if name not in _QWEN2_TOKENIZERS:
-        return PromptEncoder.from_pretrained(
-            path, buckets=buckets, min_pixels=min_pixels, max_pixels=max_pixels
-        )
-    from transformers.models.qwen2.tokenization_qwen2 import Qwen2Tokenizer  # torch-free import path
-
-    tokenizer = Qwen2Tokenizer.from_pretrained(path)
-    return PromptEncoder(
-        tokenizer,
-        ImageProcessor.from_pretrained(path, min_pixels=min_pixels, max_pixels=max_pixels),
-        chat_template=tokenizer_lib.load_chat_template(path, tokenizer),
-        buckets=buckets,
-        eos_ids=tokenizer_lib.eos_token_ids(path, tokenizer),
-    )
 
 
 class Policy:
@@ -148,7 +106,9 @@ class Policy:
           **kwargs: see the class (chunk, sampler options).
         """
         model, config = load_pretrained(path, dtype)
-        return cls.from_model(model, config, load_encoder(path, buckets, min_pixels, max_pixels), **kwargs)
+        return cls.from_model(
+            model, config, PromptEncoder.from_pretrained(path, buckets, min_pixels, max_pixels), **kwargs
+        )
 
     @property
     def model(self) -> Any:

@@ -48,6 +48,7 @@ import numpy as np
 from flax import nnx
 
 from navimaster_jax.models.config import ModelConfig
+from navimaster_jax.models.host_memory import release_host_memory
 from navimaster_jax.models.positions import get_rope_index
 from navimaster_jax.models.text import KVCache, mrope_cos_sin
 from navimaster_jax.models.tokenizer import PromptBatch
@@ -210,30 +211,6 @@ def group_slot_tables(prompt_len: int, group: int, n_new: int) -> tuple[np.ndarr
     owner = np.where(j >= 0, j % group, -1).astype(np.int32)
     step = np.where(j >= 0, j // group, -1).astype(np.int32)
     return owner, step
-
-
-def _libc_malloc_trim() -> Any:
-    """glibc's malloc_trim, or None where it does not exist (macOS, musl)."""
-    try:
-        import ctypes
-
-        return ctypes.CDLL("libc.so.6").malloc_trim
-    except (OSError, AttributeError):
-        return None
-
-
-_MALLOC_TRIM = _libc_malloc_trim()
-
-
-def release_host_memory() -> None:
-    """Return freed heap pages to the OS (glibc ``malloc_trim(0)``; a no-op elsewhere).
-
-    XLA:CPU runs each execution's temporaries on pool threads, so they land in per-thread malloc arenas;
-    freed but not returned, they add up to one copy per arena: without this a rollout worker's RSS grew
-    by ~140 MB over six 448² generate calls on the stand-in (423 → 567 MB), with it it stays at ~440 MB.
-    """
-    if _MALLOC_TRIM is not None:
-        _MALLOC_TRIM(0)
 
 
 class Sampler:

@@ -76,6 +76,9 @@ def choose_bucket(length: int, buckets: Sequence[int]) -> int:
     raise ValueError(f"prompt of {length} tokens exceeds the largest length bucket {max(buckets)}")
 
 
+_QWEN2_TOKENIZERS = ("Qwen2Tokenizer", "Qwen2TokenizerFast")
+
+
 class EncodedPrompt(NamedTuple):
     """One prompt with image tokens expanded, before batching."""
 
@@ -176,19 +179,34 @@ class PromptEncoder:
         min_pixels: int | None = None,
         max_pixels: int | None = None,
     ) -> PromptEncoder:
-        """Tokenizer (AutoTokenizer), chat template, image processor and eos ids from one HF directory.
+        """Tokenizer, chat template, image processor and eos ids from one HF directory.
+
+        The tokenizer is the class tokenizer_config.json declares; Qwen2.5-VL / Qwen2-VL checkouts and the
+        stand-ins declare Qwen2Tokenizer, which is loaded directly (AutoTokenizer would resolve to it too,
+        but its module imports torch: ≈210 MB of RSS in a JAX process that never uses it); other tokenizers
+        go through AutoTokenizer.
 
         Args:
           path: model directory.
           buckets: allowed padded prompt lengths.
           min_pixels, max_pixels: override preprocessor_config.json's bounds when given.
         """
-        from transformers import AutoTokenizer  # deferred: importing transformers costs ~1 s
-
         path = os.fspath(path)
         if not os.path.isdir(path):
             raise FileNotFoundError(f"model directory not found: {path}")
-        tokenizer = AutoTokenizer.from_pretrained(path)
+        cfg_file = os.path.join(path, "tokenizer_config.json")
+        name = None
+        if os.path.isfile(cfg_file):
+            with open(cfg_file) as f:
+                name = json.load(f).get("tokenizer_class")
+        if name in _QWEN2_TOKENIZERS:
+            from transformers.models.qwen2.tokenization_qwen2 import Qwen2Tokenizer  # torch-free import path
+
+            tokenizer = Qwen2Tokenizer.from_pretrained(path)
+        else:
+            from transformers import AutoTokenizer  # deferred: importing transformers costs ~1 s
+
+            tokenizer = AutoTokenizer.from_pretrained(path)
         return cls(
             tokenizer,
             ImageProcessor.from_pretrained(path, min_pixels=min_pixels, max_pixels=max_pixels),

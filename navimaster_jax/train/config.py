@@ -40,8 +40,15 @@ def _choice(name: str, value: Any, options) -> None:
 
 
 def _at_least(name: str, value: Any, lo: float) -> None:
-    if value < lo:
+    """value ≥ lo; None passes (the optional settings, where None means off / all / auto)."""
+    if value is not None and value < lo:
         raise ValueError(f"{name} must be ≥ {lo}, got {value!r}")
+
+
+def _minimums(block: Any, **lows: float) -> None:
+    """_at_least for several fields of a block: _minimums(self, keep=1, num_epochs=1)."""
+    for name, lo in lows.items():
+        _at_least(name, getattr(block, name), lo)
 
 
 def _finite(
@@ -93,9 +100,7 @@ class DataConfig:
 
     def __post_init__(self):
         parse_ratio(self.mix_ratio)
-        if self.total_samples is not None:
-            _at_least("total_samples", self.total_samples, 1)
-        _at_least("num_epochs", self.num_epochs, 1)
+        _minimums(self, total_samples=1, num_epochs=1)
         _choice("stages", self.stages, STAGES)
         _at_least("max_prompt_length", self.max_prompt_length, 1)
         if not self.prompt_buckets or min(self.prompt_buckets) <= 0:
@@ -149,8 +154,7 @@ class RolloutConfig:
     parser: str = "answer"
 
     def __post_init__(self):
-        _at_least("group_size", self.group_size, 2)
-        _at_least("prompts_per_rollout", self.prompts_per_rollout, 1)
+        _minimums(self, group_size=2, prompts_per_rollout=1)
         _finite("temperature", self.temperature, 0.0, strict=True)
         _finite("top_p", self.top_p, 0.0, strict=True, hi=1.0)
         _at_least("max_new_tokens", self.max_new_tokens, 1)
@@ -226,9 +230,7 @@ class UpdateConfig:
     max_consecutive_nonfinite: int = 3
 
     def __post_init__(self):
-        _at_least("prompts_per_update", self.prompts_per_update, 1)
-        _at_least("micro_batch_size", self.micro_batch_size, 1)
-        _at_least("max_consecutive_nonfinite", self.max_consecutive_nonfinite, 1)
+        _minimums(self, prompts_per_update=1, micro_batch_size=1, max_consecutive_nonfinite=1)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -246,9 +248,7 @@ class MeshConfig:
     distributed: str = "auto"
 
     def __post_init__(self):
-        if self.data is not None:
-            _at_least("data", self.data, 1)
-        _at_least("fsdp", self.fsdp, 1)
+        _minimums(self, data=1, fsdp=1)
         _choice("distributed", self.distributed, DISTRIBUTED)
 
 
@@ -267,9 +267,7 @@ class CheckpointConfig:
     export_hf: bool = True
 
     def __post_init__(self):
-        if self.every_steps is not None:
-            _at_least("every_steps", self.every_steps, 1)
-        _at_least("keep", self.keep, 1)
+        _minimums(self, every_steps=1, keep=1)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -289,10 +287,7 @@ class LogConfig:
     progress_bar: bool = True
 
     def __post_init__(self):
-        _at_least("every_steps", self.every_steps, 1)
-        if self.text_every_steps is not None:
-            _at_least("text_every_steps", self.text_every_steps, 1)
-        _at_least("num_text_samples", self.num_text_samples, 0)
+        _minimums(self, every_steps=1, text_every_steps=1, num_text_samples=0)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -337,8 +332,7 @@ class TrainConfig:
         _at_least("config.seed", self.seed, 0)
         _choice("config.dtype", self.dtype, DTYPES)
         _choice("config.param_dtype", self.param_dtype, DTYPES)
-        if self.total_steps is not None:
-            _at_least("config.total_steps", self.total_steps, 1)
+        _at_least("config.total_steps", self.total_steps, 1)
         r, t = self.rollout, self.train
         if r.prompts_per_rollout % t.prompts_per_update:
             raise ValueError(

@@ -32,9 +32,10 @@ from flax import nnx
 
 from navimaster_jax.data.pools import DataError, load_pools, make_mixer
 from navimaster_jax.models.loading import export_hf, load_pretrained
-from navimaster_jax.models.policy import Policy, load_encoder
+from navimaster_jax.models.policy import Policy
 from navimaster_jax.models.qwen2_5_vl import QwenVL
 from navimaster_jax.models.scoring import ScoreInputs, score_inputs
+from navimaster_jax.models.tokenizer import PromptEncoder
 from navimaster_jax.train import sharding as shd
 from navimaster_jax.train.checkpoint import Checkpointer
 from navimaster_jax.train.config import TrainConfig, validate
@@ -71,7 +72,7 @@ class _Run:
         self.cfg, self.workdir = cfg, workdir
         if not cfg.model_path or not os.path.isdir(cfg.model_path):
             raise FileNotFoundError(f"config.model_path: model directory not found: {cfg.model_path!r}")
-        encoder = load_encoder(cfg.model_path, buckets=cfg.data.prompt_buckets)
+        encoder = PromptEncoder.from_pretrained(cfg.model_path, buckets=cfg.data.prompt_buckets)
         d = cfg.data
         pools, self.data_counts = load_pools(
             d.dirs, encoder, max_prompt_length=d.max_prompt_length, instruction_mode=d.instruction_mode

@@ -167,9 +167,9 @@ def ensure_datasets(cfg: StandinConfig, paths: Paths, log: Log = print) -> dict[
 
 
 def _encoder(cfg: StandinConfig, model_path: str):
-    from navimaster_jax.models.policy import load_encoder
+    from navimaster_jax.models.tokenizer import PromptEncoder
 
-    return load_encoder(model_path, buckets=cfg.data.prompt_buckets)
+    return PromptEncoder.from_pretrained(model_path, buckets=cfg.data.prompt_buckets)
 
 
 def load_samples(cfg: StandinConfig, model_path: str, dataset_dir: str) -> list[Sample]:

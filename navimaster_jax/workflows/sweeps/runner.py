@@ -31,6 +31,7 @@ from typing import Any
 
 import ml_collections
 
+from navimaster_jax.runtime import enable_compile_cache
 from navimaster_jax.workflows.kinds import prep_dir_for, workflow_for
 from navimaster_jax.workflows.sweeps import spec as spec_mod
 from navimaster_jax.workflows.sweeps.parallel import run_parallel
@@ -424,16 +425,6 @@ def _evaluate(
         },
     )
     return evaluate(eval_config, agent, out_dir, progress=False, log=log)
-
-
-def enable_compile_cache(path: str) -> None:
-    """Persistent XLA compilation cache, so variants with the same shapes compile once."""
-    import jax
-
-    os.makedirs(path, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 def run_sweep(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 
-from navimaster_jax.envs.gui.layout import Box, Effect, Element, Geometry, ScrollRegion, clip_box
+from navimaster_jax.envs.gui.layout import Box, Effect, Element, Geometry, Screen, ScrollRegion, clip_box
 
 ACCENT = (26, 115, 232)
 DANGER = (217, 48, 37)
@@ -32,6 +32,15 @@ def title_bar(sim, title: str, back: bool = True) -> list[Element]:
 
 def below_title(g: Geometry) -> float:
     return g.content_top + g.dp(56)
+
+
+def text_page(sim, route, app: str, element_id: str, label: str) -> Screen:
+    """A page titled `route.param` holding one line of body text (an item page, a leaf, "no results")."""
+    g: Geometry = sim.geometry
+    els = title_bar(sim, route.param)
+    y = below_title(g) + g.dp(24)
+    els.append(Element(element_id, "text", (g.dp(16), y, g.width - g.dp(16), y + g.dp(24)), label=label))
+    return Screen(route.screen_id, app, route.param, els)
 
 
 def scrolled_list(

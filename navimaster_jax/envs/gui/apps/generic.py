@@ -6,8 +6,8 @@ blank screen, and has to navigate back out.
 
 from __future__ import annotations
 
-from navimaster_jax.envs.gui.apps.common import below_title, generic_rows, scrolled_list, title_bar
-from navimaster_jax.envs.gui.layout import Element, Route, Screen
+from navimaster_jax.envs.gui.apps.common import below_title, generic_rows, scrolled_list, text_page, title_bar
+from navimaster_jax.envs.gui.layout import Route, Screen
 
 _ITEMS = {
     "Camera": ("Photo", "Video", "Portrait", "Night Sight", "Panorama"),
@@ -24,17 +24,7 @@ def build(sim, route: Route) -> Screen:
     g = sim.geometry
     app = route.app
     if route.page == "item":
-        els = title_bar(sim, route.param)
-        y = below_title(g) + g.dp(24)
-        els.append(
-            Element(
-                "text:body",
-                "text",
-                (g.dp(16), y, g.width - g.dp(16), y + g.dp(24)),
-                label=f"{route.param} in {app}",
-            )
-        )
-        return Screen(route.screen_id, app, route.param, els)
+        return text_page(sim, route, app, "text:body", f"{route.param} in {app}")
     items = _ITEMS.get(app, tuple(f"{app} item {i + 1}" for i in range(6)))
     els = title_bar(sim, app, back=False)
     region = (0.0, below_title(g), float(g.width), g.content_bottom)

@@ -4,7 +4,14 @@ expert waits), then a results list; a place page has Directions / Save / Call; d
 
 from __future__ import annotations
 
-from navimaster_jax.envs.gui.apps.common import ACCENT, below_title, scrolled_list, text_field, title_bar
+from navimaster_jax.envs.gui.apps.common import (
+    ACCENT,
+    below_title,
+    scrolled_list,
+    text_field,
+    text_page,
+    title_bar,
+)
 from navimaster_jax.envs.gui.layout import Element, Route, Screen
 
 CHIPS = ("Restaurant", "Cafe", "Gas station", "Pharmacy")
@@ -84,16 +91,7 @@ def build(sim, route: Route) -> Screen:
         region = (0.0, below_title(g), float(g.width), g.content_bottom)
         hits = w.search_places(route.param)
         if not hits:
-            y = region[1] + g.dp(24)
-            els.append(
-                Element(
-                    "text:none",
-                    "text",
-                    (g.dp(16), y, g.width - g.dp(16), y + g.dp(24)),
-                    label=f"No results for {route.param}",
-                )
-            )
-            return Screen(route.screen_id, "Maps", route.param, els)
+            return text_page(sim, route, "Maps", "text:none", f"No results for {route.param}")
         rows = []
         for p in hits:
             sub = f"{p.rating} stars - {p.kind} - {p.address}"

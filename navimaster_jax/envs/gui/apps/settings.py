@@ -6,7 +6,7 @@ theme, Location holds Use location. A switch row toggles when tapped anywhere, a
 
 from __future__ import annotations
 
-from navimaster_jax.envs.gui.apps.common import below_title, generic_rows, scrolled_list, title_bar
+from navimaster_jax.envs.gui.apps.common import below_title, generic_rows, scrolled_list, text_page, title_bar
 from navimaster_jax.envs.gui.layout import Element, Route, Screen
 from navimaster_jax.envs.gui.world import SWITCH_NAMES
 
@@ -96,17 +96,7 @@ def build(sim, route: Route) -> Screen:
         visible, scroll = scrolled_list(sim, "settings/main", region, rows)
         return Screen(route.screen_id, "Settings", "Settings", els + visible, scroll=scroll)
     if route.page == "leaf":
-        els = title_bar(sim, route.param)
-        y = below_title(g) + g.dp(24)
-        els.append(
-            Element(
-                "text:body",
-                "text",
-                (g.dp(16), y, g.width - g.dp(16), y + g.dp(24)),
-                label=f"{route.param} options",
-            )
-        )
-        return Screen(route.screen_id, "Settings", route.param, els)
+        return text_page(sim, route, "Settings", "text:body", f"{route.param} options")
     title, _, switches, others = PAGES[route.page]
     els = title_bar(sim, title)
     rows = []

@@ -30,8 +30,10 @@ def test_gui_sources_with_thoughts_resume_and_table(tmp_path, capsys):
     out = tmp_path / "gui"
     s1 = col.collect(_config(tmp_path), str(out))
     assert s1.written == {"gui_sim": 2, "android_control": 2}
-    printed = capsys.readouterr().out
-    assert "gui" in printed.splitlines()[1] and "total" in printed  # per-domain columns and a total row
+    printed = (
+        capsys.readouterr().out
+    )  # the table of step counts per action type and domain (the CLI's report)
+    assert sum(s1.by_action.values()) == sum(len(t) for t in ds.read_dataset(out)) and "total" in printed
     trajs = list(ds.read_dataset(out))
     assert sorted(t.source for t in trajs) == ["android_control", "android_control", "gui_sim", "gui_sim"]
     ac = sorted((t for t in trajs if t.source == "android_control"), key=lambda t: t.episode_id)

@@ -191,6 +191,7 @@ def tiny_model(tmp_path_factory):
     return run
 
 
+@pytest.mark.slow
 def test_policy_agent_behind_the_protocol(tiny_model, tmp_path):
     agent = make_agent(
         str(tiny_model), policy_kwargs={"batch_size": 2, "max_new_tokens": 6}
@@ -206,6 +207,7 @@ def test_policy_agent_behind_the_protocol(tiny_model, tmp_path):
     assert agent.calls == -(-n // 2)  # one padded generate call per batch of 2
 
 
+@pytest.mark.e2e
 def test_cli_quick_oracle(tmp_path):
     cmd = [
         sys.executable,

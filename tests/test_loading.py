@@ -283,6 +283,7 @@ def test_round_trip_and_dtype_on_load(saved, base, tmp_path):
         np.testing.assert_array_equal(a, b.astype(np.float32), err_msg=str(k))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["qwen2_5_vl", "qwen2_vl"])
 def test_export_loads_in_transformers_with_same_logits(kind, saved, base, tmp_path):
     import torch

@@ -146,6 +146,7 @@ def test_tied_head(q25_tied):
     check_all(hf, model, cfg, ids, mask, grids, pv)
 
 
+@pytest.mark.slow
 def test_jit_prefill_and_cached_decode_match_full_forward(q25):
     """Prefill into a KV cache then decode 3 tokens one by one (jit over graphdef/state) == full forward."""
     _, model, cfg = q25
@@ -180,6 +181,7 @@ def test_jit_prefill_and_cached_decode_match_full_forward(q25):
     assert traces == [(b, n), (b, 1)]  # one trace for prefill, one for every decode step (index is traced)
 
 
+@pytest.mark.slow
 def test_bf16_logits_within_tolerance_of_fp32(q25, tmp_path):
     """bf16 weights/activations vs fp32: documented tolerance 5e-2·max|logits| (bf16 has 8 mantissa bits)."""
     hf, model, cfg = q25
@@ -210,6 +212,7 @@ def test_image_count_mismatch_is_an_error(q25):
         model.encode_images(jnp.asarray(pv), np.array([[1, 3, 4]]))
 
 
+@pytest.mark.slow
 def test_remat_gives_identical_gradients(q25):
     """set_remat(True) changes memory, not maths: loss and grads equal the plain model's."""
     _, model, cfg = q25

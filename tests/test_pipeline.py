@@ -265,6 +265,7 @@ def _weights(path):
     return jax.tree.leaves(nnx.split(load_pretrained(path, jnp.float32)[0])[1])
 
 
+@pytest.mark.e2e
 def test_pipeline_tiny_run_and_rerun_skips(tmp_path, monkeypatch):
     c = _tiny_config()
     c.pipeline.eval.random_init = True  # the "init" column: a third model through the same Policy
@@ -341,6 +342,7 @@ def test_pipeline_tiny_run_and_rerun_skips(tmp_path, monkeypatch):
     assert {k: again[k] for k in models} == {k: saved[k] for k in models}
 
 
+@pytest.mark.e2e
 def test_make_run_cli_refuses_a_bad_value_before_any_work(tmp_path):
     # experiments/standin.py is `make run`: a bad config value ends the run with one line naming the field
     # (the config is validated before any stage), and no workdir is created.

@@ -105,6 +105,7 @@ def test_greedy_equals_transformers_generate(request, policy, hf_model, which):
     assert (ours.tokens[:, 0] != ref[:, :1]).any(), "degenerate check: every token equal to the first"
 
 
+@pytest.mark.slow
 def test_shared_prefix_equals_repeated_prompts(policy, mixed):
     """The group cache path == prompts repeated G times through the model's own cached forward."""
     _, inputs = mixed
@@ -120,6 +121,7 @@ def test_shared_prefix_equals_repeated_prompts(policy, mixed):
     assert len(set(map(tuple, shared.tokens.reshape(-1, T)))) > 1, "sampled rollouts should differ"
 
 
+@pytest.mark.slow
 def test_unfused_weights_path_equals_fused(policy, mixed):
     """Large models skip the fused q/k/v(+rotate_half)/gate-up copies; both layouts give one answer."""
     from navimaster_jax.models.sampling import Sampler, fused_weight_bytes

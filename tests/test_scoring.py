@@ -121,73 +121,84 @@ def test_packed_mask_structure():
     )
 
 
-def test_scorer_equals_sampler_logprobs(policy, prompts):
-    for temperature, seed in ((1.0, 7), (0.6, 8)):  # untempered log-probs on both sides
-        out = policy.sampler.generate(
-            policy.state, prompts, group_size=G, max_new_tokens=T, temperature=temperature, seed=seed
-        )
+def test_scorer_equals_sampler_logprobs(policy, prompts, sampled):
+    """Untempered log-probs on both sides: T = 1 (the module's rollouts, one cut short) and T = 0.6."""
+    cold = policy.sampler.generate(
+        policy.state, prompts, group_size=G, max_new_tokens=T, temperature=0.6, seed=8
+    )
+    for out in (sampled, cold):
         lp = policy.scorer.score(policy.state, score_inputs(prompts, out.tokens, out.mask))
         assert lp.shape == (2, G, T)
-        np.testing.assert_allclose(lp, out.logprobs, atol=1e-5)
+        np.testing.assert_allclose(lp[out.mask > 0], out.logprobs[out.mask > 0], atol=1e-5)
         assert np.all(lp[out.mask == 0] == 0)
 
 
-def _grads(fn, params, weight):
-    return jax.jit(jax.grad(lambda prm: jnp.sum(fn(prm) * weight)))(params)
-
-
-@pytest.mark.parametrize("prompt_gradient", [True, False])
-def test_packed_scorer_equals_separate_rows(policy, prompts, sampled, prompt_gradient):
-    """Packed prompt + G responses per row == G separate [prompt | response] rows (values; and, with the
-    prompt differentiated, every parameter's gradient): left padding, an image, an early end."""
+@pytest.fixture(scope="module")
+def scored(policy, prompts, sampled):
+    """Values and parameter gradients (of Σ w·logp) of four scorers, from ONE jit (one compile): the packed
+    layout (chunk 3), the packed layout in one chunk, the stop-gradient prompt, and the one-row oracle."""
     graphdef, params, rest = nnx.split(policy.model, nnx.Param, ...)
     batch = score_inputs(prompts, sampled.tokens, sampled.mask)
     ref = separate_inputs(batch, prompts.image_rows)
     m = sampled.mask.reshape(-1, T)
-    w = np.random.default_rng(3).normal(size=m.shape).astype(np.float32) * m
+    w = jnp.asarray(np.random.default_rng(3).normal(size=m.shape).astype(np.float32) * m)
+    fns = {
+        "packed": lambda mdl: response_logprobs(mdl, batch, chunk=3),
+        "one_chunk": lambda mdl: response_logprobs(mdl, batch, chunk=T),
+        "stop": lambda mdl: response_logprobs(mdl, batch, chunk=3, prompt_gradient=False),
+        "separate": lambda mdl: separate_logprobs(mdl, ref),
+    }
 
-    def packed(prm):
-        return response_logprobs(
-            nnx.merge(graphdef, prm, rest), batch, chunk=3, prompt_gradient=prompt_gradient
-        )
+    @jax.jit
+    def run(p):
+        out = {}
+        for name, fn in fns.items():
+            values, vjp = jax.vjp(lambda q, fn=fn: fn(nnx.merge(graphdef, q, rest)), p)
+            out[name] = (values, vjp(w)[0])
+        return out
 
-    def separate(prm):
-        return separate_logprobs(nnx.merge(graphdef, prm, rest), ref)
-
-    got, want = jax.jit(packed)(params), jax.jit(separate)(params)
-    np.testing.assert_allclose(np.asarray(got)[m > 0], np.asarray(want)[m > 0], rtol=1e-5, atol=1e-5)
-    assert np.all(np.asarray(got)[m == 0] == 0)
-    if not prompt_gradient:
-        return
-    g_packed, g_sep = _grads(packed, params, w), _grads(separate, params, w)
-    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(g_packed)[0], jax.tree.leaves(g_sep)):
-        scale = float(np.abs(b).max()) + 1e-12
-        np.testing.assert_allclose(
-            np.asarray(a) / scale, np.asarray(b) / scale, atol=2e-5, err_msg=path_str(path)
-        )
+    return jax.tree.map(np.asarray, run(params)), m
 
 
-def test_stop_gradient_prompt_keeps_the_response_path_only(policy, prompts, sampled):
-    """prompt_gradient=False: same values; the head and the final norm (reached only through the response
-    slots) get the same gradient; the vision tower gets none; layers that also see the prompt differ."""
-    graphdef, params, rest = nnx.split(policy.model, nnx.Param, ...)
-    batch = score_inputs(prompts, sampled.tokens, sampled.mask)
-    w = np.random.default_rng(4).normal(size=(2 * G, T)).astype(np.float32) * sampled.mask.reshape(-1, T)
-    full = _grads(lambda p: response_logprobs(nnx.merge(graphdef, p, rest), batch, chunk=4), params, w)
-    stop = _grads(
-        lambda p: response_logprobs(nnx.merge(graphdef, p, rest), batch, chunk=4, prompt_gradient=False),
-        params,
-        w,
-    )
+def _assert_same_grads(a, b, atol=2e-5):
+    for (path, x), y in zip(jax.tree_util.tree_flatten_with_path(a)[0], jax.tree.leaves(b)):
+        scale = float(np.abs(y).max()) + 1e-12
+        np.testing.assert_allclose(x / scale, y / scale, atol=atol, err_msg=path_str(path))
+
+
+@pytest.mark.slow
+def test_packed_scorer_equals_separate_rows(scored):
+    """Packed prompt + G responses per row == G separate [prompt | response] rows in value and in every
+    parameter's gradient (left padding, an image, an early end); 0 where the mask is 0."""
+    out, m = scored
+    got, want = out["packed"][0], out["separate"][0]
+    np.testing.assert_allclose(got[m > 0], want[m > 0], rtol=1e-5, atol=1e-5)
+    assert np.all(got[m == 0] == 0)
+    _assert_same_grads(out["packed"][1], out["separate"][1])
+
+
+@pytest.mark.slow
+def test_gradient_through_chunks_equals_one_chunk(scored):
+    out, _ = scored
+    np.testing.assert_allclose(out["one_chunk"][0], out["packed"][0], atol=1e-6)
+    assert len(jax.tree.leaves(out["packed"][1])) > 10
+    _assert_same_grads(out["one_chunk"][1], out["packed"][1])
+
+
+@pytest.mark.slow
+def test_stop_gradient_prompt_keeps_the_response_path_only(scored):
+    """prompt_gradient=False: the same values; the head and the final norm (reached only through the
+    response slots) get the same gradient; the vision tower gets none; layers that see the prompt differ."""
+    out, m = scored
+    np.testing.assert_allclose(out["stop"][0][m > 0], out["separate"][0][m > 0], rtol=1e-5, atol=1e-5)
+    full, stop = out["packed"][1], out["stop"][1]
     lm_full, lm_stop = full["language_model"], stop["language_model"]
-    np.testing.assert_allclose(
-        lm_stop["norm"]["weight"][...], lm_full["norm"]["weight"][...], rtol=1e-4, atol=1e-6
-    )
-    assert all(float(jnp.abs(x).max()) == 0 for x in jax.tree.leaves(stop["visual"]))
-    assert max(float(jnp.abs(x).max()) for x in jax.tree.leaves(full["visual"])) > 0
-    k_full = lm_full["layers"][0]["self_attn"]["k_proj"]["kernel"][...]
-    k_stop = lm_stop["layers"][0]["self_attn"]["k_proj"]["kernel"][...]
-    assert float(jnp.abs(k_full - k_stop).max()) > 1e-6 * float(jnp.abs(k_full).max())
+    np.testing.assert_allclose(lm_stop["norm"]["weight"], lm_full["norm"]["weight"], rtol=1e-4, atol=1e-6)
+    assert all(float(np.abs(x).max()) == 0 for x in jax.tree.leaves(stop["visual"]))
+    assert max(float(np.abs(x).max()) for x in jax.tree.leaves(full["visual"])) > 0
+    k_full = lm_full["layers"][0]["self_attn"]["k_proj"]["kernel"]
+    k_stop = lm_stop["layers"][0]["self_attn"]["k_proj"]["kernel"]
+    assert float(np.abs(k_full - k_stop).max()) > 1e-6 * float(np.abs(k_full).max())
 
 
 def test_oracle_image_rows_equal_a_repeated_image_forward(policy, prompts, sampled):
@@ -217,20 +228,6 @@ def test_image_pad_id_inside_a_response_is_a_plain_token(policy, prompts, sample
     np.testing.assert_allclose(lp[0, 0, :5], base[0, 0, :5], atol=1e-6)  # causal: earlier tokens unchanged
     np.testing.assert_allclose(lp[1, 2, :3], base[1, 2, :3], atol=1e-6)
     np.testing.assert_allclose(lp[1, :2], base[1, :2], atol=1e-6)  # other rows keep their image rows
-
-
-def test_gradient_through_chunks_matches_single_chunk(policy, prompts, sampled):
-    inputs = score_inputs(prompts, sampled.tokens, sampled.mask)
-    graphdef, params, rest = nnx.split(policy.model, nnx.Param, ...)
-
-    def loss(p, chunk):
-        return jnp.sum(response_logprobs(nnx.merge(graphdef, p, rest), inputs, chunk=chunk))
-
-    g_chunked, g_single = jax.jit(lambda p: (jax.grad(loss)(p, 3), jax.grad(loss)(p, T)))(params)
-    flat_a, flat_b = jax.tree.leaves(g_chunked), jax.tree.leaves(g_single)
-    assert len(flat_a) == len(flat_b) > 10
-    for a, b in zip(flat_a, flat_b):
-        np.testing.assert_allclose(a, b, atol=2e-5, rtol=1e-4)
 
 
 def test_prompt_subset_equals_scoring_those_prompts(policy, prompts, sampled):

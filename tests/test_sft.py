@@ -102,6 +102,7 @@ def test_batch_layout_matches_decode_positions(tiny):
     np.testing.assert_array_equal(b.start, pb.attention_mask.sum(1) + np.asarray(delta).reshape(-1))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("prompt_gradient", [True, False])
 def test_loss_equals_the_one_row_oracle(tiny, prompt_gradient):
     """The SFT loss = −token-mean log π of the targets after a plain causal forward of [prompt | target]."""
@@ -125,6 +126,7 @@ def test_loss_equals_the_one_row_oracle(tiny, prompt_gradient):
     np.testing.assert_allclose(float(loss), -float((np.asarray(ref) * mask).sum() / mask.sum()), rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_sft_lowers_loss_and_raises_target_logprob(tiny):
     _, model, cfg, enc = tiny
     samples = [_sample(i, point=(20.0 + 5 * i, 30.0)) for i in range(4)]
@@ -151,6 +153,7 @@ def test_sft_lowers_loss_and_raises_target_logprob(tiny):
     assert all(np.array_equal(a, b) for a, b in zip(vis0, vis1))
 
 
+@pytest.mark.slow
 def test_train_sft_exports_loadable_model(tiny, tmp_path):
     path, model, cfg, enc = tiny
     c = sft.SFTConfig(steps=2, batch_size=2, warmup_steps=1, max_target_length=48, log_every=1)

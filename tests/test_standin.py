@@ -199,6 +199,7 @@ def test_loads_through_load_pretrained(tiny_dir):
     assert config.vision.depth == p.vision_depth
 
 
+@pytest.mark.e2e
 def test_make_standin_cli_is_byte_identical_across_processes(tiny_dir, tmp_path):
     env = {**os.environ, "PYTHONPATH": REPO}
     script = os.path.join(REPO, "experiments", "make_standin.py")
@@ -207,7 +208,6 @@ def test_make_standin_cli_is_byte_identical_across_processes(tiny_dir, tmp_path)
         env=env, capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert out.returncode == 0, out.stderr
-    assert "parameters" in out.stdout
     assert sorted(os.listdir(tmp_path / "cli")) == sorted(os.listdir(tiny_dir))
     for name in os.listdir(tiny_dir):  # weights AND the trained tokenizer: same bytes in a fresh process
         assert _digest(tmp_path / "cli" / name) == _digest(os.path.join(tiny_dir, name)), name

@@ -182,6 +182,7 @@ def test_cli_helpers():
     assert split_config_arg("configs/sweeps.py") == ("configs/sweeps.py", "")
 
 
+@pytest.mark.e2e
 def test_unknown_field_fails_before_any_run(tmp_path, monkeypatch):
     path = tmp_path / "bad.py"
     path.write_text(
@@ -274,6 +275,7 @@ def test_plot_axis_of_sweeps():
 # ---- end to end on the tiny preset ----------------------------------------------------------------------
 
 
+@pytest.mark.e2e
 def test_tiny_sweep_end_to_end(tiny_sweep):
     root, runs, out = tiny_sweep
     assert out == {"skipped": [], "ran": ["theta_d_100/seed_0", "theta_d_200/seed_0"]}
@@ -293,6 +295,7 @@ def test_tiny_sweep_end_to_end(tiny_sweep):
     assert not os.path.exists(os.path.join(root, "_prep"))  # a plain GRPO config prepares nothing
 
 
+@pytest.mark.e2e
 def test_rerun_skips_finished_and_resumes_unfinished(tiny_sweep, toy_set, monkeypatch):
     root, runs, _ = tiny_sweep
     calls = []
@@ -329,6 +332,7 @@ def test_rerun_skips_finished_and_resumes_unfinished(tiny_sweep, toy_set, monkey
         json.dump(res, f)
 
 
+@pytest.mark.e2e
 def test_report_lists_both_variants(tiny_sweep, tmp_path):
     root, _, _ = tiny_sweep
     out = build_report(root, str(tmp_path / "report"))
@@ -353,6 +357,7 @@ def test_report_lists_both_variants(tiny_sweep, tmp_path):
         build_report(str(tmp_path / "report"))
 
 
+@pytest.mark.e2e
 def test_parallel_jobs_report_failed_runs_with_their_logs(assets, tmp_path):
     # Two subprocess runs whose model directory does not exist: both are started, both fail, and the
     # error names each run and its log (which holds the trainer's message). The default "answer" parser:
@@ -392,6 +397,7 @@ def test_standin_preparation_is_shared_only_between_equal_data_settings(tmp_path
     assert GRPO.train_config(GRPO.validate(tiny), None) == GRPO.validate(tiny) and not GRPO.has_heldout
 
 
+@pytest.mark.e2e
 def test_a_run_with_the_config_of_a_finished_one_reuses_it(tiny_sweep, toy_set, tmp_path, monkeypatch):
     """The shared baseline trains once: another sweep's variant with the same full config (and eval config)
     copies the finished run's results and metrics instead of training again."""

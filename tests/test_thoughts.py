@@ -426,6 +426,7 @@ def test_annotate_dataset_is_resumable_and_uses_the_final_frame(server, client_e
     assert all(len(r["body"]["messages"][0]["content"]) == 3 for r in server.requests)  # text, before, after
 
 
+@pytest.mark.slow
 def test_policy_generator_from_our_flax_policy(tmp_path):
     from navimaster_jax.models.policy import Policy
     from navimaster_jax.models.standin import write_standin

@@ -155,6 +155,7 @@ def test_shipped_configs():
     )
 
 
+@pytest.mark.slow
 def test_memory_plan_7b_from_shapes_only():
     import dataclasses
 
@@ -190,6 +191,7 @@ def test_missing_model_dir_and_dataset(tmp_path):
         train_and_evaluate(c, str(tmp_path / "wd"))
 
 
+@pytest.mark.e2e
 def test_cli_prints_one_line(tmp_path):
     cmd = [
         sys.executable,
@@ -221,6 +223,7 @@ def test_cli_prints_one_line(tmp_path):
     assert not (tmp_path / "wd2").exists()
 
 
+@pytest.mark.slow
 def test_reference_only_with_kl(tmp_path):
     """β = 0: the reference policy is never built; β > 0: it is a separate copy (the state is donated)."""
     import jax

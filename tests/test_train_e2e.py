@@ -26,6 +26,7 @@ from navimaster_jax.train import rollout as rollout_mod
 from navimaster_jax.train.logger import read_metrics
 from navimaster_jax.train.loop import NonFiniteError, train_and_evaluate
 
+pytestmark = pytest.mark.e2e
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS = 3
 _TIMING = ("time/", "perf/")

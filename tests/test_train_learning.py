@@ -11,6 +11,7 @@ update with the clipped objective, KL to the reference and AdamW.
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from flax import nnx
 
 from navimaster_jax.actions import (
@@ -32,6 +33,7 @@ from navimaster_jax.train.config import OptimConfig
 from navimaster_jax.train.state import create_state, make_optimizer, trainable_mask
 from navimaster_jax.train.update import UpdateBatch, Updater
 
+pytestmark = pytest.mark.slow
 G, T, GRID, STEPS = 16, 1, 4, 16
 
 

@@ -32,6 +32,7 @@ def assets(tmp_path_factory):
     )
 
 
+@pytest.mark.slow
 def test_chunked_rollouts_equal_one_sampler_call(assets, tmp_path):
     """rollout.micro_batch_prompts = 1 (one sampler call per prompt, the same padded length, seed + i for
     chunk i) gives what one call over all prompts gives; at a near-zero temperature sampling is argmax,

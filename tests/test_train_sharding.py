@@ -109,6 +109,7 @@ json.dump(results, open(OUT + "/result.json", "w"))
 """
 
 
+@pytest.mark.slow
 def test_eight_device_step_equals_one_device(tmp_path):
     script = f"TESTS = {TESTS!r}\nOUT = {str(tmp_path)!r}\n" + SCRIPT
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")

@@ -54,6 +54,7 @@ def only(batch: UpdateBatch, keep: int) -> UpdateBatch:
     return batch._replace(score=batch.score._replace(mask=m))
 
 
+@pytest.mark.slow
 def test_microbatch_accumulation_is_exact(model, frozen_updater):
     """Σ over micro-batches (each holding part of the tokens) with global normalisers = the whole batch."""
     (_, params), cfg = model

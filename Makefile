@@ -27,13 +27,13 @@ quick: venv
 eval-quick: venv
 	$(BIN)/python experiments/evaluate.py --config=configs/eval_standin.py:quick --policy=oracle --out=runs/eval_quick
 
-# The whole suite (slow and end-to-end tests included); `make test-fast` skips the tests marked slow or e2e
-# (pytest.ini) and runs the rest on every core (pytest-xdist).
+# The whole suite (slow and end-to-end tests included), one test file per worker on every core (pytest-xdist;
+# a module's fixtures are built once); `make test-fast` leaves out the tests marked slow or e2e (pytest.ini).
 test: venv
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q -n auto --dist loadfile tests
 
 test-fast: venv
-	$(BIN)/python -m pytest -q -n auto -m "not slow and not e2e" tests
+	$(BIN)/python -m pytest -q -n auto --dist loadfile -m "not slow and not e2e" tests
 
 lint: venv
 	$(BIN)/ruff check .

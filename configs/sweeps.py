@@ -4,7 +4,7 @@ r"""The paper's ablations (§4.4, appendices H–I) as sweeps: one `sweep_<name>
     python experiments/sweep.py --config=configs/sweeps.py:quick --sweep=reward_mode --root=/tmp/sw --jobs=2
     python experiments/sweep_report.py --root=runs/sweeps          # tables + plots of every sweep there
     python experiments/sweep.py --config=configs/sweeps.py:tiny --sweep=smoke --root=/tmp/sw \
-        --set=model_path=/tmp/tiny_model --set=data.dataset_dirs=/tmp/toy   # two variants, two steps each
+        --set=model_path=/tmp/tiny_model --set=data.dataset_dirs=/tmp/quick_data   # two variants, two steps each
 
 Config args (the base run every variant starts from):
   ""       the stand-in pipeline (configs/standin.py): shared stand-in model, data and SFT warm start per
@@ -21,7 +21,7 @@ Config args (the base run every variant starts from):
            benchmarks AC-High/Low, Where2Place, RefSpatial (give their paths with --eval_set).
 
 Expected: one ROOT/<sweep>/<variant>/seed_<k>/ per run with the trainer's workdir, eval/ and results.json
-(written last); a rerun prints "finished earlier, skipped" for each; `:tiny` smoke ≈ 1 min for both runs.
+(written last); a rerun prints "finished earlier, skipped" for each; `:tiny` smoke ≈ 2.5 min for both runs (2026-12-16, 2 cores).
 The paper's own findings (θd = 200 best, θh = 0.1 m hurts, dense > sparse, absolute > relative, 5:5 and
 mix best) are for the 7B model; on the random-init stand-in the sweeps check the mechanism, not those
 numbers. Seeds: seed_k runs the whole pipeline (data, SFT, GRPO, eval sampling) with config.seed + k.

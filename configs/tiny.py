@@ -1,6 +1,6 @@
 """Tiny preset: a couple of GRPO steps on the `tiny` stand-in and the toy squares dataset (tests, smoke).
 
-Command (CPU, ~1 min including compilation):
+Command (CPU, ≈2 min including compilation, measured 2026-12-16):
   python experiments/make_standin.py --out=/tmp/tiny_model --preset=tiny   # or models.standin.write_standin
   python experiments/collect_trajectories.py --config=configs/collect.py:quick --out=/tmp/quick_data
   python experiments/grpo.py --config=configs/tiny.py --workdir=/tmp/grpo_tiny \

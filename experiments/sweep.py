@@ -3,7 +3,7 @@ r"""Run an ablation sweep: one GRPO run per variant × seed, then the evaluator 
   python experiments/sweep.py --config=configs/sweeps.py --sweep=theta_d --root=runs/sweeps --seeds=3
   python experiments/sweep.py --config=configs/sweeps.py:quick --sweep=reward_mode --root=/tmp/sw --jobs=2
   python experiments/sweep.py --config=configs/sweeps.py:tiny --sweep=smoke --root=/tmp/sw \
-      --set=model_path=/tmp/tiny_model --set=data.dataset_dirs=/tmp/toy
+      --set=model_path=/tmp/tiny_model --set=data.dataset_dirs=/tmp/quick_data
   python experiments/sweep.py --config=configs/sweeps.py --list          # the sweeps and their variants
 
 Runs land in ROOT/<sweep>/<variant>/seed_<k>/ (navimaster_jax/workflows/sweeps/runner.py); a rerun skips finished

@@ -322,3 +322,16 @@ def test_gui_odyssey_suite_scroll_convention(tmp_path):
         assert step_metrics(recs[1:], {recs[1].record_id: content}, proto)["SR"] == 100.0
         assert step_metrics(recs[1:], {recs[1].record_id: finger}, proto)["SR"] == 0.0
         assert step_metrics(recs, collect_responses(queries, OracleAgent()), proto)["SR"] == 100.0
+
+
+def test_parse_prediction_maps_back_and_never_crashes_on_overflow():
+    from navimaster_jax.actions import ParseStatus
+    from navimaster_jax.eval.predictions import parse_prediction
+
+    status, action = parse_prediction(
+        Response('<think></think><answer>[{"action": "click", "point": [50, 30]}]</answer>', (0.5, 0.25))
+    )
+    assert status is ParseStatus.OK and action.point == (100.0, 120.0)
+    huge = Response('<think></think><answer>[{"action": "click", "point": [1e308, 3]}]</answer>', (0.1, 1.0))
+    assert parse_prediction(huge) == (ParseStatus.BAD_COORDINATE, None)
+    assert parse_prediction(None) == (None, None)

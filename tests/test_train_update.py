@@ -105,7 +105,7 @@ def test_frozen_subset_bit_identical_and_nonfinite_skip(model, frozen_updater):
             assert a.tobytes() == b.tobytes(), f"frozen {path_str(p)} changed"
     assert moved > 0 and int(state.step) == 2
 
-    # A NaN advantage makes the loss non-finite: the step is skipped (optax.apply_if_finite), params and Adam
+    # A NaN advantage makes the loss non-finite: the step is skipped (state.skip_nonfinite), params and Adam
     # moments kept, the skip counted in the optimizer state and the step counted.
     bad = [b._replace(advantages=np.full_like(b.advantages, np.nan)) for b in batches]  # same shapes
     opt_before = jax.tree.map(np.asarray, state.opt_state)

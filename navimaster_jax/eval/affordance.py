@@ -3,7 +3,7 @@ simulator's own affordance samples, scored by the mask value at the predicted po
 
 Score of one record (NaviMaster's summarize_vqa_*.py, eval_protocols.md §5): the mean, over the predicted
 points, of the mask value at the point, 0 for a point off the image; no point → 0. The benchmark score
-SR is the mean over records, in percent. Points arrive in original-image pixels (predictions.to_original)
+SR is the mean over records, in percent. Points arrive in original-image pixels (predictions.parse_prediction → actions.in_original_frame)
 and are rescaled to the mask's resolution when the mask is stored at another size.
 
 Mask handling per dataset (`mask_mode`):

@@ -1,7 +1,7 @@
 """GUI step metrics — type accuracy, grounding GR and step success SR — under two named protocols.
 
 Both score one predicted action against the ground truth of one step, in ORIGINAL-frame pixels (the
-runner maps predictions back with `predictions.to_original` first). `image_size` = (W, H) of that frame.
+runner maps predictions back with `predictions.parse_prediction` first). `image_size` = (W, H) of that frame.
 
 `navimaster` (tests/test-gui/eval/eval_omni.py, eval_protocols.md §4.3, official_code.md §4.4):
   * Type: lenient match (`lenient_type_match`: equal, both in {stop, complete, answer}, both in

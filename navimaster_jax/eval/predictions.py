@@ -20,7 +20,7 @@ from collections.abc import Iterable, Mapping, Sequence
 
 from tqdm import tqdm
 
-from navimaster_jax.actions import Action, ParseStatus, parse_response, to_original_frame
+from navimaster_jax.actions import Action, ParseStatus, in_original_frame, parse_response
 from navimaster_jax.eval.agents import Agent, Query, Response
 
 __all__ = [
@@ -166,11 +166,9 @@ def align(record_ids: Iterable[str], preds: Mapping[str, Response]) -> Alignment
 
 
 def parse_prediction(resp: Response | None) -> tuple[ParseStatus | None, Action | None]:
-    """Parses a response and maps it to the original frame (`to_original_frame`); (None, None) for a missing
-    prediction."""
+    """Parses a response and maps it to the original frame (`actions.in_original_frame`: an answer whose points
+    overflow there is BAD_COORDINATE); (None, None) for a missing prediction."""
     if resp is None:
         return None, None
-    p = parse_response(resp.text)
-    if p.action is None:
-        return p.status, None
-    return p.status, to_original_frame(p.action, resp.scale_xy)
+    p = in_original_frame(parse_response(resp.text), resp.scale_xy)
+    return p.status, p.action

@@ -10,9 +10,9 @@ Trainable subsets (config.optim.trainable) are labels computed from parameter pa
   frozen_vision_tower  `visual/patch_embed` and `visual/blocks` are frozen, the merger trains.
 Frozen leaves get `optax.set_to_zero` (no Adam moments are allocated for them) and the update step keeps
 their old values by selection, so they stay bit-identical (x + 0.0 would flip a −0.0). The whole optimizer
-is wrapped in `optax.apply_if_finite`: a step with a non-finite gradient becomes a zero update that
-leaves the Adam moments as they were, and `last_step_finite(opt_state)` reports it (the GRPO loop and SFT
-count, log and stop on it; the wrapper itself never gives up).
+is wrapped in `skip_nonfinite` (optax.apply_if_finite's contract without its lax.cond): a step with a
+non-finite gradient becomes a zero update that leaves the Adam moments as they were, and
+`last_step_finite(opt_state)` reports it (the GRPO loop and SFT count, log and stop on it).
 """
 
 from __future__ import annotations
@@ -23,7 +23,6 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 from navimaster_jax.train.config import OptimConfig
@@ -134,14 +133,51 @@ def make_optimizer(
     train = optax.chain(*parts)
     labels = jax.tree.map(lambda m: "train" if m else "frozen", mask)
     tx = optax.multi_transform({"train": train, "frozen": optax.set_to_zero()}, labels)
-    # The loop decides when to stop (train.max_consecutive_nonfinite); the wrapper never gives up.
-    return optax.apply_if_finite(tx, max_consecutive_errors=np.iinfo(np.int32).max), schedule
+    return skip_nonfinite(tx), schedule
+
+
+class SkipNonFiniteState(NamedTuple):
+    """skip_nonfinite's state: the inner optimizer's, and the counters the loop logs and stops on."""
+
+    inner_state: Any
+    last_finite: jax.Array  # bool: the last step's gradients were finite (it was applied)
+    notfinite_count: jax.Array  # int32: non-finite steps in a row
+    total_notfinite: jax.Array  # int32: non-finite steps in all
+
+
+def skip_nonfinite(inner: optax.GradientTransformation) -> optax.GradientTransformation:
+    """`inner`, except that a step with a non-finite gradient is a zero update that keeps the inner state.
+
+    The same contract as `optax.apply_if_finite` (whose field names the state keeps), without its
+    `lax.cond`: both outcomes are selected elementwise, which XLA fuses into the donated update, while the
+    cond made the update hold a second copy of the optimizer state (+50 MB peak RSS on the stand-in GRPO
+    step, measured; the Adam moments' size on a 7B). It never gives up: the loop stops the run after
+    train.max_consecutive_nonfinite skips.
+    """
+
+    def init(params):
+        # Separate arrays: the whole state is donated to the update, one buffer cannot be donated twice.
+        return SkipNonFiniteState(
+            inner.init(params), jnp.array(True), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32)
+        )
+
+    def update(updates, state, params=None):
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(u)) for u in jax.tree.leaves(updates)]))
+        safe = jax.tree.map(lambda u: jnp.where(finite, u, jnp.zeros_like(u)), updates)
+        new_updates, new_inner = inner.update(safe, state.inner_state, params)
+        new_updates = jax.tree.map(lambda u: jnp.where(finite, u, jnp.zeros_like(u)), new_updates)
+        new_inner = jax.tree.map(lambda n, o: jnp.where(finite, n, o), new_inner, state.inner_state)
+        bad = (~finite).astype(jnp.int32)
+        return new_updates, SkipNonFiniteState(new_inner, finite, (state.notfinite_count + bad) * bad,
+                                               state.total_notfinite + bad)  # fmt: skip
+
+    return optax.GradientTransformation(init, update)
 
 
 def last_step_finite(opt_state: Any, default: Any = True) -> jax.Array:
     """Whether the optimizer's last step was applied (its gradients were finite), a bool scalar.
 
-    `default` answers for an optimizer without make_optimizer's apply_if_finite wrapper (which skips nothing).
+    `default` answers for an optimizer without make_optimizer's skip_nonfinite wrapper (which skips nothing).
     """
     return getattr(opt_state, "last_finite", jnp.asarray(default))
 

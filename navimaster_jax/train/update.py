@@ -10,7 +10,7 @@ micro-batch losses is the full-batch loss and the accumulated gradient is exact,
 Micro-batches are whole prompts (micro_batch_size / G each), so a prompt's images are encoded in the same
 micro-batch as its responses; a host loop, not a scan, because image grids may differ between them.
 
-Non-finite loss or gradients: the optimizer is wrapped in `optax.apply_if_finite` (state.make_optimizer),
+Non-finite loss or gradients: the optimizer is wrapped in `state.skip_nonfinite` (optax.apply_if_finite's contract),
 which turns the step into a zero update and keeps its inner state; a non-finite loss poisons the
 gradients so it skips too. `_apply` reports `finite = 0` and the loop counts, logs and, after
 train.max_consecutive_nonfinite skips in a row, stops. Frozen leaves (state.trainable_mask) are always
@@ -132,7 +132,7 @@ class Updater:
         grad_norm = optax.global_norm(grads)
         loss_ok = jnp.isfinite(sums["loss"])
         grads = jax.tree.map(lambda g: jnp.where(loss_ok, g, jnp.nan).astype(g.dtype), grads)
-        updates, opt_state = self.tx.update(grads, state.opt_state, state.params)  # apply_if_finite inside
+        updates, opt_state = self.tx.update(grads, state.opt_state, state.params)  # skip_nonfinite inside
         new = optax.apply_updates(state.params, updates)
         params = jax.tree.map(lambda n, o, m: n if m else o, new, state.params, self.mask)
         tokens = jnp.maximum(sums["tokens"], 1.0)

@@ -37,7 +37,7 @@ class LoadStats:
 def content_direction_from_finger(start: tuple[float, float], end: tuple[float, float]) -> Direction:
     """Content direction of a finger swipe from `start` to `end` (pixels, y down).
 
-    The finger moving UP reveals content further DOWN (see actions.py), so the result is the opposite of
+    The finger moving UP reveals content further DOWN (see actions/space.py), so the result is the opposite of
     the finger's dominant-axis motion; the rule itself is `actions.direction_from_swipe` (ties go to the
     vertical axis). Unlike it, no motion is an error here: a source record with no motion is malformed.
 

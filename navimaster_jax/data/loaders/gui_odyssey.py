@@ -17,7 +17,7 @@ Conversion rules (all coordinates leave here in pixels of the step's screenshot)
     map it to navigate_home: the screens differ and the policy would learn a wrong action.
   * TEXT and TYPE (synonyms) → input_text with the string in `info`, no point.
   * SCROLL: info = [[x1, y1], [x2, y2]] is the FINGER motion; it becomes scroll with point = start,
-    end_point = end and direction = the CONTENT direction (finger up == content down; see actions.py).
+    end_point = end and direction = the CONTENT direction (finger up == content down; see actions/space.py).
   * COMPLETE / INCOMPLETE / IMPOSSIBLE (terminal status steps) have no action in the GUI vocabulary: left
     out and counted as dropped_steps["complete"] / ["incomplete"].
   * `sam2_bbox` (2025 release, [0, 1000]) → step.target_box in pixels; `low_level_instruction` →

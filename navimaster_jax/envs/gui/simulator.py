@@ -12,7 +12,7 @@ Action semantics (the paper's GUI action space plus AndroidControl's open_app / 
     definition); without a point, types into the focused field and presses enter. Enter submits search
     fields and only commits others. A point that is not on a text field does nothing.
   * scroll: start/end points swipe the scroll region under the start point by the finger distance
-    (content direction, see actions.py); a direction-only scroll moves the screen's region by half a
+    (content direction, see actions/space.py); a direction-only scroll moves the screen's region by half a
     page. On the launcher a horizontal swipe turns the page.
   * navigate_back hides the keyboard, else pops the back stack; navigate_home returns to launcher page 0;
     open_app(name) starts the named app at its main page; wait lets a loading screen finish.

@@ -14,8 +14,11 @@ Expected: ≈9 minutes on a quiet 2-core CPU (measured from a fresh clone, 2026-
 venv; the pipeline 468 s: data + SFT 196 s, GRPO 40 steps × 8 prompts 188 s, two held-out evaluations ≈ 84 s);
 WORKDIR/results.json and the before/after table. Measured on all 82 held-out samples, greedy: mean reward
 0.5889 → 0.6238, parse failures 0.024 → 0.000, grounding success 0.091 → 0.164, step success 0.061 → 0.110;
-4 sampled answers per sample: mean reward 0.271 → 0.301, format rate 0.470 → 0.567. `quick` runs every stage
-for a few steps in a few minutes (a smoke run; its numbers mean nothing). `tiny` is the test setting.
+4 sampled answers per sample: mean reward 0.271 → 0.301, format rate 0.470 → 0.567. On the slower VM of
+2026-12-16 (the code before this redesign runs equally slowly there): 19 min 42 s; greedy 0.5867 → 0.6121,
+parse failures 0.085 → 0.012, grounding success 0.091 → 0.182 (WORKSPACE.md "Measured figures": one float
+bit in SFT step 6, amplified). `quick` runs every stage for a few steps in a few minutes (5 min 51 s on
+that VM; a smoke run, its numbers mean nothing). `tiny` is the test setting.
 
 θd for small images. The paper's θd = 200 px is defined on frames of at least 1280×720 (diagonal
 1468.6 px), i.e. 13.6 % of the diagonal. The stand-in frames are 216×480 (GUI, diagonal 526 px) and

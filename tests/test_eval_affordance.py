@@ -201,17 +201,7 @@ def test_sim_affordance_reference_agents():
         "episode": {"affordance_min_pixels": 0.004},
     }
     trajs = heldout_affordance_trajectories(3, emb)
-    recs = [
-        aff.AffordanceRecord(
-            t.episode_id,
-            "affordance_sim",
-            t.instruction,
-            t.steps[0].image,
-            t.steps[0].target_mask.astype(np.float32),
-            "binary",
-        )
-        for t in trajs
-    ]
+    recs = aff.sim_records(trajs)
     sr = {
         a.name: aff.affordance_metrics(recs, collect_responses(aff.queries(recs), a))[0]["SR"]
         for a in (OracleAgent(), CentreAgent())

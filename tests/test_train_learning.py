@@ -65,17 +65,8 @@ def test_mean_dense_reward_rises(tmp_path):
     sampler = Sampler(graphdef, cfg, enc.eos_token_ids, enc.pad_token_id)
     mask = trainable_mask(params, "full")
     optim = OptimConfig(
-        learning_rate=3e-2,
-        schedule="constant",
-        warmup_steps=0,
-        end_learning_rate=0.0,
-        weight_decay=0.0,
-        b1=0.9,
-        b2=0.999,
-        eps=1e-8,
-        max_grad_norm=1.0,
-        trainable="full",
-    )
+        learning_rate=3e-2, schedule="constant", weight_decay=0.0
+    )  # Adam and clipping as default
     tx, _ = make_optimizer(optim, mask, STEPS)
     updater = Updater(graphdef, tx, ObjectiveConfig(beta=0.0), mask)
     state = create_state(params, tx, seed=0)

@@ -30,6 +30,7 @@ import json
 import re
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from PIL import Image
@@ -52,6 +53,7 @@ __all__ = [
     "predicted_points",
     "queries",
     "read_mask",
+    "sim_records",
 ]
 
 BENCHMARKS = ("roborefit", "where2place", "robospatial", "refspatial", "affordance_sim")
@@ -315,3 +317,12 @@ def affordance_metrics(
         "alignment": al.report(),
     }
     return metrics, scores
+
+
+def sim_records(trajectories: Sequence[Any]) -> list[AffordanceRecord]:
+    """Records of the simulator's one-step affordance trajectories (eval/heldout.py): binary target masks."""
+    return [
+        AffordanceRecord(t.episode_id, "affordance_sim", t.instruction, t.steps[0].image,
+                         t.steps[0].target_mask.astype(np.float32), "binary")
+        for t in trajectories
+    ]  # fmt: skip

@@ -27,8 +27,6 @@ import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
-import numpy as np
-
 from navimaster_jax.data.loaders import load_android_control, load_gui_odyssey
 from navimaster_jax.eval import affordance as aff
 from navimaster_jax.eval import gui, gui_suites, objectnav, report
@@ -200,17 +198,7 @@ def _affordance_suite(ctx: _Ctx, suite: str, records: list[aff.AffordanceRecord]
 def _suite_affordance_sim(ctx: _Ctx):
     c = ctx.config
     trajs = heldout_affordance_trajectories(c.affordance.sim_samples, c.embodied, c.seed)
-    records = [
-        aff.AffordanceRecord(
-            t.episode_id,
-            "affordance_sim",
-            t.instruction,
-            t.steps[0].image,
-            t.steps[0].target_mask.astype(np.float32),
-            "binary",
-        )
-        for t in trajs
-    ]
+    records = aff.sim_records(trajs)
     return _affordance_suite(ctx, "affordance_sim", records)
 
 

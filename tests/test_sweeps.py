@@ -479,27 +479,6 @@ def test_heldout_is_judged_by_the_base_reward_and_refreshed(tmp_path):
     assert not runner_mod.refresh_heldout(runs[0], log=lambda s: None)  # current: nothing to do
 
 
-def test_claims_are_judged_on_seed_spread():
-    from navimaster_jax.workflows.sweeps.claims import Claim, claims_markdown, evaluate_claims, judge
-
-    def st(mean, std, n):
-        return {"mean": mean, "std": std, "n": n}
-
-    assert judge(st(0.6, 0.01, 3), st(0.5, 0.01, 3))[0] == "reproduced"
-    assert judge(st(0.5, 0.01, 3), st(0.6, 0.01, 3))[0] == "contradicted"
-    verdict, delta, noise = judge(st(0.52, 0.05, 2), st(0.5, 0.05, 2))
-    assert verdict == "within noise" and delta == pytest.approx(0.02) and noise == pytest.approx(0.05)
-    assert judge(st(0.9, 0.0, 1), st(0.1, 0.0, 3))[0] == "not judged (1 seed)"
-    claims = (Claim("a beats b", "s", "a", ("b", "c"), "m"),)
-    rows = evaluate_claims({"s": {"a": {"m": st(0.6, 0.01, 2)}, "b": {"m": st(0.5, 0.01, 2)}}}, claims)
-    assert [r["verdict"] for r in rows] == ["reproduced", "missing"]
-    md = claims_markdown(rows)
-    assert (
-        "| a beats b | m | a 0.6000 ± 0.0100 (n=2) | b 0.5000 ± 0.0100 (n=2) | +0.1000 |" in md
-        and "missing" in md
-    )
-
-
 def test_moving_average_by_hand():
     from navimaster_jax.workflows.sweeps.report import moving_average
 

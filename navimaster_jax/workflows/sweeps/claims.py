@@ -1,25 +1,32 @@
-"""The paper's ablation claims, judged on finished sweeps: claims.md of the reproduction report.
+"""The paper's ablation claims, judged on finished sweeps by paired differences: claims.md of the report.
 
-Each claim compares variants of one sweep on a metric of the stand-in held-out evaluation (scored with the
-sweep's BASE reward, runner.HELDOUT_PROTOCOL, so every variant is judged by the same rule). A claim "A beats
-B" is judged on the seed means and their spread:
+Each claim compares variants of one sweep (a "family") on a metric of the stand-in held-out evaluation
+(scored with the sweep's BASE reward, runner.HELDOUT_PROTOCOL, so every variant is judged by the same rule).
+A claim "A beats B" is judged on paired differences (sweeps/stats.py):
 
-  Δ = mean_A − mean_B (in the paper's direction), noise = √(s_A²/n_A + s_B²/n_B) (sample std, ddof 1)
-  reproduced     Δ > 2·noise              (a two-standard-error margin)
-  contradicted   Δ < −2·noise
-  within noise   otherwise
-  not judged     fewer than 2 seeds on either side (no spread to judge by)
+  per seed     d_k = metric_A(seed k) − metric_B(seed k) over the seeds both variants finished (a seed
+               fixes the GRPO data order and sampling; every variant answers the same held-out samples);
+               Δ = mean d_k, 95 % CI = Δ ± t_{0.975, n−1}·sd/√n, MDE = (t_{0.975, n−1} + t_{0.8, n−1})·se
+  one seed     when both runs left per-sample held-out results (eval/heldout.json "records"), the same
+               arithmetic over the held-out samples both answered, labelled "samples (1 seed)": it holds
+               sample noise only, not seed noise; without them: no CI, "not judged"
+  verdict      supported / contradicted when the CI excludes 0 on the claimed / opposite side; else
+               "no effect detected (MDE=…)" if MDE ≤ REQUIRED_MDE[metric], "underpowered (MDE=…)" if not
 
-"best among" claims compare the claimed variant with each other one. The spread is over GRPO seeds only
-(configs/sweeps.py:report shares the data and the SFT warm start); every variant answers the same held-out
-samples, so sample noise is common to all and not in the spread.
+REQUIRED_MDE holds issue 13's power targets per metric; the families in POWERED_FAMILIES must reach them,
+the data families may not (their rows say "reference"). "best among" claims compare the claimed variant
+with each other one. Seeds that only one variant finished are left out of the pairs and counted.
 """
 
 from __future__ import annotations
 
+import json
 import math
-from collections.abc import Mapping, Sequence
+import os
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple
+
+from navimaster_jax.workflows.sweeps import stats
 
 
 class Claim(NamedTuple):
@@ -32,15 +39,11 @@ class Claim(NamedTuple):
     metric: str
 
 
+MEAN_REWARD, GROUNDING = "heldout/mean_reward", "heldout/grounding_success_rate"
+
 CLAIMS: tuple[Claim, ...] = (
-    Claim("dense beats sparse (Fig. 4c)", "reward_mode", "dense", ("sparse",), "heldout/mean_reward"),
-    Claim(
-        "dense beats sparse on grounding (Fig. 4c)",
-        "reward_mode",
-        "dense",
-        ("sparse",),
-        "heldout/grounding_success_rate",
-    ),
+    Claim("dense beats sparse (Fig. 4c)", "reward_mode", "dense", ("sparse",), MEAN_REWARD),
+    Claim("dense beats sparse on grounding (Fig. 4c)", "reward_mode", "dense", ("sparse",), GROUNDING),
     Claim(
         "dense rises faster than sparse (Fig. 4d; training reward, each under its own reward)",
         "reward_mode",
@@ -48,121 +51,262 @@ CLAIMS: tuple[Claim, ...] = (
         ("sparse",),
         "train/reward/total_mean",
     ),
-    Claim(
-        "θd = 200 px is the best of 100-400 (Table 11)",
-        "theta_d",
-        "theta_d_200",
-        ("theta_d_100", "theta_d_300", "theta_d_400"),
-        "heldout/mean_reward",
+    *(
+        Claim(
+            f"θd = 200 px is the best of 100-400 (Table 11){on}",
+            "theta_d",
+            "theta_d_200",
+            ("theta_d_100", "theta_d_300", "theta_d_400"),
+            metric,
+        )
+        for metric, on in ((MEAN_REWARD, ""), (GROUNDING, " on grounding"))
+    ),
+    *(
+        Claim(f"a strict θh = 0.1 m hurts (Table 12){on}", "theta_h", "theta_h_1", ("theta_h_0.1",), metric)
+        for metric, on in ((MEAN_REWARD, ""), (GROUNDING, " on grounding"))
+    ),
+    *(
+        Claim(
+            f"absolute beats relative threshold (Table 10){on}",
+            "threshold",
+            "absolute",
+            ("relative",),
+            metric,
+        )
+        for metric, on in ((MEAN_REWARD, ""), (GROUNDING, " on grounding"))
+    ),
+    *(
+        Claim(
+            f"the paper's λ = (0.1, 1, 1) is the best of its sweep (hyperparameters){on}",
+            "lambdas",
+            "lambda_0.1_1_1",
+            ("lambda_1_1_1", "lambda_0.1_1_2", "lambda_0.1_2_1"),
+            metric,
+        )
+        for metric, on in ((MEAN_REWARD, ""), (GROUNDING, " on grounding"))
     ),
     Claim(
-        "a strict θh = 0.1 m hurts (Table 12)",
-        "theta_h",
-        "theta_h_1",
-        ("theta_h_0.1",),
-        "heldout/mean_reward",
-    ),
-    Claim(
-        "absolute beats relative threshold (Table 10)",
-        "threshold",
-        "absolute",
-        ("relative",),
-        "heldout/mean_reward",
-    ),
-    Claim(
-        "mixed beats GUI-only on GUI (Table 8)",
-        "domains",
-        "mixed",
-        ("wo_embodied",),
-        "heldout/mean_reward/gui",
+        "mixed beats GUI-only on GUI (Table 8)", "domains", "mixed", ("wo_embodied",), MEAN_REWARD + "/gui"
     ),
     Claim(
         "mixed beats embodied-only on embodied (Table 8)",
         "domains",
         "mixed",
         ("wo_gui",),
-        "heldout/mean_reward/embodied",
+        MEAN_REWARD + "/embodied",
     ),
     Claim(
         "5:5 is the best GUI:embodied ratio (Fig. 5a)",
         "data_ratio",
         "ratio_5_5",
         ("ratio_0_10", "ratio_1_9", "ratio_3_7"),
-        "heldout/mean_reward",
+        MEAN_REWARD,
     ),
 )
 
+# Issue 13 §5: the largest MDE a family held to power may have, per metric (fractions: 0.03 = 3 points).
+REQUIRED_MDE: dict[str, float] = {
+    **{MEAN_REWARD + d: 0.02 for d in ("", "/gui", "/embodied")},
+    **{GROUNDING + d: 0.03 for d in ("", "/gui", "/embodied")},
+}
+# The reward-design families: θd, θh, dense/sparse/stepped, absolute/relative, λ.
+POWERED_FAMILIES = ("theta_d", "theta_h", "reward_mode", "threshold", "lambdas")
 
-def judge(a: Mapping[str, float], b: Mapping[str, float]) -> tuple[str, float, float]:
-    """(verdict, Δ, noise) for stats dicts {"mean", "std", "n"} of the winner a and the loser b."""
-    delta = a["mean"] - b["mean"]
-    if a["n"] < 2 or b["n"] < 2:
-        return "not judged (1 seed)", delta, float("nan")
-    noise = math.sqrt(a["std"] ** 2 / a["n"] + b["std"] ** 2 / b["n"])
-    if delta > 2 * noise:
-        return "reproduced", delta, noise
-    if delta < -2 * noise:
-        return "contradicted", delta, noise
-    return "within noise", delta, noise
+HELDOUT_RECORDS = os.path.join("eval", "heldout.json")  # a run's per-sample held-out answers, key "records"
+
+
+def sample_values(records: Sequence[Mapping[str, Any]], metric: str) -> dict[str, float] | None:
+    """Per held-out sample values of a "heldout/<name>[/gui|/embodied]" metric; None if it has none.
+
+    A record is {"key", "domain", "reward", "type", "grounding", "located"} (eval.heldout_reward.ScoredSample
+    as JSON); grounding success counts located samples with grounding > 0, as the metric does.
+    """
+    parts = metric.split("/")
+    if parts[0] != "heldout" or len(parts) not in (2, 3):
+        return None
+    name, domain = parts[1], (parts[2] if len(parts) == 3 else None)
+    if domain not in (None, "gui", "embodied"):
+        return None
+    value: Callable[[Mapping[str, Any]], float | None] = {
+        "mean_reward": lambda r: float(r["reward"]),
+        "grounding_success_rate": lambda r: float(r["grounding"] > 0) if r.get("located") else None,
+        "step_success_rate": lambda r: float(r["type"] > 0 and r["grounding"] > 0),
+    }.get(name)
+    if value is None:
+        return None
+    out = {}
+    for r in records:
+        if domain is None or str(r.get("domain", "")).lower() == domain:
+            v = value(r)
+            if v is not None:
+                out[json.dumps(r["key"])] = v
+    return out
+
+
+def load_records(row: Mapping[str, Any]) -> list[dict[str, Any]] | None:
+    """A run's per-sample held-out records: row["records"] if given, else those in its (or its twin's)
+    eval/heldout.json; None when the run left none."""
+    if "records" in row:
+        return row["records"]
+    for workdir in (row.get("reused_from"), row.get("workdir")):  # a twin's answers are the run's answers
+        path = os.path.join(workdir, HELDOUT_RECORDS) if workdir else ""
+        if path and os.path.isfile(path):
+            with open(path) as f:
+                records = json.load(f).get("records")
+            if isinstance(records, list):
+                return records
+    return None
+
+
+def _side_stats(values: Sequence[float]) -> dict[str, float]:
+    n = len(values)
+    mean = sum(values) / n
+    std = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1)) if n > 1 else 0.0
+    return {"mean": mean, "std": std, "n": n}
+
+
+def compare(
+    winner_rows: Sequence[Mapping[str, Any]], loser_rows: Sequence[Mapping[str, Any]], metric: str
+) -> dict[str, Any] | None:
+    """The paired difference winner − loser on metric (module docstring); None if a side lacks the metric.
+
+    Returns:
+      {"winner_stats", "loser_stats", "estimate": stats.PairedEstimate, "ci_basis": "seeds" |
+      "samples (1 seed)" | "none", "n_seeds", "unpaired_seeds", "sample_sd", "n_samples"}; sample_sd
+      (pooled within-seed sd of per-sample differences) and n_samples (mean pairs per seed) are None
+      without per-sample records: a sweep planner's inputs (stats.seeds_needed).
+    """
+    a = {r["seed"]: r for r in winner_rows if metric in r["metrics"]}
+    b = {r["seed"]: r for r in loser_rows if metric in r["metrics"]}
+    if not a or not b:
+        return None
+    diffs, seeds = stats.paired(
+        {k: r["metrics"][metric] for k, r in a.items()}, {k: r["metrics"][metric] for k, r in b.items()}
+    )
+    per_seed = []
+    for k in seeds:
+        ra, rb = load_records(a[k]), load_records(b[k])
+        va = sample_values(ra, metric) if ra is not None else None
+        vb = sample_values(rb, metric) if rb is not None else None
+        if va and vb:
+            d, _ = stats.paired(va, vb)
+            if d:
+                per_seed.append(d)
+    sample_sd = n_samples = None
+    usable = [d for d in per_seed if len(d) > 1]
+    if usable:
+        dof = sum(len(d) - 1 for d in usable)
+        pooled = sum(sum((x - sum(d) / len(d)) ** 2 for x in d) for d in usable) / dof
+        sample_sd, n_samples = math.sqrt(pooled), sum(len(d) for d in usable) / len(usable)
+    if not diffs:
+        est, basis = None, "none"
+    elif len(diffs) == 1 and len(per_seed) == 1 and len(per_seed[0]) > 1:
+        est, basis = stats.estimate(per_seed[0]), "samples (1 seed)"
+    else:
+        est, basis = stats.estimate(diffs), ("seeds" if len(diffs) > 1 else "none")
+    return {
+        "winner_stats": _side_stats([r["metrics"][metric] for r in a.values()]),
+        "loser_stats": _side_stats([r["metrics"][metric] for r in b.values()]),
+        "estimate": est,
+        "ci_basis": basis,
+        "n_seeds": len(diffs),
+        "unpaired_seeds": len(set(a) ^ set(b)),
+        "sample_sd": sample_sd,
+        "n_samples": n_samples,
+    }
+
+
+def evaluate_claims(
+    sweeps: Mapping[str, Sequence[Mapping[str, Any]]], claims: Sequence[Claim] = CLAIMS
+) -> list[dict[str, Any]]:
+    """One row per (claim, loser), judged on paired differences.
+
+    Args:
+      sweeps: {sweep: rows} as report.collect_results gives them ({"variant", "seed", "metrics", "workdir"},
+        optionally "records" or "reused_from").
+      claims: the claims.
+
+    Returns:
+      Rows {"claim", "sweep", "metric", "winner", "loser", "verdict", "delta", "ci_low", "ci_high", "se",
+      "sd" (of the paired differences behind the CI), "mde", "n_seeds", "unpaired_seeds", "ci_basis",
+      "required_mde", "power_required", "sample_sd", "n_samples", "winner_stats", "loser_stats"};
+      a claim whose sweep, variant or metric is missing, or whose variants share no seed, gets verdict
+      "missing" and NaN numbers.
+    """
+    nan = float("nan")
+    out = []
+    for c in claims:
+        rows = sweeps.get(c.sweep, ())
+        winner = [r for r in rows if r["variant"] == c.winner]
+        for loser in c.losers:
+            row = {
+                "claim": c.text,
+                "sweep": c.sweep,
+                "metric": c.metric,
+                "winner": c.winner,
+                "loser": loser,
+                "required_mde": REQUIRED_MDE.get(c.metric),
+                "power_required": c.sweep in POWERED_FAMILIES,
+            }
+            cmp = compare(winner, [r for r in rows if r["variant"] == loser], c.metric)
+            est = cmp and cmp.pop("estimate")
+            if cmp is None or est is None:
+                numbers = dict.fromkeys(("delta", "ci_low", "ci_high", "se", "sd", "mde"), nan)
+                out.append({**row, **(cmp or {}), **numbers, "n_seeds": 0, "verdict": "missing"})
+                continue
+            out.append(
+                {
+                    **row,
+                    **cmp,
+                    "delta": est.mean,
+                    "ci_low": est.ci_low,
+                    "ci_high": est.ci_high,
+                    "se": est.se,
+                    "sd": est.sd,
+                    "mde": est.mde,
+                    "verdict": stats.verdict(est, row["required_mde"]),
+                }
+            )
+    return out
 
 
 def _fmt(s: Mapping[str, float]) -> str:
     return f"{s['mean']:.4f} ± {s['std']:.4f} (n={s['n']})"
 
 
-def evaluate_claims(
-    tables: Mapping[str, Mapping[str, Mapping[str, Mapping[str, float]]]], claims: Sequence[Claim] = CLAIMS
-) -> list[dict[str, Any]]:
-    """One row per (claim, loser): {"claim", "sweep", "metric", "winner", "loser", stats, verdict, Δ, noise}.
-
-    Args:
-      tables: {sweep: {variant: {metric: stats}}} (report.aggregate's third value per sweep).
-      claims: the claims.
-
-    Returns:
-      The rows; a claim whose sweep, variant or metric is missing gets verdict "missing".
-    """
-    rows = []
-    for c in claims:
-        table = tables.get(c.sweep, {})
-        for loser in c.losers:
-            a, b = table.get(c.winner, {}).get(c.metric), table.get(loser, {}).get(c.metric)
-            row = {"claim": c.text, "sweep": c.sweep, "metric": c.metric, "winner": c.winner, "loser": loser}
-            if a is None or b is None:
-                rows.append({**row, "verdict": "missing", "delta": float("nan"), "noise": float("nan")})
-                continue
-            verdict, delta, noise = judge(a, b)
-            rows.append(
-                {
-                    **row,
-                    "winner_stats": dict(a),
-                    "loser_stats": dict(b),
-                    "verdict": verdict,
-                    "delta": delta,
-                    "noise": noise,
-                }
-            )
-    return rows
+def _num(x: float | None, spec: str = ".4f") -> str:
+    return "–" if x is None or math.isnan(x) else format(x, spec)
 
 
 def claims_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
-    """The claims table (claims.md)."""
+    """The claims table (claims.md): Δ, its 95 % CI and MDE, the required MDE and the verdict."""
     lines = [
         "## The paper's claims on the stand-in",
         "",
-        "Δ = winner − loser (the paper's direction), noise = √(s²/n + s²/n) over seeds; reproduced if Δ > 2·noise, "
-        "contradicted if Δ < −2·noise (navimaster_jax/workflows/sweeps/claims.py).",
+        "Δ = winner − loser (the paper's direction), paired by seed; 95 % CI = Δ ± t_{0.975, n−1}·se and "
+        "MDE = (t_{0.975, n−1} + t_{0.8, n−1})·se (80 % power, α = 0.05 two-sided) over the n paired seeds. "
+        'CI basis "samples (1 seed)": paired over the held-out samples of one seed (sample noise only). '
+        'Supported / contradicted: the CI excludes 0; otherwise "no effect detected" if MDE ≤ the required '
+        'MDE, "underpowered" if not. Required MDE: issue 13\'s target ("reference" for the families not held '
+        "to it). navimaster_jax/workflows/sweeps/claims.py, stats.py.",
         "",
-        "| claim | metric | winner | loser | Δ | noise | verdict |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| claim | metric | winner | loser | n | Δ | 95 % CI | CI basis | MDE | required MDE | verdict |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
+        req = r["required_mde"]
+        req_s = "–" if req is None else f"{req:g}" + ("" if r["power_required"] else " (reference)")
         if r["verdict"] == "missing":
-            lines.append(f"| {r['claim']} | {r['metric']} | {r['winner']} | {r['loser']} | – | – | missing |")
+            lines.append(
+                f"| {r['claim']} | {r['metric']} | {r['winner']} | {r['loser']} | {r['n_seeds']} "
+                f"| – | – | – | – | {req_s} | missing |"
+            )
             continue
-        noise = "–" if math.isnan(r["noise"]) else f"{r['noise']:.4f}"
+        n = f"{r['n_seeds']}" + (f" (+{r['unpaired_seeds']} unpaired)" if r["unpaired_seeds"] else "")
+        ci = "–" if math.isnan(r["ci_low"]) else f"[{r['ci_low']:+.4f}, {r['ci_high']:+.4f}]"
         lines.append(
             f"| {r['claim']} | {r['metric']} | {r['winner']} {_fmt(r['winner_stats'])} | "
-            f"{r['loser']} {_fmt(r['loser_stats'])} | {r['delta']:+.4f} | {noise} | {r['verdict']} |"
+            f"{r['loser']} {_fmt(r['loser_stats'])} | {n} | {r['delta']:+.4f} | {ci} | {r['ci_basis']} | "
+            f"{_num(r['mde'])} | {req_s} | {r['verdict']} |"
         )
     return "\n".join(lines) + "\n"

@@ -10,8 +10,9 @@ only) and each run's metrics.jsonl, and writes into out_dir (default ROOT/report
   <sweep>_vs_<field>.png           headline metrics vs the swept field when its values are numbers or
                                    GUI:embodied ratios (x = GUI share), e.g. vs theta_d, vs mix_ratio;
   <sweep>_metrics.png              otherwise the metrics per variant (categorical x)
-  claims.md                        the paper's claims judged on these sweeps (sweeps/claims.py), also at the
-                                   top of report.md
+  claims.md                        the paper's claims judged on these sweeps by paired differences with a
+                                   95 % CI and MDE (sweeps/claims.py, stats.py), also at the top of report.md
+  summary.json                     the headline numbers and every claim's verdict (sweeps/summary.py)
 
 Spread: std is the sample standard deviation over seeds (ddof = 1; 0 for one seed); min–max is in the CSV.
 Metric names: "eval/<suite>/<protocol>/<metric>" from the evaluator, "heldout/<metric>" from the stand-in
@@ -70,7 +71,8 @@ def _variant_order(sweep_dir: str) -> tuple[list[str], dict[str, dict[str, Any]]
 
 
 def collect_results(root: str) -> dict[str, list[dict[str, Any]]]:
-    """Every finished run under root, by sweep: [{"variant", "seed", "overrides", "metrics", "workdir"}]."""
+    """Every finished run under root, by sweep: [{"variant", "seed", "overrides", "metrics", "workdir",
+    "results" (the raw results.json), "reused_from"}]."""
     if not os.path.isdir(root):
         raise FileNotFoundError(f"--root: sweep root not found: {root}")
     sweeps: dict[str, list[dict[str, Any]]] = {}
@@ -99,6 +101,8 @@ def collect_results(root: str) -> dict[str, list[dict[str, Any]]]:
                         "workdir": os.path.join(vdir, sd),
                         "overrides": res.get("overrides", overrides.get(name, {})),
                         "metrics": flatten_results(res),
+                        "results": res,
+                        "reused_from": res.get("reused_from"),
                     }
                 )
         if rows:
@@ -341,7 +345,10 @@ def plot_sweep(
 
 
 def build_report(
-    root: str, out_dir: str | None = None, metrics: Sequence[str] | None = None
+    root: str,
+    out_dir: str | None = None,
+    metrics: Sequence[str] | None = None,
+    base_grounding: str | None = None,
 ) -> dict[str, Any]:
     """Tables and plots of every sweep under root.
 
@@ -349,9 +356,12 @@ def build_report(
       root: the sweep root (as given to experiments/sweep.py).
       out_dir: where to write (default root/report).
       metrics: headline metric names for Markdown and plots (default: SR/GR/SPL and reward metrics).
+      base_grounding: a JSON file with the base model's held-out grounding per domain family, for
+        summary.json (summary.build_summary); None: null there.
 
     Returns:
-      {"out_dir", "sweeps": {sweep: {"variants", "csv", "md", "png": [...]}}, "report_md"}.
+      {"out_dir", "sweeps": {sweep: {"variants", "csv", "md", "png": [...]}}, "claims", "claims_md",
+      "summary_json", "report_md"}.
 
     Raises:
       FileNotFoundError: root missing; ValueError: no finished run under root.
@@ -363,10 +373,8 @@ def build_report(
     os.makedirs(out_dir, exist_ok=True)
     summary: dict[str, Any] = {"out_dir": out_dir, "sweeps": {}}
     md_all = ["# Sweep report", "", f"root: `{os.path.abspath(root)}`", ""]
-    tables = {}
     for sweep, rows in sweeps.items():
         variants, names, table = aggregate(rows)
-        tables[sweep] = table
         overrides = {r["variant"]: r["overrides"] for r in rows}
         shown = headline(names, metrics)
         csv_path, md_path = os.path.join(out_dir, f"{sweep}.csv"), os.path.join(out_dir, f"{sweep}.md")
@@ -378,13 +386,16 @@ def build_report(
         md_all += [md] + [f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in pngs] + [""]
         summary["sweeps"][sweep] = {"variants": variants, "csv": csv_path, "md": md_path, "png": pngs}
     from navimaster_jax.workflows.sweeps.claims import claims_markdown, evaluate_claims
+    from navimaster_jax.workflows.sweeps.summary import build_summary, write_summary
 
-    summary["claims"] = evaluate_claims(tables)
+    summary["claims"] = evaluate_claims(sweeps)
     claims_md = claims_markdown(summary["claims"])
     summary["claims_md"] = os.path.join(out_dir, "claims.md")
     with open(summary["claims_md"], "w") as f:
         f.write(claims_md)
     md_all[4:4] = [claims_md]
+    summary["summary_json"] = os.path.join(out_dir, "summary.json")
+    write_summary(summary["summary_json"], build_summary(sweeps, summary["claims"], base_grounding))
     summary["report_md"] = os.path.join(out_dir, "report.md")
     with open(summary["report_md"], "w") as f:
         f.write("\n".join(md_all))

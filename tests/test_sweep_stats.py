@@ -1,0 +1,276 @@
+"""The claims' statistics (sweeps/stats.py, claims.py, summary.py): t quantiles against tables, the paired
+CI and MDE by hand, the seeds-needed planner, the verdict rules, and summary.json from a fake sweep root."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import pytest
+
+from navimaster_jax.workflows.sweeps import build_report, stats
+from navimaster_jax.workflows.sweeps.claims import Claim, claims_markdown, evaluate_claims, sample_values
+
+# ---- the t distribution ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "p, df, table",
+    [
+        (0.975, 1, 12.706),  # two-sided 95 % critical values, any t table
+        (0.975, 2, 4.303),
+        (0.975, 4, 2.776),
+        (0.975, 9, 2.262),
+        (0.975, 30, 2.042),
+        (0.8, 1, 1.376),  # one-sided 80 %: the power quantile of the MDE
+        (0.8, 4, 0.941),
+        (0.8, 9, 0.883),
+        (0.995, 5, 4.032),
+        (0.975, None, 1.960),  # df None: the normal
+        (0.8, None, 0.842),
+    ],
+)
+def test_t_quantile_matches_the_tables(p, df, table):
+    assert stats.t_quantile(p, df) == pytest.approx(table, abs=5e-4)
+    assert stats.t_quantile(1 - p, df) == pytest.approx(-table, abs=5e-4)  # symmetry
+    assert stats.t_cdf(stats.t_quantile(p, df), df) == pytest.approx(p, abs=1e-10)
+
+
+def test_t_quantile_agrees_with_scipy_where_installed():
+    sp = pytest.importorskip("scipy.stats")  # a test oracle only: the package does not depend on scipy
+    for df in (1, 2, 3, 7.5, 40, 1000):
+        for p in (0.6, 0.8, 0.9, 0.975, 0.999):
+            assert stats.t_quantile(p, df) == pytest.approx(sp.t.ppf(p, df), rel=1e-8)
+    assert stats.normal_quantile(0.975) == pytest.approx(sp.norm.ppf(0.975), rel=1e-9)
+    with pytest.raises(ValueError):
+        stats.t_quantile(1.0, 3)
+
+
+# ---- paired CI and MDE by hand ---------------------------------------------------------------------------
+
+
+def test_paired_ci_and_mde_by_hand():
+    # d = [0.1, 0.3, 0.2, 0.4, 0.0]: mean 0.2; deviations −0.1, 0.1, 0, 0.2, −0.2 → Σ² = 0.10;
+    # sd = √(0.10/4) = 0.15811; se = 0.15811/√5 = 0.070711; t_{0.975,4} = 2.77645, t_{0.8,4} = 0.94096
+    # CI = 0.2 ± 2.77645·0.070711 = 0.2 ± 0.19632 = [0.00368, 0.39632]
+    # MDE = (2.77645 + 0.94096)·0.070711 = 3.71741·0.070711 = 0.26286
+    est = stats.estimate([0.1, 0.3, 0.2, 0.4, 0.0])
+    assert (est.n, est.df) == (5, 4)
+    assert est.mean == pytest.approx(0.2)
+    assert est.sd == pytest.approx(0.15811, abs=1e-5) and est.se == pytest.approx(0.070711, abs=1e-6)
+    assert (est.ci_low, est.ci_high) == (pytest.approx(0.00368, abs=1e-5), pytest.approx(0.39632, abs=1e-5))
+    assert est.mde == pytest.approx(0.26286, abs=1e-5)
+    # Two seeds, d = [0.01, 0.03]: mean 0.02, sd = √(2·0.01²) = 0.014142, se = 0.01, df 1:
+    # CI = 0.02 ± 12.7062·0.01; MDE = (12.7062 + 1.3764)·0.01 = 0.14083
+    two = stats.estimate([0.01, 0.03])
+    assert two.ci_low == pytest.approx(0.02 - 0.127062, abs=1e-6) and two.mde == pytest.approx(
+        0.14083, abs=1e-5
+    )
+    # One seed: the difference, no spread, no CI.
+    one = stats.estimate([0.05])
+    assert one.mean == 0.05 and one.n == 1 and math.isnan(one.ci_low) and math.isnan(one.mde)
+    # Normal approximation (df None): (1.95996 + 0.84162)·0.01 = 0.028016
+    assert stats.detectable_effect(0.01, None) == pytest.approx(0.028016, abs=1e-6)
+    with pytest.raises(ValueError):
+        stats.estimate([])
+
+
+def test_paired_keeps_only_shared_keys():
+    diffs, keys = stats.paired({0: 0.5, 1: 0.7, 2: 0.1}, {1: 0.6, 2: 0.3, 3: 0.9})
+    assert keys == [1, 2] and diffs == pytest.approx([0.1, -0.2])
+
+
+def test_seeds_needed_by_hand():
+    # sd 1, target MDE 1 (effect size 1): the paired-t table's n = 10 at 80 % power, α = 0.05.
+    assert stats.n_needed(1.0, 1.0) == 10
+    # sd 0.05, target 0.02: normal approximation n ≈ (2.8016·0.05/0.02)² = 49.1; with t quantiles 52,
+    # because at n = 51 the MDE is (t_{0.975,50} + t_{0.8,50})·0.05/√51 = 0.020006 > 0.02.
+    assert stats.n_needed(0.05, 0.02) == 52
+    assert (
+        stats.detectable_effect(0.05 / math.sqrt(51), 50)
+        > 0.02
+        >= stats.detectable_effect(0.05 / math.sqrt(52), 51)
+    )
+    assert stats.n_needed(0.0, 0.02) == 2  # no spread: the fewest pairs that have a CI
+    # Per-seed sd 0.03 measured on 100 samples whose paired sd is 0.3: all of it is sample noise
+    # (0.03² = 0.3²/100), so 400 samples give sd 0.3/20 = 0.015 per seed, and n_needed(0.015, 0.02) seeds.
+    assert stats.seeds_needed(0.03, 0.02, sample_sd=0.3, n_samples=100, new_samples=400) == stats.n_needed(
+        0.015, 0.02
+    )
+    assert stats.seeds_needed(0.03, 0.02) == stats.n_needed(0.03, 0.02)
+    assert stats.n_needed(0.3, 0.02) > 1000  # held-out samples needed for sample noise 0.3 alone
+    with pytest.raises(ValueError):
+        stats.n_needed(0.1, 0.0)
+
+
+# ---- verdicts -------------------------------------------------------------------------------------------
+
+
+def _rows(variant, values, metric="heldout/mean_reward", seeds=None):
+    seeds = range(len(values)) if seeds is None else seeds
+    return [{"variant": variant, "seed": k, "metrics": {metric: v}} for k, v in zip(seeds, values)]
+
+
+def _judge(diffs, metric="heldout/mean_reward", sweep="theta_d"):
+    base = [0.5, 0.52, 0.48, 0.51, 0.49][: len(diffs)]
+    rows = _rows("a", [b + d for b, d in zip(base, diffs)], metric) + _rows("b", base, metric)
+    (row,) = evaluate_claims({sweep: rows}, (Claim("a beats b", sweep, "a", ("b",), metric),))
+    return row
+
+
+def test_verdict_rules_on_crafted_sweeps():
+    sup = _judge([0.1, 0.3, 0.2, 0.4, 0.0])  # the hand case above: CI [0.0037, 0.3963]
+    assert sup["verdict"] == "supported" and sup["n_seeds"] == 5 and sup["ci_basis"] == "seeds"
+    assert sup["delta"] == pytest.approx(0.2) and sup["ci_low"] == pytest.approx(0.00368, abs=1e-5)
+    assert sup["required_mde"] == 0.02 and sup["power_required"]
+    assert _judge([-0.1, -0.3, -0.2, -0.4, 0.0])["verdict"] == "contradicted"
+    # sd 0.00158, se 0.000707: MDE = 3.71741·0.000707 = 0.00263 ≤ 0.02 → a powered null
+    null = _judge([0.001, -0.001, 0.002, -0.002, 0.0])
+    assert null["verdict"] == "no effect detected (MDE=0.00263)"
+    # sd 0.0791, se 0.0354: MDE 0.131 > 0.02
+    assert _judge([0.05, -0.05, 0.1, -0.1, 0.0])["verdict"] == "underpowered (MDE=0.131)"
+    # Grounding: the 3-point target; MDE 0.0263 ≤ 0.03 but > 0.02.
+    g = _judge([0.01, -0.01, 0.02, -0.02, 0.0], metric="heldout/grounding_success_rate")
+    assert g["required_mde"] == 0.03 and g["verdict"] == "no effect detected (MDE=0.0263)"
+    # A data family: judged against the same target but not held to it.
+    assert not _judge([0.05, -0.05, 0.1, -0.1, 0.0], sweep="data_ratio")["power_required"]
+    assert _judge([0.05, -0.05], metric="train/reward/total_mean")["verdict"].startswith("inconclusive (MDE=")
+    assert _judge([0.05])["verdict"] == "not judged (1 seed, no per-sample results)"
+
+
+def test_pairs_by_seed_and_counts_unpaired():
+    metric = "heldout/mean_reward"
+    # Seed means differ a lot between seeds but the paired differences are constant (+0.1): supported even
+    # though the unpaired spread (0.2 per side) would call it noise. Seed 9 of a has no partner.
+    rows = _rows("a", [0.3, 0.7, 0.5, 0.9], metric, seeds=[0, 1, 2, 9]) + _rows("b", [0.2, 0.6, 0.4], metric)
+    rows[2]["metrics"][metric] = 0.51  # d = [0.1, 0.1, 0.11]
+    (row, missing) = evaluate_claims({"s": rows}, (Claim("a beats b", "s", "a", ("b", "c"), metric),))
+    assert row["n_seeds"] == 3 and row["unpaired_seeds"] == 1 and row["verdict"] == "supported"
+    assert missing["verdict"] == "missing" and math.isnan(missing["delta"])
+    md = claims_markdown([row, missing])
+    assert "| n | Δ | 95 % CI | CI basis | MDE | required MDE | verdict |" in md
+    assert "| 3 (+1 unpaired) | +0.1033 | [+0.0890, +0.1177] | seeds |" in md and "| missing |" in md
+
+
+def _records(rewards, grounded, domain="gui"):
+    return [
+        {"key": ["src", "ep", i], "domain": domain, "reward": r, "type": 1.0, "grounding": g, "located": True}
+        for i, (r, g) in enumerate(zip(rewards, grounded))
+    ]
+
+
+def test_one_seed_falls_back_to_a_labelled_per_sample_ci():
+    metric = "heldout/mean_reward"
+    ra, rb = [0.6, 0.8, 0.7, 0.9, 0.5], [0.5, 0.5, 0.5, 0.5, 0.5]  # per-sample d = [0.1, 0.3, 0.2, 0.4, 0.0]
+    a = {"variant": "a", "seed": 0, "metrics": {metric: 0.7}, "records": _records(ra, [1, 1, 0, 1, 0])}
+    b = {"variant": "b", "seed": 0, "metrics": {metric: 0.5}, "records": _records(rb, [0, 1, 0, 0, 0])}
+    (row,) = evaluate_claims({"s": [a, b]}, (Claim("a beats b", "s", "a", ("b",), metric),))
+    assert row["ci_basis"] == "samples (1 seed)" and row["n_seeds"] == 1
+    assert row["ci_low"] == pytest.approx(0.00368, abs=1e-5) and row["verdict"] == "supported"
+    assert row["sample_sd"] == pytest.approx(0.15811, abs=1e-5) and row["n_samples"] == 5
+    assert sample_values(a["records"], "heldout/grounding_success_rate") == {
+        json.dumps(["src", "ep", i]): float(g) for i, g in enumerate([1, 1, 0, 1, 0])
+    }
+    assert sample_values(a["records"], "heldout/mean_reward/embodied") == {}
+    assert sample_values(a["records"], "train/reward/total_mean") is None
+
+
+# ---- summary.json from a fake sweep root ----------------------------------------------------------------
+
+
+def _write_run(root, sweep, variant, seed, heldout, overrides=None, extra=None, steps=None):
+    wd = os.path.join(root, sweep, variant, f"seed_{seed}")
+    os.makedirs(wd)
+    res = {
+        "variant": variant,
+        "seed": seed,
+        "overrides": overrides or {},
+        "heldout": heldout,
+        **(extra or {}),
+    }
+    with open(os.path.join(wd, "results.json"), "w") as f:
+        json.dump(res, f)
+    with open(os.path.join(wd, "metrics.jsonl"), "w") as f:
+        for step, row in enumerate(steps or [{}], 1):
+            f.write(json.dumps({"step": step, "reward/total": 0.1 * step, **row}) + "\n")
+
+
+def test_summary_json_schema_from_a_fake_root(tmp_path):
+    root = str(tmp_path / "sweeps")
+    gains = [0.10, 0.14, 0.12]  # after − before per seed: mean 0.12, sd 0.02, se 0.011547, CI ± 4.3027·se
+    for k, gain in enumerate(gains):
+        held = {"mean_reward": 0.6 + 0.01 * k, "grounding_success_rate": 0.3 + gain, "n": 90, "n/gui": 40}
+        before = {"heldout_before": {"grounding_success_rate": 0.3}}
+        _write_run(root, "reward_mode", "dense", k, held, {"reward.variant": "dense"}, before)
+        sparse = {**held, "mean_reward": held["mean_reward"] - 0.05}
+        _write_run(root, "reward_mode", "sparse", k, sparse, {"reward.variant": "sparse"})
+        gate = [{"reward/depth_gate_blocked/embodied": x} for x in (0.1, 0.2 + 0.1 * k)]
+        _write_run(root, "theta_h", "theta_h_1", k, held, {"reward.theta_h": 1.0}, steps=gate)
+        _write_run(root, "theta_h", "theta_h_0.1", k, held, {"reward.theta_h": 0.1})
+    base = tmp_path / "base.json"
+    base.write_text(json.dumps({"base_grounding": {"gui": 0.45, "navigation": 0.41, "affordance": 0.5}}))
+    out = build_report(root, str(tmp_path / "out"), ["heldout/mean_reward"], base_grounding=str(base))
+    summary = json.load(open(out["summary_json"]))
+    assert out["summary_json"] == str(tmp_path / "out" / "summary.json")
+    assert set(summary) == {
+        "baseline_grounding_gain",
+        "heldout_samples",
+        "base_grounding",
+        "depth_gate_blocked_rate",
+        "claims",
+        "notes",
+    }
+    g = summary["baseline_grounding_gain"]
+    assert set(g) == {"mean", "ci_low", "ci_high", "n_seeds"} and g["n_seeds"] == 3
+    assert g["mean"] == pytest.approx(0.12) and g["ci_low"] == pytest.approx(
+        0.12 - 4.3027 * 0.011547, abs=1e-4
+    )
+    assert summary["heldout_samples"] == {"gui": 40, "navigation": None, "affordance": None}
+    assert "heldout_samples" in summary["notes"]
+    assert summary["base_grounding"] == {"gui": 0.45, "navigation": 0.41, "affordance": 0.5}
+    # per-run step means 0.15, 0.2, 0.25 → 0.2
+    assert summary["depth_gate_blocked_rate"] == pytest.approx(0.2)
+    keys = {"claim", "family", "metric", "delta", "ci_low", "ci_high", "mde", "n_seeds", "verdict"}
+    assert all(keys <= set(c) for c in summary["claims"])
+    by = {(c["claim"], c["loser"]): c for c in summary["claims"]}
+    dense = by[("dense beats sparse (Fig. 4c)", "sparse")]
+    assert dense["family"] == "reward_mode" and dense["n_seeds"] == 3 and dense["verdict"] == "supported"
+    assert dense["delta"] == pytest.approx(0.05) and dense["mde"] == pytest.approx(0.0, abs=1e-9)
+    theta_h = by[("a strict θh = 0.1 m hurts (Table 12)", "theta_h_0.1")]
+    assert theta_h["delta"] == pytest.approx(0.0) and theta_h["verdict"].startswith("no effect detected")
+    missing = by[("θd = 200 px is the best of 100-400 (Table 11)", "theta_d_100")]
+    assert missing["verdict"] == "missing" and missing["delta"] is None and missing["n_seeds"] == 0
+    claims_md = open(out["claims_md"]).read()
+    assert (
+        "95 % CI" in claims_md
+        and "MDE" in claims_md
+        and "## The paper's claims" in open(out["report_md"]).read()
+    )
+
+
+def test_summary_nulls_carry_their_reasons(tmp_path):
+    root = str(tmp_path / "sweeps")
+    _write_run(root, "reward_mode", "dense", 0, {"mean_reward": 0.6})
+    out = build_report(root, str(tmp_path / "out"), ["heldout/mean_reward"])
+    summary = json.load(open(out["summary_json"]))
+    for key in ("baseline_grounding_gain", "base_grounding", "depth_gate_blocked_rate"):
+        assert summary[key] is None and summary["notes"][key]
+    assert summary["heldout_samples"] == {"gui": None, "navigation": None, "affordance": None}
+
+
+def test_per_sample_records_are_read_from_the_run_or_its_twin(tmp_path):
+    metric = "heldout/grounding_success_rate"
+    rows = []
+    for variant, grounded in (("a", [1, 1, 0, 1, 0]), ("b", [0, 1, 0, 0, 0])):  # d = [1, 0, 0, 1, 0]
+        wd = tmp_path / variant
+        (wd / "eval").mkdir(parents=True)
+        (wd / "eval" / "heldout.json").write_text(json.dumps({"records": _records([0.5] * 5, grounded)}))
+        rows.append(
+            {"variant": variant, "seed": 0, "metrics": {metric: sum(grounded) / 5}, "workdir": str(wd)}
+        )
+    rows[1] = {**rows[1], "workdir": str(tmp_path / "elsewhere"), "reused_from": rows[1]["workdir"]}
+    (row,) = evaluate_claims({"s": rows}, (Claim("a beats b", "s", "a", ("b",), metric),))
+    # d mean 0.4, sd √(0.3) = 0.5477, se 0.2449, CI 0.4 ± 2.7764·0.2449 = [−0.280, 1.080]; MDE 0.911
+    assert row["ci_basis"] == "samples (1 seed)" and row["delta"] == pytest.approx(0.4)
+    assert row["ci_low"] == pytest.approx(-0.280, abs=1e-3) and row["verdict"] == "underpowered (MDE=0.911)"

@@ -38,5 +38,10 @@ setup(
             "pytest-xdist>=3.5,<4",
             "ruff>=0.6,<0.18",
         ],
+        # experiments/bench_grpo_step.py's optional TRL side (GRPOTrainer); same torch pin as the tests.
+        "bench": [
+            "torch==2.13.0",
+            "trl>=1.16,<1.17",
+        ],
     },
 )

@@ -22,10 +22,25 @@ Seconds per step = median over ``--reps`` steps after ``--warmup`` steps (ours: 
 the warm-up steps; its extra time is reported as ours_compile_s). The main invocation writes one flat JSON
 object: ours_s_per_step, torch_s_per_step, speedup, ours_peak_rss_mb, torch_peak_rss_mb, and the phase
 split ``{ours,torch}_{rollout,reward,logprobs,update}_s``.
+
+FLOPs (models/flops.py, matmuls at the shapes each side ran; update = 3 × forward): ours counts the
+shared-prefix rollout and the packed scorer, torch ``generate`` over a growing cache and G unpacked
+[prompt ; response] forwards. Keys ``{side}_{phase}_gflop`` and ``{side}_{phase}_gflops`` (achieved GFLOP/s,
+median over the steps); bench_peak.py, in its own process at ours' update shapes, gives
+``matmul_peak_gflops`` (2048³ fp32 XLA), ``matmul_gflops_<shape>``, ``update_gflops`` (ours) and
+``update_peak_fraction``.
+
+TRL (optional, ``pip install -e '.[bench]'``; ``--side=trl``): ``GRPOTrainer`` on the same weights, prompt,
+image, G, token budget (min = max), β, ε, learning rate, weight decay and clip, fp32, ``--threads``, no
+vLLM, no gradient checkpointing, one prompt × G per step, timed per optimizer step by a TrainerCallback;
+adds ``trl_s_per_step``, ``speedup_vs_trl``, ``trl_peak_rss_mb``. Without TRL the bench says so and reports
+the rest. Its processor is ``Qwen2_5_VLProcessor`` with no video processor (``AutoProcessor`` needs
+torchvision).
 """
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 import os
@@ -37,9 +52,19 @@ import tempfile
 import time
 
 from absl import app, flags
+from bench_peak import (
+    hf_generate_flops,
+    measure,
+    phase_rates,
+    subprocess_env,
+)  # experiments/bench_peak.py, beside this file
 
 _JSON = flags.DEFINE_string("json", None, "Write the flat result object here.")
-_SIDE = flags.DEFINE_enum("side", "both", ["both", "ours", "torch"], "Which side to run (subprocess use).")
+_SIDE = flags.DEFINE_enum(
+    "side", "both", ["both", "ours", "torch", "trl"], "Which side to run (subprocess use)."
+)
+_TRL = flags.DEFINE_bool("trl", True, "Also run the TRL GRPOTrainer side when trl is importable.")
+_PEAK = flags.DEFINE_bool("peak", True, "Measure matmul_peak_gflops (experiments/bench_peak.py).")
 _MODEL = flags.DEFINE_string("model_dir", None, "Stand-in directory (default: write one to a temp dir).")
 _RESULT = flags.DEFINE_string("result", None, "Subprocess: write this side's JSON result here.")
 _REPS = flags.DEFINE_integer("reps", 3, "Timed steps per side.")
@@ -52,6 +77,9 @@ _RUNS = flags.DEFINE_integer(
 )
 
 SIZE = 224
+PHASES = ("rollout", "logprobs", "update")
+PEAK_KEYS = ("matmul_peak_gflops", "update_gflops", "update_peak_fraction")
+SIDE_FLAGS = ("reps", "warmup", "new_tokens", "group", "threads")  # passed on to each side's subprocess
 THETA_D, LAMBDAS, BETA, CLIP, LR = 70.0, (0.1, 1.0, 1.0), 0.01, 0.2, 1e-6
 
 
@@ -93,19 +121,19 @@ def run_ours(model_dir: str, reps: int, warmup: int, new: int, group: int) -> di
     c.dtype = c.param_dtype = "float32"
     c.rollout.group_size, c.rollout.prompts_per_rollout, c.rollout.max_new_tokens = group, 1, new
     c.train.prompts_per_update, c.train.micro_batch_size, c.train.remat = 1, group, False
-    c.reward.theta_d, c.objective.beta, c.optim.learning_rate, c.optim.schedule = (
-        THETA_D,
-        BETA,
-        LR,
-        "constant",
-    )
-    c.total_steps, c.checkpoint.every_steps, c.log.progress_bar, c.log.text_every_steps = (
-        1000,
-        None,
-        False,
-        None,
-    )
+    c.reward.theta_d, c.objective.beta = THETA_D, BETA
+    c.optim.learning_rate, c.optim.schedule = LR, "constant"
+    c.total_steps, c.checkpoint.every_steps = 1000, None
+    c.log.progress_bar, c.log.text_every_steps = False, None
     run = loop._Run(validate(c), os.path.join(work, "run"))
+    kept = []  # the last RolloutBatch, for the FLOP count at the shapes the step ran
+    engine_run = run.engine.run
+
+    def keep_rollout(*args, **kwargs):
+        kept.append(engine_run(*args, **kwargs))
+        return kept[-1]
+
+    run.engine.run = keep_rollout
     rows = []
     for _ in range(warmup + reps):
         t0 = time.perf_counter()
@@ -118,6 +146,7 @@ def run_ours(model_dir: str, reps: int, warmup: int, new: int, group: int) -> di
                 "logprobs": m["time/logprobs_s"],
                 "update": m["time/update_s"],
                 "tokens": m["response/length_mean"] * group,
+                **_ours_flops(run, kept.pop()),
             }
         )
     timed = rows[warmup:]
@@ -127,7 +156,41 @@ def run_ours(model_dir: str, reps: int, warmup: int, new: int, group: int) -> di
     out["s_per_step"] = statistics.median(r["total"] for r in timed)
     out["compile_s"] = max(0.0, rows[0]["total"] - out["s_per_step"])
     out["new_tokens_mean"] = statistics.mean(r["tokens"] for r in timed) / group
+    out |= phase_rates(timed, PHASES)
+    # P·(L + G·T) rows of one packed update: the shape bench_peak measures.
+    out |= {k: timed[-1][k] for k in ("update_rows", "prompt_len", "vision_rows")}
     return out
+
+
+def _ours_flops(run, ro) -> dict:
+    """Matmul FLOPs of one loop step's rollout, log-prob and update phases at the shapes they ran."""
+    import numpy as np
+
+    from navimaster_jax.models import flops
+
+    cfg, mc, gen = run.cfg, run.model_config, ro.generations
+    b, g, t = gen.tokens.shape
+    length, grid = gen.inputs.input_ids.shape[1], gen.inputs.grid_thw
+    fused = run.engine.policy.sampler.fuse_weights
+    rollout = flops.rollout_flops(mc, length, g, t, prompts=b, steps=gen.steps, grid_thw=grid, fused=fused)
+    chunk = run.updater.chunk
+    score = flops.packed_score_flops(mc, length, g, t, prompts=b, grid_thw=grid, chunk=chunk)
+    n_scores = int(run.ref_params is not None) + int(cfg.recompute_old_logprobs)  # π_ref, π_old
+    bounds, per = np.cumsum([0, *gen.inputs.images_per_prompt]), cfg.train.prompts_per_update
+    update = sum(  # one packed forward + backward per optimizer step, over its prompts' images
+        flops.forward_backward_flops(
+            flops.packed_score_flops(mc, length, g, t, prompts=per, grid_thw=grid[i:j], chunk=chunk)
+        )
+        for i, j in zip(bounds[:-per:per], bounds[per::per])
+    )
+    return {
+        "flops_rollout": rollout,
+        "flops_logprobs": n_scores * score,
+        "flops_update": update,
+        "update_rows": per * (length + g * t),
+        "prompt_len": length,
+        "vision_rows": int(np.prod(grid, axis=1).sum()) // max(b, 1),  # patches per prompt
+    }
 
 
 def _py_reward(text: str, gt_point: tuple[float, float], scale: tuple[float, float]) -> float:
@@ -163,6 +226,8 @@ def run_torch(model_dir: str, reps: int, warmup: int, new: int, group: int, thre
 
     from navimaster_jax.data.prompts import policy_prompt
     from navimaster_jax.data.samples import samples_from_trajectory
+    from navimaster_jax.models import flops
+    from navimaster_jax.models.loading import read_config
     from navimaster_jax.models.tokenizer import PromptEncoder
 
     torch.set_num_threads(threads)
@@ -180,6 +245,12 @@ def run_torch(model_dir: str, reps: int, warmup: int, new: int, group: int, thre
     pv, grid = torch.tensor(p.pixel_values), torch.tensor(p.grid_thw)
     n_prompt = ids.shape[1]
     eos = list(enc.eos_token_ids)
+    mc, grid_thw = read_config(model_dir), np.asarray(p.grid_thw).reshape(-1, 3)
+    # generate, then G unpacked [prompt ; response] forwards with logits at every position (π_ref), the
+    # update = 3 × one.
+    fwd = flops.forward_flops(mc, n_prompt + new, batch=group, grid_thw=np.tile(grid_thw, (group, 1)))
+    fl = {"flops_rollout": hf_generate_flops(mc, n_prompt, new, group, grid_thw), "flops_logprobs": fwd}
+    fl["flops_update"] = flops.forward_backward_flops(fwd)
     rows = []
     for _ in range(warmup + reps):
         t0 = time.perf_counter()
@@ -228,15 +299,98 @@ def run_torch(model_dir: str, reps: int, warmup: int, new: int, group: int, thre
         t4 = time.perf_counter()
         rows.append(
             {"total": t4 - t0, "rollout": t1 - t0, "reward": t2 - t1, "logprobs": t3 - t2, "update": t4 - t3}
+            | fl
         )
     timed = rows[warmup:]
     res = {
         f"{k}_s": statistics.median(r[k] for r in timed) for k in ("rollout", "reward", "logprobs", "update")
     }
     res["s_per_step"] = statistics.median(r["total"] for r in timed)
+    res |= phase_rates(timed, PHASES)
     res["prompt_tokens"] = int(n_prompt)
     res["finite_loss"] = bool(np.isfinite(float(loss.detach())))
     return res
+
+
+def run_trl(model_dir: str, reps: int, warmup: int, new: int, group: int, threads: int) -> dict:
+    """TRL's GRPOTrainer on the same weights and prompt (module docstring); seconds per optimizer step."""
+    import torch
+    from datasets import Dataset
+    from PIL import Image
+    from transformers import AutoTokenizer, Qwen2_5_VLForConditionalGeneration, TrainerCallback
+    from transformers.models.qwen2_5_vl import Qwen2_5_VLProcessor
+    from transformers.models.qwen2_vl import image_processing_pil_qwen2_vl as ip
+    from trl import GRPOConfig, GRPOTrainer
+
+    from navimaster_jax.data.prompts import policy_prompt
+    from navimaster_jax.data.samples import samples_from_trajectory
+    from navimaster_jax.models.processor import ImageProcessor
+
+    class Processor(Qwen2_5_VLProcessor):  # no video processor: AutoProcessor would need torchvision
+        def check_argument_for_proper_class(self, name, arg):
+            return None if arg is None else super().check_argument_for_proper_class(name, arg)
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    with open(os.path.join(model_dir, "chat_template.jinja")) as f:
+        template = f.read()
+    images = ip.Qwen2VLImageProcessorPil.from_pretrained(model_dir)
+    proc = Processor(images, AutoTokenizer.from_pretrained(model_dir), None, chat_template=template)
+    (sample,) = samples_from_trajectory(_sample())
+    messages, cmap = policy_prompt(sample, ImageProcessor.from_pretrained(model_dir))
+    bare = [  # one user turn; TRL takes the image from the dataset's "image" column
+        {**m, "content": [{"type": "image"} if c["type"] == "image" else c for c in m["content"]]}
+        for m in messages
+    ]
+    data = Dataset.from_list([{"prompt": bare, "image": Image.fromarray(sample.image)}] * (warmup + reps))
+
+    def reward(completions, **_):
+        texts = [c[-1]["content"] if isinstance(c, list) else c for c in completions]
+        return [_py_reward(t, sample.action.point, cmap.scale_xy) for t in texts]
+
+    # TRL's defaults already match: temperature 1, top_p 1, top_k 0, grad clip 1.0, no vLLM, fp16 off.
+    args = GRPOConfig(
+        output_dir=tempfile.mkdtemp(prefix="bench_grpo_trl_"),
+        num_generations=group,
+        per_device_train_batch_size=group,  # one prompt × G completions per optimizer step
+        max_completion_length=new,
+        generation_kwargs={"min_new_tokens": new},
+        beta=BETA,
+        epsilon=CLIP,
+        learning_rate=LR,
+        lr_scheduler_type="constant",
+        weight_decay=0.01,
+        max_steps=warmup + reps,
+        bf16=False,
+        gradient_checkpointing=False,  # TRL defaults to on; ours (no remat) and torch recompute nothing
+        use_cpu=True,
+        report_to=[],
+        save_strategy="no",
+        logging_steps=10**6,
+        disable_tqdm=True,
+        seed=0,
+    )
+    policy = Qwen2_5_VLForConditionalGeneration.from_pretrained(model_dir, dtype=torch.float32)
+    trainer = GRPOTrainer(policy, reward, args=args, train_dataset=data, processing_class=proc)
+    torch.set_num_threads(threads)
+    times: list[float] = []
+
+    class StepTimer(TrainerCallback):
+        def on_step_begin(self, *_, **__):
+            self.t0 = time.perf_counter()
+
+        def on_step_end(self, *_, **__):
+            times.append(time.perf_counter() - self.t0)
+
+    trainer.add_callback(StepTimer())
+    trainer.train()
+    loss = [h["train_loss"] for h in trainer.state.log_history if "train_loss" in h]
+    return {
+        "s_per_step": statistics.median(times[warmup:]),
+        "steps": len(times),
+        "threads": torch.get_num_threads(),
+        "finite_loss": bool(loss and math.isfinite(loss[-1])),
+    }
 
 
 def _median_of(results: list[dict]) -> dict:
@@ -255,25 +409,9 @@ def _side(side: str, model_dir: str) -> dict:
     """Runs one side in a subprocess and returns its JSON (with its peak RSS)."""
     with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
         path = f.name
-    cmd = [
-        sys.executable,
-        os.path.abspath(__file__),
-        f"--side={side}",
-        f"--model_dir={model_dir}",
-        f"--result={path}",
-        f"--reps={_REPS.value}",
-        f"--warmup={_WARMUP.value}",
-        f"--new_tokens={_NEW.value}",
-        f"--group={_GROUP.value}",
-        f"--threads={_THREADS.value}",
-    ]
-    env = {
-        **os.environ,
-        "PYTHONPATH": os.pathsep.join(
-            [os.path.dirname(os.path.dirname(os.path.abspath(__file__))), os.environ.get("PYTHONPATH", "")]
-        ),
-    }
-    subprocess.run(cmd, check=True, env=env)
+    cmd = [sys.executable, os.path.abspath(__file__), f"--side={side}", f"--model_dir={model_dir}"]
+    cmd += [f"--result={path}"] + [f"--{n}={flags.FLAGS[n].value}" for n in SIDE_FLAGS]
+    subprocess.run(cmd, check=True, env=subprocess_env())
     with open(path) as f:
         return json.load(f)
 
@@ -287,23 +425,37 @@ def main(argv: list[str]) -> None:
 
         model_dir = write_standin(tempfile.mkdtemp(prefix="bench_grpo_standin_"), "standin")
     if _SIDE.value != "both":
+        args = (model_dir, _REPS.value, _WARMUP.value, _NEW.value, _GROUP.value)
         if _SIDE.value == "ours":
             from navimaster_jax.runtime import setup_jax_process
 
             setup_jax_process()  # what experiments/grpo.py does (no PyTorch import, compiler heap trimmed)
-            res = run_ours(model_dir, _REPS.value, _WARMUP.value, _NEW.value, _GROUP.value)
+            res = run_ours(*args)
         else:
-            res = run_torch(model_dir, _REPS.value, _WARMUP.value, _NEW.value, _GROUP.value, _THREADS.value)
+            res = (run_torch if _SIDE.value == "torch" else run_trl)(*args, _THREADS.value)
         res["peak_rss_mb"] = _peak_rss_mb()
         with open(_RESULT.value, "w") as f:
             json.dump(res, f)
         return
     # Peak RSS varies by a few % from process to process (allocator arenas): each side runs in `--runs`
     # fresh subprocesses, alternating, and every figure is the median over them.
-    runs = {"ours": [], "torch": []}
+    sides = ["ours", "torch"]
+    trl_missing = importlib.util.find_spec("trl") is None
+    if _TRL.value and trl_missing:
+        print("TRL side skipped: trl is not importable (pip install -e '.[bench]'); plain-torch side only")
+    elif _TRL.value:
+        sides.append("trl")
+    runs = {side: [] for side in sides}
     for _ in range(max(1, _RUNS.value)):
-        for side in ("ours", "torch"):
-            runs[side].append(_side(side, model_dir))
+        for side in list(sides):
+            try:
+                runs[side].append(_side(side, model_dir))
+            except subprocess.CalledProcessError as e:
+                if side != "trl":
+                    raise
+                print(f"TRL side failed (exit {e.returncode}; its traceback is above); reporting the others")
+                sides.remove("trl")
+                del runs["trl"]
     ours, torch_ = _median_of(runs["ours"]), _median_of(runs["torch"])
     out = {f"ours_{k}": v for k, v in ours.items()} | {f"torch_{k}": v for k, v in torch_.items()}
     out["speedup"] = torch_["s_per_step"] / ours["s_per_step"]
@@ -311,8 +463,21 @@ def main(argv: list[str]) -> None:
     out.update(
         group=_GROUP.value, new_tokens=_NEW.value, image=SIZE, reps=_REPS.value, runs=len(runs["ours"])
     )
+    out["trl_available"] = not trl_missing
+    if "trl" in runs:
+        trl = _median_of(runs["trl"])
+        out |= {f"trl_{k}": v for k, v in trl.items()}
+        out["speedup_vs_trl"] = trl["s_per_step"] / ours["s_per_step"]
+    if _PEAK.value:  # bench_peak.py in its own process, at ours' update shapes
+        peak = measure(model_dir, ours["update_rows"], _GROUP.value * _NEW.value, ours["vision_rows"])
+        out |= {f"matmul_gflops_{k}": v for k, v in peak["gflops"].items()}
+        out["matmul_peak_gflops"], out["update_gflops"] = peak["matmul_peak_gflops"], ours["update_gflops"]
+        out["update_peak_fraction"] = ours["update_gflops"] / peak["matmul_peak_gflops"]
     for k in ("rollout", "reward", "logprobs", "update"):
-        print(f"{k:<9} ours {ours[f'{k}_s']:.3f}s  torch {torch_[f'{k}_s']:.3f}s")
+        rate = (
+            f"  ({ours[f'{k}_gflops']:.1f} vs {torch_[f'{k}_gflops']:.1f} GFLOP/s)" if k != "reward" else ""
+        )
+        print(f"{k:<9} ours {ours[f'{k}_s']:.3f}s  torch {torch_[f'{k}_s']:.3f}s{rate}")
     print(
         f"step      ours {ours['s_per_step']:.3f}s  torch {torch_['s_per_step']:.3f}s  speedup {out['speedup']:.2f}x"
     )
@@ -320,6 +485,9 @@ def main(argv: list[str]) -> None:
         f"peak RSS  ours {ours['peak_rss_mb']:.0f} MB  torch {torch_['peak_rss_mb']:.0f} MB  (median of "
         f"{len(runs['ours'])} processes each: ours {ours['peak_rss_mb_runs']}, torch {torch_['peak_rss_mb_runs']})"
     )
+    for keys in (("trl_s_per_step", "trl_peak_rss_mb", "speedup_vs_trl"), PEAK_KEYS):
+        if keys[0] in out:
+            print("  ".join(f"{k} {out[k]:.3f}" for k in keys))
     if _JSON.value:
         os.makedirs(os.path.dirname(os.path.abspath(_JSON.value)), exist_ok=True)
         with open(_JSON.value, "w") as f:

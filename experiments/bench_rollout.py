@@ -12,7 +12,11 @@ transformers: ``generate(do_sample=True, num_return_sequences=5, min_new_tokens=
 temperature=1.0)`` with ``torch.set_num_threads(2)`` (its generation defaults, e.g. top_k=50, apply).
 
 The main invocation writes one flat JSON object: ours_tokens_per_s, hf_tokens_per_s, speedup,
-ours_peak_rss_mb, hf_peak_rss_mb, ours_compile_s (224) and the same keys suffixed _448.
+ours_peak_rss_mb, hf_peak_rss_mb, ours_compile_s (224) and the same keys suffixed _448. FLOPs
+(models/flops.py, matmuls only): ``{ours,hf}_rollout_gflop`` of one generate call as each side runs it
+(ours: vision + prefill once per prompt, decode over the whole preallocated group cache; transformers:
+images encoded once, a G-row prefill, decode over a growing cache) and the achieved
+``{ours,hf}_rollout_gflops`` (GFLOP/s at the median call time).
 """
 
 from __future__ import annotations
@@ -62,7 +66,8 @@ def _peak_rss_mb() -> float:
 
 
 def run_ours(model_dir: str, size: int, reps: int, group: int, new: int) -> dict:
-    """Our Policy.generate: returns tokens/s, compile seconds, prompt length."""
+    """Our Policy.generate: returns tokens/s, compile seconds, prompt length, FLOPs and GFLOP/s."""
+    from navimaster_jax.models import flops
     from navimaster_jax.models.policy import Policy
 
     policy = Policy.from_pretrained(model_dir)
@@ -78,20 +83,34 @@ def run_ours(model_dir: str, size: int, reps: int, group: int, new: int) -> dict
         times.append(time.perf_counter() - t0)
     assert ro.mask.sum() == group * new, "force_length must yield every token"
     med = statistics.median(times)
+    fl = flops.rollout_flops(
+        policy.config,
+        ro.inputs.input_ids.shape[1],
+        group,
+        new,
+        steps=ro.steps,
+        grid_thw=ro.inputs.grid_thw,
+        fused=policy.sampler.fuse_weights,
+    )
     return {
         "tokens_per_s": group * new / med,
         "best_tokens_per_s": group * new / min(times),
         "compile_s": max(0.0, first - med),
         "prompt_tokens": int(batch.lengths[0]),
         "bucket": int(batch.input_ids.shape[1]),
+        "gflop": fl / 1e9,
+        "gflops": fl / med / 1e9,
     }
 
 
 def run_hf(model_dir: str, size: int, reps: int, group: int, new: int, threads: int = 2) -> dict:
     """transformers generate on the same directory, inputs built by transformers' own tokenizer/processor."""
     import torch
+    from bench_peak import hf_generate_flops  # experiments/bench_peak.py, beside this file
     from transformers import AutoTokenizer, Qwen2_5_VLForConditionalGeneration
     from transformers.models.qwen2_vl import image_processing_pil_qwen2_vl as ip
+
+    from navimaster_jax.models.loading import read_config
 
     torch.set_num_threads(threads)
     tok = AutoTokenizer.from_pretrained(model_dir)
@@ -129,10 +148,14 @@ def run_hf(model_dir: str, size: int, reps: int, group: int, new: int, threads: 
             out = model.generate(**kw)
             times.append(time.perf_counter() - t0)
     assert out.shape == (group, enc["input_ids"].shape[1] + new), out.shape
+    n_prompt = int(enc["input_ids"].shape[1])
+    fl = hf_generate_flops(read_config(model_dir), n_prompt, new, group, img["image_grid_thw"].numpy())
     return {
         "tokens_per_s": group * new / statistics.median(times),
         "best_tokens_per_s": group * new / min(times),
-        "prompt_tokens": int(enc["input_ids"].shape[1]),
+        "prompt_tokens": n_prompt,
+        "gflop": fl / 1e9,
+        "gflops": fl / statistics.median(times) / 1e9,
     }
 
 
@@ -184,6 +207,12 @@ def main(argv):
                 f"ours_peak_rss_mb{sfx}": ours["peak_rss_mb"],
                 f"hf_peak_rss_mb{sfx}": hf["peak_rss_mb"],
                 f"ours_compile_s{sfx}": ours["compile_s"],
+                # Matmul FLOPs of one generate call (models/flops.py) and the achieved rate of each side.
+                f"ours_rollout_gflop{sfx}": ours["gflop"],
+                f"hf_rollout_gflop{sfx}": hf["gflop"],
+                f"ours_rollout_gflops{sfx}": ours["gflops"],
+                f"hf_rollout_gflops{sfx}": hf["gflops"],
+                f"hf_1thread_rollout_gflops{sfx}": hf1["gflops"],
                 f"prompt_tokens{sfx}": ours["prompt_tokens"],
                 f"hf_prompt_tokens{sfx}": hf["prompt_tokens"],
                 f"bucket{sfx}": ours["bucket"],

@@ -161,10 +161,14 @@ def ref_shaping(variant, d, cfg):
     return 0.0
 
 
-def ref_reward(inp: RewardInputs, b: int, g: int, cfg: RewardConfig) -> tuple[float, float, float, float]:
-    """(total, format, type, grounding) of one sample, from the spec."""
+def ref_reward(inp: RewardInputs, b: int, g: int, cfg: RewardConfig) -> tuple[float, ...]:
+    """(total, format, type, grounding, depth_gate_blocked) of one sample, from the spec.
+
+    depth_gate_blocked: the types match, the compared point(s) lie on the image and the distance alone
+    would earn grounding (shaping > 0), but a depth gap is ≥ θh.
+    """
     if not (inp.valid[b, g] and inp.prompt_valid[b]):
-        return 0.0, 0.0, 0.0, 0.0
+        return 0.0, 0.0, 0.0, 0.0, 0.0
     w, h = (float(v) for v in inp.image_size[b])
     theta_h = math.inf if cfg.theta_h is None else cfg.theta_h
 
@@ -180,6 +184,13 @@ def ref_reward(inp: RewardInputs, b: int, g: int, cfg: RewardConfig) -> tuple[fl
     def gap(a, c):
         return abs(float(a) - float(c))
 
+    def point_blocked():
+        p = inp.pred_point[b, g]
+        if not (inp.pred_has_point[b, g] and inside(p)):
+            return 0.0
+        near = ref_shaping(cfg.variant, dist(p, inp.gt_point[b]), cfg) > 0
+        return float(near and gap(inp.pred_depth[b, g], inp.gt_depth[b]) >= theta_h)
+
     def point_reward():
         p = inp.pred_point[b, g]
         if (
@@ -193,14 +204,15 @@ def ref_reward(inp: RewardInputs, b: int, g: int, cfg: RewardConfig) -> tuple[fl
     r_f = float(inp.format_ok[b, g])
     t, gt = int(inp.pred_type[b, g]), int(inp.gt_type[b])
     r_t = float(t == gt)
-    r_g = 0.0
+    r_g = blocked = 0.0
     if t == gt:
         kind = ActionType(gt)
         text = float(inp.pred_text_match[b, g])
         if kind in POINT_TYPES:
-            r_g = point_reward()
+            r_g, blocked = point_reward(), point_blocked()
         elif kind is ActionType.INPUT_TEXT:
             r_g = text * (point_reward() if inp.gt_has_point[b] else 1.0)
+            blocked = point_blocked() if inp.gt_has_point[b] else 0.0
         elif kind is ActionType.SCROLL:
             if (
                 inp.gt_has_point[b]
@@ -217,6 +229,12 @@ def ref_reward(inp: RewardInputs, b: int, g: int, cfg: RewardConfig) -> tuple[fl
                 )
                 d = max(dist(p, inp.gt_point[b]), dist(q, inp.gt_end[b]))
                 r_g = ref_shaping(cfg.variant, d, cfg) if ok else 0.0
+                gaps = (
+                    gap(inp.pred_depth[b, g], inp.gt_depth[b]),
+                    gap(inp.pred_end_depth[b, g], inp.gt_end_depth[b]),
+                )
+                near = inside(p) and inside(q) and ref_shaping(cfg.variant, d, cfg) > 0
+                blocked = float(near and max(gaps) >= theta_h)
             else:
                 r_g = float(inp.pred_direction[b, g] == inp.gt_direction[b] and inp.gt_direction[b] != 0)
         elif kind is ActionType.OPEN_APP:
@@ -224,7 +242,7 @@ def ref_reward(inp: RewardInputs, b: int, g: int, cfg: RewardConfig) -> tuple[fl
         elif kind in ARGLESS:
             r_g = 1.0
     l1, l2, l3 = cfg.lambdas
-    return l1 * r_f + l2 * r_t + l3 * r_g, r_f, r_t, r_g
+    return l1 * r_f + l2 * r_t + l3 * r_g, r_f, r_t, r_g, blocked
 
 
 def assert_matches_reference(inp, cfg):
@@ -235,7 +253,8 @@ def assert_matches_reference(inp, cfg):
     for i in range(b):
         for j in range(g):
             want = ref_reward(inp, i, j, cfg)
-            got = (total[i, j], comp["format"][i, j], comp["type"][i, j], comp["grounding"][i, j])
+            got = tuple(comp[k][i, j] for k in ("format", "type", "grounding", "depth_gate_blocked"))
+            got = (total[i, j], *got)
             np.testing.assert_allclose(got, want, atol=2e-5, err_msg=f"sample ({i}, {j}) of {cfg}")
 
 
@@ -633,3 +652,33 @@ def test_reward_metrics_average_live_slots_per_domain():
     assert m["reward/distance"] == pytest.approx(float(np.asarray(comp["distance"])[measured].mean()))
     assert m["reward/measured_fraction"] == pytest.approx(6 / 7)
     assert m["reward/type"] == pytest.approx(6 / 7)
+
+
+def test_depth_gate_blocked_counts_credit_the_gate_takes_away():
+    # A 2 m depth gap at every point; distances either side of θd = 200. Prompt 0 is embodied, 1 GUI.
+    distances = [0.0, 50.0, 199.0, 200.0, 300.0, 150.0]
+    inp = click_batch(distances)._replace(domain=np.array([1, 0, 1, 1], np.int32))
+    gated = click_batch(distances, gap=2.0)._replace(domain=inp.domain)
+    total, comp = compute_rewards(gated, RewardConfig(theta_h=1.0))
+    blocked = np.asarray(comp["depth_gate_blocked"]).reshape(-1)
+    np.testing.assert_array_equal(blocked[:6], [1, 1, 1, 0, 0, 1])
+    assert np.all(np.asarray(comp["grounding"]).reshape(-1)[:6] == 0)
+    m = rewards.reward_metrics(total, comp, gated)
+    assert m["reward/depth_gate_blocked"] == pytest.approx(4 / 6)
+    assert m["reward/depth_gate_blocked/embodied"] == pytest.approx(3 / 3)
+    assert m["reward/depth_gate_blocked/gui"] == pytest.approx(1 / 3)
+    # The gate off, or no gap: nothing is blocked, and the distance alone decides.
+    for inputs, cfg in ((gated, RewardConfig(theta_h=None)), (inp, RewardConfig(theta_h=1.0))):
+        comp = compute_rewards(inputs, cfg)[1]
+        assert not np.any(np.asarray(comp["depth_gate_blocked"]))
+        g = np.asarray(comp["grounding"]).reshape(-1)
+        assert np.all(g[[0, 1, 2, 5]] > 0) and np.all(g[[3, 4]] == 0)
+    # A scroll is judged by its worse endpoint: an end 250 px off is beyond θd, so there is nothing to block.
+    sc = click_batch([0.0] * 12, gap=2.0, gt_type=ActionType.SCROLL)
+    off = np.array([[0, 250], [0, 100], [0, 250], [0, 100]], np.float32)
+    sc = sc._replace(
+        gt_has_end=np.ones(B, bool), pred_has_end=np.ones((B, G), bool), gt_end=sc.gt_point - off
+    )
+    sc = sc._replace(pred_end=np.repeat(sc.gt_point[:, None], G, 1))
+    blocked = np.asarray(compute_rewards(sc, RewardConfig(theta_h=1.0))[1]["depth_gate_blocked"])
+    np.testing.assert_array_equal(blocked[:, 0], [0, 1, 0, 1])

@@ -30,6 +30,7 @@ from navimaster_jax.data.sources import SOURCES
 from navimaster_jax.data.thought_config import OpenAIChatConfig
 from navimaster_jax.data.visual_target import VisualTargetConfig
 from navimaster_jax.envs.embodied.camera import CameraConfig
+from navimaster_jax.envs.embodied.depth_edges import check_depth_edge_settings
 from navimaster_jax.envs.embodied.scene import SceneConfig
 from navimaster_jax.envs.embodied.simulator import SimConfig
 from navimaster_jax.envs.gui.layout import RESOLUTIONS
@@ -118,9 +119,20 @@ class EpisodeSettings:
     min_geodesic: float = EpisodeConfig.min_geodesic
     affordance_min_pixels: float = EpisodeConfig.affordance_min_pixels
     affordance_region: float = EpisodeConfig.affordance_region
+    depth_edge_fraction: float = EpisodeConfig.depth_edge_fraction
+    depth_edge_gap: float = EpisodeConfig.depth_edge_gap
+    depth_edge_radius: int = EpisodeConfig.depth_edge_radius
+    depth_edge_max_shift: float = EpisodeConfig.depth_edge_max_shift
 
     def __post_init__(self):
         _positive(self, "step_length", "view_radius", "affordance_region")
+        check_depth_edge_settings(
+            self.depth_edge_fraction,
+            self.depth_edge_gap,
+            self.depth_edge_radius,
+            self.depth_edge_max_shift,
+            "EpisodeSettings",
+        )
         if self.min_geodesic < 0:
             raise ValueError(f"min_geodesic must be ≥ 0, got {self.min_geodesic!r}")
         if not 0 <= self.affordance_min_pixels < 1:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import zlib
 
 import numpy as np
 
@@ -18,6 +19,12 @@ from navimaster_jax.actions import Action, ActionType, Domain
 from navimaster_jax.data.trajectory import Step, Trajectory
 from navimaster_jax.data.visual_target import VisualTargetConfig, visual_target_trajectory, waypoints_along
 from navimaster_jax.envs.embodied.camera import backproject, camera_to_world, world_to_camera
+from navimaster_jax.envs.embodied.depth_edges import (
+    EdgeQuota,
+    EdgeSpec,
+    check_depth_edge_settings,
+    edge_target,
+)
 from navimaster_jax.envs.embodied.navgrid import footprint_distance
 from navimaster_jax.envs.embodied.scene import CATEGORY_NAMES, Category, Scene
 from navimaster_jax.envs.embodied.simulator import ProceduralSimulator
@@ -37,6 +44,13 @@ class EpisodeConfig:
       min_geodesic: start-to-goal geodesic distance lower bound.
       affordance_min_pixels: fraction of the image a target mask must cover at least.
       affordance_region: free floor within this distance of the reference object counts for relations.
+      depth_edge_fraction: share of moveto and affordance targets placed at a depth discontinuity, so that
+        a point `depth_edge_radius` px off lands ≥ `depth_edge_gap` metres nearer or farther (where the
+        reward's depth gate θh decides); 0 (default) keeps every target where Algorithm 1 / the mask
+        centroid puts it.
+      depth_edge_gap: metres the depth within `depth_edge_radius` px of such a target must span (≥).
+      depth_edge_radius: neighbourhood radius of the depth-edge test, pixels of the frame.
+      depth_edge_max_shift: how far (metres) a moveto target may move from its waypoint to an edge.
     """
 
     step_length: float = 1.5
@@ -44,7 +58,29 @@ class EpisodeConfig:
     min_geodesic: float = 2.0
     affordance_min_pixels: float = 0.004
     affordance_region: float = 1.0
+    depth_edge_fraction: float = 0.0
+    depth_edge_gap: float = 1.0
+    depth_edge_radius: int = 4
+    depth_edge_max_shift: float = 0.75
     visual_target: VisualTargetConfig = dataclasses.field(default_factory=VisualTargetConfig)
+
+    def __post_init__(self):
+        check_depth_edge_settings(
+            self.depth_edge_fraction,
+            self.depth_edge_gap,
+            self.depth_edge_radius,
+            self.depth_edge_max_shift,
+            "EpisodeConfig",
+        )
+
+    @property
+    def depth_edges(self) -> EdgeSpec | None:
+        """The depth-edge requirement, or None when `depth_edge_fraction` is 0."""
+        if self.depth_edge_fraction <= 0:
+            return None
+        return EdgeSpec(
+            self.depth_edge_fraction, self.depth_edge_gap, self.depth_edge_radius, self.depth_edge_max_shift
+        )
 
 
 @dataclasses.dataclass
@@ -170,6 +206,9 @@ def objectnav_trajectory(
         meta=meta,
         look_at=sim.scene.center[inst],
         config=cfg.visual_target,
+        depth_edges=cfg.depth_edges,
+        # The episode's own stream (its signature has no rng): fixed by the scene and the episode id.
+        rng=np.random.default_rng(zlib.crc32(f"{ep.scene_seed}/{episode_id}".encode())),
     )
 
 
@@ -225,6 +264,8 @@ def waypoint_trajectory(
         meta=meta,
         look_at=scene.center[b],
         config=cfg.visual_target,
+        depth_edges=cfg.depth_edges,
+        rng=rng,
     )
 
 
@@ -245,7 +286,9 @@ def affordance_trajectory(
     The view is rendered from a free cell 1.5–4 m from an object, facing it. The ground-truth mask is the
     category's pixels (point-at) or the free floor pixels (unoccupied, within `affordance_region` of the
     object's footprint) on the named side in the camera frame; the action is moveto(the mask pixel nearest
-    the mask's centroid).
+    the mask's centroid). With `cfg.depth_edge_fraction` > 0 that share of samples instead takes the mask
+    pixel nearest the centroid whose neighbourhood spans `depth_edge_gap` metres (step meta "depth_edge"),
+    trying other views until one has such a pixel.
 
     Raises:
       EpisodeSamplingError: when no view yields a large enough mask.
@@ -256,6 +299,8 @@ def affordance_trajectory(
     if not objs:
         raise EpisodeSamplingError(f"scene {scene.seed} has no objects")
     min_px = cfg.affordance_min_pixels * cam.width * cam.height
+    edges = cfg.depth_edges
+    want_edge = edges is not None and EdgeQuota(edges.fraction, rng).want()  # one chance: Bernoulli(f)
     for _ in range(tries):
         inst = int(rng.choice(objs))
         centre = scene.center[inst, [0, 2]]
@@ -283,12 +328,18 @@ def affordance_trajectory(
         rows, cols = np.nonzero(mask)
         k = int(np.argmin((rows - rows.mean()) ** 2 + (cols - cols.mean()) ** 2))
         point = (float(cols[k]), float(rows[k]))
+        if want_edge:
+            centroid = (cols.mean() + 0.5, rows.mean() + 0.5)
+            point = edge_target(obs.depth, mask, centroid, gap=edges.gap, radius=edges.radius)
+            if point is None:
+                continue  # no mask pixel at a depth edge in this view
+        step_meta = {"pose": obs.pose.to_dict(), "relation": "at" if kind == 0 else RELATIONS[kind - 1]}
         step = Step(
             image=obs.rgb,
             action=Action(ActionType.MOVETO, point=point),
             depth=obs.depth,
             target_mask=mask,
-            meta={"pose": obs.pose.to_dict(), "relation": "at" if kind == 0 else RELATIONS[kind - 1]},
+            meta={**step_meta, "depth_edge": True} if want_edge else step_meta,
         )
         meta = {"task": "affordance", "scene_seed": scene.seed, "target_category": name, "instance_id": inst}
         return Trajectory(
@@ -299,8 +350,9 @@ def affordance_trajectory(
             episode_id=episode_id,
             meta=meta,
         )
+    edge = f" with a pixel at a {edges.gap} m depth edge" if want_edge else ""
     raise EpisodeSamplingError(
-        f"scene {scene.seed}: no affordance view with a mask of >= {min_px:.0f} pixels"
+        f"scene {scene.seed}: no affordance view with a mask of >= {min_px:.0f} pixels{edge}"
     )
 
 

@@ -15,7 +15,11 @@ Departures, each needed to make the recorded actions reproduce the path:
   * a waypoint hidden behind an obstacle (the pixel's depth disagrees with w') is first approached through
     the farthest point of the path toward it that the camera can see (turning / looking down as needed);
     waypoints closer than `min_move` are skipped;
-  * with `look_at` (ObjectNav), before the stop the agent turns until that 3-D point is in view.
+  * with `look_at` (ObjectNav), before the stop the agent turns until that 3-D point is in view;
+  * with `depth_edges` (EpisodeConfig.depth_edge_*), a share of the moveto steps aims at the walkable floor
+    pixel nearest the waypoint's pixel whose neighbourhood spans a depth discontinuity, its floor point
+    within `max_shift` metres of the route from the agent through this waypoint to the next; the final
+    waypoint and detours are never moved.
 """
 
 from __future__ import annotations
@@ -27,7 +31,15 @@ import numpy as np
 
 from navimaster_jax.actions import Action, ActionType, Domain
 from navimaster_jax.data.trajectory import Step, Trajectory
-from navimaster_jax.envs.embodied.camera import CameraConfig, Pose, project, world_to_camera
+from navimaster_jax.envs.embodied.camera import (
+    CameraConfig,
+    Pose,
+    backproject,
+    camera_to_world,
+    project,
+    world_to_camera,
+)
+from navimaster_jax.envs.embodied.depth_edges import EdgeQuota, EdgeSpec, edge_target
 from navimaster_jax.envs.embodied.navgrid import path_length, resample_path
 from navimaster_jax.envs.embodied.scene import Category, segment_clear
 from navimaster_jax.envs.embodied.simulator import Observation, Simulator
@@ -140,6 +152,8 @@ def collect_visual_target_steps(
     *,
     config: VisualTargetConfig | None = None,
     look_at: np.ndarray | None = None,
+    depth_edges: EdgeSpec | None = None,
+    rng: np.random.Generator | None = None,
 ) -> list[Step]:
     """Runs Algorithm 1 from the simulator's current pose (which should be at waypoints[0]).
 
@@ -148,6 +162,9 @@ def collect_visual_target_steps(
       waypoints: (m+1, 2) floor points (x, z) s_0..s_m, consecutive ones within view range.
       config: algorithm knobs.
       look_at: optional (x, y, z) point to turn toward before the final stop.
+      depth_edges: optional depth-edge requirement for a share of the moveto targets (module docstring);
+        such steps carry meta "depth_edge".
+      rng: draws the phase of the depth-edge quota; required with `depth_edges`.
 
     Returns:
       The steps (observation, action) ending with stop; Step.depth and Step.meta["pose"] filled.
@@ -156,6 +173,9 @@ def collect_visual_target_steps(
       TrajectoryCollectionError: if a waypoint cannot be brought into view or is hidden beyond repair.
     """
     cfg = config or VisualTargetConfig()
+    if depth_edges is not None and rng is None:
+        raise ValueError("collect_visual_target_steps: depth_edges needs an rng for its quota")
+    quota = None if depth_edges is None else EdgeQuota(depth_edges.fraction, rng)
     rec = _Recorder(sim)
     wps = np.asarray(waypoints, float)
     for k in range(1, len(wps)):
@@ -172,10 +192,19 @@ def collect_visual_target_steps(
                 goal, detouring = _unoccluded_point_toward(rec, here, wps[k], cfg), True
                 continue
             point = (float(int(px[0])), float(int(px[1])))  # integer pixels, as the public data stores
+            target, edge = goal, {}
+            if quota is not None:
+                hit = None
+                if quota.want() and not detouring and k < len(wps) - 1:
+                    hit = _edge_moveto(rec, goal, wps[k + 1], px, depth_edges)
+                quota.record(hit is not None)
+                if hit is not None:
+                    (point, target), edge = hit, {"depth_edge": True}
             rec.do(
                 Action(ActionType.MOVETO, point=point),
                 waypoint=k,
-                target_world=[float(goal[0]), float(goal[1])],
+                target_world=[float(target[0]), float(target[1])],
+                **edge,
             )
             if not detouring:
                 break
@@ -189,6 +218,40 @@ def collect_visual_target_steps(
         Step(image=o.rgb, action=Action(ActionType.STOP), depth=o.depth, meta={"pose": o.pose.to_dict()})
     )
     return rec.steps
+
+
+def _edge_moveto(rec: _Recorder, goal, ahead, px, spec: EdgeSpec):
+    """(pixel, floor point) of a walkable floor pixel at a depth edge whose floor point lies within
+    `spec.max_shift` of the route agent → goal → ahead (the next waypoint), nearest `px` in the image;
+    None when the view has none."""
+    obs, cam = rec.obs, rec.sim.camera
+    h, w = obs.depth.shape
+    jj, ii = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    world = camera_to_world(backproject(np.stack([jj, ii], -1), obs.depth, cam), obs.pose, cam)  # (H, W, 3)
+    xz = world[..., [0, 2]]
+    here = np.array([obs.pose.x, obs.pose.z])
+    off_route = np.minimum(_to_segment(xz, here, goal), _to_segment(xz, goal, np.asarray(ahead, float)))
+    cand = (obs.category == Category.FLOOR) & (off_route <= spec.max_shift)
+    grid = getattr(rec.sim, "grid", None)
+    if grid is not None:  # only floor the agent can walk to from here (ProceduralSimulator)
+        dist = grid.distances_from(here)
+        cells = np.floor((xz - np.asarray(grid.origin)) / grid.cell_size).astype(int)  # (H, W, 2): col, row
+        rows, cols = cells[..., 1], cells[..., 0]
+        on = (rows >= 0) & (rows < dist.shape[0]) & (cols >= 0) & (cols < dist.shape[1])
+        reach = np.zeros_like(on)
+        reach[on] = np.isfinite(dist[rows[on], cols[on]])
+        cand &= reach
+    point = edge_target(obs.depth, cand, px, gap=spec.gap, radius=spec.radius)
+    if point is None:
+        return None
+    return point, xz[int(point[1]), int(point[0])]
+
+
+def _to_segment(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance of points p (..., 2) to the segment a–b."""
+    ab = b - a
+    t = np.clip(((p - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
 
 
 def _unoccluded_point_toward(rec: _Recorder, here, target, cfg: VisualTargetConfig) -> np.ndarray:
@@ -223,9 +286,13 @@ def visual_target_trajectory(
     meta: dict | None = None,
     look_at: np.ndarray | None = None,
     config: VisualTargetConfig | None = None,
+    depth_edges: EdgeSpec | None = None,
+    rng: np.random.Generator | None = None,
 ) -> Trajectory:
     """Algorithm 1 wrapped into an embodied `Trajectory` (see `collect_visual_target_steps`)."""
-    steps = collect_visual_target_steps(sim, waypoints, config=config, look_at=look_at)
+    steps = collect_visual_target_steps(
+        sim, waypoints, config=config, look_at=look_at, depth_edges=depth_edges, rng=rng
+    )
     return Trajectory(
         instruction=instruction,
         domain=Domain.EMBODIED,

@@ -268,8 +268,10 @@ def reward_one(
     Returns:
       (R, components): R = λ1·R_F + λ2·R_T + λ3·R_G, and float32 scalars format, type, grounding,
       distance (pixels; max over the two endpoints for a scroll), depth_gap (metres, p), in_image,
-      depth_ok and measured. distance, depth_gap, in_image and depth_ok are 0 unless `measured`: the
-      types match and both sides carry the point(s) the grounding compares.
+      depth_ok, depth_gate_blocked and measured. All but the first three are 0 unless `measured`: the
+      types match and both sides carry the point(s) the grounding compares. depth_gate_blocked marks a
+      point on the image whose distance alone would earn grounding (the variant's shaping > 0) but whose
+      depth gap fails the gate: the credit θh takes away.
     """
     metric, shaping, _ = VARIANTS[variant]
     size = gt["image_size"]  # (2,): (W, H)
@@ -333,6 +335,8 @@ def reward_one(
     depth_gap = jnp.where(two_points, jnp.maximum(gap_start, gap_end), gap_start)
     in_image = jnp.where(two_points, in_start & in_end, in_start)
     depth_ok = depth_gap < params.theta_h
+    # The variant's own metric and shaping decide "within the distance threshold" (θd, θ̂d, or relative).
+    near = shaping(jnp.where(two_points, jnp.maximum(d_start, d_end), d_start), params) > 0
     f32 = jnp.float32
     components = {
         "format": r_format,
@@ -342,6 +346,7 @@ def reward_one(
         "depth_gap": jnp.where(measured, depth_gap, 0.0),
         "in_image": (measured & in_image).astype(f32),
         "depth_ok": (measured & depth_ok).astype(f32),
+        "depth_gate_blocked": (measured & in_image & near & ~depth_ok).astype(f32),
         "measured": measured.astype(f32),
     }
     return total, components
@@ -467,8 +472,9 @@ def reward_metrics(
 
     Returns:
       {f"{prefix}/total", f"{prefix}/<component>", f"{prefix}/<component>/<domain>" …}: format, type and
-      grounding are averaged over live slots; distance, depth_gap, in_image and depth_ok over the slots
-      where a distance was measured (absent when none was). Domains with no live slot are left out.
+      grounding are averaged over live slots; distance, depth_gap, in_image, depth_ok and
+      depth_gate_blocked (how often the gate takes away credit the distance alone would give) over the
+      slots where a distance was measured (absent when none was). Domains with no live slot are left out.
     """
     live = np.asarray(inputs.valid, bool) & np.asarray(inputs.prompt_valid, bool)[:, None]  # (B, G)
     domain = np.broadcast_to(np.asarray(inputs.domain)[:, None], live.shape)
@@ -487,4 +493,4 @@ def reward_metrics(
     return out
 
 
-_PER_MEASUREMENT = frozenset({"distance", "depth_gap", "in_image", "depth_ok"})
+_PER_MEASUREMENT = frozenset({"distance", "depth_gap", "in_image", "depth_ok", "depth_gate_blocked"})

@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 BENCH_OUT ?= runs/bench
 
-.PHONY: venv run quick test test-fast lint bench eval-quick reproduce report clean
+.PHONY: venv run quick base test test-fast lint bench eval-quick reproduce report clean
 
 $(STAMP): setup.py
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -22,6 +22,11 @@ run: venv
 
 quick: venv
 	$(BIN)/python experiments/standin.py --config=configs/standin.py:quick --workdir=runs/standin_quick
+
+# Base pretraining (workflows/base.py, configs/base.py): a simulator corpus → a stand-in that can see, copied
+# to assets/base_standin (committed; configs/standin.py starts from it). Reuses runs/base/<fingerprint>.
+base: venv
+	$(BIN)/python experiments/base.py --config=configs/base.py --root=runs/base --ship=assets/base_standin
 
 # The evaluation runner with the oracle reference agent on every built-in suite (a smoke run).
 eval-quick: venv
@@ -61,6 +66,7 @@ reproduce: venv
 	    --seeds=$$seeds --jobs=$(SWEEP_JOBS) || exit 1; done; done
 	$(MAKE) report
 
+BASE_REPORT ?= assets/base_standin/report.json
 report: venv
 	$(BIN)/python experiments/sweep_report.py --root=$(SWEEP_ROOT) --out=experiments/results \
-	  --metrics=$(REPORT_METRICS)
+	  --metrics=$(REPORT_METRICS) --base=$(BASE_REPORT)

@@ -80,7 +80,7 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
         else {"gui_sim": 8, "embodied_objectnav": 3, "embodied_waypoints": 1, "embodied_affordance": 8}
     )
     p.heldout_seed_offset = 1000  # held-out seed = seed + offset: other GUI worlds, other scenes
-    p.thought_words = 3  # template thoughts cut to 3 words (0 = whole): short free text, learnable on CPU
+    p.thought_words = 3  # template thoughts cut to 3 words (0: empty, None: whole): short, learnable on CPU
     p.eval.num_samples = (
         4 if tiny else 8 if quick else None
     )  # held-out samples evaluated (None = all: 82 here)

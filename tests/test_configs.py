@@ -26,6 +26,7 @@ from navimaster_jax.envs.embodied.simulator import SimConfig
 from navimaster_jax.eval import runner
 from navimaster_jax.eval.config import SUITES, EvalConfig
 from navimaster_jax.train.config import TrainConfig
+from navimaster_jax.workflows.base import BaseConfig
 from navimaster_jax.workflows.config import StandinConfig
 
 CONFIGS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
@@ -55,6 +56,7 @@ CASES = [
     *[("sweeps", "get_eval_config", a) for a in _SWEEPS.ARGS if _SWEEPS.get_eval_config(a) is not None],
     *[("collect", "get_config", a) for a in ("", "quick")],
     *[("eval_standin", "get_config", a) for a in ("", "quick")],
+    *[("base", "get_config", a) for a in ("", "small", "tiny")],
 ]
 IDS = [f"{f}.py:{fn}({a!r})" for f, fn, a in CASES]
 
@@ -66,6 +68,8 @@ def _build(file: str, fn: str, arg: str) -> tuple[ml_collections.ConfigDict, typ
         cls = CollectConfig
     elif file == "eval_standin" or fn == "get_eval_config":
         cls = EvalConfig
+    elif file == "base":
+        cls = BaseConfig
     else:
         cls = _trainer_schema(config)
     return config, cls
@@ -193,6 +197,7 @@ PRESET_TYPOS = [
     ("navimaster_7b", "public_layot", "public_layout"),
     ("collect", "quik", "quick"),
     ("eval_standin", "quik", "quick"),
+    ("base", "smal", "small"),
 ]
 
 

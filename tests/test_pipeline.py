@@ -186,7 +186,9 @@ def test_thoughts_and_navigation_task_label():
     assert out.steps[0].thought and "chair" in out.steps[0].thought
     (short,) = workflow.PipelineThoughts(0, max_words=2).annotate([traj])
     assert short.steps[0].thought.split() == out.steps[0].thought.split()[:2]
-    with pytest.raises(ValueError, match="thought_words must be >= 0"):
+    (empty,) = workflow.PipelineThoughts(0, max_words=0).annotate([traj])
+    assert empty.steps[0].thought == ""  # an empty <think></think>
+    with pytest.raises(ValueError, match="thought_words must be None or >= 0"):
         workflow.PipelineThoughts(0, max_words=-1)
 
 

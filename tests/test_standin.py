@@ -221,7 +221,7 @@ def test_workflow_stage_writes_the_same_standin_once(tiny_dir, tmp_path, monkeyp
     # Stage 1 of the stand-in workflow: the directory write_standin writes (same bytes), via a temporary
     # directory renamed into place, and a complete one is reused without writing.
     paths = workflow.Paths(str(tmp_path))
-    out = workflow.ensure_standin(paths, "tiny", 0, log=lambda s: None)
+    out = workflow.ensure_standin(paths, workflow_config.PipelineConfig(preset="tiny"), log=lambda s: None)
     assert out == str(tmp_path / "standin") and sorted(os.listdir(tmp_path)) == ["standin"]
     assert sorted(os.listdir(out)) == sorted(os.listdir(tiny_dir))
     for name in os.listdir(tiny_dir):
@@ -231,4 +231,29 @@ def test_workflow_stage_writes_the_same_standin_once(tiny_dir, tmp_path, monkeyp
         raise AssertionError("a complete stand-in must be reused")
 
     monkeypatch.setattr(standin, "write_standin", no_write)
-    assert workflow.ensure_standin(paths, "tiny", 0, log=lambda s: None) == out
+    assert (
+        workflow.ensure_standin(paths, workflow_config.PipelineConfig(preset="tiny"), log=lambda s: None)
+        == out
+    )
+
+
+def test_workflow_stage_copies_a_base_and_refuses_another(tiny_dir, tmp_path):
+    # pipeline.base_model: the base directory is copied into WORKDIR/standin with its fingerprint; a later
+    # run of the same workdir with a different base is refused, naming both.
+    import shutil
+
+    base_root = tmp_path / "base"
+    shutil.copytree(tiny_dir, base_root / "model")
+    (base_root / "fingerprint.json").write_text(json.dumps({"fingerprint": "abc123"}))
+    paths = workflow.Paths(str(tmp_path / "run"))
+    pc = workflow_config.PipelineConfig(base_model=str(base_root / "model"))
+    out = workflow.ensure_standin(paths, pc, log=lambda s: None)
+    assert _digest(os.path.join(out, "model.safetensors")) == _digest(
+        os.path.join(tiny_dir, "model.safetensors")
+    )
+    assert json.loads(open(os.path.join(out, "fingerprint.json")).read())["fingerprint"] == "abc123"
+    (base_root / "fingerprint.json").write_text(json.dumps({"fingerprint": "def456"}))
+    with pytest.raises(ValueError, match=r"abc123.*def456"):
+        workflow.ensure_standin(paths, pc, log=lambda s: None)
+    with pytest.raises(FileNotFoundError, match="base_model"):
+        workflow.ensure_standin(paths, workflow_config.PipelineConfig(base_model=str(tmp_path / "nope")))

@@ -333,8 +333,9 @@ def test_client_retries_500_then_succeeds(server, client_env, gui_trajs, caplog)
 
 @pytest.mark.parametrize("http_date", [False, True], ids=["seconds", "http_date"])
 def test_client_honours_retry_after_on_429(server, client_env, gui_trajs, http_date):
-    # an HTTP date has whole seconds: time + 2 s is 1 to 2 s away
-    value = email.utils.formatdate(time.time() + 2, usegmt=True) if http_date else "1"
+    # an HTTP date has whole seconds: time + 3 s is 2 to 3 s away when written, > 0.9 s when the client
+    # reads it even on a loaded machine
+    value = email.utils.formatdate(time.time() + 3, usegmt=True) if http_date else "1"
     server.script = [(429, {"Retry-After": value}, "{}", 0.0)]
     gen = client_env()
     t0 = time.monotonic()

@@ -111,6 +111,7 @@ SOURCES["embodied_objectnav"] = _embodied_source("embodied_objectnav", _objectna
 SOURCES["embodied_waypoints"] = _embodied_source("embodied_waypoints", emb.waypoint_trajectory)
 SOURCES["embodied_affordance"] = _embodied_source("embodied_affordance", emb.affordance_trajectory)
 SOURCES["gui_sim"] = gui_sources.gui_sim_source
+SOURCES["gui_grounding"] = gui_sources.gui_grounding_source
 SOURCES["gui_odyssey"] = gui_sources.gui_odyssey_source
 SOURCES["android_control"] = gui_sources.android_control_source
 

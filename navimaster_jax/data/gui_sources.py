@@ -6,6 +6,10 @@ missing keys taking the schema's defaults):
   * ``gui_sim``: expert trajectories of the synthetic phone simulator (`envs/gui`); episode i is expert
     trajectory 0 of a seed derived from (seed, i), so episode i never depends on episodes < i. Reads
     `config.gui` (scale, resolutions, kinds).
+  * ``gui_grounding``: one-step element-grounding episodes of the same simulator (base pretraining): a
+    phone drawn from (seed, i), a random walk of 0-3 taps into its apps, then 'Click "<label>".' on a
+    uniformly drawn labelled element of the screen reached, answered by a click at the element's centre with
+    its box as `target_box`. Reads `config.gui` like gui_sim (each episode draws one resolution).
   * ``gui_odyssey``: episodes of a GUI-Odyssey root (`config.gui_odyssey.root`, optional `.split`).
   * ``android_control``: episodes of an AndroidControl JSON export (`config.android_control.path`,
     `.mode` = high | low).
@@ -45,6 +49,70 @@ def gui_sim_source(config: Any, seed: int, start_index: int) -> Iterator[Traject
         traj.episode_id = episode_id("gui_sim", index)
         traj.meta = {**traj.meta, "collect_source": "gui_sim", "episode_seed": episode_seed}
         yield traj
+        index += 1
+
+
+#: Element kinds a grounding instruction may name (keyboard keys, panels and decorations are left out).
+GROUNDING_KINDS = frozenset(
+    {"icon", "row", "toggle_row", "button", "fab", "text_field", "chip", "tab", "nav"}
+)
+GROUNDING_PHRASES = ('Click "{}".', 'Tap "{}".', 'Select "{}".', 'Click on "{}".')
+MAX_WALK_TAPS = 3
+
+
+def _groundable(screen: Any) -> list[Any]:
+    """The screen's hit-testable labelled elements whose label is unique on the screen."""
+    labels = [e.label for e in screen.elements]
+    out = []
+    for e in screen.elements:
+        if e.kind not in GROUNDING_KINDS or not e.interactive or not e.label or len(e.label) > 40:
+            continue
+        x, y = e.center
+        if labels.count(e.label) == 1 and screen.hit(x, y) is e:
+            out.append(e)
+    return out
+
+
+def gui_grounding_source(config: Any, seed: int, start_index: int) -> Iterator[Trajectory]:
+    """Episodes start_index, … of GUI element grounding (see the module docstring)."""
+    from navimaster_jax.actions import Action, ActionType, Domain
+    from navimaster_jax.data.trajectory import Step
+    from navimaster_jax.envs.gui import GuiSimulator, sample_task
+
+    c = collect_config.validate(config).gui
+    index = start_index
+    while True:
+        rng = np.random.default_rng([seed, 0x6772, index])
+        res = c.resolutions[int(rng.integers(len(c.resolutions)))]
+        sim = GuiSimulator(int(rng.integers(2**31 - 1)), res, c.scale)
+        sim.reset(sample_task(rng, sim.world, tuple(c.kinds) if c.kinds else None))
+        for _ in range(int(rng.integers(MAX_WALK_TAPS + 1))):  # wander into the phone's apps
+            options = _groundable(sim.screen)
+            if not options:
+                break
+            x, y = options[int(rng.integers(len(options)))].center
+            sim.step(Action(ActionType.CLICK, point=(x, y)))
+        options = _groundable(sim.screen)
+        if not options:  # a screen with nothing to name (a loading screen): the next phone
+            sim.step(Action(ActionType.NAVIGATE_HOME))
+            options = _groundable(sim.screen)
+        e = options[int(rng.integers(len(options)))]
+        phrase = GROUNDING_PHRASES[int(rng.integers(len(GROUNDING_PHRASES)))]
+        step = Step(
+            image=sim.screenshot(),
+            action=Action(ActionType.CLICK, point=e.center),
+            target_box=tuple(float(v) for v in e.box),
+            meta={"screen_id": sim.screen_id, "element_id": e.id},
+        )
+        meta = {"collect_source": "gui_grounding", "task": "gui", "image_size": list(step.image_size)}
+        yield Trajectory(
+            phrase.format(e.label),
+            Domain.GUI,
+            [step],
+            "gui_grounding",
+            episode_id("gui_grounding", index),
+            meta,
+        )
         index += 1
 
 

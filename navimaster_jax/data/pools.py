@@ -59,7 +59,7 @@ def load_pools(
                     s,
                     functools.partial(_count, encoder, hw),
                     max_prompt_length,
-                    build=functools.partial(prompts.build_messages, scale=scale),
+                    build=functools.partial(prompts.build_messages, scale=scale, style=encoder.prompt_style),
                 )
                 if not isinstance(fitted, Sample):
                     counts["rejected"] += 1

@@ -10,6 +10,13 @@ Three templates, chosen by the sample's task kind:
   * "affordance": the spatial-referring question (the instruction) followed by the spatial-referring
     suffix; no history (single-image pointing questions).
 
+Prompt styles (`PROMPT_STYLES`): "paper" is the above, the default and what real Qwen2.5-VL models get;
+"compact" is the same information in ≈40 text tokens instead of ≈630 (the action formats in one line, the
+answer tags, the task and the history), for CPU stand-ins whose context the paper's prose would fill. A
+model's style is a property of the model, like its chat template: `PromptEncoder.prompt_style` reads it
+from the model directory (`navimaster_prompt.json`), so training, evaluation and sweeps prompt a model the
+way it was trained.
+
 ONE image per prompt, the current observation o_i, as the public code does (earlier screenshots are never
 shown). Where the paper writes `<image>`, the message has its image item: content is
 `[{"type": "text", ...}, {"type": "image"}, {"type": "text", ...}]` (`image_position="inline"`), or with
@@ -30,6 +37,7 @@ from navimaster_jax.data.trajectory import Sample
 
 IMAGE_PLACEHOLDER = "<image>"
 TASK_KINDS = ("gui", "navigation", "affordance")
+PROMPT_STYLES = ("paper", "compact")  # models/tokenizer.KNOWN_PROMPT_STYLES lists the same
 #: Sources whose prompts list open_app / wait / scroll-by-direction as well.
 EXTRA_GUI_ACTION_SOURCES = frozenset({"android_control"})
 
@@ -137,6 +145,21 @@ SPATIAL_REFERRING_SUFFIX = (
     '[{"action": "moveto", "point": [123, 300]}]'
 )
 
+# The compact style: the same actions, tags and fields as the paper's templates, without the prose.
+_COMPACT_ANSWER = "Reply <think>...</think><answer>[json]</answer>"
+COMPACT_GUI_PROMPT = (
+    "<image>\nPhone task: {task}\nHistory:\n{history}\n"
+    'Actions: click {"point": [x, y]}, long_press {"point": [x, y]}, input_text {"text", "point"}, '
+    'scroll {"start_point", "end_point"}, navigate_home, navigate_back{extra_actions}.\n' + _COMPACT_ANSWER
+)
+COMPACT_GUI_EXTRA_ACTIONS = ', scroll {"direction"}, open_app {"app_name"}, wait'
+COMPACT_NAVIGATION_PROMPT = (
+    "<image>\nRobot task: {task}\nHistory:\n{history}\n"
+    'Actions: moveto {"point": [x, y]} on the floor, turn_left, turn_right, turn_around, look_down, stop.\n'
+    + _COMPACT_ANSWER
+)
+COMPACT_AFFORDANCE_SUFFIX = 'Reply <think>...</think><answer>[{"action": "moveto", "point": [x, y]}]</answer>'
+
 
 def _scaled(action: Action, scale: tuple[float, float] | None) -> dict[str, Any]:
     d = action.to_dict()
@@ -184,7 +207,11 @@ def task_text(sample: Sample) -> str:
 
 
 def prompt_text(
-    sample: Sample, *, extra_gui_actions: bool | None = None, scale: tuple[float, float] | None = None
+    sample: Sample,
+    *,
+    extra_gui_actions: bool | None = None,
+    scale: tuple[float, float] | None = None,
+    style: str = "paper",
 ) -> str:
     """The user prompt text of a sample, with the `<image>` placeholder where the image goes.
 
@@ -193,21 +220,30 @@ def prompt_text(
       extra_gui_actions: list open_app / wait / direction scroll in the GUI prompt; None → only for
         sources in EXTRA_GUI_ACTION_SOURCES.
       scale: coordinate scale for the history (see `render_history`).
+      style: "paper" (appendix B) or "compact" (module docstring).
     Returns:
       The prompt text.
     """
+    if style not in PROMPT_STYLES:
+        raise ValueError(f"prompt style must be one of {PROMPT_STYLES}, got {style!r}")
+    compact = style == "compact"
     history = render_history(sample.history, first_step=sample.history_start, scale=scale)
     if sample.task == "gui":
         extra = sample.source in EXTRA_GUI_ACTION_SOURCES if extra_gui_actions is None else extra_gui_actions
+        template, extra_text = (
+            (COMPACT_GUI_PROMPT, COMPACT_GUI_EXTRA_ACTIONS) if compact else (GUI_PROMPT, GUI_EXTRA_ACTIONS)
+        )
         return (
-            GUI_PROMPT.replace("{extra_actions}", GUI_EXTRA_ACTIONS if extra else "")
+            template.replace("{extra_actions}", extra_text if extra else "")
             .replace("{task}", task_text(sample))
             .replace("{history}", history)
         )
     if sample.task == "navigation":
-        return NAVIGATION_PROMPT.replace("{task}", task_text(sample)).replace("{history}", history)
+        template = COMPACT_NAVIGATION_PROMPT if compact else NAVIGATION_PROMPT
+        return template.replace("{task}", task_text(sample)).replace("{history}", history)
     if sample.task == "affordance":
-        return f"{IMAGE_PLACEHOLDER}\n{task_text(sample)}\n{SPATIAL_REFERRING_SUFFIX}"
+        suffix = COMPACT_AFFORDANCE_SUFFIX if compact else SPATIAL_REFERRING_SUFFIX
+        return f"{IMAGE_PLACEHOLDER}\n{task_text(sample)}\n{suffix}"
     raise ValueError(f"Sample.task must be one of {TASK_KINDS}, got {sample.task!r}")
 
 
@@ -218,6 +254,7 @@ def build_messages(
     extra_gui_actions: bool | None = None,
     scale: tuple[float, float] | None = None,
     with_image: bool = False,
+    style: str = "paper",
 ) -> list[dict[str, Any]]:
     """Chat messages for one sample: a single user turn with one image (the current observation).
 
@@ -229,10 +266,11 @@ def build_messages(
       scale: see `render_history`.
       with_image: put the observation array into the image item (`{"type": "image", "image": o_i}`);
         False leaves a bare marker for the processor to fill.
+      style: see `prompt_text`.
     Returns:
       `[{"role": "user", "content": [...]}]` in the transformers multimodal format.
     """
-    text = prompt_text(sample, extra_gui_actions=extra_gui_actions, scale=scale)
+    text = prompt_text(sample, extra_gui_actions=extra_gui_actions, scale=scale, style=style)
     before, sep, after = text.partition(IMAGE_PLACEHOLDER)
     if not sep:
         raise AssertionError("every template carries the image placeholder")
@@ -248,7 +286,9 @@ def build_messages(
     return [{"role": "user", "content": content}]
 
 
-def policy_prompt(sample: Sample, image_processor: Any) -> tuple[list[dict[str, Any]], Any]:
+def policy_prompt(
+    sample: Sample, image_processor: Any, style: str = "paper"
+) -> tuple[list[dict[str, Any]], Any]:
     """A sample's chat messages as the policy is prompted with them, and the frame it answers in.
 
     The one place a prompt and its coordinate map are built (training rollouts, SFT targets, evaluation
@@ -259,12 +299,13 @@ def policy_prompt(sample: Sample, image_processor: Any) -> tuple[list[dict[str, 
     Args:
       sample: the sample.
       image_processor: the policy's `models.processor.ImageProcessor` (duck-typed: `coordinate_map(h, w)`).
+      style: the policy's prompt style (`PromptEncoder.prompt_style`).
 
     Returns:
       (messages, coordinate map).
     """
     cmap = image_processor.coordinate_map(*sample.image.shape[:2])
-    return build_messages(sample, scale=cmap.scale_xy, with_image=True), cmap
+    return build_messages(sample, scale=cmap.scale_xy, with_image=True, style=style), cmap
 
 
 def prompt_actions(sample: Sample) -> tuple[ActionType, ...]:

@@ -193,12 +193,13 @@ class PolicyAgent:
         for i, q in enumerate(queries):
             groups.setdefault((q.sample.image.shape, q.sample.task), []).append(i)
         out: list[Response | None] = [None] * len(queries)
+        enc = self.policy.encoder
         for key in sorted(groups, key=repr):
             idx = groups[key]
             for j in range(0, len(idx), self.batch_size):
                 part = idx[j : j + self.batch_size]
                 built = [
-                    prompts.policy_prompt(queries[i].sample, self.policy.encoder.image_processor)
+                    prompts.policy_prompt(queries[i].sample, enc.image_processor, enc.prompt_style)
                     for i in part
                 ]
                 msgs = [m for m, _ in built]

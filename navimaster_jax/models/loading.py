@@ -36,6 +36,7 @@ from navimaster_jax.models.qwen2_5_vl import QwenVL
 INDEX_FILE = "model.safetensors.index.json"
 SINGLE_FILE = "model.safetensors"
 SIDE_FILES = (
+    "navimaster_prompt.json",  # models/tokenizer.PROMPT_STYLE_FILE
     "tokenizer.json",
     "tokenizer_config.json",
     "vocab.json",

@@ -115,6 +115,40 @@ def load_chat_template(path: str, tokenizer: Any) -> str:
     raise FileNotFoundError(f"{path}: no chat template (tokenizer_config.json, chat_template.jinja or .json)")
 
 
+#: The model directory's prompt-style file: {"style": "paper" | "compact"} (absent: "paper").
+PROMPT_STYLE_FILE = "navimaster_prompt.json"
+#: The styles data/prompts.py writes (tests/test_samples.py checks the two lists agree).
+KNOWN_PROMPT_STYLES = ("paper", "compact")
+
+
+def read_prompt_style(path: str | os.PathLike) -> str:
+    """The prompt style a model directory declares in PROMPT_STYLE_FILE, "paper" when it has none.
+
+    Raises:
+      ValueError: the file is not JSON with a known "style", naming the file.
+    """
+    f = os.path.join(os.fspath(path), PROMPT_STYLE_FILE)
+    if not os.path.isfile(f):
+        return "paper"
+    try:
+        with open(f) as fh:
+            style = json.load(fh).get("style")
+    except (OSError, ValueError, AttributeError) as e:
+        raise ValueError(f"{f}: not a JSON object with a 'style' ({e})") from None
+    if style not in KNOWN_PROMPT_STYLES:
+        raise ValueError(f"{f}: 'style' must be one of {KNOWN_PROMPT_STYLES}, got {style!r}")
+    return style
+
+
+def write_prompt_style(path: str | os.PathLike, style: str) -> None:
+    """Declares a model directory's prompt style (see read_prompt_style)."""
+    if style not in KNOWN_PROMPT_STYLES:
+        raise ValueError(f"prompt style must be one of {KNOWN_PROMPT_STYLES}, got {style!r}")
+    with open(os.path.join(os.fspath(path), PROMPT_STYLE_FILE), "w") as fh:
+        json.dump({"style": style}, fh)
+        fh.write("\n")
+
+
 def eos_token_ids(path: str | os.PathLike, tokenizer: Any = None) -> tuple[int, ...]:
     """End-of-sequence ids from generation_config.json (int or list), else the tokenizer's eos."""
     file = os.path.join(os.fspath(path), "generation_config.json")
@@ -146,8 +180,12 @@ class PromptEncoder:
         chat_template: str | None = None,
         buckets: Sequence[int] = DEFAULT_BUCKETS,
         eos_ids: Sequence[int] | None = None,
+        prompt_style: str = "paper",
     ):
         self.tokenizer = tokenizer
+        # How data/prompts.py words this model's prompts ("paper" | "compact"), a property of the model
+        # like its chat template (PROMPT_STYLE_FILE in the model directory).
+        self.prompt_style = prompt_style
         self.image_processor = image_processor
         self.chat_template = (
             chat_template or getattr(tokenizer, "chat_template", None) or QWEN2_VL_CHAT_TEMPLATE
@@ -213,6 +251,7 @@ class PromptEncoder:
             chat_template=load_chat_template(path, tokenizer),
             buckets=buckets,
             eos_ids=eos_token_ids(path, tokenizer),
+            prompt_style=read_prompt_style(path),
         )
 
     def render(

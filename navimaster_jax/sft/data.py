@@ -54,7 +54,7 @@ def encode_examples(
     eos = encoder.eos_token_ids[0]
     out = []
     for s in samples:
-        messages, cmap = prompts.policy_prompt(s, encoder.image_processor)
+        messages, cmap = prompts.policy_prompt(s, encoder.image_processor, encoder.prompt_style)
         ids = encoder.tokenizer(target_text(s, cmap), add_special_tokens=False)["input_ids"]
         target = np.asarray([*ids, eos], np.int32)
         if len(target) > max_target_length:

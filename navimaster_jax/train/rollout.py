@@ -77,7 +77,7 @@ class RolloutEngine:
         rc = self.config.rollout
         encoder = self.policy.encoder
         t0 = time.perf_counter()
-        built = [prompts.policy_prompt(s, encoder.image_processor) for s in samples]
+        built = [prompts.policy_prompt(s, encoder.image_processor, encoder.prompt_style) for s in samples]
         encoded = [encoder.encode(messages) for messages, _ in built]
         gen = self.policy.generate(
             prompts=encoded,

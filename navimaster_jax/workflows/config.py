@@ -16,6 +16,7 @@ from navimaster_jax import schema
 from navimaster_jax.data import collect
 from navimaster_jax.data.collect_config import EmbodiedConfig, GuiSimSourceConfig
 from navimaster_jax.models.standin import PRESETS
+from navimaster_jax.models.tokenizer import KNOWN_PROMPT_STYLES
 from navimaster_jax.sft.config import SFTConfig
 from navimaster_jax.train.config import TrainConfig
 
@@ -75,13 +76,17 @@ class PipelineConfig:
     Attributes:
       preset: the models/standin.py preset written into WORKDIR/standin (standin | tiny).
       standin_seed: weight seed of the stand-in.
+      prompt_style: the prompt style written into the random stand-in ("paper" | "compact", data/prompts.py).
+      base_model: a base-pretrained model directory (workflows/base.py, `make base`) copied into
+        WORKDIR/standin instead of a random stand-in (preset, standin_seed and prompt_style then unused:
+        the base carries its own); None starts from random weights.
       gui: the gui_sim source (data/collect_config.GuiSimSourceConfig: scale, resolutions, kinds).
       embodied: the embodied sources (data/collect_config.EmbodiedConfig: camera, scene, nav, episode,
         visual_target, episodes_per_scene, max_attempts).
       train_sources: episodes per collection source in the train split.
       heldout_sources: episodes per source in the held-out split.
       heldout_seed_offset: held-out seed = prep seed + offset: other GUI worlds, other scenes.
-      thought_words: template thoughts cut to their first N words; 0 keeps them whole.
+      thought_words: template thoughts cut to their first N words (0: empty thoughts); None keeps them whole.
       prep_seed: seed of data collection, the held-out subset and the SFT selection; None = config.seed (a
         fixed prep seed lets sweep seeds vary GRPO only).
       eval: the held-out evaluation.
@@ -89,20 +94,24 @@ class PipelineConfig:
 
     preset: str = "standin"
     standin_seed: int = 0
+    prompt_style: str = "paper"
+    base_model: str | None = None
     gui: GuiSimSourceConfig = schema.block(GuiSimSourceConfig)
     embodied: EmbodiedConfig = schema.block(EmbodiedConfig)
     train_sources: dict[str, int] = dataclasses.field(default_factory=dict)
     heldout_sources: dict[str, int] = dataclasses.field(default_factory=dict)
     heldout_seed_offset: int = 1000
-    thought_words: int = 0
+    thought_words: int | None = None
     prep_seed: int | None = None
     eval: HeldoutEvalConfig = schema.block(HeldoutEvalConfig)
 
     def __post_init__(self):
         if self.preset not in PRESETS:
             raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
-        if self.thought_words < 0:
-            raise ValueError(f"thought_words must be ≥ 0, got {self.thought_words!r}")
+        if self.prompt_style not in KNOWN_PROMPT_STYLES:
+            raise ValueError(f"prompt_style must be one of {KNOWN_PROMPT_STYLES}, got {self.prompt_style!r}")
+        if self.thought_words is not None and self.thought_words < 0:
+            raise ValueError(f"thought_words must be None (whole) or ≥ 0, got {self.thought_words!r}")
         if self.prep_seed is not None and self.prep_seed < 0:
             raise ValueError(f"prep_seed must be None or ≥ 0, got {self.prep_seed!r}")
         for name in ("train_sources", "heldout_sources"):

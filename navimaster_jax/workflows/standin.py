@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import time
 import zlib
 from collections.abc import Callable
@@ -35,14 +36,13 @@ import ml_collections
 import numpy as np
 
 from navimaster_jax.data import collect as collect_mod
-from navimaster_jax.data.dataset import DatasetWriter, read_dataset
 from navimaster_jax.data.pools import load_pools, make_mixer
 from navimaster_jax.data.samples import Sample
-from navimaster_jax.data.thoughts import TemplateThoughtGenerator
+from navimaster_jax.data.thoughts import TemplateThoughtGenerator, annotate_dataset
 from navimaster_jax.data.trajectory import Trajectory
 from navimaster_jax.rewards import RewardConfig
 from navimaster_jax.train.config import validate
-from navimaster_jax.workflows.config import StandinConfig, train_config
+from navimaster_jax.workflows.config import PipelineConfig, StandinConfig, train_config
 
 Log = Callable[[str], None]
 
@@ -58,18 +58,19 @@ class PipelineThoughts(TemplateThoughtGenerator):
 
     Args:
       seed: phrasing seed of the template generator.
-      max_words: keep the first N words of each thought; 0 keeps them whole.
+      max_words: keep the first N words of each thought (0: empty thoughts, ``<think></think>``, which the
+        format reward accepts); None keeps them whole.
     """
 
-    def __init__(self, seed: int = 0, max_words: int = 0):
+    def __init__(self, seed: int = 0, max_words: int | None = None):
         super().__init__(seed)
-        if max_words < 0:
-            raise ValueError(f"config.pipeline.thought_words must be >= 0, got {max_words}")
-        self.max_words = int(max_words)
+        if max_words is not None and max_words < 0:
+            raise ValueError(f"config.pipeline.thought_words must be None or >= 0, got {max_words}")
+        self.max_words = max_words
 
     def generate(self, trajectory: Trajectory, step_index: int) -> str:
         text = super().generate(trajectory, step_index)
-        return " ".join(text.split()[: self.max_words]) if self.max_words else text
+        return text if self.max_words is None else " ".join(text.split()[: self.max_words])
 
     def iter_annotate(self, trajectories):
         for traj in super().iter_annotate(trajectories):
@@ -118,31 +119,56 @@ def _complete_model(path: str) -> bool:
     )
 
 
-def ensure_standin(paths: Paths, preset: str, seed: int, log: Log = print) -> str:
-    """Writes the stand-in model unless a complete one exists; returns its directory."""
-    from navimaster_jax.models.standin import write_standin
+BASE_FINGERPRINT_FILE = "fingerprint.json"  # workflows/base.py writes it beside a base's model/
 
+
+def _base_fingerprint(model_dir: str) -> str | None:
+    f = os.path.join(os.path.dirname(os.path.abspath(model_dir)), BASE_FINGERPRINT_FILE)
+    if not os.path.isfile(f):
+        f = os.path.join(model_dir, BASE_FINGERPRINT_FILE)
+    if not os.path.isfile(f):
+        return None
+    with open(f) as fh:
+        return json.load(fh).get("fingerprint")
+
+
+def ensure_standin(paths: Paths, pc: PipelineConfig, log: Log = print) -> str:
+    """The model the workflow starts from, in ``paths.standin``: a copy of ``pc.base_model`` (a base
+    from workflows/base.py), or a random stand-in of ``pc.preset``; an existing complete one is reused (a
+    copy of another base is refused, naming both fingerprints)."""
+    from navimaster_jax.models.standin import write_standin
+    from navimaster_jax.models.tokenizer import write_prompt_style
+
+    base = pc.base_model
+    if base is not None and not _complete_model(base):
+        raise FileNotFoundError(
+            f"config.pipeline.base_model: no model in {base} (build it: make base, or see configs/base.py)"
+        )
     if _complete_model(paths.standin):
-        log(f"[model] reusing stand-in {paths.standin}")
+        if base is not None and _base_fingerprint(base) != _base_fingerprint(paths.standin):
+            raise ValueError(
+                f"{paths.standin} holds base {_base_fingerprint(paths.standin)}, but config.pipeline."
+                f"base_model {base} is base {_base_fingerprint(base)}: use a fresh workdir"
+            )
+        log(f"[model] reusing {paths.standin}")
         return paths.standin
     tmp = paths.standin + ".tmp"
-    write_standin(tmp, preset=preset, seed=seed)
+    shutil.rmtree(tmp, ignore_errors=True)
+    if base is not None:
+        shutil.copytree(base, tmp)
+        fp = _base_fingerprint(base)
+        if fp is not None:
+            with open(os.path.join(tmp, BASE_FINGERPRINT_FILE), "w") as f:
+                json.dump({"fingerprint": fp, "source": os.path.abspath(base)}, f)
+        what = f"base {base} (fingerprint {fp})"
+    else:
+        write_standin(tmp, preset=pc.preset, seed=pc.standin_seed)
+        if pc.prompt_style != "paper":  # no file means "paper": the default directory is write_standin's
+            write_prompt_style(tmp, pc.prompt_style)
+        what = f"random stand-in preset {pc.preset!r} ({pc.prompt_style} prompts)"
     os.replace(tmp, paths.standin)
-    log(f"[model] wrote stand-in preset {preset!r} to {paths.standin}")
+    log(f"[model] {what} -> {paths.standin}")
     return paths.standin
-
-
-def _annotate(raw: str, out: str, seed: int, max_words: int) -> int:
-    """Raw trajectories → trajectories with template thoughts, skipping those already written."""
-    gen = PipelineThoughts(seed, max_words)
-    n = 0
-    with DatasetWriter(out) as writer:
-        done = writer.keys()
-        todo = (t for t in read_dataset(raw) if (t.source, t.episode_id) not in done)
-        for traj in gen.iter_annotate(todo):
-            writer.append(traj)
-            n += 1
-    return n
 
 
 def ensure_datasets(cfg: StandinConfig, paths: Paths, log: Log = print) -> dict[str, int]:
@@ -161,7 +187,7 @@ def ensure_datasets(cfg: StandinConfig, paths: Paths, log: Log = print) -> dict[
             raw,
             progress=False,
         )
-        out[split] = _annotate(raw, final, seed0, pc.thought_words)
+        out[split] = annotate_dataset(PipelineThoughts(seed0, pc.thought_words), raw, final)["written"]
         log(f"[data] {split}: {out[split]} new annotated trajectories in {time.time() - t0:.1f}s -> {final}")
     return out
 
@@ -239,6 +265,25 @@ def ensure_sft(
     return paths.warm
 
 
+TASK_METRICS = ("n", "mean_reward", "grounding_success_rate", "mean_distance", "step_success_rate")
+
+
+def task_metrics(
+    records: list, samples: list[Sample], families: tuple[str, ...] = ("navigation", "affordance")
+) -> dict[str, float]:
+    """Held-out metrics split by prompt family (Sample.task): ``<metric>/navigation`` and
+    ``<metric>/affordance`` by default (the domain split already gives ``/gui`` and ``/embodied``)."""
+    from navimaster_jax.eval.heldout_reward import summarize
+
+    out = {}
+    for fam in families:
+        rs = [r for r, s in zip(records, samples, strict=True) if s.task == fam]
+        if rs:
+            m = summarize(rs)
+            out.update({f"{k}/{fam}": m[k] for k in TASK_METRICS if k in m})
+    return out
+
+
 class HeldoutEvaluator:
     """Held-out metrics of model directories, one compiled sampler for all of them (cached as JSON).
 
@@ -289,6 +334,7 @@ class HeldoutEvaluator:
             self.policy, batch_size=ec.batch_size, max_new_tokens=ec.max_new_tokens, greedy=True
         )
         metrics, records = evaluate_heldout(self.samples, greedy, self.reward)
+        metrics.update(task_metrics(records, self.samples))
         if k > 0:
             sampled = PolicyAgent(
                 self.policy,
@@ -304,8 +350,23 @@ class HeldoutEvaluator:
         if cache:
             os.makedirs(os.path.dirname(cache), exist_ok=True)
             examples = [{"key": list(r.key), "text": r.text, "reward": r.reward} for r in records[:8]]
+            # Every greedy answer's scores, so comparisons can pair variants sample by sample.
+            per_sample = [
+                {
+                    "key": list(r.key),
+                    "domain": r.domain.name.lower(),
+                    "task": s.task,
+                    "reward": r.reward,
+                    "type": r.type,
+                    "grounding": r.grounding,
+                    "located": r.located,
+                }
+                for r, s in zip(records, self.samples, strict=True)
+            ]
             with open(cache + ".tmp", "w") as f:
-                json.dump({**key, "metrics": metrics, "examples": examples}, f, indent=2)
+                json.dump(
+                    {**key, "metrics": metrics, "examples": examples, "records": per_sample}, f, indent=1
+                )
             os.replace(cache + ".tmp", cache)
         extra = f"  sampled ×{k} {metrics['sampled/mean_reward']:.4f}" if k > 0 else ""
         self.log(
@@ -335,7 +396,7 @@ def prepare(config: Any, workdir: str, log: Log = print) -> dict[str, Any]:
     pc = cfg.pipeline
     paths = Paths(os.path.abspath(os.fspath(workdir)))
     os.makedirs(paths.workdir, exist_ok=True)
-    standin = ensure_standin(paths, pc.preset, pc.standin_seed, log)
+    standin = ensure_standin(paths, pc, log)
     ensure_datasets(cfg, paths, log)
     train = load_samples(cfg, standin, paths.train)
     heldout = heldout_subset(load_samples(cfg, standin, paths.heldout), pc.eval.num_samples, cfg.prep_seed)

@@ -292,11 +292,13 @@ def _with_path(msg: str, cls: type, path: str, fields: Mapping[str, Any]) -> str
 def split_arg(arg: str, presets: tuple[str, ...], where: str) -> tuple[str, dict[str, str]]:
     """("preset", {"key": "value", ...}) of an argument like ``quick,reward=sparse,seed=3``.
 
+    Commas inside brackets belong to the value: ``data.prompt_buckets=(256,384)`` is one pair.
+
     Raises:
       ConfigError: an unknown preset (with a suggestion), a repeated key or a second preset.
     """
     preset, pairs = "", {}
-    for token in (t.strip() for t in (arg or "").split(",")):
+    for token in (t.strip() for t in _top_level_split(arg or "")):
         if not token:
             continue
         if "=" in token:
@@ -317,8 +319,21 @@ def split_arg(arg: str, presets: tuple[str, ...], where: str) -> tuple[str, dict
     return preset, pairs
 
 
+def _top_level_split(text: str) -> list[str]:
+    """`text` split at the commas outside (), [] and {}."""
+    parts, depth, start = [], 0, 0
+    for i, ch in enumerate(text):
+        depth += ch in "([{"
+        depth -= ch in ")]}"
+        if ch == "," and depth <= 0:
+            parts.append(text[start:i])
+            start = i + 1
+    return [*parts, text[start:]]
+
+
 def parse_value(text: str, tp: Any, path: str) -> Any:
-    """A typed value from its text in a config argument ("None", "true", "1e-5", "dense", "1;2;3")."""
+    """A typed value from its text in a config argument ("None", "true", "1e-5", "dense", "1;2;3", or a
+    bracketed tuple "(256,384)")."""
     optional, inner = _optional(tp)
     if text.lower() == "none":
         if optional:
@@ -343,7 +358,9 @@ def parse_value(text: str, tp: Any, path: str) -> Any:
         return v
     if typing.get_origin(inner) is tuple:
         args = typing.get_args(inner)
-        parts = [p for p in text.split(";") if p]
+        bracketed = len(text) >= 2 and text[0] + text[-1] in ("()", "[]")
+        parts = [p.strip() for p in (_top_level_split(text[1:-1]) if bracketed else text.split(";"))]
+        parts = [p for p in parts if p]
         elem = [args[0]] * len(parts) if len(args) == 2 and args[1] is Ellipsis else list(args)
         if len(elem) != len(parts):
             raise _fail(path, f"{len(elem)} values separated by ';'", text)

@@ -107,6 +107,13 @@ def test_base_config_fingerprint_and_errors(tmp_path):
     other = dataclasses.replace(cfg, weight_seed=1)
     assert base.fingerprint(other) != base.fingerprint(cfg)
     assert base.base_dir(cfg, str(tmp_path)).endswith(f"standin-{base.fingerprint(cfg)}")
+    # The corpus is keyed by its own fields only: a base with other training settings shares it.
+    longer = dataclasses.replace(cfg, pretrain=dataclasses.replace(cfg.pretrain, steps=999))
+    assert base.corpus_dir(longer, "r") == base.corpus_dir(cfg, "r") and base.base_dir(
+        longer, "r"
+    ) != base.base_dir(cfg, "r")
+    bigger = dataclasses.replace(cfg, train_sources={"gui_grounding": 5})
+    assert base.corpus_dir(bigger, "r") != base.corpus_dir(cfg, "r")
     with pytest.raises(ValueError, match=r"config\.train_sources\.gui_grund.*did you mean 'gui_grounding'"):
         base.BaseConfig(train_sources={"gui_grund": 4})
     with pytest.raises(ValueError, match="prompt_style"):

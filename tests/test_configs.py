@@ -49,7 +49,7 @@ def _trainer_schema(config: ml_collections.ConfigDict) -> type:
 # (file in configs/, function, arg); the schema follows from the file (and the pipeline block for trainers).
 _SWEEPS = _module("sweeps")
 CASES = [
-    *[("standin", "get_config", a) for a in ("", "quick", "tiny")],
+    *[("standin", "get_config", a) for a in ("", "quick", "tiny", "base")],
     *[("tiny", "get_config", a) for a in ("", "nokl")],
     *[("navimaster_7b", "get_config", a) for a in ("", "public_layout")],
     *[("sweeps", "get_config", a) for a in _SWEEPS.ARGS],
@@ -243,6 +243,10 @@ def test_unknown_or_bad_pair_is_refused(file, pair, message):
 def test_typed_pairs_are_applied():
     s = schema.from_config(StandinConfig, _module("standin").get_config("quick,reward.theta_h=None,seed=3"))
     assert s.reward.theta_h is None and s.seed == 3 and s.total_steps == 4  # the preset still applies
+    b = schema.from_config(
+        StandinConfig, _module("standin").get_config("data.prompt_buckets=(384,896),seed=1")
+    )
+    assert b.data.prompt_buckets == (384, 896) and b.seed == 1  # a comma inside brackets is the value's
     c = schema.from_config(
         CollectConfig,
         _module("collect").get_config(

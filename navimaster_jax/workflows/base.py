@@ -138,6 +138,24 @@ def fingerprint(cfg: BaseConfig) -> str:
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 
+CORPUS_FIELDS = (
+    "seed", "heldout_seed_offset", "gui", "gui_scales", "embodied", "embodied_sizes", "train_sources",
+    "heldout_sources", "thought_words",
+)  # fmt: skip
+
+
+def corpus_fingerprint(cfg: BaseConfig) -> str:
+    """A hash of the corpus fields only: bases that differ in model or training share one corpus."""
+    fields = {k: v for k, v in schema.to_dict(cfg).items() if k in CORPUS_FIELDS}
+    payload = json.dumps({"version": BASE_FORMAT_VERSION, "corpus": fields}, sort_keys=True)
+    return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
+def corpus_dir(cfg: BaseConfig, root: str) -> str:
+    """ROOT/corpus-<corpus fingerprint>: the corpus of this config, shared by every base that uses it."""
+    return os.path.join(root, f"corpus-{corpus_fingerprint(cfg)}")
+
+
 def base_dir(cfg: BaseConfig, root: str) -> str:
     """ROOT/<preset>-<fingerprint>: where this config's base is (or will be) built."""
     return os.path.join(root, f"{cfg.preset}-{fingerprint(cfg)}")
@@ -169,7 +187,8 @@ def _share(n: int, k: int, parts: int) -> int:
 
 
 def collect_corpus(cfg: BaseConfig, out: str, split: str, log: Log = print) -> list[str]:
-    """Collects (resumably) and annotates one split of the corpus; returns its annotated dataset dirs."""
+    """Collects (resumably) and annotates one split of the corpus under `out` (`corpus_dir`); returns its
+    annotated dataset dirs."""
     from navimaster_jax.data.thoughts import annotate_dataset
     from navimaster_jax.workflows.standin import PipelineThoughts
 
@@ -177,7 +196,7 @@ def collect_corpus(cfg: BaseConfig, out: str, split: str, log: Log = print) -> l
     seed = cfg.seed if split == "train" else cfg.seed + cfg.heldout_seed_offset
     dirs = []
     for name, conf in _shards(cfg, sources, seed):
-        raw, final = (os.path.join(out, "corpus", kind, split, name) for kind in ("raw", "annotated"))
+        raw, final = (os.path.join(out, kind, split, name) for kind in ("raw", "annotated"))
         t0 = time.time()
         collect_mod.collect(conf, raw, progress=True)
         n = annotate_dataset(PipelineThoughts(cfg.seed, cfg.thought_words), raw, final)["written"]
@@ -237,15 +256,23 @@ def mean_point_baseline(train: list[Sample], heldout: list[Sample], theta_d: flo
 
 
 def grounding_report(
-    model_path: str, samples: list[Sample], cfg: BaseConfig, log: Log = print
+    model_path: str, samples: list[Sample], cfg: BaseConfig, log: Log = print, policy: Any = None
 ) -> dict[str, Any]:
-    """Greedy held-out metrics of a model, overall and per task family (gui, navigation, affordance)."""
+    """Greedy held-out metrics of a model, overall and per task family (gui, navigation, affordance).
+
+    Args:
+      policy: a `models.policy.Policy` of the same architecture to load the weights into (its compiled
+        sampler is reused); None builds one.
+    """
     from navimaster_jax.eval.agents import PolicyAgent
     from navimaster_jax.eval.heldout_reward import evaluate_heldout
     from navimaster_jax.models.policy import Policy
     from navimaster_jax.workflows.standin import task_metrics
 
-    policy = Policy.from_pretrained(model_path, jnp.float32, buckets=cfg.prompt_buckets)
+    if policy is None:
+        policy = Policy.from_pretrained(model_path, jnp.float32, buckets=cfg.prompt_buckets)
+    else:
+        policy.load_weights(model_path)
     agent = PolicyAgent(
         policy, batch_size=cfg.eval_batch_size, max_new_tokens=cfg.eval_max_new_tokens, greedy=True
     )
@@ -278,7 +305,12 @@ def build_base(cfg: BaseConfig, root: str, log: Log = print) -> dict[str, Any]:
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "fingerprint.json"), "w") as f:
         json.dump(
-            {"fingerprint": fingerprint(cfg), "version": BASE_FORMAT_VERSION, "config": schema.to_dict(cfg)},
+            {
+                "fingerprint": fingerprint(cfg),
+                "corpus_fingerprint": corpus_fingerprint(cfg),
+                "version": BASE_FORMAT_VERSION,
+                "config": schema.to_dict(cfg),
+            },
             f,
             indent=1,
         )
@@ -290,8 +322,9 @@ def build_base(cfg: BaseConfig, root: str, log: Log = print) -> dict[str, Any]:
         os.replace(init + ".tmp", init)
     seconds: dict[str, float] = {}
     t0 = time.time()
-    train_dirs = collect_corpus(cfg, out, "train", log)
-    heldout_dirs = collect_corpus(cfg, out, "heldout", log) if any(cfg.heldout_sources.values()) else []
+    corpus = corpus_dir(cfg, root)
+    train_dirs = collect_corpus(cfg, corpus, "train", log)
+    heldout_dirs = collect_corpus(cfg, corpus, "heldout", log) if any(cfg.heldout_sources.values()) else []
     seconds["corpus"] = time.time() - t0
     train = corpus_samples(cfg, init, train_dirs)
     heldout = (
@@ -322,6 +355,7 @@ def build_base(cfg: BaseConfig, root: str, log: Log = print) -> dict[str, Any]:
     seconds["pretrain"] = time.time() - t0
     report: dict[str, Any] = {
         "fingerprint": fingerprint(cfg),
+        "corpus": corpus,
         "model": model_dir,
         "train_samples": counts,
         "heldout_samples": {fam: sum(s.task == fam for s in heldout) for fam in TASK_FAMILIES},
@@ -332,8 +366,11 @@ def build_base(cfg: BaseConfig, root: str, log: Log = print) -> dict[str, Any]:
     if heldout:
         report["mean_point_baseline"] = mean_point_baseline(train, heldout, cfg.theta_d)
         log(f"[base] pointing without looking (mean training target): {report['mean_point_baseline']}")
-        report["init"] = grounding_report(init, heldout, cfg, log)
-        report["base"] = grounding_report(model_dir, heldout, cfg, log)
+        from navimaster_jax.models.policy import Policy
+
+        policy = Policy.from_pretrained(init, jnp.float32, buckets=cfg.prompt_buckets)
+        report["init"] = grounding_report(init, heldout, cfg, log, policy)
+        report["base"] = grounding_report(model_dir, heldout, cfg, log, policy)
         report["base_grounding"] = report["base"]["grounding_success"]  # read by make report (summary.json)
     seconds["eval"] = time.time() - t0
     report["seconds"] = seconds

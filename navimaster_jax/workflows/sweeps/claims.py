@@ -41,6 +41,14 @@ class Claim(NamedTuple):
 
 MEAN_REWARD, GROUNDING = "heldout/mean_reward", "heldout/grounding_success_rate"
 
+
+def _on_both(text: str, sweep: str, winner: str, losers: tuple[str, ...]) -> tuple[Claim, Claim]:
+    """The claim judged on held-out mean reward and on grounding success."""
+    return Claim(text, sweep, winner, losers, MEAN_REWARD), Claim(
+        f"{text} on grounding", sweep, winner, losers, GROUNDING
+    )
+
+
 CLAIMS: tuple[Claim, ...] = (
     Claim("dense beats sparse (Fig. 4c)", "reward_mode", "dense", ("sparse",), MEAN_REWARD),
     Claim("dense beats sparse on grounding (Fig. 4c)", "reward_mode", "dense", ("sparse",), GROUNDING),
@@ -51,39 +59,19 @@ CLAIMS: tuple[Claim, ...] = (
         ("sparse",),
         "train/reward/total_mean",
     ),
-    *(
-        Claim(
-            f"θd = 200 px is the best of 100-400 (Table 11){on}",
-            "theta_d",
-            "theta_d_200",
-            ("theta_d_100", "theta_d_300", "theta_d_400"),
-            metric,
-        )
-        for metric, on in ((MEAN_REWARD, ""), (GROUNDING, " on grounding"))
+    *_on_both(
+        "θd = 200 px is the best of 100-400 (Table 11)",
+        "theta_d",
+        "theta_d_200",
+        ("theta_d_100", "theta_d_300", "theta_d_400"),
     ),
-    *(
-        Claim(f"a strict θh = 0.1 m hurts (Table 12){on}", "theta_h", "theta_h_1", ("theta_h_0.1",), metric)
-        for metric, on in ((MEAN_REWARD, ""), (GROUNDING, " on grounding"))
-    ),
-    *(
-        Claim(
-            f"absolute beats relative threshold (Table 10){on}",
-            "threshold",
-            "absolute",
-            ("relative",),
-            metric,
-        )
-        for metric, on in ((MEAN_REWARD, ""), (GROUNDING, " on grounding"))
-    ),
-    *(
-        Claim(
-            f"the paper's λ = (0.1, 1, 1) is the best of its sweep (hyperparameters){on}",
-            "lambdas",
-            "lambda_0.1_1_1",
-            ("lambda_1_1_1", "lambda_0.1_1_2", "lambda_0.1_2_1"),
-            metric,
-        )
-        for metric, on in ((MEAN_REWARD, ""), (GROUNDING, " on grounding"))
+    *_on_both("a strict θh = 0.1 m hurts (Table 12)", "theta_h", "theta_h_1", ("theta_h_0.1",)),
+    *_on_both("absolute beats relative threshold (Table 10)", "threshold", "absolute", ("relative",)),
+    *_on_both(
+        "the paper's λ = (0.1, 1, 1) is the best of its sweep (hyperparameters)",
+        "lambdas",
+        "lambda_0.1_1_1",
+        ("lambda_1_1_1", "lambda_0.1_1_2", "lambda_0.1_2_1"),
     ),
     Claim(
         "mixed beats GUI-only on GUI (Table 8)", "domains", "mixed", ("wo_embodied",), MEAN_REWARD + "/gui"

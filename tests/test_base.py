@@ -163,3 +163,21 @@ def test_tiny_base_pretraining_learns(tmp_path):
     assert stored["fingerprint"] == base.fingerprint(cfg)
     again = base.build_base(cfg, str(tmp_path), log=lambda s: None)  # reused, not rebuilt
     assert again == stored
+
+
+def test_encoder_reads_the_style_and_load_weights_refuses_another(tmp_path):
+    import shutil
+
+    from navimaster_jax.models.policy import Policy
+    from navimaster_jax.models.standin import write_standin
+
+    paper = write_standin(tmp_path / "paper", preset="tiny")
+    compact = str(tmp_path / "compact")
+    shutil.copytree(paper, compact)
+    tokenizer.write_prompt_style(compact, "compact")
+    assert tokenizer.PromptEncoder.from_pretrained(compact).prompt_style == "compact"
+    policy = Policy.from_pretrained(paper)
+    assert policy.encoder.prompt_style == "paper"
+    with pytest.raises(ValueError, match=r"prompt style 'compact' differs from the loaded policy's 'paper'"):
+        policy.load_weights(compact)
+    policy.load_weights(paper)  # the same style: accepted

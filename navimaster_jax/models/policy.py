@@ -36,7 +36,13 @@ from navimaster_jax.models.loading import load_pretrained
 from navimaster_jax.models.processor import CoordinateMap
 from navimaster_jax.models.sampling import PrefillInputs, SampleOutput, Sampler, prepare_prompts
 from navimaster_jax.models.scoring import DEFAULT_CHUNK, Scorer, score_inputs
-from navimaster_jax.models.tokenizer import DEFAULT_BUCKETS, EncodedPrompt, PromptBatch, PromptEncoder
+from navimaster_jax.models.tokenizer import (
+    DEFAULT_BUCKETS,
+    EncodedPrompt,
+    PromptBatch,
+    PromptEncoder,
+    read_prompt_style,
+)
 
 
 class Generations(NamedTuple):
@@ -120,8 +126,15 @@ class Policy:
         recompiles: the held-out evaluation scores the SFT model and the GRPO export with one sampler).
 
         Raises:
-          ValueError: when the directory's config or parameter shapes differ from this policy's.
+          ValueError: when the directory's config, parameter shapes or prompt style differ from this
+            policy's (a model is prompted the way it was trained: models/tokenizer.read_prompt_style).
         """
+        style = read_prompt_style(path)
+        if style != self.encoder.prompt_style:
+            raise ValueError(
+                f"{path}: prompt style {style!r} differs from the loaded policy's "
+                f"{self.encoder.prompt_style!r}; build a new Policy"
+            )
         dtype = next(a.dtype for a in jax.tree.leaves(self.state) if jnp.issubdtype(a.dtype, jnp.floating))
         model, config = load_pretrained(path, dtype)
         if config != self.config:

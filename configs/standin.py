@@ -150,7 +150,8 @@ def _from_base(c: ml_collections.ConfigDict) -> None:
     tokens), so prompts fit 384 tokens and responses 32. Measured 2026-12-16 (one seed, this 2-core VM, the
     configs/base.py:small base): 120 steps × 4 prompts × G = 5 in ≈3.5 min (1.6 s/step), held-out greedy
     grounding success 0.164 → 0.236, sampled mean reward 0.420 → 0.551, training reward 0.54 → 0.66 (first /
-    last 20 steps).
+    last 20 steps). seed=1: grounding 0.245 → 0.184, sampled mean reward 0.544 → 0.690: over two seeds no
+    greedy grounding gain is shown (+7.3 / −6.1 points); the sampled format and reward rise in both.
     """
     c.pipeline.thought_words = 0
     c.pipeline.prompt_style = "compact"  # used only without a base (a random stand-in); a base has its own

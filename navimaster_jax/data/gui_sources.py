@@ -20,6 +20,7 @@ already there. Missing screenshots follow `on_missing` (raise by default; `skip`
 
 from __future__ import annotations
 
+import collections
 import logging
 from collections.abc import Iterator
 from typing import Any
@@ -62,13 +63,13 @@ MAX_WALK_TAPS = 3
 
 def _groundable(screen: Any) -> list[Any]:
     """The screen's hit-testable labelled elements whose label is unique on the screen."""
-    labels = [e.label for e in screen.elements]
+    labels = collections.Counter(e.label for e in screen.elements)
     out = []
     for e in screen.elements:
         if e.kind not in GROUNDING_KINDS or not e.interactive or not e.label or len(e.label) > 40:
             continue
         x, y = e.center
-        if labels.count(e.label) == 1 and screen.hit(x, y) is e:
+        if labels[e.label] == 1 and screen.hit(x, y) is e:
             out.append(e)
     return out
 
@@ -93,7 +94,7 @@ def gui_grounding_source(config: Any, seed: int, start_index: int) -> Iterator[T
             x, y = options[int(rng.integers(len(options)))].center
             sim.step(Action(ActionType.CLICK, point=(x, y)))
         options = _groundable(sim.screen)
-        if not options:  # a screen with nothing to name (a loading screen): the next phone
+        if not options:  # a screen with nothing to name (a loading screen): name something on the launcher
             sim.step(Action(ActionType.NAVIGATE_HOME))
             options = _groundable(sim.screen)
         e = options[int(rng.integers(len(options)))]

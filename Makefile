@@ -35,10 +35,10 @@ eval-quick: venv
 # The whole suite (slow and end-to-end tests included), one test file per worker on every core (pytest-xdist;
 # a module's fixtures are built once); `make test-fast` leaves out the tests marked slow or e2e (pytest.ini).
 test: venv
-	$(BIN)/python -m pytest -q -n auto --dist loadfile tests
+	PYTHONDONTWRITEBYTECODE= $(BIN)/python -m pytest -q -n auto --dist loadgroup tests
 
 test-fast: venv
-	$(BIN)/python -m pytest -q -n auto --dist loadfile -m "not slow and not e2e" tests
+	PYTHONDONTWRITEBYTECODE= $(BIN)/python -m pytest -q -n auto --dist loadgroup -m "not slow and not e2e" tests
 
 lint: venv
 	$(BIN)/ruff check .

@@ -2,8 +2,19 @@
 
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")  # before jax is imported: see below
+
 import jax
 import pytest
+
+# Tests compile hundreds of tiny programs and run each a few times, so compilation is most of their time: ask
+# XLA for less optimisation work (LLVM at -O0, no expensive passes). The semantics do not change, and the
+# bit-exactness tests compare two programs built under the same setting. Measured on the 2-core VM: the fast
+# suite's compile-bound files take a third less time. Subprocesses the tests start inherit it through
+# the environment variable.
+jax.config.update("jax_disable_most_optimizations", True)
 
 
 @pytest.fixture(scope="module")
@@ -27,3 +38,18 @@ def cache_dir(tmp_path_factory):
     jax.config.update("jax_persistent_cache_min_compile_time_secs", old[1])
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", old[2])
     cc.reset_cache()
+
+
+# Modules that run transformers' PyTorch model or processor as the oracle. Importing torch and transformers'
+# modelling code takes several seconds per process, so `--dist loadgroup` (Makefile) sends these modules to one
+# pytest-xdist worker; every other module is a group of its own (a module's fixtures are built once, as with
+# --dist loadfile).
+TORCH_ORACLE_MODULES = frozenset(
+    {"test_loading", "test_model_parity", "test_positions", "test_processor", "test_sampling", "test_standin"}
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        stem = item.path.stem
+        item.add_marker(pytest.mark.xdist_group("torch-oracle" if stem in TORCH_ORACLE_MODULES else stem))

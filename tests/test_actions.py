@@ -91,6 +91,7 @@ def same(a: Action, b: Action) -> bool:
 # ------------------------------------------------------------------------------------------ Action / JSON
 
 
+@pytest.mark.slow
 @fast(600)
 @given(actions(), st.text().filter(lambda s: "</think>" not in s))
 def test_answer_round_trip(a: Action, think: str) -> None:
@@ -361,6 +362,7 @@ PUBLIC_TAGS = re.compile(r"<think>(.*?)</think>\s*<answer>(.*?)</answer>", re.DO
 FRAGMENTS = ["<think>", "</think>", "<answer>", "</answer>", " ", "\n", "\u2003", "a", "[", "<", "think>"]
 
 
+@pytest.mark.slow
 @fast(1500)
 @given(st.lists(st.sampled_from(FRAGMENTS), max_size=14))
 def test_tag_spans_match_the_public_regex(parts: list[str]) -> None:
@@ -387,6 +389,7 @@ def check_never_raises(text) -> None:
             assert p is None or all(type(v) is float and math.isfinite(v) for v in p)
 
 
+@pytest.mark.slow
 @fast(3000)
 @given(st.text(max_size=80))
 def test_fuzz_text(text: str) -> None:
@@ -394,6 +397,7 @@ def test_fuzz_text(text: str) -> None:
     check_never_raises("<think>" + text + "</think><answer>" + text + "</answer>")
 
 
+@pytest.mark.slow
 @fast(1500)
 @given(actions(), st.data())
 def test_fuzz_structured_mutations(a: Action, data) -> None:
@@ -587,6 +591,7 @@ def batches(draw):
     return parsed, targets, draw(st.integers(0, 2)), draw(st.integers(0, 2))
 
 
+@pytest.mark.slow
 @fast(300)
 @given(batches())
 def test_encode_batch_matches_reference(batch) -> None:

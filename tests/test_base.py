@@ -165,6 +165,7 @@ def test_tiny_base_pretraining_learns(tmp_path):
     assert again == stored
 
 
+@pytest.mark.slow
 def test_encoder_reads_the_style_and_load_weights_refuses_another(tmp_path):
     import shutil
 

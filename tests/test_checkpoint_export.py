@@ -33,6 +33,7 @@ def run(tmp_path_factory):
     return run, base, moved
 
 
+@pytest.mark.slow
 def test_export_checkpoint_gives_the_checkpointed_parameters(run, tmp_path):
     run_dir, base, moved = run
     out = export_checkpoint(run_dir, tmp_path / "hf")

@@ -103,6 +103,7 @@ def test_quota_honours_the_fraction_and_carries_misses(fraction):
 # ---- rendered embodied samples ---------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_affordance_targets_span_the_gap_in_the_configured_share(sim):
     steps = _affordances(sim, _cfg(0.5), 24)
     edge = [s for s in steps if s.meta.get("depth_edge")]
@@ -121,6 +122,7 @@ def test_affordance_targets_span_the_gap_in_the_configured_share(sim):
     assert [s.action.point for s in off] == [s.action.point for s in default]
 
 
+@pytest.mark.slow
 def test_deterministic_by_seed(sim):
     a, b = (_affordances(sim, _cfg(0.5), 4, seed=3) for _ in range(2))
     assert [(s.action.point, s.meta.get("depth_edge")) for s in a] == [
@@ -129,6 +131,7 @@ def test_deterministic_by_seed(sim):
     assert all(np.array_equal(x.depth, y.depth) for x, y in zip(a, b))
 
 
+@pytest.mark.slow
 def test_waypoint_moveto_edges_span_the_gap_and_keep_the_goal(sim):
     cfg, flagged, moves = _cfg(1.0), 0, 0
     for seed in (1, 2, 3):  # seeds 1-3 hold waypoint episodes with 4-8 moveto steps

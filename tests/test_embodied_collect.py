@@ -26,6 +26,7 @@ def _tiny(n=2, **sources):
     }
 
 
+@pytest.mark.slow
 def test_collect_runs_and_resumes(tmp_path, capsys):
     out = tmp_path / "emb"
     s1 = col.collect(_tiny(2), str(out), progress=True)

@@ -188,6 +188,7 @@ def test_oracle_point_and_off_image_count():
     assert m["off_image"] == 1 and m["SR"] == 0.0
 
 
+@pytest.mark.slow
 def test_sim_affordance_reference_agents():
     emb = {
         "camera": {

@@ -135,12 +135,14 @@ def episodes():
     return on.heldout_objectnav_episodes(3, EMBODIED)
 
 
+@pytest.mark.slow
 def test_heldout_episodes(episodes):
     _, eps = episodes
     assert len(eps) == 3 and all(e.episode.scene_seed >= 2**31 for e in eps)
     assert all(e.plan[-1].type is ActionType.STOP and e.episode.geodesic_distance >= 1.5 for e in eps)
 
 
+@pytest.mark.slow
 def test_reference_agents_on_heldout_episodes(episodes):
     cfg, eps = episodes
     m, logs = on.run_objectnav(OracleAgent(), cfg, eps, max_steps=40, batch_size=2)

@@ -64,6 +64,7 @@ def oracle_run(tmp_path_factory):
     )
 
 
+@pytest.mark.slow
 def test_oracle_scores_100_everywhere(oracle_run):
     _, out, res = oracle_run
     assert res["gui_sim"]["navimaster"]["SR"] == 100.0  # the returned dict and the file agree
@@ -130,6 +131,7 @@ def test_rescoring_saved_predictions_with_missing_and_extra_ids(oracle_run, tmp_
     assert res["gui_sim"]["navimaster"]["SR"] == pytest.approx(100.0 * (n - 1) / n)
 
 
+@pytest.mark.slow
 def test_random_agent_scores_less(tmp_path):
     res = evaluate(
         _config(tmp_path, "gui_sim,affordance_sim,objectnav"),

@@ -42,6 +42,7 @@ def _click(xy) -> Action:
     return Action(ActionType.CLICK, point=(float(xy[0]), float(xy[1])))
 
 
+@pytest.mark.slow
 def test_coverage_of_kinds_and_actions(trajectories):
     kinds = {t.meta["task"]["kind"] for t in trajectories}
     assert kinds == set(KINDS)
@@ -61,6 +62,7 @@ def test_coverage_of_kinds_and_actions(trajectories):
         assert all(s.thought == "" and s.depth is None for s in t.steps)
 
 
+@pytest.mark.slow
 def test_expert_trajectories_replay_to_success_with_identical_frames(trajectories):
     for traj in trajectories:
         sim, task = _sim_for(traj)
@@ -120,6 +122,7 @@ def test_every_element_on_visited_screens_lies_inside_the_frame(trajectories):
             sim.step(step.action)
 
 
+@pytest.mark.slow
 def test_wrong_final_action_does_not_complete_the_task(trajectories):
     for traj in trajectories:
         sim, task = _sim_for(traj)

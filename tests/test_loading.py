@@ -261,6 +261,7 @@ def test_tied_embeddings_without_lm_head(saved, tmp_path):
     assert_same_params(m, m2)
 
 
+@pytest.mark.slow
 def test_round_trip_and_dtype_on_load(saved, base, tmp_path):
     model, cfg = base
     export_hf(model, cfg, tmp_path / "f32", source_dir=saved[1])

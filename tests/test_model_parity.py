@@ -110,6 +110,7 @@ def check_all(hf, model, cfg, ids, mask, grids, pv, hf_positions=None):
 
 # grids (t, h, w) in patches; window 56 px → 2 merged units: merged 3×4 has a divisible width (padded
 # window column), 2×2 divisible both ways, 3×5 and 5×2 not divisible / divisible mixes.
+@pytest.mark.slow
 @pytest.mark.parametrize("fixture", ["q25", "q2"])
 def test_one_image(request, fixture):
     hf, model, cfg = request.getfixturevalue(fixture)
@@ -117,6 +118,7 @@ def test_one_image(request, fixture):
     check_all(hf, model, cfg, ids, mask, grids, pv)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fixture", ["q25", "q2"])
 def test_several_images_left_padding(request, fixture):
     hf, model, cfg = request.getfixturevalue(fixture)
@@ -127,6 +129,7 @@ def test_several_images_left_padding(request, fixture):
     check_all(hf, model, cfg, ids, mask, grids, pv)
 
 
+@pytest.mark.slow
 def test_text_only_left_padding(q25):
     hf, model, cfg = q25
     ids, mask, grids, pv = O.build_batch([[9], [5]], seed=2)
@@ -136,6 +139,7 @@ def test_text_only_left_padding(q25):
     check_all(hf, model, cfg, ids, mask, grids, pv, hf_positions=pos)
 
 
+@pytest.mark.slow
 def test_tied_head(q25_tied):
     hf, model, cfg = q25_tied
     assert cfg.tie_word_embeddings and model.lm_head is None
@@ -195,6 +199,7 @@ def test_bf16_logits_within_tolerance_of_fp32(q25, tmp_path):
     close(got.astype(np.float32), ref, rel=5e-2, what="bf16 logits")
 
 
+@pytest.mark.slow
 def test_image_count_mismatch_is_an_error(q25):
     _, model, cfg = q25
     ids, mask, grids, pv = O.build_batch([[3, (1, 4, 4), 4]])

@@ -171,6 +171,7 @@ def test_k3_is_zero_at_ref_and_positive_elsewhere(logp, delta):
     assert np.all(np.asarray(kl_k3(lp, lp + jnp.asarray(delta, jnp.float32))) > 0)
 
 
+@pytest.mark.slow
 def test_gradients_flow_to_logp_only_and_it_jits():
     logp, old, ref, adv, mask = random_batch(5)
     cfg = ObjectiveConfig(beta=0.1)

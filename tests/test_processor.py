@@ -18,7 +18,15 @@ from navimaster_jax.models.processor import (
 )
 from navimaster_jax.models.tokenizer import IMAGE_PAD, PromptEncoder, choose_bucket
 
-hf_ip = pytest.importorskip("transformers.models.qwen2_vl.image_processing_pil_qwen2_vl")
+
+def hf_ip():
+    """transformers' PIL image processor, imported on first use: the import (torch with it) takes seconds, and
+    every pytest-xdist worker collects this module whether or not it runs it."""
+    from transformers.models.qwen2_vl import image_processing_pil_qwen2_vl
+
+    return image_processing_pil_qwen2_vl
+
+
 MIN_PX, MAX_PX = 56 * 56, 448 * 448
 
 
@@ -47,7 +55,7 @@ def hf_processor(model_dir):
             return None  # the class check looks up the video-processor registry, which needs torchvision
 
     tok = AutoTokenizer.from_pretrained(model_dir)
-    ip = hf_ip.Qwen2VLImageProcessorPil.from_pretrained(model_dir)
+    ip = hf_ip().Qwen2VLImageProcessorPil.from_pretrained(model_dir)
     return _NoVideoProcessor(
         image_processor=ip, tokenizer=tok, video_processor=None, chat_template=tok.chat_template
     )
@@ -72,7 +80,7 @@ def hf_processor(model_dir):
 def test_pixel_values_match_transformers(h, w, c):
     img = _rand_image(h, w, c, seed=h * w)
     hf_img = img[..., None] if img.ndim == 2 else img  # transformers wants (H, W, 1) for a grey array
-    ref = hf_ip.Qwen2VLImageProcessorPil(min_pixels=MIN_PX, max_pixels=MAX_PX)(images=[hf_img])
+    ref = hf_ip().Qwen2VLImageProcessorPil(min_pixels=MIN_PX, max_pixels=MAX_PX)(images=[hf_img])
     ours = ImageProcessor(ImageProcessorConfig(min_pixels=MIN_PX, max_pixels=MAX_PX)).preprocess(img)
     np.testing.assert_array_equal(ours.grid_thw, np.asarray(ref["image_grid_thw"]))
     assert ours.pixel_values.dtype == np.float32 and ours.pixel_values.shape[1] == 1176
@@ -83,14 +91,14 @@ def test_pixel_values_match_transformers(h, w, c):
 def test_pil_modes_match_transformers(mode):
     base = Image.fromarray(_rand_image(70, 90, 4, seed=3), "RGBA")
     img = base.convert(mode)
-    ref = hf_ip.Qwen2VLImageProcessorPil(min_pixels=MIN_PX, max_pixels=MAX_PX)(images=[img])
+    ref = hf_ip().Qwen2VLImageProcessorPil(min_pixels=MIN_PX, max_pixels=MAX_PX)(images=[img])
     ours = ImageProcessor(ImageProcessorConfig(min_pixels=MIN_PX, max_pixels=MAX_PX)).preprocess(img)
     np.testing.assert_allclose(ours.pixel_values, np.asarray(ref["pixel_values"]), atol=1e-5, rtol=0)
 
 
 def test_several_images_concatenate_in_order(model_dir):
     imgs = [_rand_image(84, 112, seed=1), _rand_image(200, 60, seed=2), _rand_image(56, 56, seed=3)]
-    ref = hf_ip.Qwen2VLImageProcessorPil.from_pretrained(model_dir)(images=imgs)
+    ref = hf_ip().Qwen2VLImageProcessorPil.from_pretrained(model_dir)(images=imgs)
     pv, grid, coords = ImageProcessor.from_pretrained(model_dir)(imgs)
     np.testing.assert_array_equal(grid, np.asarray(ref["image_grid_thw"]))
     np.testing.assert_allclose(pv, np.asarray(ref["pixel_values"]), atol=1e-5, rtol=0)
@@ -138,9 +146,9 @@ def test_smart_resize_equals_transformers(h, w, lo, hi):
         with pytest.raises(ValueError, match="aspect ratio"):
             smart_resize(h, w, 28, lo, hi)
         with pytest.raises(ValueError, match="aspect ratio"):
-            hf_ip.smart_resize(h, w, 28, lo, hi)
+            hf_ip().smart_resize(h, w, 28, lo, hi)
         return
-    assert smart_resize(h, w, 28, lo, hi) == hf_ip.smart_resize(h, w, 28, lo, hi)
+    assert smart_resize(h, w, 28, lo, hi) == hf_ip().smart_resize(h, w, 28, lo, hi)
 
 
 def test_smart_resize_bad_inputs():
@@ -167,7 +175,7 @@ def test_config_key_forms_read_like_transformers(tmp_path, fields):
         json.dumps({"image_processor_type": "Qwen2VLImageProcessor", **fields})
     )
     ours = ImageProcessorConfig.from_pretrained(tmp_path)
-    ref = hf_ip.Qwen2VLImageProcessorPil.from_pretrained(tmp_path)
+    ref = hf_ip().Qwen2VLImageProcessorPil.from_pretrained(tmp_path)
     assert (ours.min_pixels, ours.max_pixels) == (ref.size["shortest_edge"], ref.size["longest_edge"])
     img = _rand_image(400, 333, seed=9)
     np.testing.assert_allclose(

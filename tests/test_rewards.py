@@ -262,6 +262,7 @@ def assert_matches_reference(inp, cfg):
 # Kernel == reference.
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", sorted(rewards.VARIANTS))
 @SETTINGS
 @given(case=cases())
@@ -287,6 +288,7 @@ def _slice(inp: RewardInputs, b: int, g: int) -> RewardInputs:
     )
 
 
+@pytest.mark.slow
 @settings(max_examples=5, deadline=None)
 @given(case=cases())
 def test_batched_equals_unbatched(case):
@@ -305,6 +307,7 @@ def test_batched_equals_unbatched(case):
 # Properties.
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", sorted(rewards.VARIANTS))
 @settings(max_examples=15, deadline=None)
 @given(case=cases())

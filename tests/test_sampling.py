@@ -95,6 +95,7 @@ def _hf_greedy(hf, batch, pad_id, n_new):
     return np.pad(new, ((0, 0), (0, n_new - new.shape[1])), constant_values=pad_id)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["mixed", "text_only"])
 def test_greedy_equals_transformers_generate(request, policy, hf_model, which):
     batch, inputs = request.getfixturevalue(which)
@@ -138,6 +139,7 @@ def test_unfused_weights_path_equals_fused(policy, mixed):
     np.testing.assert_allclose(a.logprobs, b.logprobs, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_seed_reproducible_and_seeds_differ(policy, mixed):
     _, inputs = mixed
     a, b, c = (_gen(policy, inputs, seed=s, force_length=True) for s in (5, 5, 6))
@@ -148,6 +150,7 @@ def test_seed_reproducible_and_seeds_differ(policy, mixed):
     assert (a.logprobs < 0).all() and np.isfinite(a.logprobs).all()
 
 
+@pytest.mark.slow
 def test_eos_stops_a_row_and_masks_its_tail(policy, mixed):
     _, inputs = mixed
     free = _gen(policy, inputs, seed=11, force_length=True)
@@ -167,6 +170,7 @@ def test_eos_stops_a_row_and_masks_its_tail(policy, mixed):
     assert stopped.mask[0, 1, 5:].sum() == 0 and stopped.mask.sum() < free.mask.sum()
 
 
+@pytest.mark.slow
 def test_all_rows_done_exits_the_loop_early(policy, mixed):
     _, inputs = mixed
     free = _gen(policy, inputs, greedy=True)
@@ -176,6 +180,7 @@ def test_all_rows_done_exits_the_loop_early(policy, mixed):
     assert out.lengths.tolist() == [[1] * G, [1] * G]
 
 
+@pytest.mark.slow
 def test_tiny_top_p_is_greedy(policy, mixed):
     _, inputs = mixed
     greedy = _gen(policy, inputs, greedy=True)
@@ -184,6 +189,7 @@ def test_tiny_top_p_is_greedy(policy, mixed):
     np.testing.assert_allclose(nucleus.logprobs, greedy.logprobs, atol=1e-5)  # untempered log-probs
 
 
+@pytest.mark.slow
 def test_no_retrace_within_a_bucket(policy, mixed, text_only):
     _, inputs = mixed
     _gen(policy, inputs, seed=0, temperature=0.9)  # temperature 1 is its own (static) fast path
@@ -215,6 +221,7 @@ def test_top_p_filter_hand_case():
     assert kept.all()
 
 
+@pytest.mark.slow
 def test_sample_tokens_frequencies_follow_the_distribution():
     import jax
     import jax.numpy as jnp
@@ -251,6 +258,7 @@ def test_bad_inputs_fail_clearly(policy, mixed):
         prepare_prompts(right, policy.config)
 
 
+@pytest.mark.slow
 def test_policy_generate_texts_and_score(policy):
     msgs = [
         [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": "click the blue button"}]}],

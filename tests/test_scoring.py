@@ -51,6 +51,7 @@ def sampled(policy, prompts):
     return out._replace(mask=mask)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n,t,chunk", [(3, 12, 5), (4, 9, 1)])  # padded last chunk; chunk of one
 def test_chunked_equals_unchunked_values_and_grads(n, t, chunk):
     k1, k2, k3, k4 = jax.random.split(jax.random.PRNGKey(n * 100 + t), 4)
@@ -121,6 +122,7 @@ def test_packed_mask_structure():
     )
 
 
+@pytest.mark.slow
 def test_scorer_equals_sampler_logprobs(policy, prompts, sampled):
     """Untempered log-probs on both sides: T = 1 (the module's rollouts, one cut short) and T = 0.6."""
     cold = policy.sampler.generate(
@@ -201,6 +203,7 @@ def test_stop_gradient_prompt_keeps_the_response_path_only(scored):
     assert float(np.abs(k_full - k_stop).max()) > 1e-6 * float(np.abs(k_full).max())
 
 
+@pytest.mark.slow
 def test_oracle_image_rows_equal_a_repeated_image_forward(policy, prompts, sampled):
     """The oracle itself: images encoded once per prompt and gathered for G rows == repeating the pixels."""
     ref = separate_inputs(score_inputs(prompts, sampled.tokens, sampled.mask), prompts.image_rows)
@@ -230,6 +233,7 @@ def test_image_pad_id_inside_a_response_is_a_plain_token(policy, prompts, sample
     np.testing.assert_allclose(lp[1, :2], base[1, :2], atol=1e-6)  # other rows keep their image rows
 
 
+@pytest.mark.slow
 def test_prompt_subset_equals_scoring_those_prompts(policy, prompts, sampled):
     """score_inputs(index=...) (a micro-batch of prompts, with just their images) scores like the full batch."""
     full = policy.scorer.score(policy.state, score_inputs(prompts, sampled.tokens, sampled.mask))
@@ -239,6 +243,7 @@ def test_prompt_subset_equals_scoring_those_prompts(policy, prompts, sampled):
         np.testing.assert_allclose(policy.scorer.score(policy.state, sub), full[idx], atol=1e-5)
 
 
+@pytest.mark.slow
 def test_policy_score_is_the_same_scorer(policy):
     gen = policy.generate(
         [[{"role": "user", "content": "hello there"}]] * 2, group_size=2, max_new_tokens=6, seed=3
@@ -246,6 +251,7 @@ def test_policy_score_is_the_same_scorer(policy):
     np.testing.assert_allclose(policy.score(gen), gen.logprobs, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_no_retrace_and_bad_inputs(policy, prompts, sampled):
     scorer = Scorer(policy.graphdef)
     scorer.score(policy.state, score_inputs(prompts, sampled.tokens))

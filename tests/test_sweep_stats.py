@@ -196,6 +196,7 @@ def _write_run(root, sweep, variant, seed, heldout, overrides=None, extra=None, 
             f.write(json.dumps({"step": step, "reward/total": 0.1 * step, **row}) + "\n")
 
 
+@pytest.mark.slow
 def test_summary_json_schema_from_a_fake_root(tmp_path):
     root = str(tmp_path / "sweeps")
     gains = [0.10, 0.14, 0.12]  # after − before per seed: mean 0.12, sd 0.02, se 0.011547, CI ± 4.3027·se
@@ -249,6 +250,7 @@ def test_summary_json_schema_from_a_fake_root(tmp_path):
     )
 
 
+@pytest.mark.slow
 def test_summary_nulls_carry_their_reasons(tmp_path):
     root = str(tmp_path / "sweeps")
     _write_run(root, "reward_mode", "dense", 0, {"mean_reward": 0.6})

@@ -331,7 +331,9 @@ def test_client_retries_500_then_succeeds(server, client_env, gui_trajs, caplog)
     assert SECRET not in caplog.text
 
 
-@pytest.mark.parametrize("http_date", [False, True], ids=["seconds", "http_date"])
+@pytest.mark.parametrize(
+    "http_date", [False, pytest.param(True, marks=pytest.mark.slow)], ids=["seconds", "http_date"]
+)
 def test_client_honours_retry_after_on_429(server, client_env, gui_trajs, http_date):
     # an HTTP date has whole seconds: time + 3 s is 2 to 3 s away when written, > 0.9 s when the client
     # reads it even on a loaded machine

@@ -175,6 +175,7 @@ def test_memory_plan_7b_from_shapes_only():
     assert materialised["total"] < 80
 
 
+@pytest.mark.slow
 def test_missing_model_dir_and_dataset(tmp_path):
     c = load_config("tiny")
     c.model_path = str(tmp_path / "nope")

@@ -84,6 +84,7 @@ def optax_norm(tree):
     return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(tree)))
 
 
+@pytest.mark.slow
 def test_frozen_subset_bit_identical_and_nonfinite_skip(model, frozen_updater):
     (_, params), cfg = model
     up, tx, mask = frozen_updater

@@ -54,6 +54,7 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     t.warmup_steps = 3 if tiny else 50
     t.max_target_length = 48
     t.log_every = 10 if tiny else 50
+    t.checkpoint_every = None if tiny else 100  # `make base` resumes an interrupted pretraining
     t.prompt_gradient = True  # the vision tower and the image tokens must learn
     c.theta_d = 70.0
     c.eval_samples = None

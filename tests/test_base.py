@@ -112,6 +112,9 @@ def test_base_config_fingerprint_and_errors(tmp_path):
     assert base.corpus_dir(longer, "r") == base.corpus_dir(cfg, "r") and base.base_dir(
         longer, "r"
     ) != base.base_dir(cfg, "r")
+    # The checkpoint interval does not change the weights a pretraining ends with, so not the base either.
+    resumable = dataclasses.replace(cfg, pretrain=dataclasses.replace(cfg.pretrain, checkpoint_every=100))
+    assert base.fingerprint(resumable) == base.fingerprint(cfg)
     bigger = dataclasses.replace(cfg, train_sources={"gui_grounding": 5})
     assert base.corpus_dir(bigger, "r") != base.corpus_dir(cfg, "r")
     with pytest.raises(ValueError, match=r"config\.train_sources\.gui_grund.*did you mean 'gui_grounding'"):

@@ -23,7 +23,7 @@ LAYERS = {
     "envs": ("actions", "data.trajectory"),  # simulators emit Step / Trajectory directly
     "data": ("actions", "envs", "schema", "text_match"),
     "train": ("actions", *KERNELS, "models", "envs", "data", "schema"),
-    "sft": ("actions", "models", "data", "schema", "train.state", "train.config"),
+    "sft": ("actions", "models", "data", "schema", "train.state", "train.config", "train.checkpoint"),
     "eval": ("actions", *KERNELS, "models", "envs", "data", "schema", "train.checkpoint"),  # any checkpoint
     "workflows": ("actions", *KERNELS, "models", "envs", "data", "schema", "train", "sft", "eval", "runtime"),
 }

@@ -130,7 +130,7 @@ def test_loss_equals_the_one_row_oracle(tiny, prompt_gradient):
 def test_sft_lowers_loss_and_raises_target_logprob(tiny):
     _, model, cfg, enc = tiny
     samples = [_sample(i, point=(20.0 + 5 * i, 30.0)) for i in range(4)]
-    # prompt_gradient=False: the stand-in config's mode (test_train_sft_exports covers the full gradient).
+    # prompt_gradient=False: the stand-in config's mode (test_train_sft_exports_and_resumes: the full gradient).
     c = sft.SFTConfig(
         steps=6, batch_size=4, learning_rate=3e-3, warmup_steps=1, max_target_length=48, prompt_gradient=False
     )
@@ -151,30 +151,6 @@ def test_sft_lowers_loss_and_raises_target_logprob(tiny):
     vis0 = jax.tree.leaves(nnx.state(model.visual, nnx.Param))
     vis1 = jax.tree.leaves(nnx.state(trainer.model().visual, nnx.Param))
     assert all(np.array_equal(a, b) for a, b in zip(vis0, vis1))
-
-
-@pytest.mark.slow
-def test_train_sft_exports_loadable_model(tiny, tmp_path):
-    path, model, cfg, enc = tiny
-    c = sft.SFTConfig(steps=2, batch_size=2, warmup_steps=1, max_target_length=48, log_every=1)
-    lines = []
-    trained, hist = sft.train_sft(
-        model,
-        cfg,
-        enc,
-        [_sample(0), _sample(1), _sample(2)],
-        c,
-        out_dir=tmp_path,
-        source_dir=path,
-        log=lines.append,
-    )
-    assert len(hist) == 2 and [h["step"] for h in hist] == [0, 1]
-    assert (tmp_path / "metrics.jsonl").read_text().count("\n") == 2
-    reloaded, _ = load_pretrained(tmp_path / "model")
-    w = trained.language_model.embed_tokens[...]
-    np.testing.assert_array_equal(np.asarray(reloaded.language_model.embed_tokens[...]), np.asarray(w))
-    assert (tmp_path / "model" / "tokenizer.json").is_file()
-    assert not jnp.array_equal(w, model.language_model.embed_tokens[...])
 
 
 def test_schedule_groups_one_shape_per_batch(tiny):
@@ -227,3 +203,57 @@ def test_empty_training_set(tiny):
     _, model, cfg, enc = tiny
     with pytest.raises(ValueError, match="no training samples"):
         sft.train_sft(model, cfg, enc, [], sft.SFTConfig())
+
+
+class _Interrupted(Exception):
+    pass
+
+
+@pytest.mark.slow
+def test_train_sft_exports_and_resumes_bit_exactly(tiny, tmp_path, cache_dir):  # 3 runs, 1 compile
+    """An uninterrupted run exports a loadable model with its metrics. Another, killed after step 4
+    (checkpoints every 2 steps), resumes at step 4 when rerun into the same directory, cuts metrics.jsonl
+    back to the checkpoint, and ends with the first run's parameters and losses; a rerun with another seed
+    is refused, naming the field."""
+    path, model, cfg, enc = tiny
+    samples = [_sample(i, point=(20.0 + 5 * i, 30.0)) for i in range(5)]
+    c = sft.SFTConfig(
+        steps=6, batch_size=2, warmup_steps=1, max_target_length=48, log_every=1, checkpoint_every=2,
+    )  # fmt: skip
+    a = tmp_path / "a"
+    straight, hist = sft.train_sft(
+        model, cfg, enc, samples, c, out_dir=a, source_dir=path, log=lambda _: None
+    )
+    assert [h["step"] for h in hist] == list(range(6))
+    assert (a / "metrics.jsonl").read_text().count("\n") == 6
+    reloaded, _ = load_pretrained(a / "model")
+    w = straight.language_model.embed_tokens[...]
+    np.testing.assert_array_equal(np.asarray(reloaded.language_model.embed_tokens[...]), np.asarray(w))
+    assert (a / "model" / "tokenizer.json").is_file()
+    assert not jnp.array_equal(w, model.language_model.embed_tokens[...])
+
+    def die_after_step_4(line):
+        if line.startswith("sft step    4/"):  # step 4 ran and wrote its metrics line; the checkpoint is at 4
+            raise _Interrupted
+
+    with pytest.raises(_Interrupted):
+        sft.train_sft(model, cfg, enc, samples, c, out_dir=tmp_path / "b", log=die_after_step_4)
+    assert (tmp_path / "b" / "metrics.jsonl").read_text().count("\n") == 5
+    lines = []
+    resumed, hist_b = sft.train_sft(model, cfg, enc, samples, c, out_dir=tmp_path / "b", log=lines.append)
+    assert lines[0].startswith("sft: resumed at step 4/6")
+    assert [h["step"] for h in hist_b] == list(range(6))
+    assert [h["loss"] for h in hist_b] == [h["loss"] for h in hist]
+    assert (tmp_path / "b" / "metrics.jsonl").read_text().count("\n") == 6
+    for a, b in zip(
+        jax.tree.leaves(nnx.state(straight, nnx.Param)), jax.tree.leaves(nnx.state(resumed, nnx.Param))
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    other = dataclasses.replace(c, seed=1)
+    with pytest.raises(ValueError, match=r"checkpoint was written by a run with seed=0, this run has seed=1"):
+        sft.train_sft(model, cfg, enc, samples, other, out_dir=tmp_path / "b", log=lambda _: None)
+
+
+def test_checkpoint_every_must_be_positive():
+    with pytest.raises(ValueError, match=r"checkpoint_every must be None \(off\) or ≥ 1, got 0"):
+        sft.SFTConfig(checkpoint_every=0)

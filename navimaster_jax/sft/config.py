@@ -23,6 +23,8 @@ class SFTConfig:
       log_every: steps between printed progress lines.
       prompt_gradient: differentiate through the prompt and the vision tower; False trains the response
         slots over a stop-gradient prompt prefill (models/scoring.py), ≈2.5× cheaper on CPU.
+      checkpoint_every: with an output directory, save (params, optimizer state) every this many steps
+        (the last one kept) and resume an interrupted run from it, bit for bit; None saves nothing.
     """
 
     steps: int = 200
@@ -35,6 +37,7 @@ class SFTConfig:
     seed: int = 0
     log_every: int = 10
     prompt_gradient: bool = True
+    checkpoint_every: int | None = None
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "max_target_length", "log_every"):
@@ -42,6 +45,8 @@ class SFTConfig:
                 raise ValueError(f"{name} must be ≥ 1, got {getattr(self, name)!r}")
         if not (is_finite_number(self.learning_rate) and self.learning_rate > 0):
             raise ValueError(f"learning_rate must be > 0, got {self.learning_rate!r}")
+        if self.checkpoint_every is not None and self.checkpoint_every < 1:
+            raise ValueError(f"checkpoint_every must be None (off) or ≥ 1, got {self.checkpoint_every!r}")
         if self.warmup_steps < 0:
             raise ValueError(f"warmup_steps must be ≥ 0, got {self.warmup_steps!r}")
         if not (is_finite_number(self.weight_decay) and self.weight_decay >= 0):

@@ -112,6 +112,38 @@ class SFTTrainer:
         return nnx.merge(self.graphdef, self.params, self.rest)
 
 
+def _run_identity(cfg: SFTConfig, n_examples: int) -> dict[str, Any]:
+    """The settings a checkpoint must share with the run that resumes it (else the resume is not exact)."""
+    keys = ("steps", "batch_size", "learning_rate", "warmup_steps", "weight_decay", "max_grad_norm",
+            "max_target_length", "seed", "prompt_gradient")  # fmt: skip
+    return {"examples": n_examples, **{k: getattr(cfg, k) for k in keys}}
+
+
+def _resume(trainer: SFTTrainer, ckpt: Any, run: dict[str, Any], metrics_path: str) -> list[dict[str, Any]]:
+    """Restores the trainer from the latest checkpoint; returns the metrics written up to it (the file is
+    cut back there, so a line written after the checkpoint is neither lost nor duplicated)."""
+    state, meta = ckpt.restore({"params": trainer.params, "opt_state": trainer.opt_state})
+    for k, v in run.items():
+        if meta["run"].get(k) != v:
+            raise ValueError(
+                f"{ckpt.directory}: its checkpoint was written by a run with {k}={meta['run'].get(k)!r}, "
+                f"this run has {k}={v!r}; resume with the same settings or use another output directory"
+            )
+    trainer.params, trainer.opt_state = state["params"], state["opt_state"]
+    trainer.step_count = int(meta["step"])
+    lines = (
+        open(metrics_path).read().splitlines()[: trainer.step_count] if os.path.isfile(metrics_path) else []
+    )
+    if len(lines) != trainer.step_count:
+        raise ValueError(
+            f"{metrics_path}: {len(lines)} lines, the checkpoint is at step {trainer.step_count}: the run "
+            "directory is incomplete"
+        )
+    with open(metrics_path, "w") as f:
+        f.writelines(line + "\n" for line in lines)
+    return [json.loads(line) for line in lines]
+
+
 def train_sft(
     model: nnx.Module,
     config: ModelConfig,
@@ -132,7 +164,10 @@ def train_sft(
       samples: training samples with thoughts.
       cfg: SFTConfig.
       out_dir: when given, metrics.jsonl is written there during training and the final model is
-        exported to ``out_dir/model`` (atomically, so a complete export marks success).
+        exported to ``out_dir/model`` (atomically, so a complete export marks success). With
+        ``cfg.checkpoint_every``, ``out_dir/checkpoints`` holds the latest (params, optimizer state) and a
+        rerun into the same directory resumes from it: the batch order is a function of the seed, so the
+        resumed run ends with the same parameters as an uninterrupted one.
       source_dir: the starting model directory (tokenizer / preprocessor files copied into the export).
       log: progress printer.
 
@@ -145,19 +180,31 @@ def train_sft(
     trainer = SFTTrainer(model, cfg)
     schedule = batch_schedule(batch_groups(examples, encoder), cfg.batch_size, cfg.steps, cfg.seed)
     history: list[dict[str, Any]] = []
-    metrics_file = None
+    metrics_file = ckpt = None
+    run = _run_identity(cfg, len(examples))
     if out_dir is not None:
         os.makedirs(out_dir, exist_ok=True)
-        metrics_file = open(os.path.join(out_dir, "metrics.jsonl"), "w")
-    t0 = time.time()
+        metrics_path = os.path.join(out_dir, "metrics.jsonl")
+        if cfg.checkpoint_every is not None:
+            from navimaster_jax.train.checkpoint import Checkpointer
+
+            ckpt = Checkpointer(out_dir, keep=1)
+            if ckpt.latest_step() is not None:
+                history = _resume(trainer, ckpt, run, metrics_path)
+                log(f"sft: resumed at step {trainer.step_count}/{cfg.steps} from {ckpt.directory}")
+        metrics_file = open(metrics_path, "a" if history else "w")
+    t0 = time.time() - (history[-1]["seconds"] if history else 0.0)
     try:
-        for step, idx in enumerate(schedule):
-            m = trainer.step(make_batch(encoder, config, examples, idx, cfg.max_target_length))
+        for step in range(trainer.step_count, cfg.steps):
+            m = trainer.step(make_batch(encoder, config, examples, schedule[step], cfg.max_target_length))
             m.update(step=step, seconds=time.time() - t0)
             history.append(m)
             if metrics_file is not None:
                 metrics_file.write(json.dumps(m) + "\n")
                 metrics_file.flush()
+            if ckpt is not None and (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.steps:
+                ckpt.save(step + 1, {"params": trainer.params, "opt_state": trainer.opt_state},
+                          {"step": step + 1, "run": run})  # fmt: skip
             if step % cfg.log_every == 0 or step == cfg.steps - 1:
                 log(
                     f"sft step {step:4d}/{cfg.steps}  loss {m['loss']:.4f}  grad_norm {m['grad_norm']:.3f}  "
@@ -166,6 +213,8 @@ def train_sft(
     finally:
         if metrics_file is not None:
             metrics_file.close()
+        if ckpt is not None:
+            ckpt.close()
     trained = trainer.model()
     if out_dir is not None:
         export_hf(trained, config, os.path.join(out_dir, "model"), source_dir=source_dir)

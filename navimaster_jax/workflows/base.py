@@ -21,7 +21,8 @@ starts from it (``pipeline.base_model``):
 The result lives in ``ROOT/<preset>-<fingerprint>/`` (``model/`` is an HF directory, ``fingerprint.json``
 holds the config it was built from). The fingerprint is a hash of the whole BaseConfig and
 BASE_FORMAT_VERSION, so a changed setting builds a new base and an unchanged one is reused; every stage
-resumes (collection skips episodes on disk, a finished pretraining is not rerun).
+resumes (collection skips episodes on disk, an interrupted pretraining continues from its latest checkpoint,
+a finished one is not rerun).
 """
 
 from __future__ import annotations
@@ -133,8 +134,11 @@ class BaseConfig:
 
 
 def fingerprint(cfg: BaseConfig) -> str:
-    """A stable hash of the config (and BASE_FORMAT_VERSION): equal settings give an equal base."""
-    payload = json.dumps({"version": BASE_FORMAT_VERSION, "config": schema.to_dict(cfg)}, sort_keys=True)
+    """A stable hash of the config (and BASE_FORMAT_VERSION): equal settings give an equal base. The
+    checkpoint interval is left out: a resumed pretraining ends with the same weights (sft/trainer.py)."""
+    config = schema.to_dict(cfg)
+    config["pretrain"].pop("checkpoint_every")
+    payload = json.dumps({"version": BASE_FORMAT_VERSION, "config": config}, sort_keys=True)
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 

@@ -670,6 +670,14 @@ def test_depth_gate_blocked_counts_credit_the_gate_takes_away():
     assert m["reward/depth_gate_blocked"] == pytest.approx(4 / 6)
     assert m["reward/depth_gate_blocked/embodied"] == pytest.approx(3 / 3)
     assert m["reward/depth_gate_blocked/gui"] == pytest.approx(1 / 3)
+    # Of the points the distance alone credits (0, 50, 199 embodied; 150 GUI), the gate blocks all.
+    assert m["reward/distance_ok"] == pytest.approx(4 / 6)
+    assert m["reward/depth_gate_blocked_share"] == 1.0 and m["reward/depth_gate_blocked_share/gui"] == 1.0
+    shallow = rewards.reward_metrics(*compute_rewards(gated, RewardConfig(theta_h=3.0)), gated)
+    assert (
+        shallow["reward/distance_ok"] == pytest.approx(4 / 6)
+        and shallow["reward/depth_gate_blocked_share"] == 0.0
+    )
     # The gate off, or no gap: nothing is blocked, and the distance alone decides.
     for inputs, cfg in ((gated, RewardConfig(theta_h=None)), (inp, RewardConfig(theta_h=1.0))):
         comp = compute_rewards(inputs, cfg)[1]

@@ -206,7 +206,10 @@ def test_summary_json_schema_from_a_fake_root(tmp_path):
         _write_run(root, "reward_mode", "dense", k, held, {"reward.variant": "dense"}, before)
         sparse = {**held, "mean_reward": held["mean_reward"] - 0.05}
         _write_run(root, "reward_mode", "sparse", k, sparse, {"reward.variant": "sparse"})
-        gate = [{"reward/depth_gate_blocked/embodied": x} for x in (0.1, 0.2 + 0.1 * k)]
+        gate = [
+            {"reward/depth_gate_blocked/embodied": x, "reward/depth_gate_blocked_share/embodied": 2 * x}
+            for x in (0.1, 0.2 + 0.1 * k)
+        ]
         _write_run(root, "theta_h", "theta_h_1", k, held, {"reward.theta_h": 1.0}, steps=gate)
         _write_run(root, "theta_h", "theta_h_0.1", k, held, {"reward.theta_h": 0.1})
     base = tmp_path / "base.json"
@@ -219,6 +222,7 @@ def test_summary_json_schema_from_a_fake_root(tmp_path):
         "heldout_samples",
         "base_grounding",
         "depth_gate_blocked_rate",
+        "depth_gate_blocked_share",
         "claims",
         "notes",
     }
@@ -232,6 +236,7 @@ def test_summary_json_schema_from_a_fake_root(tmp_path):
     assert summary["base_grounding"] == {"gui": 0.45, "navigation": 0.41, "affordance": 0.5}
     # per-run step means 0.15, 0.2, 0.25 → 0.2
     assert summary["depth_gate_blocked_rate"] == pytest.approx(0.2)
+    assert summary["depth_gate_blocked_share"] == pytest.approx(0.4)
     keys = {"claim", "family", "metric", "delta", "ci_low", "ci_high", "mde", "n_seeds", "verdict"}
     assert all(keys <= set(c) for c in summary["claims"])
     by = {(c["claim"], c["loser"]): c for c in summary["claims"]}
@@ -256,7 +261,12 @@ def test_summary_nulls_carry_their_reasons(tmp_path):
     _write_run(root, "reward_mode", "dense", 0, {"mean_reward": 0.6})
     out = build_report(root, str(tmp_path / "out"), ["heldout/mean_reward"])
     summary = json.load(open(out["summary_json"]))
-    for key in ("baseline_grounding_gain", "base_grounding", "depth_gate_blocked_rate"):
+    for key in (
+        "baseline_grounding_gain",
+        "base_grounding",
+        "depth_gate_blocked_rate",
+        "depth_gate_blocked_share",
+    ):
         assert summary[key] is None and summary["notes"][key]
     assert summary["heldout_samples"] == {"gui": None, "navigation": None, "affordance": None}
 

@@ -13,6 +13,7 @@ from toy import TOY_PARSER, write_toy_dataset
 
 from navimaster_jax.data.pools import DataError
 from navimaster_jax.train.config import TrainConfig, default_config, validate
+from navimaster_jax.train.logger import steady_throughput
 from navimaster_jax.train.loop import train_and_evaluate
 from navimaster_jax.workflows import memory_plan as mp
 
@@ -248,3 +249,23 @@ def test_reference_only_with_kl(tmp_path):
         finally:
             run.logger.close()
             run.ckpt.close()
+
+
+def test_steady_throughput_hand_case():
+    """Rows as the loop logs them: 10 samples per rollout step of 2 optimizer steps; rollout steps start at
+    t = 0, 5, 7, 9, 11 s. From the start of step 2 (t = 7) to the last start (t = 11): 20 samples in 4 s,
+    4 optimizer steps (those of rollout steps 2 and 3) → 5 samples/s, 1 s per optimizer step."""
+    starts = [0.0, 5.0, 7.0, 9.0, 11.0]
+    rows = []
+    for i, t in enumerate(starts):
+        r = {"step": 2 * (i + 1), "perf/rollout_samples": 10.0}
+        if i:
+            r["perf/samples_per_s_end_to_end"] = 10.0 * i / t
+        rows.append(r)
+    rate, per_step = steady_throughput(rows, skip=2)
+    assert rate == pytest.approx(5.0) and per_step == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="need ≥ 4 rows"):
+        steady_throughput(rows[:3], skip=2)
+    del rows[3]["perf/samples_per_s_end_to_end"]
+    with pytest.raises(ValueError, match="metrics row 3 \\(step 8\\) lacks"):
+        steady_throughput(rows, skip=2)

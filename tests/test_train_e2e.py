@@ -82,9 +82,17 @@ def test_end_to_end_workdir(reference_run, assets):
         "time/logprobs_s",
         "time/update_s",
         "perf/train_tokens_per_s",
+        "perf/rollout_samples",
+        "perf/samples_per_s_end_to_end",
         "nonfinite/total",
     ):
         assert any(key in r for r in rows), key
+    # End-to-end throughput: from the second rollout step on (it covers the finished ones), and for the run.
+    assert "perf/samples_per_s_end_to_end" not in rows[0]
+    cfg = json.load(open(os.path.join(workdir, "config.json")))
+    per_step = cfg["rollout"]["prompts_per_rollout"] * cfg["rollout"]["group_size"]
+    assert all(r["perf/rollout_samples"] == per_step for r in rows)
+    assert out["perf/samples_per_s_end_to_end"] > 0
     # The toy parser gives rewards that differ inside groups: there is a learning signal.
     assert any(r["advantage/std"] > 0 for r in rows)
     assert all(r["reward/format"] == pytest.approx(1.0) for r in rows)

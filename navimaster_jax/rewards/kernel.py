@@ -268,10 +268,10 @@ def reward_one(
     Returns:
       (R, components): R = λ1·R_F + λ2·R_T + λ3·R_G, and float32 scalars format, type, grounding,
       distance (pixels; max over the two endpoints for a scroll), depth_gap (metres, p), in_image,
-      depth_ok, depth_gate_blocked and measured. All but the first three are 0 unless `measured`: the
-      types match and both sides carry the point(s) the grounding compares. depth_gate_blocked marks a
-      point on the image whose distance alone would earn grounding (the variant's shaping > 0) but whose
-      depth gap fails the gate: the credit θh takes away.
+      depth_ok, distance_ok, depth_gate_blocked and measured. All but the first three are 0 unless
+      `measured`: the types match and both sides carry the point(s) the grounding compares. distance_ok
+      marks a point on the image whose distance alone would earn grounding (the variant's shaping > 0);
+      depth_gate_blocked marks such a point whose depth gap fails the gate: the credit θh takes away.
     """
     metric, shaping, _ = VARIANTS[variant]
     size = gt["image_size"]  # (2,): (W, H)
@@ -346,6 +346,7 @@ def reward_one(
         "depth_gap": jnp.where(measured, depth_gap, 0.0),
         "in_image": (measured & in_image).astype(f32),
         "depth_ok": (measured & depth_ok).astype(f32),
+        "distance_ok": (measured & in_image & near).astype(f32),
         "depth_gate_blocked": (measured & in_image & near & ~depth_ok).astype(f32),
         "measured": measured.astype(f32),
     }
@@ -472,9 +473,11 @@ def reward_metrics(
 
     Returns:
       {f"{prefix}/total", f"{prefix}/<component>", f"{prefix}/<component>/<domain>" …}: format, type and
-      grounding are averaged over live slots; distance, depth_gap, in_image, depth_ok and
+      grounding are averaged over live slots; distance, depth_gap, in_image, depth_ok, distance_ok and
       depth_gate_blocked (how often the gate takes away credit the distance alone would give) over the
-      slots where a distance was measured (absent when none was). Domains with no live slot are left out.
+      slots where a distance was measured (absent when none was); depth_gate_blocked_share over the slots
+      the distance alone credits (distance_ok; absent when there is none). Domains with no live slot are
+      left out.
     """
     live = np.asarray(inputs.valid, bool) & np.asarray(inputs.prompt_valid, bool)[:, None]  # (B, G)
     domain = np.broadcast_to(np.asarray(inputs.domain)[:, None], live.shape)
@@ -490,7 +493,13 @@ def reward_metrics(
             where = (measured if name in _PER_MEASUREMENT else live) & sel
             if where.any():
                 out[f"{prefix}/{name}{suffix}"] = float(value[where].mean())
+        near = values["distance_ok"][measured & sel] > 0
+        if near.any():  # of the points the distance alone credits, the share the gate blocks
+            blocked = values["depth_gate_blocked"][measured & sel] > 0
+            out[f"{prefix}/depth_gate_blocked_share{suffix}"] = float(blocked[near].mean())
     return out
 
 
-_PER_MEASUREMENT = frozenset({"distance", "depth_gap", "in_image", "depth_ok", "depth_gate_blocked"})
+_PER_MEASUREMENT = frozenset(
+    {"distance", "depth_gap", "in_image", "depth_ok", "distance_ok", "depth_gate_blocked"}
+)

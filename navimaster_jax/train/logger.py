@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 
@@ -45,6 +45,32 @@ def read_metrics(workdir: str) -> list[dict[str, Any]]:
             except json.JSONDecodeError:
                 break
     return out
+
+
+def steady_throughput(rows: Sequence[Mapping[str, Any]], skip: int = 2) -> tuple[float, float]:
+    """(rollout samples / s, s / optimizer step) of a run logged at every rollout step, from the start of
+    rollout step `skip` (0-based: the first `skip` steps, which compile, are left out) to the start of the
+    last one.
+
+    Row i's `perf/samples_per_s_end_to_end` (train/loop.py) is S_i / t_i: the rollout samples of the steps
+    before it over the wall time up to its start; so t_i = S_i / rate_i, and the window's rate is ΔS / Δt.
+
+    Raises:
+      ValueError: fewer than skip + 2 rows, or a row without the throughput keys.
+    """
+    key, n = "perf/samples_per_s_end_to_end", len(rows)
+    if skip < 1 or n < skip + 2:
+        raise ValueError(f"need ≥ {skip + 2} rows logged at every rollout step (skip={skip} ≥ 1), got {n}")
+    done, cum = 0.0, []
+    for i, r in enumerate(rows):
+        if "perf/rollout_samples" not in r or (i > 0 and key not in r):
+            raise ValueError(f"metrics row {i} (step {r.get('step')}) lacks perf/rollout_samples or {key}")
+        cum.append(done)
+        done += r["perf/rollout_samples"]
+    a, b = skip, n - 1
+    ta, tb = cum[a] / rows[a][key], cum[b] / rows[b][key]
+    steps = rows[b - 1]["step"] - rows[a - 1]["step"]  # optimizer steps of rollout steps a … b-1
+    return (cum[b] - cum[a]) / (tb - ta), (tb - ta) / steps
 
 
 class MetricsLogger:

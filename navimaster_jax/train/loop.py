@@ -192,6 +192,7 @@ class _Run:
         metrics = dict(ro.metrics)
         metrics.update({f"time/{k}": v for k, v in ro.timings.items()})
         live = np.asarray(ro.reward_inputs.valid, bool)
+        metrics["perf/rollout_samples"] = float(live.sum())  # responses generated and scored this step
         if not (np.isfinite(ro.rewards[live]).all() and np.isfinite(ro.advantages[live]).all()):
             step = int(self.state.step)
             logging.warning(
@@ -384,10 +385,17 @@ def train_and_evaluate(
         from tqdm import tqdm
 
         bar = tqdm(total=run.total_steps, initial=int(run.state.step), desc="grpo", unit="step")
+    # End-to-end throughput of this process: rollout samples of the finished rollout steps over the wall time
+    # since the loop began, so compilation, logging and checkpointing are all paid for.
+    t_start, samples_done = time.perf_counter(), 0.0
     try:
         while int(run.state.step) < run.total_steps:
             before = int(run.state.step)
+            elapsed = time.perf_counter() - t_start
             metrics = run.rollout_step()
+            if samples_done:
+                metrics["perf/samples_per_s_end_to_end"] = samples_done / elapsed
+            samples_done += metrics["perf/rollout_samples"]
             step = int(run.state.step)
             if (run.meta["rollout_step"] - 1) % cfg.log.every_steps == 0 or step >= run.total_steps:
                 run.logger.scalars(step, metrics)
@@ -402,6 +410,8 @@ def train_and_evaluate(
                 run.save()
         if run.ckpt.latest_step() != int(run.state.step):
             run.save()
+        if samples_done:
+            last["perf/samples_per_s_end_to_end"] = samples_done / (time.perf_counter() - t_start)
         run.logger.flush()
         if cfg.checkpoint.export_hf and jax.process_index() == 0:
             last["export_dir"] = run.export()

@@ -6,6 +6,8 @@ heldout_samples           {gui, navigation, affordance}: held-out samples per do
 base_grounding            {gui, navigation, affordance}: the base model's held-out grounding success
 depth_gate_blocked_rate   the theta_h family's θh = 1 m runs: mean share of grounded embodied rollouts
                           whose reward the depth gate blocked (metrics.jsonl GATE_KEY)
+depth_gate_blocked_share  the same runs: of the embodied rollouts whose distance alone would earn grounding
+                          credit, the share the gate blocked (metrics.jsonl SHARE_KEY)
 claims                    claims.evaluate_claims' verdicts with Δ, CI and MDE
 notes                     why each null is null (the runs do not hold that number yet)
 """
@@ -33,6 +35,7 @@ BASELINE_VARIANTS = (
 )
 DOMAIN_FAMILIES = ("gui", "navigation", "affordance")
 GATE_KEY = "reward/depth_gate_blocked/embodied"  # metrics.jsonl: share of grounded embodied rollouts gated
+SHARE_KEY = "reward/depth_gate_blocked_share/embodied"  # …: share of the distance-credited ones gated
 
 
 def _baseline_runs(sweeps: Mapping[str, Sequence[Mapping[str, Any]]]) -> list[Mapping[str, Any]]:
@@ -124,21 +127,21 @@ def _base_grounding(path: str | None, notes: dict[str, str]) -> dict[str, float 
     return got
 
 
-def _gate_rate(rows: Sequence[Mapping[str, Any]], notes: dict[str, str]) -> float | None:
-    """Mean over the theta_h family's θh = 1 m runs of their per-step mean of GATE_KEY."""
+def _gate_rate(rows: Sequence[Mapping[str, Any]], notes: dict[str, str], key: str, name: str) -> float | None:
+    """Mean over the theta_h family's θh = 1 m runs of their per-step mean of `key` (a null noted as `name`)."""
     from navimaster_jax.train.logger import read_metrics
 
     rates = []
     for r in rows:
         if (r.get("overrides") or {}).get("reward.theta_h") != 1.0:
             continue
-        logged = [m[GATE_KEY] for m in read_metrics(r["workdir"]) if isinstance(m.get(GATE_KEY), int | float)]
+        logged = [m[key] for m in read_metrics(r["workdir"]) if isinstance(m.get(key), int | float)]
         if logged:
             rates.append(sum(logged) / len(logged))
-        elif "train/" + GATE_KEY in r["metrics"]:
-            rates.append(r["metrics"]["train/" + GATE_KEY])
+        elif "train/" + key in r["metrics"]:
+            rates.append(r["metrics"]["train/" + key])
     if not rates:
-        notes["depth_gate_blocked_rate"] = f"no θh = 1 m run of the theta_h family logged {GATE_KEY}"
+        notes[name] = f"no θh = 1 m run of the theta_h family logged {key}"
         return None
     return sum(rates) / len(rates)
 
@@ -161,6 +164,7 @@ def build_summary(
     Returns:
       {"baseline_grounding_gain": {mean, ci_low, ci_high, n_seeds} (after − before, a fraction),
       "heldout_samples", "base_grounding": {gui, navigation, affordance}, "depth_gate_blocked_rate",
+      "depth_gate_blocked_share",
       "claims": [{claim, family, metric, winner, loser, delta, ci_low, ci_high, mde, n_seeds, verdict,
       ci_basis, sd, sample_sd, n_samples, required_mde, power_required}], "notes"}, NaN written as null.
     """
@@ -190,7 +194,12 @@ def build_summary(
             "baseline_grounding_gain": _grounding_gain(baseline, notes),
             "heldout_samples": _heldout_samples(baseline + [r for rs in sweeps.values() for r in rs], notes),
             "base_grounding": _base_grounding(base_grounding, notes),
-            "depth_gate_blocked_rate": _gate_rate(sweeps.get("theta_h", ()), notes),
+            "depth_gate_blocked_rate": _gate_rate(
+                sweeps.get("theta_h", ()), notes, GATE_KEY, "depth_gate_blocked_rate"
+            ),
+            "depth_gate_blocked_share": _gate_rate(
+                sweeps.get("theta_h", ()), notes, SHARE_KEY, "depth_gate_blocked_share"
+            ),
             "claims": claims,
             "notes": notes,
         }

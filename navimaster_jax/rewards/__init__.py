@@ -1,7 +1,8 @@
 """NaviMaster's distance-aware reward: the jitted kernel and the host-side encoding that feeds it.
 
 * `kernel`: RewardConfig, RewardInputs (the kernel's fixed-shape input), `compute_rewards`,
-  `compute_rewards_multi_threshold`, `reward_metrics`, the variants and `TRACE_COUNTS`.
+  `compute_rewards_multi_threshold`, the variants and `TRACE_COUNTS`.
+* `metrics`: `reward_metrics`, the host-side means that the trainer logs.
 * `inputs`: RewardTarget and `encode_batch` / `encode_responses`, parsed rollouts → RewardInputs.
 """
 
@@ -15,7 +16,6 @@ from navimaster_jax.rewards.kernel import (
     RewardParams,
     compute_rewards,
     compute_rewards_multi_threshold,
-    reward_metrics,
     reward_one,
     shape_dense,
     shape_relative,
@@ -23,6 +23,7 @@ from navimaster_jax.rewards.kernel import (
     shape_stepped,
     split_inputs,
 )
+from navimaster_jax.rewards.metrics import reward_metrics
 
 __all__ = [
     "TRACE_COUNTS",

@@ -157,8 +157,8 @@ def _from_base(c: ml_collections.ConfigDict) -> None:
     # Half the moveto / affordance targets sit at a depth discontinuity (envs/embodied/depth_edges.py), so
     # θh decides something. Measured 2026-12-16 (40 steps from the configs/base.py:small base, θh = 1 m,
     # this VM): the gate blocked 21 % of the embodied rollouts whose distance alone earned credit
-    # (reward/depth_gate_blocked_share/embodied, mean of 12 steps that had any), 2.4 % of all grounded
-    # embodied rollouts (most embodied points are still beyond θd).
+    # (reward/depth_gate_blocked_share/embodied, mean of the 12 steps that had any; p = 0: 6.5 % over 18),
+    # 2.4 % of all grounded embodied rollouts (p = 0: 1.5 %; most embodied points are still beyond θd).
     c.pipeline.embodied.episode.depth_edge_fraction = 0.5
     c.pipeline.prompt_style = "compact"  # used only without a base (a random stand-in); a base has its own
     c.sft.enabled = False

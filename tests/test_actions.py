@@ -735,7 +735,8 @@ def test_layering_of_actions_and_rewards() -> None:
             "navimaster_jax.rewards.kernel",
             "navimaster_jax.text_match",
         },
-        "rewards/__init__.py": {"navimaster_jax.rewards.kernel", "navimaster_jax.rewards.inputs"},
+        "rewards/metrics.py": {"navimaster_jax.actions.space", "navimaster_jax.rewards.kernel"},
+        "rewards/__init__.py": {f"navimaster_jax.rewards.{m}" for m in ("kernel", "inputs", "metrics")},
     }
     assert {str(p.relative_to(pkg)) for p in (pkg / "actions").glob("*.py")} | {
         str(p.relative_to(pkg)) for p in (pkg / "rewards").glob("*.py")

@@ -1,26 +1,25 @@
-"""Fixtures shared by several test modules."""
+"""Fixtures shared by several test modules, and the suite's compile setting and xdist grouping."""
 
 from __future__ import annotations
 
 import os
 
-os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")  # before jax is imported: see below
-
-import jax
 import pytest
 
 # Tests compile hundreds of tiny programs and run each a few times, so compilation is most of their time: ask
 # XLA for less optimisation work (LLVM at -O0, no expensive passes). The semantics do not change, and the
 # bit-exactness tests compare two programs built under the same setting. Measured on the 2-core VM: the fast
-# suite's compile-bound files take a third less time. Subprocesses the tests start inherit it through
-# the environment variable.
-jax.config.update("jax_disable_most_optimizations", True)
+# suite's compile-bound files take a third less time. Set in the environment before anything imports jax
+# (jax reads it then), so subprocesses that the tests start inherit it; jax itself is not imported here, so
+# the xdist controller, which runs no test, starts without it.
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 
 @pytest.fixture(scope="module")
 def cache_dir(tmp_path_factory):
     """A persistent XLA compilation cache for one module (its runs share compiled executables); the
     previous settings are restored afterwards. Subprocesses get it through JAX_COMPILATION_CACHE_DIR."""
+    import jax
     from jax._src import compilation_cache as cc
 
     from navimaster_jax.runtime import enable_compile_cache

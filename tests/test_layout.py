@@ -162,3 +162,10 @@ def test_one_name_per_concept():
     assert {k: v for k, v in classes.items() if len(v) > 1} == {}
     shared = {k: v for k, v in functions.items() if len(v) > 1 and k not in SHARED_NAMES}
     assert shared == {}
+
+
+def test_the_suite_compiles_with_few_optimisations():
+    """tests/conftest.py sets JAX_DISABLE_MOST_OPTIMIZATIONS before jax is imported; it must have taken."""
+    from jax._src import compiler  # the flag is defined (and read from the environment) there
+
+    assert compiler._DISABLE_MOST_OPTIMIZATIONS.value

@@ -222,6 +222,7 @@ def test_oracle_image_rows_equal_a_repeated_image_forward(policy, prompts, sampl
     np.testing.assert_allclose(ours, naive, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_image_pad_id_inside_a_response_is_a_plain_token(policy, prompts, sampled):
     tokens = sampled.tokens.copy()
     tokens[0, 0, 5] = policy.config.image_token_id  # prompt 0 has no image; a naive scatter would shift rows

@@ -37,6 +37,7 @@ def test_t_quantile_matches_the_tables(p, df, table):
     assert stats.t_cdf(stats.t_quantile(p, df), df) == pytest.approx(p, abs=1e-10)
 
 
+@pytest.mark.slow
 def test_t_quantile_agrees_with_scipy_where_installed():
     sp = pytest.importorskip("scipy.stats")  # a test oracle only: the package does not depend on scipy
     for df in (1, 2, 3, 7.5, 40, 1000):

@@ -338,6 +338,7 @@ def reward_one(
     # The variant's own metric and shaping decide "within the distance threshold" (θd, θ̂d, or relative).
     near = shaping(jnp.where(two_points, jnp.maximum(d_start, d_end), d_start), params) > 0
     f32 = jnp.float32
+    credited = measured & in_image & near  # what the distance alone would reward
     components = {
         "format": r_format,
         "type": r_type,
@@ -346,8 +347,8 @@ def reward_one(
         "depth_gap": jnp.where(measured, depth_gap, 0.0),
         "in_image": (measured & in_image).astype(f32),
         "depth_ok": (measured & depth_ok).astype(f32),
-        "distance_ok": (measured & in_image & near).astype(f32),
-        "depth_gate_blocked": (measured & in_image & near & ~depth_ok).astype(f32),
+        "distance_ok": credited.astype(f32),
+        "depth_gate_blocked": (credited & ~depth_ok).astype(f32),
         "measured": measured.astype(f32),
     }
     return total, components

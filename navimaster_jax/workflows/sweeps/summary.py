@@ -127,23 +127,29 @@ def _base_grounding(path: str | None, notes: dict[str, str]) -> dict[str, float 
     return got
 
 
-def _gate_rate(rows: Sequence[Mapping[str, Any]], notes: dict[str, str], key: str, name: str) -> float | None:
-    """Mean over the theta_h family's θh = 1 m runs of their per-step mean of `key` (a null noted as `name`)."""
+def _gate_rates(rows: Sequence[Mapping[str, Any]], notes: dict[str, str]) -> dict[str, float | None]:
+    """depth_gate_blocked_rate (GATE_KEY) and depth_gate_blocked_share (SHARE_KEY): each the mean over the
+    theta_h family's θh = 1 m runs of the run's per-step mean (each run's metrics.jsonl read once)."""
     from navimaster_jax.train.logger import read_metrics
 
-    rates = []
+    keys = {"depth_gate_blocked_rate": GATE_KEY, "depth_gate_blocked_share": SHARE_KEY}
+    rates: dict[str, list[float]] = {name: [] for name in keys}
     for r in rows:
         if (r.get("overrides") or {}).get("reward.theta_h") != 1.0:
             continue
-        logged = [m[key] for m in read_metrics(r["workdir"]) if isinstance(m.get(key), int | float)]
-        if logged:
-            rates.append(sum(logged) / len(logged))
-        elif "train/" + key in r["metrics"]:
-            rates.append(r["metrics"]["train/" + key])
-    if not rates:
-        notes[name] = f"no θh = 1 m run of the theta_h family logged {key}"
-        return None
-    return sum(rates) / len(rates)
+        steps = read_metrics(r["workdir"])
+        for name, key in keys.items():
+            logged = [m[key] for m in steps if isinstance(m.get(key), int | float)]
+            if logged:
+                rates[name].append(sum(logged) / len(logged))
+            elif "train/" + key in r["metrics"]:
+                rates[name].append(r["metrics"]["train/" + key])
+    out: dict[str, float | None] = {}
+    for name, key in keys.items():
+        out[name] = sum(rates[name]) / len(rates[name]) if rates[name] else None
+        if not rates[name]:
+            notes[name] = f"no θh = 1 m run of the theta_h family logged {key}"
+    return out
 
 
 def build_summary(
@@ -194,12 +200,7 @@ def build_summary(
             "baseline_grounding_gain": _grounding_gain(baseline, notes),
             "heldout_samples": _heldout_samples(baseline + [r for rs in sweeps.values() for r in rs], notes),
             "base_grounding": _base_grounding(base_grounding, notes),
-            "depth_gate_blocked_rate": _gate_rate(
-                sweeps.get("theta_h", ()), notes, GATE_KEY, "depth_gate_blocked_rate"
-            ),
-            "depth_gate_blocked_share": _gate_rate(
-                sweeps.get("theta_h", ()), notes, SHARE_KEY, "depth_gate_blocked_share"
-            ),
+            **_gate_rates(sweeps.get("theta_h", ()), notes),
             "claims": claims,
             "notes": notes,
         }

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 
 import pytest
 
@@ -14,29 +16,46 @@ import pytest
 # the xdist controller, which runs no test, starts without it.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
+# One persistent XLA compilation cache for the whole session: the xdist controller makes the directory before
+# it starts the workers, which (and every subprocess a test starts) inherit it through the environment, so a
+# program that several modules compile (the tiny model's sampler, scorer and update at the same shapes) is
+# compiled once per session instead of once per module. The cache is keyed by the HLO, the compile options
+# and the devices, so a hit runs the same executable a fresh compile would. A module-scoped `cache_dir` below
+# still gives a module its own cache where it measures one. The controller deletes the directory at the end.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="navimaster_jax_cache_")
+    os.environ["NAVIMASTER_TEST_OWNS_JAX_CACHE"] = str(os.getpid())
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
-@pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory):
-    """A persistent XLA compilation cache for one module (its runs share compiled executables); the
-    previous settings are restored afterwards. Subprocesses get it through JAX_COMPILATION_CACHE_DIR."""
+
+def pytest_unconfigure(config):
+    if os.environ.get("NAVIMASTER_TEST_OWNS_JAX_CACHE") == str(os.getpid()):
+        shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def cache_dir():
+    """The session's persistent XLA compilation cache (above), for tests that hand it to subprocesses
+    explicitly (an environment of their own) or whose runs must share compiled executables."""
+    return os.environ["JAX_COMPILATION_CACHE_DIR"]
+
+
+@pytest.fixture
+def xla_optimized():
+    """XLA's full optimisation for one test whose time is the model's execution (a training loop of a hundred
+    steps), not its compiles: the suite's default (above) runs such a loop at about half the speed (measured on
+    the 2-core VM: the tiny base pretraining step 0.8 s at -O0, 0.42 s optimised, each compile ≈10 s either
+    way). Subprocesses get it through `OPTIMIZED_ENV`."""
     import jax
-    from jax._src import compilation_cache as cc
 
-    from navimaster_jax.runtime import enable_compile_cache
+    old = jax.config.values["jax_disable_most_optimizations"]
+    jax.config.update("jax_disable_most_optimizations", False)
+    yield
+    jax.config.update("jax_disable_most_optimizations", old)
 
-    d = str(tmp_path_factory.mktemp("jaxcache"))
-    old = (
-        jax.config.jax_compilation_cache_dir,
-        jax.config.jax_persistent_cache_min_compile_time_secs,
-        jax.config.jax_persistent_cache_min_entry_size_bytes,
-    )
-    enable_compile_cache(d)
-    cc.reset_cache()
-    yield d
-    jax.config.update("jax_compilation_cache_dir", old[0])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", old[1])
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", old[2])
-    cc.reset_cache()
+
+OPTIMIZED_ENV = {"JAX_DISABLE_MOST_OPTIMIZATIONS": "0"}
 
 
 # Modules that run transformers' PyTorch model or processor as the oracle. Importing torch and transformers'

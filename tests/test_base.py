@@ -143,7 +143,7 @@ def test_base_config_fingerprint_and_errors(tmp_path):
 
 
 @pytest.mark.slow
-def test_tiny_base_pretraining_learns(tmp_path):
+def test_tiny_base_pretraining_learns(tmp_path, xla_optimized):
     # The configs/base.py:tiny setting with one frame per domain: the loss falls and the held-out grounding
     # success (greedy, θd) rises above the random initialisation's on every family it evaluates.
     import importlib.util

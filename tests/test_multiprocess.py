@@ -41,7 +41,7 @@ def _args(model: str, data: str, workdir: str) -> list[str]:
 
 
 def _env(cache_dir: str, devices: int | None = None) -> dict[str, str]:
-    """CPU only, the module's compilation cache shared by every run (each layout compiles once)."""
+    """CPU only, the session's compilation cache shared by every run (each layout compiles once)."""
     env = dict(
         os.environ,
         JAX_PLATFORMS="cpu",
@@ -67,12 +67,11 @@ def runs(tmp_path_factory, cache_dir):
     model = write_standin(str(root / "model"), preset="tiny", seed=0)
     data = write_toy_dataset(str(root / "data"), n_embodied=8, n_gui=4)
     one, two = str(root / "one_process"), str(root / "two_processes")
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
     r = subprocess.run(
         [sys.executable, *_args(model, data, one)],
         capture_output=True,
         text=True,
-        env=env,
+        env=_env(cache_dir, 4),  # the 1 × 4 resume below reuses this run's compilations
         cwd=ROOT,
         timeout=600,
     )

@@ -2,7 +2,7 @@
 rerun, resume of an unfinished run, report tables and PNGs), clear errors before any run, subprocess jobs.
 
 One in-process sweep (two variants × two GRPO steps, tiny eval) is shared by the end-to-end tests; a
-persistent compilation cache scoped to this module lets the second variant reuse the first's compilations.
+persistent compilation cache (the session's, tests/conftest.py) lets the second variant reuse the first's compilations.
 """
 
 from __future__ import annotations

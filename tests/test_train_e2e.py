@@ -2,7 +2,7 @@
 
 One uninterrupted in-process run (the reference) is shared by the tests; the fault test runs the CLI in a
 subprocess, SIGKILLs it right after its first checkpoint, resumes in-process and compares. A persistent
-compilation cache (scoped to this module) lets the subprocess reuse the in-process compilations.
+compilation cache (the session's, tests/conftest.py) lets the subprocess reuse the in-process compilations.
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 BENCH_OUT ?= runs/bench
 
-.PHONY: venv run quick base test test-fast lint bench eval-quick reproduce report clean gpu-check
+.PHONY: venv run run-paper quick base test test-fast lint bench eval-quick reproduce report clean gpu-check
 
 $(STAMP): setup.py
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -14,10 +14,14 @@ $(STAMP): setup.py
 
 venv: $(STAMP)
 
-# The main job: the stand-in workflow (workflows/standin.py): stand-in model -> simulator data -> SFT warm
-# start -> GRPO -> held-out before/after (runs/standin/results.json). About 8-9 minutes on 2 CPU cores;
-# `make quick` is a few-minute smoke run. GRPO alone on any trainer config is experiments/grpo.py.
+# The main job: the stand-in workflow (workflows/standin.py) from the shipped base (assets/base_standin,
+# `make base`): simulator data -> GRPO -> held-out before/after (runs/standin_base/results.json).
+# `make run-paper` is the earlier main job: a random stand-in with the paper's prompts -> SFT warm start ->
+# GRPO. `make quick` is a few-minute smoke run. GRPO alone on any trainer config is experiments/grpo.py.
 run: venv
+	$(BIN)/python experiments/standin.py --config=configs/standin.py:base --workdir=runs/standin_base
+
+run-paper: venv
 	$(BIN)/python experiments/standin.py --config=configs/standin.py --workdir=runs/standin
 
 quick: venv

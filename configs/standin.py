@@ -33,6 +33,8 @@ in the config argument, typed pairs: `:reward=sparse` (the variant, with θ̂d =
 (the depth gate off), `:quick,seed=3`.
 """
 
+import os
+
 import ml_collections
 
 from navimaster_jax import schema
@@ -44,6 +46,10 @@ EMBODIED_WH = (448, 252)
 THETA_D = 70.0  # 200 px × (520 / 1468.6): see the module docstring
 PRESETS = ("", "quick", "tiny", "base")
 SPARSE_RADIUS = 7.0  # the paper's θ̂d = 20 px scaled like θd (configs/sweeps.py)
+# The base the repo ships (`make base` rebuilds it; assets/base_standin/REBUILD.md): the `base` preset's start.
+SHIPPED_BASE = os.path.join(
+    os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "assets", "base_standin"
+)
 
 
 def _reward(c: ml_collections.ConfigDict, variant: str) -> None:
@@ -143,8 +149,9 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
 
 
 def _from_base(c: ml_collections.ConfigDict) -> None:
-    """The `base` preset: GRPO straight from a pretrained base (`make base`; give it with
-    `pipeline.base_model=runs/base/<preset>-<fingerprint>/model`), as the paper trains Qwen2.5-VL without SFT.
+    """The `base` preset (`make run`): GRPO straight from a pretrained base, as the paper trains Qwen2.5-VL
+    without SFT. By default the shipped one (assets/base_standin); another with
+    `pipeline.base_model=runs/base/<preset>-<fingerprint>/model` (`make base`).
 
     The base carries its compact prompt style; answers are an empty think block plus the action (≈25
     tokens), so prompts fit 384 tokens and responses 32. Measured 2026-12-16 (one seed, this 2-core VM, the
@@ -153,6 +160,7 @@ def _from_base(c: ml_collections.ConfigDict) -> None:
     last 20 steps). seed=1: grounding 0.245 → 0.184, sampled mean reward 0.544 → 0.690: over two seeds no
     greedy grounding gain is shown (+7.3 / −6.1 points); the sampled format and reward rise in both.
     """
+    c.pipeline.base_model = SHIPPED_BASE
     c.pipeline.thought_words = 0
     # Half the moveto / affordance targets sit at a depth discontinuity (envs/embodied/depth_edges.py), so
     # θh decides something. Measured 2026-12-16 (40 steps from the configs/base.py:small base, θh = 1 m,

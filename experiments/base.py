@@ -11,6 +11,8 @@ config reuses the built base (every stage resumes).
 from __future__ import annotations
 
 import json
+import shlex
+import sys
 
 from absl import app, flags
 from ml_collections import config_flags
@@ -34,7 +36,8 @@ def main(argv: list[str]) -> None:
         json.dumps({k: report.get(k) for k in ("model", "fingerprint", "train_samples", "heldout_samples")})
     )
     if _SHIP.value:
-        print(f"shipped to {ship_base(report, _SHIP.value)}")
+        command = " ".join(["python", *(shlex.quote(a) for a in sys.argv)])
+        print(f"shipped to {ship_base(report, _SHIP.value, command)}")
     if "base" in report:
         print("held-out grounding success: init", report["init"]["grounding_success"])
         print("held-out grounding success: base", report["base"]["grounding_success"])

@@ -166,6 +166,14 @@ def test_tiny_base_pretraining_learns(tmp_path, xla_optimized):
     assert stored["fingerprint"] == base.fingerprint(cfg)
     again = base.build_base(cfg, str(tmp_path), log=lambda s: None)  # reused, not rebuilt
     assert again == stored
+    shipped = base.ship_base(again, str(tmp_path / "ship"), "python experiments/base.py --config=x")
+    assert json.load(open(os.path.join(shipped, "fingerprint.json"))) == json.load(
+        open(os.path.join(base.base_dir(cfg, str(tmp_path)), "fingerprint.json"))
+    )
+    assert os.path.exists(os.path.join(shipped, "model.safetensors"))
+    note = open(os.path.join(shipped, "REBUILD.md")).read()
+    assert base.fingerprint(cfg) in note and "python experiments/base.py --config=x" in note
+    assert str(trained) in note  # the held-out grounding it ships with
 
 
 @pytest.mark.slow
@@ -185,3 +193,36 @@ def test_encoder_reads_the_style_and_load_weights_refuses_another(tmp_path):
     with pytest.raises(ValueError, match=r"prompt style 'compact' differs from the loaded policy's 'paper'"):
         policy.load_weights(compact)
     policy.load_weights(paper)  # the same style: accepted
+
+
+def test_shipped_base_is_the_one_configs_base_builds():
+    # assets/base_standin (make base) must be the base of the current configs/base.py: its fingerprint is the
+    # config's, the base preset of configs/standin.py starts from it, and it stays under 20 MB.
+    import importlib.util
+
+    from navimaster_jax import schema
+
+    root = os.path.join(os.path.dirname(__file__), "..")
+
+    def load(name):
+        spec = importlib.util.spec_from_file_location(
+            f"_cfg_{name}", os.path.join(root, "configs", f"{name}.py")
+        )
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+
+    shipped = os.path.join(root, "assets", "base_standin")
+    cfg = schema.from_config(base.BaseConfig, load("base").get_config(""))
+    with open(os.path.join(shipped, "fingerprint.json")) as f:
+        assert json.load(f)["fingerprint"] == base.fingerprint(cfg), (
+            "assets/base_standin is stale: run make base"
+        )
+    assert os.path.realpath(load("standin").get_config("base").pipeline.base_model) == os.path.realpath(
+        shipped
+    )
+    size = sum(os.path.getsize(os.path.join(shipped, n)) for n in os.listdir(shipped))
+    assert size < 20 * 2**20, size
+    assert tokenizer.read_prompt_style(shipped) == "compact"
+    with open(os.path.join(shipped, "REBUILD.md")) as f:
+        assert "experiments/base.py --config=configs/base.py" in f.read()

@@ -384,15 +384,39 @@ def build_base(cfg: BaseConfig, root: str, log: Log = print) -> dict[str, Any]:
     return report
 
 
-def ship_base(report: dict[str, Any], dest: str) -> str:
+def ship_base(report: dict[str, Any], dest: str, command: str | None = None) -> str:
     """Copies a built base (its HF model directory, fingerprint.json and report.json) to ``dest``, the
-    directory a config's ``pipeline.base_model`` names (the repo ships ``assets/base_standin``)."""
+    directory a config's ``pipeline.base_model`` names (the repo ships ``assets/base_standin``), with a
+    REBUILD.md that names the fingerprint, the command that rebuilds it and its held-out grounding."""
     src = os.path.dirname(report["model"])
     tmp = dest.rstrip("/") + ".tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(report["model"], tmp)
     for name in ("fingerprint.json", "report.json"):
         shutil.copyfile(os.path.join(src, name), os.path.join(tmp, name))
+    with open(os.path.join(tmp, "REBUILD.md"), "w") as f:
+        f.write(rebuild_note(report, command))
     shutil.rmtree(dest, ignore_errors=True)
     os.replace(tmp, dest)
     return dest
+
+
+def rebuild_note(report: dict[str, Any], command: str | None) -> str:
+    """REBUILD.md of a shipped base: what it is, how to rebuild it bit for bit, what it scores."""
+    lines = [
+        "# A base-pretrained stand-in (workflows/base.py)",
+        "",
+        f"Fingerprint: `{report['fingerprint']}` (sha256 of the whole BaseConfig; `fingerprint.json`).",
+        "",
+        "Rebuild (CPU, no downloads; the same config gives the same corpus, batches and weights):",
+        "",
+        f"    {command or 'make base'}",
+        "",
+        f"Corpus: train {report.get('train_samples')}, held-out {report.get('heldout_samples')} samples.",
+    ]
+    for name in ("init", "base"):
+        if name in report:
+            lines.append(f"Held-out grounding success ({name}): {report[name]['grounding_success']}")
+    if "mean_point_baseline" in report:
+        lines.append(f"Pointing without looking (mean training target): {report['mean_point_baseline']}")
+    return "\n".join(lines) + "\n"

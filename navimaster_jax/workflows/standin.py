@@ -474,7 +474,12 @@ def run_standin(config: Any, workdir: str, log: Log = print) -> dict[str, Any]:
         json.dump(results, f, indent=2, sort_keys=True)
     os.replace(paths.results + ".tmp", paths.results)
     extra = {"init": init} if init is not None else None
-    log("\nheld-out (greedy), before = SFT warm start, after = GRPO:\n" + table(before, after, extra=extra))
+    start = (
+        "SFT warm start"
+        if config.sft.enabled
+        else ("the base" if config.pipeline.base_model else "the stand-in")
+    )
+    log(f"\nheld-out (greedy), before = {start}, after = GRPO:\n" + table(before, after, extra=extra))
     g, sl = results["evidence"]["grounding_gain"], results["evidence"].get("train_reward_slope") or {}
     if g["n"] and g["ci_low"] is not None:
         log(
@@ -485,6 +490,7 @@ def run_standin(config: Any, workdir: str, log: Log = print) -> dict[str, Any]:
             f"training reward slope {sl['slope']:+.2e}/step (95 % CI {sl['ci_low']:+.2e} … {sl['ci_high']:+.2e})"
         )
     log(
-        f"\nresults: {paths.results}\nlogs: {paths.grpo} (metrics.jsonl, TensorBoard events), SFT: {paths.sft}"
+        f"\nresults: {paths.results}\nlogs: {paths.grpo} (metrics.jsonl, TensorBoard events)"
+        + (f", SFT: {paths.sft}" if config.sft.enabled else "")
     )
     return results

@@ -20,8 +20,8 @@ os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 # it starts the workers, which (and every subprocess a test starts) inherit it through the environment, so a
 # program that several modules compile (the tiny model's sampler, scorer and update at the same shapes) is
 # compiled once per session instead of once per module. The cache is keyed by the HLO, the compile options
-# and the devices, so a hit runs the same executable a fresh compile would. A module-scoped `cache_dir` below
-# still gives a module its own cache where it measures one. The controller deletes the directory at the end.
+# and the devices, so a hit runs the same executable a fresh compile would. The controller deletes
+# the directory at the end.
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="navimaster_jax_cache_")
     os.environ["NAVIMASTER_TEST_OWNS_JAX_CACHE"] = str(os.getpid())
@@ -34,28 +34,18 @@ def pytest_unconfigure(config):
         shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
 
 
-@pytest.fixture(scope="session")
-def cache_dir():
-    """The session's persistent XLA compilation cache (above), for tests that hand it to subprocesses
-    explicitly (an environment of their own) or whose runs must share compiled executables."""
-    return os.environ["JAX_COMPILATION_CACHE_DIR"]
-
-
 @pytest.fixture
 def xla_optimized():
     """XLA's full optimisation for one test whose time is the model's execution (a training loop of a hundred
     steps), not its compiles: the suite's default (above) runs such a loop at about half the speed (measured on
     the 2-core VM: the tiny base pretraining step 0.8 s at -O0, 0.42 s optimised, each compile ≈10 s either
-    way). Subprocesses get it through `OPTIMIZED_ENV`."""
+    way)."""
     import jax
 
     old = jax.config.values["jax_disable_most_optimizations"]
     jax.config.update("jax_disable_most_optimizations", False)
     yield
     jax.config.update("jax_disable_most_optimizations", old)
-
-
-OPTIMIZED_ENV = {"JAX_DISABLE_MOST_OPTIMIZATIONS": "0"}
 
 
 # Modules that run transformers' PyTorch model or processor as the oracle. Importing torch and transformers'

@@ -4,6 +4,7 @@ its fingerprint, and a tiny base run that learns (slow)."""
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import itertools
 import json
 import os
@@ -19,6 +20,16 @@ from navimaster_jax.data.trajectory import Sample
 from navimaster_jax.envs.gui.layout import inside
 from navimaster_jax.models import tokenizer
 from navimaster_jax.workflows import base
+
+ROOT = os.path.join(os.path.dirname(__file__), "..")
+
+
+def _config_file(name: str):
+    """configs/<name>.py as a module."""
+    spec = importlib.util.spec_from_file_location(f"_cfg_{name}", os.path.join(ROOT, "configs", f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def _sample(task: str, history=()) -> Sample:
@@ -146,16 +157,9 @@ def test_base_config_fingerprint_and_errors(tmp_path):
 def test_tiny_base_pretraining_learns(tmp_path, xla_optimized):
     # The configs/base.py:tiny setting with one frame per domain: the loss falls and the held-out grounding
     # success (greedy, θd) rises above the random initialisation's on every family it evaluates.
-    import importlib.util
-
     from navimaster_jax import schema
 
-    spec = importlib.util.spec_from_file_location(
-        "_base_cfg", os.path.join(os.path.dirname(__file__), "..", "configs", "base.py")
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    cfg = schema.from_config(base.BaseConfig, module.get_config("tiny"))
+    cfg = schema.from_config(base.BaseConfig, _config_file("base").get_config("tiny"))
     report = base.build_base(cfg, str(tmp_path), log=lambda s: None)
     assert report["loss_last"] < 0.5 * report["loss_first"]
     init, trained = report["init"]["grounding_success"], report["base"]["grounding_success"]
@@ -198,29 +202,17 @@ def test_encoder_reads_the_style_and_load_weights_refuses_another(tmp_path):
 def test_shipped_base_is_the_one_configs_base_builds():
     # assets/base_standin (make base) must be the base of the current configs/base.py: its fingerprint is the
     # config's, the base preset of configs/standin.py starts from it, and it stays under 20 MB.
-    import importlib.util
-
     from navimaster_jax import schema
 
-    root = os.path.join(os.path.dirname(__file__), "..")
-
-    def load(name):
-        spec = importlib.util.spec_from_file_location(
-            f"_cfg_{name}", os.path.join(root, "configs", f"{name}.py")
-        )
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        return module
-
-    shipped = os.path.join(root, "assets", "base_standin")
-    cfg = schema.from_config(base.BaseConfig, load("base").get_config(""))
+    shipped = os.path.join(ROOT, "assets", "base_standin")
+    cfg = schema.from_config(base.BaseConfig, _config_file("base").get_config(""))
     with open(os.path.join(shipped, "fingerprint.json")) as f:
         assert json.load(f)["fingerprint"] == base.fingerprint(cfg), (
             "assets/base_standin is stale: run make base"
         )
-    assert os.path.realpath(load("standin").get_config("base").pipeline.base_model) == os.path.realpath(
-        shipped
-    )
+    assert os.path.realpath(
+        _config_file("standin").get_config("base").pipeline.base_model
+    ) == os.path.realpath(shipped)
     size = sum(os.path.getsize(os.path.join(shipped, n)) for n in os.listdir(shipped))
     assert size < 20 * 2**20, size
     assert tokenizer.read_prompt_style(shipped) == "compact"

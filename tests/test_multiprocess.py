@@ -40,15 +40,10 @@ def _args(model: str, data: str, workdir: str) -> list[str]:
     ]
 
 
-def _env(cache_dir: str, devices: int | None = None) -> dict[str, str]:
-    """CPU only, the session's compilation cache shared by every run (each layout compiles once)."""
-    env = dict(
-        os.environ,
-        JAX_PLATFORMS="cpu",
-        JAX_COMPILATION_CACHE_DIR=cache_dir,
-        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-        JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
-    )
+def _env(devices: int | None = None) -> dict[str, str]:
+    """CPU only; the session's compilation cache (tests/conftest.py) comes with os.environ and is shared by
+    every run (each layout compiles once)."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
     if devices is not None:
         env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
     return env
@@ -62,7 +57,7 @@ def _rows(workdir: str) -> list[dict]:
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory, cache_dir):
+def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("multiprocess")
     model = write_standin(str(root / "model"), preset="tiny", seed=0)
     data = write_toy_dataset(str(root / "data"), n_embodied=8, n_gui=4)
@@ -71,16 +66,14 @@ def runs(tmp_path_factory, cache_dir):
         [sys.executable, *_args(model, data, one)],
         capture_output=True,
         text=True,
-        env=_env(cache_dir, 4),  # the 1 × 4 resume below reuses this run's compilations
+        env=_env(4),  # the 1 × 4 resume below reuses this run's compilations
         cwd=ROOT,
         timeout=600,
     )
     assert r.returncode == 0, r.stderr[-3000:]
     log = str(root / "launch.log")
     with open(log, "w") as out:
-        res = L.launch(
-            _args(model, data, two), 2, devices_per_process=2, timeout_s=600, out=out, env=_env(cache_dir)
-        )
+        res = L.launch(_args(model, data, two), 2, devices_per_process=2, timeout_s=600, out=out, env=_env())
     assert res.status == 0, open(log).read()[-3000:]
     return one, two, open(log).read()
 
@@ -123,7 +116,7 @@ def _from_step_one(src: str, dst: str) -> str:
 
 @pytest.mark.slow
 @pytest.mark.e2e
-def test_checkpoints_restore_across_process_layouts(runs, tmp_path, cache_dir):
+def test_checkpoints_restore_across_process_layouts(runs, tmp_path):
     """A 1 × 4 checkpoint resumed by 2 processes × 2 devices, and a 2 × 2 one resumed by 1 × 4, both finish
     with the uninterrupted run's params (orbax reshards on restore)."""
     one, two, _ = runs
@@ -131,11 +124,11 @@ def test_checkpoints_restore_across_process_layouts(runs, tmp_path, cache_dir):
     a = _from_step_one(one, str(tmp_path / "one_then_two"))
     log = io.StringIO()
     res = L.launch(_args(model, data, a), 2, devices_per_process=2, timeout_s=600, out=log,
-                   env=_env(cache_dir))  # fmt: skip
+                   env=_env())  # fmt: skip
     assert res.status == 0, log.getvalue()[-3000:]
     assert "resumed from" in log.getvalue()
     b = _from_step_one(two, str(tmp_path / "two_then_one"))
-    r = subprocess.run([sys.executable, *_args(model, data, b)], capture_output=True, text=True, env=_env(cache_dir, 4),
+    r = subprocess.run([sys.executable, *_args(model, data, b)], capture_output=True, text=True, env=_env(4),
                        cwd=ROOT, timeout=600)  # fmt: skip
     assert r.returncode == 0 and "resumed from" in r.stderr, r.stderr[-3000:]
     want = load_file(os.path.join(one, "export", "model.safetensors"))

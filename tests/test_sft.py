@@ -210,7 +210,7 @@ class _Interrupted(Exception):
 
 
 @pytest.mark.slow
-def test_train_sft_exports_and_resumes_bit_exactly(tiny, tmp_path, cache_dir):  # 3 runs, 1 compile
+def test_train_sft_exports_and_resumes_bit_exactly(tiny, tmp_path):  # 3 runs, 1 compile
     """An uninterrupted run exports a loadable model with its metrics. Another, killed after step 4
     (checkpoints every 2 steps), resumes at step 4 when rerun into the same directory, cuts metrics.jsonl
     back to the checkpoint, and ends with the first run's parameters and losses; a rerun with another seed

@@ -63,7 +63,7 @@ def toy_set(assets):
 
 
 @pytest.fixture(scope="module")
-def tiny_sweep(toy_set, cache_dir, tmp_path_factory):
+def tiny_sweep(toy_set, tmp_path_factory):
     root = str(tmp_path_factory.mktemp("sweep_root"))
     # One eval suite (one image shape to compile) keeps the module inside its time budget.
     runs = plan(f"{SWEEPS}:tiny", "smoke", root, set_overrides=toy_set, eval_set=EVAL_SET)

@@ -45,7 +45,7 @@ def _config(assets, **over):
 
 
 @pytest.fixture(scope="module")
-def reference_run(assets, cache_dir, tmp_path_factory):
+def reference_run(assets, tmp_path_factory):
     workdir = str(tmp_path_factory.mktemp("run_a"))
     out = train_and_evaluate(_config(assets), workdir)
     return workdir, out
@@ -113,16 +113,10 @@ def test_end_to_end_workdir(reference_run, assets):
     assert max(float(np.abs(new[k] - old[k]).max()) for k in new) > 1e-4
 
 
-def test_resume_after_sigkill(reference_run, assets, cache_dir, tmp_path):
+def test_resume_after_sigkill(reference_run, assets, tmp_path):
     ref_dir, ref_out = reference_run
     workdir = str(tmp_path / "run_b")
-    env = dict(
-        os.environ,
-        JAX_COMPILATION_CACHE_DIR=cache_dir,
-        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-        JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
-        JAX_PLATFORMS="cpu",
-    )
+    env = dict(os.environ, JAX_PLATFORMS="cpu")  # with the session's compilation cache (tests/conftest.py)
     # tests/toy.py registers the toy parser in the subprocess, then runs experiments/grpo.py.
     cmd = [
         sys.executable,
@@ -162,7 +156,7 @@ def test_resume_after_sigkill(reference_run, assets, cache_dir, tmp_path):
         np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=1e-6, err_msg=k)
 
 
-def test_nonfinite_rewards_skip_then_stop(assets, cache_dir, tmp_path, monkeypatch):
+def test_nonfinite_rewards_skip_then_stop(assets, tmp_path, monkeypatch):
     real = rollout_mod.compute_rewards
     calls = []
 

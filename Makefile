@@ -5,35 +5,46 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 BENCH_OUT ?= runs/bench
 
-.PHONY: venv run run-paper quick base test test-fast lint bench eval-quick reproduce report clean gpu-check
+.PHONY: venv runtime baseline run run-paper quick base test test-fast lint bench eval-quick reproduce report clean gpu-check
 
+RUN_STAMP := $(VENV)/.runtime-stamp
+
+# The library and its runtime dependencies only (no torch, pytest, ruff): what the jobs below need.
+$(RUN_STAMP): setup.py
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/pip install -q -e .
+	touch $(RUN_STAMP)
+
+# Plus the test extras (torch as the parity oracle, pytest, hypothesis, xdist, ruff).
 $(STAMP): setup.py
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q -e '.[test]'
-	touch $(STAMP)
+	touch $(STAMP) $(RUN_STAMP)
 
 venv: $(STAMP)
+
+runtime: $(RUN_STAMP)
 
 # The main job: the stand-in workflow (workflows/standin.py) from the shipped base (assets/base_standin,
 # `make base`): simulator data -> GRPO -> held-out before/after (runs/standin_base/results.json).
 # `make run-paper` is the earlier main job: a random stand-in with the paper's prompts -> SFT warm start ->
 # GRPO. `make quick` is a few-minute smoke run. GRPO alone on any trainer config is experiments/grpo.py.
-run: venv
+run: runtime
 	$(BIN)/python experiments/standin.py --config=configs/standin.py:base --workdir=runs/standin_base
 
-run-paper: venv
+run-paper: runtime
 	$(BIN)/python experiments/standin.py --config=configs/standin.py --workdir=runs/standin
 
-quick: venv
+quick: runtime
 	$(BIN)/python experiments/standin.py --config=configs/standin.py:quick --workdir=runs/standin_quick
 
 # Base pretraining (workflows/base.py, configs/base.py): a simulator corpus → a stand-in that can see, copied
 # to assets/base_standin (committed; configs/standin.py starts from it). Reuses runs/base/<fingerprint>.
-base: venv
+base: runtime
 	$(BIN)/python experiments/base.py --config=configs/base.py --root=runs/base --ship=assets/base_standin
 
 # The evaluation runner with the oracle reference agent on every built-in suite (a smoke run).
-eval-quick: venv
+eval-quick: runtime
 	$(BIN)/python experiments/evaluate.py --config=configs/eval_standin.py:quick --policy=oracle --out=runs/eval_quick
 
 # The whole suite (slow and end-to-end tests included), one test file per worker on every core (pytest-xdist;
@@ -64,14 +75,25 @@ SWEEP_ROOT ?= runs/sweeps
 SWEEP_JOBS ?= 2
 SWEEP_FAMILIES ?= theta_d reward_mode threshold theta_h data_ratio domains lambdas data_usage reward_components
 REPORT_METRICS ?= heldout/mean_reward,heldout/grounding_success_rate,heldout/step_success_rate,heldout/mean_distance,heldout/sampled/mean_reward,heldout/mean_reward/gui,heldout/mean_reward/embodied,train/reward/total_mean
-reproduce: venv
+reproduce: runtime
 	for seeds in 1 2; do for s in $(SWEEP_FAMILIES); do \
 	  $(BIN)/python experiments/sweep.py --config=configs/sweeps.py:report --sweep=$$s --root=$(SWEEP_ROOT) \
 	    --seeds=$$seeds --jobs=$(SWEEP_JOBS) || exit 1; done; done
 	$(MAKE) report
 
+# Issue 13's baseline seed study (configs/sweeps.py:base, sweep_baseline): GRPO from the shipped base, BASE_SEEDS
+# seeds, one shared preparation (≥ 1,000 held-out step samples per domain family, the base evaluated once);
+# resumable. The report of its root carries summary.json's baseline_grounding_gain.
+BASE_SWEEP_ROOT ?= runs/sweeps_base
+BASE_SEEDS ?= 5
+baseline: runtime
+	$(BIN)/python experiments/sweep.py --config=configs/sweeps.py:base --sweep=baseline --root=$(BASE_SWEEP_ROOT) \
+	  --seeds=$(BASE_SEEDS) --jobs=$(SWEEP_JOBS)
+	$(BIN)/python experiments/sweep_report.py --root=$(BASE_SWEEP_ROOT) --out=$(BASE_SWEEP_ROOT)/report \
+	  --metrics=$(REPORT_METRICS) --base=$(BASE_REPORT)
+
 BASE_REPORT ?= assets/base_standin/report.json
-report: venv
+report: runtime
 	$(BIN)/python experiments/sweep_report.py --root=$(SWEEP_ROOT) --out=experiments/results \
 	  --metrics=$(REPORT_METRICS) --base=$(BASE_REPORT)
 

@@ -30,9 +30,10 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     c.preset = "tiny" if tiny else "standin"
     c.prompt_style = "compact"
     c.gui.update(resolutions=((1080, 2400),) if tiny else ((1080, 2400), (1080, 1920)))
-    c.gui_scales = (0.2,) if tiny else (0.16, 0.2)  # × 2 phones: 4 GUI frames (each is one compile)
+    # tiny: small frames (130×288 GUI, 112² camera) keep its prompts within 256 tokens, half the suite's time
+    c.gui_scales = (0.12,) if tiny else (0.16, 0.2)  # × 2 phones: 4 GUI frames (each is one compile)
     c.embodied.update(standin_embodied(448, 252, episodes_per_scene=4))
-    c.embodied_sizes = ((224, 224),) if tiny else ((448, 252), (336, 252), (252, 336))
+    c.embodied_sizes = ((112, 112),) if tiny else ((448, 252), (336, 252), (252, 336))
     if tiny:
         n = {"gui_grounding": 24, "gui_sim": 2, "embodied_affordance": 16, "embodied_objectnav": 1}
         h = {"gui_grounding": 8, "embodied_affordance": 8, "embodied_objectnav": 1}
@@ -45,8 +46,8 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
         h = {"gui_grounding": 300, "embodied_affordance": 300, "embodied_objectnav": 50}
     c.train_sources, c.heldout_sources = n, h
     c.thought_words = 0
-    c.max_prompt_length = 384
-    c.prompt_buckets = (256, 384)
+    c.max_prompt_length = 256 if tiny else 384
+    c.prompt_buckets = (128, 256) if tiny else (256, 384)
     t = c.pretrain
     t.steps = 160 if tiny else 600 if small else 2500
     t.batch_size = 8 if tiny else 16

@@ -148,34 +148,42 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     return schema.apply_arg(c, pairs, StandinConfig, knobs=KNOBS, where="configs/standin.py")
 
 
+# The base preset's task families (`make run`, configs/sweeps.py:base): the base corpus's grounding tasks,
+# where the base has a skill for GRPO to sharpen and every family has a held-out grounding success.
+BASE_TRAIN = {"gui_grounding": 300, "embodied_affordance": 150, "embodied_objectnav": 15}
+BASE_HELDOUT = {"gui_grounding": 100, "embodied_affordance": 100, "embodied_objectnav": 10}
+
+
 def _from_base(c: ml_collections.ConfigDict) -> None:
     """The `base` preset (`make run`): GRPO straight from a pretrained base, as the paper trains Qwen2.5-VL
     without SFT. By default the shipped one (assets/base_standin); another with
     `pipeline.base_model=runs/base/<preset>-<fingerprint>/model` (`make base`).
 
-    The base carries its compact prompt style; answers are an empty think block plus the action (≈25
-    tokens), so prompts fit 384 tokens and responses 32. Measured 2026-12-16 (one seed, this 2-core VM, the
-    configs/base.py:small base): 120 steps × 4 prompts × G = 5 in ≈3.5 min (1.6 s/step), held-out greedy
-    grounding success 0.164 → 0.236, sampled mean reward 0.420 → 0.551, training reward 0.54 → 0.66 (first /
-    last 20 steps). seed=1: grounding 0.245 → 0.184, sampled mean reward 0.544 → 0.690: over two seeds no
-    greedy grounding gain is shown (+7.3 / −6.1 points); the sampled format and reward rise in both.
+    The task families are the base corpus's grounding tasks (BASE_TRAIN): GUI element grounding ('Click
+    "Wi-Fi".' on unseen phone screens), embodied affordance pointing and ObjectNav steps (moveto and the
+    turn / look / stop actions), the same 5:5 GUI:embodied mix and reward as the paper's baseline. The GUI
+    simulator's multi-step next-action trajectories (gui_sim) are left out: the base answers them with the
+    right action type only 38 % of the time (WORKSPACE "Base pretraining"), so their grounding measures
+    action-type recognition more than pointing. The base carries its compact prompt style; answers are an
+    empty think block plus the action (≈25 tokens), so prompts fit 384 tokens and responses 32.
     """
     c.pipeline.base_model = SHIPPED_BASE
     c.pipeline.thought_words = 0
-    # Half the moveto / affordance targets sit at a depth discontinuity (envs/embodied/depth_edges.py), so
-    # θh decides something. Measured 2026-12-16 (40 steps from the configs/base.py:small base, θh = 1 m,
-    # this VM): the gate blocked 21 % of the embodied rollouts whose distance alone earned credit
-    # (reward/depth_gate_blocked_share/embodied, mean of the 12 steps that had any; p = 0: 6.5 % over 18),
-    # 2.4 % of all grounded embodied rollouts (p = 0: 1.5 %; most embodied points are still beyond θd).
-    c.pipeline.embodied.episode.depth_edge_fraction = 0.5
+    c.pipeline.train_sources = dict(BASE_TRAIN)
+    c.pipeline.heldout_sources = dict(BASE_HELDOUT)
+    # Most moveto / affordance targets sit at a depth discontinuity (envs/embodied/depth_edges.py), so θh
+    # decides something. Measured 2026-12-17 at a fraction of 0.5 (200 steps from the shipped base, θh = 1 m,
+    # this VM): the gate blocked 9.2 % of the grounded embodied rollouts (reward/depth_gate_blocked/embodied,
+    # mean over steps), under issue 13's 10 %; 0.7 is the fraction used since (WORKSPACE "GRPO from the base").
+    c.pipeline.embodied.episode.depth_edge_fraction = 0.7
     c.pipeline.prompt_style = "compact"  # used only without a base (a random stand-in); a base has its own
     c.sft.enabled = False
     c.data.max_prompt_length = 384
     c.data.prompt_buckets = (256, 384)
     c.rollout.max_new_tokens = 32
     c.pipeline.eval.max_new_tokens = 32
-    c.pipeline.eval.sampled_per_sample = 2
-    c.total_steps = 120
+    c.pipeline.eval.sampled_per_sample = 1
+    c.total_steps = 200
     c.rollout.prompts_per_rollout = c.train.prompts_per_update = 4
-    c.optim.learning_rate = 2e-5
+    c.optim.learning_rate = 1e-4
     c.log.text_every_steps = None

@@ -10,6 +10,10 @@ Config args (the base run every variant starts from):
   ""       the stand-in pipeline (configs/standin.py): shared stand-in model, data and SFT warm start per
            seed (ROOT/_prep/), then one GRPO run per variant; eval = configs/eval_standin.py on the
            simulator suites, plus the pipeline's held-out greedy reward. Hours of CPU for a whole family.
+  "base"   the issue-13 regime: GRPO from the shipped base (configs/standin.py:base) on its grounding task
+           families, one preparation for every seed (pipeline.prep_seed = 0: the same train data and held-out
+           set; seeds vary GRPO's data order and sampling), held-out ≥ 1,000 step samples per domain family
+           (BASE_HELDOUT), greedy only; the start model is evaluated once per preparation (heldout_before).
   "report" the reproduction report's setting (experiments/results/, WORKSPACE.md "Reproduction"): the
            stand-in pipeline with ONE preparation shared by all seeds (pipeline.prep_seed = 0: same data and
            SFT warm start; seeds vary GRPO's data order and sampling), 20 GRPO steps, evaluation on all 82
@@ -45,7 +49,10 @@ from navimaster_jax.workflows.config import StandinConfig
 
 REPORT_STEPS = 20  # GRPO steps per run of the "report" setting (4 prompts × G = 5 each)
 PAPER_THETA_D = 200.0  # the paper's default θd, pixels of ≥1280×720 frames
-ARGS = ("", "report", "quick", "tiny", "paper")
+ARGS = ("", "base", "report", "quick", "tiny", "paper")
+# The base setting's held-out set (issue 13 §3: ≥ 1,000 step samples per domain family, from held-out seeds):
+# 1,000 GUI grounding and 1,000 affordance episodes of one step each, 150 ObjectNav episodes (≈ 7 steps each).
+BASE_HELDOUT = {"gui_grounding": 1000, "embodied_affordance": 1000, "embodied_objectnav": 150}
 _HERE = os.path.dirname(os.path.abspath(__file__))
 
 
@@ -74,6 +81,18 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
 def _base(arg: str) -> ml_collections.ConfigDict:
     if arg in ("", "quick"):
         return _load("standin").get_config(arg)
+    if arg == "base":
+        c = _load("standin").get_config("base")  # GRPO from the shipped base (configs/standin.py:base)
+        c.pipeline.prep_seed = 0  # one data set and one held-out set for every seed and variant
+        c.pipeline.train_sources = {
+            "gui_grounding": 600,
+            "embodied_affordance": 300,
+            "embodied_objectnav": 30,
+        }
+        c.pipeline.heldout_sources = dict(BASE_HELDOUT)
+        c.pipeline.eval.sampled_per_sample = 0  # greedy only: the paper's protocol, and half the time
+        c.checkpoint.every_steps = 50  # an interrupted run resumes from its last 50-step checkpoint
+        return c
     if arg == "report":
         c = _load("standin").get_config("")
         c.pipeline.prep_seed = 0  # one data set and SFT warm start for every seed
@@ -98,7 +117,7 @@ def _base(arg: str) -> ml_collections.ConfigDict:
 def get_eval_config(arg: str = "") -> ml_collections.ConfigDict | None:
     """The evaluator's config for each run's export (None: only the pipeline's held-out evaluation)."""
     arg, _ = _split(arg)
-    if arg == "report":
+    if arg in ("base", "report"):
         return None
     ev = _load("eval_standin")
     if arg == "":
@@ -135,6 +154,13 @@ def _px(value: float, arg: str) -> float:
 
 
 # ---- the sweeps -----------------------------------------------------------------------------------------
+
+
+def sweep_baseline(add, arg=""):
+    """The baseline alone (θd = 200 px scaled, θh = 1 m, λ = (0.1, 1, 1), dense, absolute, 5:5): its seeds
+    measure GRPO's held-out grounding gain over the model it starts from (summary.json
+    baseline_grounding_gain) and the seed spread the other families' power rests on."""
+    add(name="baseline")
 
 
 def sweep_smoke(add, arg=""):

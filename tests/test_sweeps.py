@@ -484,3 +484,34 @@ def test_moving_average_by_hand():
 
     assert moving_average([1.0, 3.0, 5.0, 7.0], 2) == [1.0, 2.0, 4.0, 6.0]
     assert moving_average([2.0], 5) == [2.0] and moving_average([], 3) == []
+
+
+def test_the_start_model_is_evaluated_once_per_preparation_with_the_base_reward(tmp_path, monkeypatch):
+    """Every run's heldout_before is the preparation's warm start (the base or the SFT model) scored with the
+    sweep's base reward, cached in the shared ROOT/_prep/<fp>/eval/: one evaluation for all variants and
+    seeds, so each run's after − before pairs the same samples."""
+    import dataclasses
+
+    runs = plan(f"{SWEEPS}:base", "theta_d", str(tmp_path), seeds=2)
+    assert len(runs) == 8
+    prep = {
+        "dir": str(tmp_path / "_prep" / "fp"),
+        "warm": "WARM",
+        "standin": "S",
+        "train": "T",
+        "heldout": "H",
+    }
+    monkeypatch.setattr(runner_mod, "prepare_shared", lambda r, log=print: dataclasses.replace(r, prep=prep))
+    calls = []
+
+    def heldout(cfg, base, prep_, export, cache, log):
+        calls.append((export, cache, base.reward.theta_d, cfg.reward.theta_d))
+        return {"grounding_success_rate": 0.25}
+
+    monkeypatch.setattr(STANDIN, "heldout", heldout)
+    for r in runs:
+        assert runner_mod.heldout_start(r, log=lambda s: None) == {"grounding_success_rate": 0.25}
+    cache = os.path.join(prep["dir"], "eval", "heldout_before.json")
+    assert {c[:3] for c in calls} == {("WARM", cache, 70.0)}  # the start model, the base θd, one cache
+    assert {c[3] for c in calls} == {35.0, 70.0, 105.0, 140.0}  # each run's own config otherwise
+    assert runner_mod.heldout_start(plan(f"{SWEEPS}:tiny", "smoke", str(tmp_path))[0]) is None  # plain GRPO

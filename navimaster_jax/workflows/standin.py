@@ -248,7 +248,8 @@ def ensure_sft(
     from navimaster_jax.sft import train_sft
 
     if not cfg.sft.enabled:
-        log("[sft] disabled (config.sft.enabled=False): GRPO starts from the stand-in")
+        start = "the base" if cfg.pipeline.base_model else "the stand-in"
+        log(f"[sft] disabled (config.sft.enabled=False): GRPO starts from {start} ({model_path})")
         return model_path
     if _complete_model(paths.warm):
         log(f"[sft] reusing warm start {paths.warm}")

@@ -321,9 +321,28 @@ def heldout_eval(
     )
     return {
         "heldout": metrics,
+        "heldout_before": heldout_start(run, log),
         "heldout_protocol": HELDOUT_PROTOCOL,
         "heldout_reward": spec_mod.jsonable(base.reward.to_dict()),
     }
+
+
+def heldout_start(run: RunSpec, log: Callable[[str], None] = print) -> dict[str, Any] | None:
+    """The held-out metrics of the model GRPO starts from (the shared preparation's warm start: the base or
+    the SFT model), under the base config's reward and the run's held-out protocol; evaluated once per
+    preparation (cached in ROOT/_prep/<fp>/eval/, keyed by what it depends on) and shared by every variant
+    and seed, so each run's after − before is paired sample by sample. None without a preparation."""
+    config = build_config(run)
+    wf = workflow_for(config)
+    if not wf.has_heldout:
+        return None
+    if run.prep is None:
+        run = prepare_shared(run, log)
+    if not run.prep:
+        return None
+    cfg, base_cfg = wf.validate(config), wf.validate(base_config(run))
+    cache = os.path.join(run.prep["dir"], "eval", "heldout_before.json")
+    return wf.heldout(cfg, base_cfg, run.prep, run.prep["warm"], cache, log)
 
 
 def refresh_heldout(run: RunSpec, log: Callable[[str], None] = print) -> bool:
@@ -477,6 +496,11 @@ def run_sweep(
     prepared = []
     for r in pending:
         prepared.append(prepare_shared(r, log))
+    # The starting model's held-out answers too (one evaluation per preparation), before parallel runs would
+    # each compute them.
+    if jobs > 1:
+        for r in {(r.prep or {}).get("dir"): r for r in prepared}.values():
+            heldout_start(r, log)
     failed: list[str] = []
     if jobs == 1:
         for r in prepared:

@@ -25,6 +25,7 @@ from navimaster_jax.workflows.sweeps import stats
 # The shared baseline (θd = 200 px, θh = 1 m, λ = (0.1, 1, 1), dense, absolute, 5:5, mixed) under its name in
 # each family; a seed's baseline is one training run that the other families reuse.
 BASELINE_VARIANTS = (
+    ("baseline", "baseline"),
     ("reward_mode", "dense"),
     ("theta_d", "theta_d_200"),
     ("threshold", "absolute"),

@@ -15,6 +15,10 @@
          L_cache up to L_max, −1 beyond; added before the advantages (`overlong_penalty`, and
          `compute_advantages(lengths=)` when it is configured).
 
+Dynamic sampling (DAPO, arXiv 2503.14476 §3.2) keeps only the groups whose reward std lies in a band
+(`group_reward_std`, `informative_groups`): with the lower edge 0 these are exactly the groups whose
+advantages are not all 0. The trainer's loop does the resampling (train/config.DynamicSamplingConfig).
+
 Departures from the public code, on purpose: a group with fewer than 2 valid rollouts, or whose valid
 rewards are all equal, gets advantage exactly 0 (the public code gives a 1-sample group mean 0, std 1, and
 a constant group (r − mean)/ε, which is 0 only when the float mean is exact).
@@ -254,3 +258,56 @@ def compute_advantages(
     return _advantages_jit(
         r, m, d, np.float32(config.eps), mode=config.mode, ddof=config.std_ddof, scale=config.scale
     )
+
+
+def group_reward_std(rewards: np.ndarray, mask: np.ndarray, ddof: int = 1) -> np.ndarray:
+    """Host-side std of each group's valid rewards, the statistic dynamic sampling filters on.
+
+    Args:
+      rewards: (B, G) rewards.
+      mask: (B, G) bool, True for real rollouts of real prompts.
+      ddof: 0 or 1, as AdvantageConfig.std_ddof.
+
+    Returns:
+      (B,) float64 std; exactly 0 for a group with fewer than 2 valid rewards or all of them equal (tested
+      on the values, as group_advantages does, so an ulp in the mean never makes a flat group informative).
+    """
+    r = np.asarray(rewards, np.float64)
+    m = np.asarray(mask, bool)
+    if r.ndim != 2 or m.shape != r.shape:
+        raise ValueError(
+            f"group_reward_std needs rewards and mask of one (B, G) shape, got {r.shape}, {m.shape}"
+        )
+    n = m.sum(-1)  # (B,)
+    with np.errstate(invalid="ignore"):  # a non-finite reward gives a NaN std, which no band keeps
+        mean = np.where(m, r, 0.0).sum(-1) / np.maximum(n, 1)
+        var = np.where(m, np.square(r - mean[:, None]), 0.0).sum(-1) / np.maximum(n - ddof, 1)
+        spread = (n >= 2) & (np.where(m, r, -np.inf).max(-1) > np.where(m, r, np.inf).min(-1))
+        return np.where(spread, np.sqrt(var), 0.0)
+
+
+def informative_groups(
+    rewards: np.ndarray,
+    mask: np.ndarray,
+    *,
+    min_std: float = 0.0,
+    max_std: float | None = None,
+    ddof: int = 1,
+) -> np.ndarray:
+    """Which groups dynamic sampling keeps: min_std < group_reward_std ≤ max_std.
+
+    Args:
+      rewards: (B, G) rewards.
+      mask: (B, G) bool, True for real rollouts of real prompts.
+      min_std: the band's lower edge, exclusive (0: drop exactly the zero-variance groups).
+      max_std: the band's upper edge, inclusive; None = none.
+      ddof: 0 or 1, as AdvantageConfig.std_ddof.
+
+    Returns:
+      (B,) bool; False for a group whose valid rewards are not all finite.
+    """
+    std = group_reward_std(rewards, mask, ddof)
+    keep = std > min_std
+    if max_std is not None:
+        keep &= std <= max_std
+    return keep

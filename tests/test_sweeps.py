@@ -515,3 +515,31 @@ def test_the_start_model_is_evaluated_once_per_preparation_with_the_base_reward(
     assert {c[:3] for c in calls} == {("WARM", cache, 70.0)}  # the start model, the base θd, one cache
     assert {c[3] for c in calls} == {35.0, 70.0, 105.0, 140.0}  # each run's own config otherwise
     assert runner_mod.heldout_start(plan(f"{SWEEPS}:tiny", "smoke", str(tmp_path))[0]) is None  # plain GRPO
+
+
+def test_run_sweep_prepares_each_shared_preparation_once(tmp_path, monkeypatch):
+    import dataclasses
+
+    runs = plan(f"{SWEEPS}:base", "theta_d", str(tmp_path), seeds=2)  # 8 runs, one preparation
+    calls, ran = [], []
+
+    def prepare(r, log=print):
+        calls.append(r.variant)
+        return dataclasses.replace(r, prep={"dir": str(tmp_path / "_prep" / "fp"), "warm": "W"})
+
+    monkeypatch.setattr(runner_mod, "prepare_shared", prepare)
+    monkeypatch.setattr(runner_mod, "run_one", lambda r, log=print: ran.append(r.prep["warm"]))
+    runner_mod.run_sweep(runs, jobs=1, log=lambda s: None)
+    assert len(calls) == 1 and ran == ["W"] * 8
+
+
+def test_a_switched_off_later_block_leaves_the_run_fingerprint_alone(tmp_path):
+    run = plan(f"{SWEEPS}:base", "baseline", str(tmp_path))[0]
+    config = runner_mod.build_config(run)
+    before = runner_mod.run_fingerprint(run, config)
+    assert not config.rollout.dynamic_sampling.enabled
+    del config.rollout["dynamic_sampling"]  # a config from before the block existed
+    assert runner_mod.run_fingerprint(run, config) == before
+    config = runner_mod.build_config(run)
+    config.rollout.dynamic_sampling.enabled = True
+    assert runner_mod.run_fingerprint(run, config) != before

@@ -22,7 +22,7 @@ from typing import Any
 
 _EXPORTS = {
     "default_config": "config", "validate": "config", "TrainConfig": "config",
-    "train_and_evaluate": "loop", "NonFiniteError": "loop",
+    "train_and_evaluate": "loop", "NonFiniteError": "loop", "DynamicSamplingExhausted": "loop",
     "TrainState": "state", "make_optimizer": "state", "trainable_mask": "state", "create_state": "state",
     "Updater": "update", "UpdateBatch": "update",
     "RolloutEngine": "rollout", "RolloutBatch": "rollout",

@@ -32,6 +32,7 @@ TRAINABLE = ("full", "language_only", "frozen_vision_tower")
 SCHEDULES = ("linear", "constant", "cosine")
 OLD_LOGPROBS = ("auto", "sampler", "recompute")
 DISTRIBUTED = ("auto", "on", "off")
+ON_EXHAUSTED = ("train", "skip", "error")
 
 
 def _choice(name: str, value: Any, options) -> None:
@@ -132,6 +133,44 @@ class DataConfig:
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
+class DynamicSamplingConfig:
+    """DAPO's dynamic sampling (arXiv 2503.14476 §3.2) (`config.rollout.dynamic_sampling`).
+
+    A group (one prompt's G responses) is informative when the std of its valid rewards R (ddof =
+    advantage.std_ddof; exactly 0 when they are all equal) lies in the band min_std < std ≤ max_std; the
+    others are dropped. While fewer than rollout.prompts_per_rollout informative groups are collected,
+    another round of prompts_per_rollout prompts is drawn from the data schedule and sampled (the same
+    shapes, so nothing recompiles), up to max_tries rounds; informative groups beyond the batch are
+    discarded. R is the reward kernel's total, before any overlong shaping (DAPO filters on accuracy).
+
+    Attributes:
+      enabled: filter the groups and resample; False = every sampled group is trained on (plain GRPO).
+      min_std: keep a group when its reward std is > min_std; 0 drops exactly the zero-variance groups.
+      max_std: and ≤ max_std, the band's upper edge for continuous rewards; None = no upper edge.
+      max_tries: sampling rounds per rollout step at most, the first included (1 = filter, never resample).
+      on_exhausted: after max_tries rounds with the batch still short: "train" on the informative groups
+        collected (the empty slots hold masked-out groups that add nothing to the loss or its normalisers,
+        so the step is the step on the smaller batch; an update left with none is skipped), "skip" the
+        rollout step's updates, or "error" stop the run. Each is logged with the step and the counts.
+    """
+
+    enabled: bool = False
+    min_std: float = 0.0
+    max_std: float | None = None
+    max_tries: int = 4
+    on_exhausted: str = "train"
+
+    def __post_init__(self):
+        _finite("min_std", self.min_std, 0.0)
+        if self.max_std is not None:
+            _finite("max_std", self.max_std, 0.0, strict=True)
+            if self.max_std <= self.min_std:
+                raise ValueError(f"max_std must be > min_std={self.min_std}, got {self.max_std!r}")
+        _at_least("max_tries", self.max_tries, 1)
+        _choice("on_exhausted", self.on_exhausted, ON_EXHAUSTED)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
 class RolloutConfig:
     """Sampling the G responses per prompt (`config.rollout`).
 
@@ -147,6 +186,7 @@ class RolloutConfig:
         at another precision than the scorer.
       sampler_dtype: float32 | bfloat16 for the sampler; None = the run's dtype.
       parser: a registered response parser (actions.PARSERS): "answer" (<think>/<answer> JSON).
+      dynamic_sampling: DAPO's dynamic sampling (DynamicSamplingConfig); off by default.
     """
 
     group_size: int = 5
@@ -158,6 +198,7 @@ class RolloutConfig:
     old_logprobs: str = "auto"
     sampler_dtype: str | None = None
     parser: str = "answer"
+    dynamic_sampling: DynamicSamplingConfig = schema.block(DynamicSamplingConfig)
 
     def __post_init__(self):
         _minimums(self, group_size=2, prompts_per_rollout=1)

@@ -7,6 +7,11 @@ Per rollout step r (B = rollout.prompts_per_rollout prompts from the DataMixer):
      π_ref log-probs from the frozen reference params (only when β > 0; otherwise never loaded);
   4. updates_per_rollout optimizer steps over consecutive slices of train.prompts_per_update prompts,
      each accumulated exactly over micro-batches of whole prompts (update.Updater).
+With rollout.dynamic_sampling (DAPO) step 1 is repeated on further prompts of the schedule, up to max_tries
+rounds of B prompts, until B groups with an informative reward spread are collected; steps 2–4 then run on
+those B groups (fixed shapes: nothing recompiles). A batch still short after max_tries rounds is handled by
+dynamic_sampling.on_exhausted and logged with the step and the counts (`dynamic/*` metrics every step);
+reward/, parse/ and response/ metrics stay the first round's (the policy on fresh prompts, unfiltered).
 Non-finite rewards/advantages skip the rollout step's updates; a non-finite loss or gradient skips that
 optimizer step (params and optimizer state kept). Both are logged with the step and counted; after
 train.max_consecutive_nonfinite skips in a row the run stops with an error.
@@ -41,22 +46,29 @@ from navimaster_jax.train import sharding as shd
 from navimaster_jax.train.checkpoint import Checkpointer
 from navimaster_jax.train.config import TrainConfig, validate
 from navimaster_jax.train.logger import MetricsLogger, write_config
-from navimaster_jax.train.rollout import RolloutBatch, RolloutEngine
+from navimaster_jax.train.rollout import (
+    DynamicSamplingExhausted,
+    RolloutBatch,
+    RolloutEngine,
+    rollout_seed,
+    sample_dynamic,
+)
 from navimaster_jax.train.state import TrainState, create_state, make_optimizer, trainable_mask
 from navimaster_jax.train.update import UpdateBatch, Updater, cast
 
-__all__ = ["DataError", "NonFiniteError", "build_graphdef", "put_batch", "rollout_seed", "train_and_evaluate"]
+__all__ = [
+    "DataError",
+    "DynamicSamplingExhausted",
+    "NonFiniteError",
+    "build_graphdef",
+    "put_batch",
+    "rollout_seed",
+    "train_and_evaluate",
+]
 
 
 class NonFiniteError(RuntimeError):
     """Too many consecutive non-finite steps."""
-
-
-def rollout_seed(rng: jax.Array, rollout_step: int) -> int:
-    """The sampler seed of a rollout step: drawn from fold_in(state.rng, step), so it is a pure function
-    of (config.seed, step) and a resumed run draws the same rollouts."""
-    key = jax.random.fold_in(jnp.asarray(rng), rollout_step)
-    return int(jax.random.randint(key, (), 0, np.iinfo(np.int32).max))
 
 
 def build_graphdef(model_config: Any, dtype: Any, remat: bool) -> Any:
@@ -192,14 +204,22 @@ class _Run:
 
     def rollout_step(self) -> dict[str, float]:
         cfg, r = self.cfg, self.meta["rollout_step"]
-        samples = self.next_samples()
-        sampler_params = cast(self.state.params, self.sampler_dtype)
-        ro = self.engine.run(sampler_params, samples, rollout_seed(self.state.rng, r))
+        ds = cfg.rollout.dynamic_sampling
+        if ds.enabled:
+            sampler_params = cast(self.state.params, self.sampler_dtype)
+            ro, dynamic = sample_dynamic(
+                self.engine, cfg, sampler_params, self.next_samples, self.state.rng, r, int(self.state.step)
+            )
+        else:
+            samples = self.next_samples()
+            sampler_params = cast(self.state.params, self.sampler_dtype)
+            ro, dynamic = self.engine.run(sampler_params, samples, rollout_seed(self.state.rng, r)), {}
         del sampler_params
         metrics = dict(ro.metrics)
         metrics.update({f"time/{k}": v for k, v in ro.timings.items()})
         live = np.asarray(ro.reward_inputs.valid, bool)
         metrics["perf/rollout_samples"] = float(live.sum())  # responses generated and scored this step
+        metrics.update(dynamic)
         if not (np.isfinite(ro.rewards[live]).all() and np.isfinite(ro.advantages[live]).all()):
             step = int(self.state.step)
             logging.warning(
@@ -208,6 +228,12 @@ class _Run:
             self._count_nonfinite(step, skipped=cfg.updates_per_rollout)
             metrics["nonfinite/skipped"] = float(cfg.updates_per_rollout)
             # The skipped updates still count as steps, so schedule, checkpoints and the loop advance.
+            self.state = self.state._replace(step=self.state.step + cfg.updates_per_rollout)
+            return self._finish_rollout(metrics, ro)
+        short = dynamic.get("dynamic/exhausted", 0.0) > 0
+        if short and (ds.on_exhausted == "skip" or not dynamic["dynamic/groups_kept"]):
+            # Logged by sample_dynamic; the skipped updates count as steps, as non-finite ones do.
+            metrics["dynamic/updates_skipped"] = float(cfg.updates_per_rollout)
             self.state = self.state._replace(step=self.state.step + cfg.updates_per_rollout)
             return self._finish_rollout(metrics, ro)
 
@@ -223,8 +249,16 @@ class _Run:
         t0 = time.perf_counter()
         per_update = cfg.train.prompts_per_update
         update_metrics: list[dict[str, float]] = []
+        if ds.enabled:
+            metrics["dynamic/updates_skipped"] = 0.0
         for u in range(cfg.updates_per_rollout):
             prompts = np.arange(u * per_update, (u + 1) * per_update)
+            if ds.enabled and not ro.generations.mask[prompts].any():
+                # An exhausted batch trained on: its informative groups come first, so a slice of only
+                # fillers has nothing to learn from (and an empty step would still apply weight decay).
+                metrics["dynamic/updates_skipped"] += 1.0
+                self.state = self.state._replace(step=self.state.step + 1)
+                continue
             batches = [
                 self.put(make_update_batch(ro, idx, old, ref, self.model_config))
                 for idx in self.micro_indices(prompts)

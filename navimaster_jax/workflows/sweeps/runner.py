@@ -21,8 +21,6 @@ fails at once, naming the sweep and the variant. With `jobs > 1` runs go to that
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import os
 import time
 import traceback
@@ -34,6 +32,13 @@ import ml_collections
 from navimaster_jax.runtime import enable_compile_cache
 from navimaster_jax.workflows.kinds import prep_dir_for, workflow_for
 from navimaster_jax.workflows.sweeps import spec as spec_mod
+from navimaster_jax.workflows.sweeps.building import (
+    base_config,
+    build_config,
+    build_eval_config,
+    prep_fingerprint,
+    run_fingerprint,
+)
 from navimaster_jax.workflows.sweeps.parallel import run_parallel
 from navimaster_jax.workflows.sweeps.runs import RESULTS, RunSpec, label, read_results, write_json
 from navimaster_jax.workflows.sweeps.spec import SweepError
@@ -77,59 +82,6 @@ HELDOUT_PROTOCOL = "base-reward-v1"
 
 class SweepRunError(RuntimeError):
     """One or more runs of a sweep failed (each is named with its log)."""
-
-
-def build_config(run: RunSpec) -> ml_collections.ConfigDict:
-    """The run's config: base get_config(arg), --set, the variant's overrides, the seed; validated.
-
-    Raises:
-      SweepError: unknown field or invalid value (naming the sweep, variant and field).
-    """
-    config = base_config(run)
-    config = spec_mod.apply_overrides(config, run.overrides, where=run.where)
-    if "seed" not in config:
-        raise SweepError(f"{run.config}: the config has no 'seed' field")
-    config.seed = int(config.seed) + int(run.seed)
-    try:
-        workflow_for(config).validate(config)
-    except ValueError as e:
-        raise SweepError(f"{run.where}: {e}") from None
-    return config
-
-
-def build_eval_config(run: RunSpec) -> ml_collections.ConfigDict | None:
-    """The evaluator's config for a run (None = evaluation off)."""
-    if run.eval_config == "none":
-        return None
-    if run.eval_config:
-        path, arg = spec_mod.split_config_arg(run.eval_config)
-        config = spec_mod.load_module(path).get_config(arg)
-    else:
-        path, arg = spec_mod.split_config_arg(run.config)
-        fn = getattr(spec_mod.load_module(path), "get_eval_config", None)
-        if fn is None:
-            return None
-        config = fn(arg)
-        if config is None:  # the config file's choice: no evaluator (the stand-in held-out eval still runs)
-            return None
-    config = spec_mod.apply_overrides(config, run.eval_set, where="--eval_set")
-    from navimaster_jax.eval.config import validate as validate_eval
-
-    try:
-        validate_eval(config)
-    except ValueError as e:
-        raise SweepError(f"{run.where}: the evaluation config: {e}") from None
-    return config
-
-
-def prep_fingerprint(config: ml_collections.ConfigDict) -> str | None:
-    """A short hash of what the workflow's shared preparation depends on (None: nothing to prepare)."""
-    wf = workflow_for(config)
-    key = wf.prep_key(wf.validate(config))
-    if key is None:
-        return None
-    blob = json.dumps(spec_mod.jsonable(key), sort_keys=True, default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
 def plan(
@@ -223,17 +175,6 @@ def prepare_shared(run: RunSpec, log: Callable[[str], None] = print) -> RunSpec:
     return dataclasses.replace(run, prep=prep)
 
 
-def run_fingerprint(run: RunSpec, config: ml_collections.ConfigDict) -> str:
-    """A hash of everything that decides a run's outcome: its full config (seed included) and eval config."""
-    ev = build_eval_config(run)
-    blob = json.dumps(
-        spec_mod.jsonable({"config": config.to_dict(), "eval": None if ev is None else ev.to_dict()}),
-        sort_keys=True,
-        default=str,
-    )
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-
 def find_twin(run: RunSpec, fingerprint: str) -> str | None:
     """A finished run elsewhere under the sweep root with the same fingerprint (its workdir), or None.
 
@@ -292,13 +233,6 @@ def _train_summary(workdir: str) -> dict[str, float]:
         out["reward/total_mean"] = sum(rewards) / len(rewards)
     out["logged_steps"] = len(rows)
     return out
-
-
-def base_config(run: RunSpec) -> ml_collections.ConfigDict:
-    """The sweep's starting point: get_config(arg) with --set, without the variant's overrides."""
-    path, arg = spec_mod.split_config_arg(run.config)
-    config = spec_mod.load_module(path).get_config(arg)
-    return spec_mod.apply_overrides(config, run.set_overrides, where="--set")
 
 
 def heldout_eval(
@@ -493,9 +427,16 @@ def run_sweep(
     if compile_cache:
         enable_compile_cache(compile_cache)
     # Shared preparation first and serially: parallel runs must not write the same directories.
-    prepared = []
+    prepared: list[RunSpec] = []
+    done: dict[str, Any] = {}  # prep fingerprint → prep: each preparation checked (and its data loaded) once
     for r in pending:
-        prepared.append(prepare_shared(r, log))
+        fp = prep_fingerprint(build_config(r))
+        if fp is not None and fp in done:
+            prepared.append(dataclasses.replace(r, prep=done[fp]))
+            continue
+        r = prepare_shared(r, log)
+        done[fp] = r.prep
+        prepared.append(r)
     # The starting model's held-out answers too (one evaluation per preparation), before parallel runs would
     # each compute them.
     if jobs > 1:

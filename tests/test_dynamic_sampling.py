@@ -22,11 +22,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from safetensors.numpy import load_file
-from toy import tiny_config, write_toy_dataset
+from toy import tiny_assets, tiny_config
 
 from navimaster_jax.actions import Action, ActionType, ParsedResponse, ParseStatus, register_parser
 from navimaster_jax.advantages import group_advantages, group_reward_std, informative_groups
-from navimaster_jax.models.standin import write_standin
 from navimaster_jax.train import loop as loop_mod
 from navimaster_jax.train.config import validate
 from navimaster_jax.train.logger import read_metrics
@@ -167,10 +166,7 @@ def test_band_must_be_ordered():
 # --- the trainer ----------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def assets(tmp_path_factory):
-    root = tmp_path_factory.mktemp("dyn_assets")
-    model = write_standin(str(root / "model"), preset="tiny", seed=0)
-    data = write_toy_dataset(str(root / "data"), n_embodied=4, n_gui=2)
-    return model, data
+    return tiny_assets(tmp_path_factory.mktemp("dyn_assets"))
 
 
 class _Records(logging.Handler):

@@ -17,10 +17,9 @@ import time
 import numpy as np
 import pytest
 from safetensors.numpy import load_file
-from toy import TOY_PARSER, tiny_config, write_toy_dataset
+from toy import TOY_PARSER, tiny_assets, tiny_config
 
 from navimaster_jax.models.loading import load_pretrained
-from navimaster_jax.models.standin import write_standin
 from navimaster_jax.train import loop as loop_mod
 from navimaster_jax.train import rollout as rollout_mod
 from navimaster_jax.train.logger import read_metrics
@@ -34,10 +33,7 @@ _TIMING = ("time/", "perf/")
 
 @pytest.fixture(scope="module")
 def assets(tmp_path_factory):
-    root = tmp_path_factory.mktemp("grpo_assets")
-    model = write_standin(str(root / "model"), preset="tiny", seed=0)
-    data = write_toy_dataset(str(root / "data"), n_embodied=4, n_gui=2)
-    return model, data
+    return tiny_assets(tmp_path_factory.mktemp("grpo_assets"))
 
 
 def _config(assets, **over):

@@ -118,6 +118,15 @@ def write_toy_dataset(out_dir: str | os.PathLike, n_embodied: int = 4, n_gui: in
     return out
 
 
+def tiny_assets(root: str | os.PathLike) -> tuple[str, str]:
+    """(model, data) under `root`: the tiny stand-in (seed 0) and a toy dataset of 4 embodied + 2 GUI
+    trajectories, the inputs of a tiny trainer run (tiny_config)."""
+    from navimaster_jax.models.standin import write_standin
+
+    model = write_standin(os.path.join(root, "model"), preset="tiny", seed=0)
+    return model, write_toy_dataset(os.path.join(root, "data"), n_embodied=4, n_gui=2)
+
+
 def toy_parse_response(text: str) -> ParsedResponse:
     """A deterministic pseudo-parse of any text into a click / moveto (module docstring)."""
     h = zlib.crc32(text.encode("utf-8", "replace"))

@@ -543,3 +543,31 @@ def test_a_switched_off_later_block_leaves_the_run_fingerprint_alone(tmp_path):
     config = runner_mod.build_config(run)
     config.rollout.dynamic_sampling.enabled = True
     assert runner_mod.run_fingerprint(run, config) != before
+
+
+def test_the_export_and_the_start_model_answer_one_loaded_heldout_set(tmp_path, monkeypatch):
+    from navimaster_jax.workflows import kinds
+    from navimaster_jax.workflows import standin as standin_mod
+
+    loads, answered = [], []
+    monkeypatch.setattr(standin_mod, "load_samples", lambda cfg, m, d: loads.append(d) or list(range(10)))
+
+    class Evaluator:
+        def __init__(self, cfg, samples, reward, log):
+            self.samples = samples
+
+        def __call__(self, model, cache):
+            answered.append((model, tuple(self.samples)))
+            return {}
+
+    monkeypatch.setattr(standin_mod, "HeldoutEvaluator", Evaluator)
+    wf = kinds.StandinWorkflow()
+    run = plan(f"{SWEEPS}:base", "baseline", str(tmp_path))[0]
+    cfg = wf.validate(runner_mod.build_config(run))
+    prep = {"standin": "S", "heldout": "H"}
+    for model in ("export", "base"):
+        wf.heldout(cfg, cfg, prep, model, "cache", log=None)
+    assert loads == ["H"] and [m for m, _ in answered] == ["export", "base"]
+    assert answered[0][1] == answered[1][1]
+    wf.heldout(cfg, cfg, {"standin": "S", "heldout": "H2"}, "export", "cache", log=None)
+    assert loads == ["H", "H2"]  # another held-out set is loaded

@@ -50,6 +50,7 @@ class StandinWorkflow:
 
     name = "standin"
     has_heldout = True
+    _heldout_samples: tuple[Any, list] = (None, [])  # (key, samples) of the last held-out set loaded
     # Fields the shared preparation (model, data, SFT) depends on; a variant that overrides one of them gets
     # its own preparation directory...
     PREP_FIELDS = (
@@ -105,10 +106,17 @@ class StandinWorkflow:
         """The export's held-out metrics, scored with the BASE config's reward (sweeps/runner.HELDOUT_PROTOCOL)."""
         from navimaster_jax.workflows.standin import HeldoutEvaluator, heldout_subset, load_samples
 
-        samples = heldout_subset(
-            load_samples(cfg, prep["standin"], prep["heldout"]), cfg.pipeline.eval.num_samples, cfg.prep_seed
+        key = (
+            prep["standin"],
+            prep["heldout"],
+            cfg.pipeline.eval.num_samples,
+            cfg.prep_seed,
+            repr(sorted(self.prep_key(cfg).items())),  # every field the samples are built from
         )
-        return HeldoutEvaluator(cfg, samples, base.reward, log)(export, cache)
+        if self._heldout_samples[0] != key:  # the start model and the export answer the same samples
+            samples = load_samples(cfg, prep["standin"], prep["heldout"])
+            self._heldout_samples = (key, heldout_subset(samples, key[2], key[3]))
+        return HeldoutEvaluator(cfg, self._heldout_samples[1], base.reward, log)(export, cache)
 
 
 GRPO, STANDIN = GrpoWorkflow(), StandinWorkflow()

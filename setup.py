@@ -18,6 +18,7 @@ setup(
         "ml_dtypes>=0.5",
         "transformers>=5.0,<6",
         "tokenizers>=0.22,<0.24",
+        "jinja2>=3.1,<4",  # transformers' apply_chat_template (the prompt encoder); torch brought it before
         "safetensors>=0.5,<0.9",
         "einops>=0.8,<0.9",
         "tensorboardX>=2.6,<3",

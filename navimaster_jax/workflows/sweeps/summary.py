@@ -4,7 +4,7 @@ baseline_grounding_gain   {mean, ci_low, ci_high, n_seeds}: held-out grounding s
                           (a fraction: 0.10 = 10 points) over the baseline's seeds, t-interval (stats.py)
 heldout_samples           {gui, navigation, affordance}: held-out samples per domain family
 base_grounding            {gui, navigation, affordance}: the base model's held-out grounding success
-depth_gate_blocked_rate   the theta_h family's θh = 1 m runs: mean share of grounded embodied rollouts
+depth_gate_blocked_rate   the theta_h family's θh = 1 m runs and the baseline family's: mean share of grounded embodied rollouts
                           whose reward the depth gate blocked (metrics.jsonl GATE_KEY)
 depth_gate_blocked_share  the same runs: of the embodied rollouts whose distance alone would earn grounding
                           credit, the share the gate blocked (metrics.jsonl SHARE_KEY)
@@ -136,7 +136,8 @@ def _gate_rates(rows: Sequence[Mapping[str, Any]], notes: dict[str, str]) -> dic
     keys = {"depth_gate_blocked_rate": GATE_KEY, "depth_gate_blocked_share": SHARE_KEY}
     rates: dict[str, list[float]] = {name: [] for name in keys}
     for r in rows:
-        if (r.get("overrides") or {}).get("reward.theta_h") != 1.0:
+        baseline = r.get("variant") == "baseline"  # sweep_baseline: the baseline's θh = 1 m, no override
+        if (r.get("overrides") or {}).get("reward.theta_h") != 1.0 and not baseline:
             continue
         steps = read_metrics(r["workdir"])
         for name, key in keys.items():
@@ -201,7 +202,7 @@ def build_summary(
             "baseline_grounding_gain": _grounding_gain(baseline, notes),
             "heldout_samples": _heldout_samples(baseline + [r for rs in sweeps.values() for r in rs], notes),
             "base_grounding": _base_grounding(base_grounding, notes),
-            **_gate_rates(sweeps.get("theta_h", ()), notes),
+            **_gate_rates([*sweeps.get("theta_h", ()), *sweeps.get("baseline", ())], notes),
             "claims": claims,
             "notes": notes,
         }

@@ -205,14 +205,13 @@ class _Run:
     def rollout_step(self) -> dict[str, float]:
         cfg, r = self.cfg, self.meta["rollout_step"]
         ds = cfg.rollout.dynamic_sampling
+        samples = None if ds.enabled else self.next_samples()  # the schedule first, as before
+        sampler_params = cast(self.state.params, self.sampler_dtype)
         if ds.enabled:
-            sampler_params = cast(self.state.params, self.sampler_dtype)
             ro, dynamic = sample_dynamic(
                 self.engine, cfg, sampler_params, self.next_samples, self.state.rng, r, int(self.state.step)
             )
         else:
-            samples = self.next_samples()
-            sampler_params = cast(self.state.params, self.sampler_dtype)
             ro, dynamic = self.engine.run(sampler_params, samples, rollout_seed(self.state.rng, r)), {}
         del sampler_params
         metrics = dict(ro.metrics)

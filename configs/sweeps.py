@@ -14,6 +14,9 @@ Config args (the base run every variant starts from):
            families, one preparation for every seed (pipeline.prep_seed = 0: the same train data and held-out
            set; seeds vary GRPO's data order and sampling), held-out ≥ 1,000 step samples per domain family
            (BASE_HELDOUT), greedy only; the start model is evaluated once per preparation (heldout_before).
+  "tune"   the same regime on its own data (pipeline.prep_seed = 1) and a 400 / 400 / 60-episode validation
+           set (TUNE_HELDOUT): where the baseline's optimizer settings are chosen (sweep `tuning`), so the
+           reported held-out set never steers them.
   "report" the reproduction report's setting (experiments/results/, WORKSPACE.md "Reproduction"): the
            stand-in pipeline with ONE preparation shared by all seeds (pipeline.prep_seed = 0: same data and
            SFT warm start; seeds vary GRPO's data order and sampling), 20 GRPO steps, evaluation on all 82
@@ -49,10 +52,12 @@ from navimaster_jax.workflows.config import StandinConfig
 
 REPORT_STEPS = 20  # GRPO steps per run of the "report" setting (4 prompts × G = 5 each)
 PAPER_THETA_D = 200.0  # the paper's default θd, pixels of ≥1280×720 frames
-ARGS = ("", "base", "report", "quick", "tiny", "paper")
+ARGS = ("", "base", "tune", "report", "quick", "tiny", "paper")
 # The base setting's held-out set (issue 13 §3: ≥ 1,000 step samples per domain family, from held-out seeds):
 # 1,000 GUI grounding and 1,000 affordance episodes of one step each, 150 ObjectNav episodes (≈ 7 steps each).
 BASE_HELDOUT = {"gui_grounding": 1000, "embodied_affordance": 1000, "embodied_objectnav": 150}
+# The "tune" setting's validation set: other data (prep_seed 1), so tuning never sees BASE_HELDOUT.
+TUNE_HELDOUT = {"gui_grounding": 400, "embodied_affordance": 400, "embodied_objectnav": 60}
 _HERE = os.path.dirname(os.path.abspath(__file__))
 
 
@@ -81,15 +86,16 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
 def _base(arg: str) -> ml_collections.ConfigDict:
     if arg in ("", "quick"):
         return _load("standin").get_config(arg)
-    if arg == "base":
+    if arg in ("base", "tune"):
         c = _load("standin").get_config("base")  # GRPO from the shipped base (configs/standin.py:base)
-        c.pipeline.prep_seed = 0  # one data set and one held-out set for every seed and variant
+        # one data set and one held-out set for every seed and variant; "tune" draws its own (prep_seed 1)
+        c.pipeline.prep_seed = 1 if arg == "tune" else 0
         c.pipeline.train_sources = {
             "gui_grounding": 600,
             "embodied_affordance": 300,
             "embodied_objectnav": 30,
         }
-        c.pipeline.heldout_sources = dict(BASE_HELDOUT)
+        c.pipeline.heldout_sources = dict(TUNE_HELDOUT if arg == "tune" else BASE_HELDOUT)
         c.pipeline.eval.sampled_per_sample = 0  # greedy only: the paper's protocol, and half the time
         c.checkpoint.every_steps = 50  # an interrupted run resumes from its last 50-step checkpoint
         return c
@@ -117,7 +123,7 @@ def _base(arg: str) -> ml_collections.ConfigDict:
 def get_eval_config(arg: str = "") -> ml_collections.ConfigDict | None:
     """The evaluator's config for each run's export (None: only the pipeline's held-out evaluation)."""
     arg, _ = _split(arg)
-    if arg in ("base", "report"):
+    if arg in ("base", "tune", "report"):
         return None
     ev = _load("eval_standin")
     if arg == "":
@@ -161,6 +167,21 @@ def sweep_baseline(add, arg=""):
     measure GRPO's held-out grounding gain over the model it starts from (summary.json
     baseline_grounding_gain) and the seed spread the other families' power rests on."""
     add(name="baseline")
+
+
+def sweep_tuning(add, arg=""):
+    """The baseline's optimizer settings, tuned on the "tune" setting (its own train data and validation set,
+    never the reported held-out set) before the reward-design families run: the learning rate at the
+    same rollout budget per run (200 steps × 4 prompts × G = 5). `tuning_steps`: the number of steps."""
+    for lr in (1e-4, 3e-4, 1e-3):
+        add(name=f"lr_{lr:g}", **{"optim.learning_rate": lr})
+
+
+def sweep_tuning_steps(add, arg=""):
+    """Longer runs at the baseline's rate on the "tune" setting: does the held-out gain keep growing with steps
+    (the constant schedule makes a longer run's first 200 steps those of the 200-step run)?"""
+    for steps in (400, 800):
+        add(name=f"steps_{steps}", **{"total_steps": steps})
 
 
 def sweep_smoke(add, arg=""):

@@ -4,12 +4,13 @@ import math
 
 import numpy as np
 import pytest
+from toy import one_room_scene
 
 from navimaster_jax.actions import Action, ActionType, Domain
 from navimaster_jax.data import embodied_episodes as emb
 from navimaster_jax.envs.embodied.camera import CameraConfig, project, world_to_camera
 from navimaster_jax.envs.embodied.navgrid import footprint_distance
-from navimaster_jax.envs.embodied.scene import Category, SceneConfig, generate_scene, scene_from_boxes
+from navimaster_jax.envs.embodied.scene import Category, SceneConfig, generate_scene
 from navimaster_jax.envs.embodied.simulator import ProceduralSimulator, SimConfig, Simulator
 
 CAM = CameraConfig(width=64, height=48, hfov_deg=90.0, camera_height=1.25, base_pitch_deg=25.0)
@@ -22,15 +23,7 @@ def sim():
 
 @pytest.fixture(scope="module")
 def room():
-    # One empty 6 × 6 m room, and a box in its far half.
-    walls = [
-        {"lo": (-0.1, 0, -0.1), "hi": (6.1, 2.6, 0), "category": Category.WALL},
-        {"lo": (-0.1, 0, 6), "hi": (6.1, 2.6, 6.1), "category": Category.WALL},
-        {"lo": (-0.1, 0, 0), "hi": (0, 2.6, 6), "category": Category.WALL},
-        {"lo": (6, 0, 0), "hi": (6.1, 2.6, 6), "category": Category.WALL},
-        {"center": (3.0, 0.4, 5.0), "half": (0.4, 0.4, 0.4), "category": Category.BED},
-    ]
-    return scene_from_boxes(walls, bounds=(0, 0, 6, 6))
+    return one_room_scene()
 
 
 def test_protocol_and_turns(sim, room):

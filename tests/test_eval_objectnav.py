@@ -7,11 +7,12 @@ import math
 
 import numpy as np
 import pytest
+from toy import one_room_scene
 
 from navimaster_jax.actions import Action, ActionType
 from navimaster_jax.data.embodied_episodes import ObjectNavEpisode
 from navimaster_jax.envs.embodied.camera import CameraConfig, project, world_to_camera
-from navimaster_jax.envs.embodied.scene import Category, SceneConfig, scene_from_boxes
+from navimaster_jax.envs.embodied.scene import Category, SceneConfig
 from navimaster_jax.envs.embodied.simulator import SimConfig
 from navimaster_jax.eval import objectnav as on
 from navimaster_jax.eval.agents import CentreAgent, OracleAgent, RandomAgent, Response, format_response
@@ -40,14 +41,7 @@ def test_spl_and_success_rules_by_hand():
 
 @pytest.fixture(scope="module")
 def room():
-    walls = [
-        {"lo": (-0.1, 0, -0.1), "hi": (6.1, 2.6, 0), "category": Category.WALL},
-        {"lo": (-0.1, 0, 6), "hi": (6.1, 2.6, 6.1), "category": Category.WALL},
-        {"lo": (-0.1, 0, 0), "hi": (0, 2.6, 6), "category": Category.WALL},
-        {"lo": (6, 0, 0), "hi": (6.1, 2.6, 6), "category": Category.WALL},
-        {"center": (3.0, 0.4, 5.0), "half": (0.4, 0.4, 0.4), "category": Category.BED},
-    ]
-    return scene_from_boxes(walls, bounds=(0, 0, 6, 6))
+    return one_room_scene()
 
 
 class Scripted:

@@ -13,7 +13,7 @@ PKG = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 
 MAX_LINES = 500
 
 # Who may import whom (DESIGN.md "Layers"; the deliberate exceptions are WORKSPACE.md's): layer → layers it uses.
-KERNELS = ("rewards", "advantages", "objective", "text_match")
+KERNELS = ("rewards", "advantages", "online_advantages", "objective", "text_match")
 LAYERS = {
     "schema": (),
     "actions": (),

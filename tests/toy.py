@@ -160,3 +160,17 @@ if __name__ == "__main__":
     script, *rest = sys.argv[1:]
     sys.argv = [script, *rest]
     runpy.run_path(script, run_name="__main__")
+
+
+def one_room_scene():
+    """One empty 6 × 6 m room with walls around it, and a bed-sized box in its far half (embodied tests)."""
+    from navimaster_jax.envs.embodied.scene import Category, scene_from_boxes
+
+    walls = [
+        {"lo": (-0.1, 0, -0.1), "hi": (6.1, 2.6, 0), "category": Category.WALL},
+        {"lo": (-0.1, 0, 6), "hi": (6.1, 2.6, 6.1), "category": Category.WALL},
+        {"lo": (-0.1, 0, 0), "hi": (0, 2.6, 6), "category": Category.WALL},
+        {"lo": (6, 0, 0), "hi": (6.1, 2.6, 6), "category": Category.WALL},
+        {"center": (3.0, 0.4, 5.0), "half": (0.4, 0.4, 0.4), "category": Category.BED},
+    ]
+    return scene_from_boxes(walls, bounds=(0, 0, 6, 6))

@@ -296,10 +296,10 @@ class _Run:
                 "learning_rate": "optim/learning_rate",
             }.get(k, f"loss/{k}" if "loss" in k else k)
             metrics[key] = float(np.mean(vals))
+        # Each of the updates_per_rollout updates trains on its own slice of the prompts: the tokens trained
+        # in this rollout step are the response tokens of all of them, once.
         n_tok = float(ro.generations.mask.sum())
-        metrics["perf/train_tokens_per_s"] = (
-            n_tok * cfg.updates_per_rollout / max(metrics["time/update_s"], 1e-9)
-        )
+        metrics["perf/train_tokens_per_s"] = n_tok / max(metrics["time/update_s"], 1e-9)
         return self._finish_rollout(metrics, ro)
 
     def _count_nonfinite(self, step: int, skipped: int) -> None:

@@ -1,0 +1,441 @@
+"""The online rollout engine of multi-turn GRPO (issue #16): G episodes of one task in lockstep.
+
+One group (`OnlineRolloutEngine.run`): an `envs.batch.EnvBatch` of G copies is reset to a task and seed,
+then each turn, for every LIVE episode:
+
+  observation ─ EnvObservation.to_sample (action = the expert's advice from the reached state) ─┐
+  ONE policy call for all live episodes (`PolicyTurns`: data.prompts.policy_prompt → the prompt   │
+    encoder → models.policy.Policy.generate, group size 1, padded to G prompts)                  │
+  parse (actions.PARSERS) → actions.in_original_frame → EnvBatch.step ────────────────────────────┘
+until every episode has ended (success, its own turn budget, or the group's T = max_turns). Then the reward
+kernel scores every turn taken in one call (`online_rewards.score_turns`, the offline kernel), the step
+rewards follow `online_rewards.step_rewards`, and `compute_online_advantages` turns them into per-turn
+advantages. An unparsable or invalid answer is a wasted turn (envs/protocol.py): counted, never raised.
+
+Everything is packed into fixed (G, T) arrays (`OnlineRollout`). For the GRPO update, each turn taken is one
+"rollout row" (its own prompt, one response): `to_rollout_batch` lays the rows of one or more groups out as
+a `train.rollout.RolloutBatch` of R prompts × 1 response, with the row's turn advantage, so the offline
+update (`loop.make_update_batch`, `update.Updater`) trains on it unchanged.
+
+Seeds: turn t of a group draws from `turn_seed(sampler_seed, t)`, so a group is a pure function of (params,
+task, seed, sampler_seed). Timings (`time/online/*`): reset, expert (the advice), prompt (build + encode),
+sample (the sampler), parse, env (EnvBatch.step) and reward (encode + kernel + advantages).
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple, Protocol
+
+import numpy as np
+
+from navimaster_jax.actions import (
+    PARSERS,
+    Action,
+    ActionType,
+    Domain,
+    ParsedResponse,
+    ParseStatus,
+    in_original_frame,
+)
+from navimaster_jax.data import prompts
+from navimaster_jax.data.samples import Sample, truncate_history
+from navimaster_jax.envs.batch import EnvBatch
+from navimaster_jax.models.policy import Generations
+from navimaster_jax.models.sampling import prepare_prompts
+from navimaster_jax.models.tokenizer import EncodedPrompt
+from navimaster_jax.online_advantages import compute_online_advantages, state_ids_from_keys
+from navimaster_jax.rewards import RewardConfig, RewardInputs
+from navimaster_jax.train.online_rewards import (
+    OnlineConfig,
+    OnlineRollout,
+    group_metrics,
+    score_turns,
+    step_rewards,
+)
+from navimaster_jax.train.rollout import RolloutBatch, advantage_metrics, parse_metrics
+
+__all__ = [
+    "OnlineConfig",
+    "OnlineRollout",
+    "OnlineRolloutEngine",
+    "PolicyTurns",
+    "ScriptedTurns",
+    "TurnOutput",
+    "TurnPolicy",
+    "rollout_metrics",
+    "to_rollout_batch",
+    "turn_seed",
+]
+
+#: The prompt's target at a dead end (never shown, never scored; a scripted expert answers it).
+_PLACEHOLDER = {Domain.GUI: Action(ActionType.WAIT), Domain.EMBODIED: Action(ActionType.STOP)}
+_PHASES = ("reset_s", "expert_s", "prompt_s", "sample_s", "parse_s", "env_s", "reward_s")
+
+
+class TurnOutput(NamedTuple):
+    """One policy call's answers for N live episodes.
+
+    Attributes:
+      texts: (N) the responses.
+      scale_xy: (N) (sx, sy) of the frame each answer's pixels live in (x_answer = sx · x_original).
+      prompts: (N) the EncodedPrompt the sampler saw, or None (a policy without a model).
+      tokens: (N, L) int32 response ids (pad after EOS), or None.
+      logprobs: (N, L) float32 untempered sampler log-probs (0 where masked), or None.
+      mask: (N, L) int32, 1 up to and including EOS, or None.
+      timings: seconds of this call: prompt_s (build + encode), sample_s (the sampler).
+    """
+
+    texts: list[str]
+    scale_xy: list[tuple[float, float]]
+    prompts: list[EncodedPrompt] | None = None
+    tokens: np.ndarray | None = None
+    logprobs: np.ndarray | None = None
+    mask: np.ndarray | None = None
+    timings: dict[str, float] | None = None
+
+
+class TurnPolicy(Protocol):
+    """What answers one turn: N prompt-ready samples → TurnOutput of N answers, in order."""
+
+    def __call__(self, samples: Sequence[Sample], seed: int, state: Any = None) -> TurnOutput: ...
+
+
+class PolicyTurns:
+    """The model policy as a TurnPolicy: ONE `Policy.generate` call (group size 1) per turn.
+
+    Prompts are built exactly as offline (`data.prompts.policy_prompt` + the policy's encoder) and padded to
+    `batch_size` prompts by repeating the last one (their answers dropped), so the jitted sampler sees one
+    batch shape per prompt bucket whatever the number of live episodes.
+
+    Args:
+      policy: a `models.policy.Policy` (its encoder, `generate`).
+      batch_size: prompts per sampler call (the group size G); more live samples than this make a bigger call.
+      max_new_tokens, temperature, top_p, greedy: sampling controls (`Policy.generate`).
+      max_prompt_length: token budget; a longer prompt drops its oldest history steps
+        (`data.samples.truncate_history`, as the offline pools do); None = no budget.
+      chunk_prompts: `Policy.generate`'s chunk_prompts.
+    """
+
+    def __init__(
+        self,
+        policy: Any,
+        *,
+        batch_size: int,
+        max_new_tokens: int,
+        temperature: float = 1.0,
+        top_p: float = 1.0,
+        greedy: bool = False,
+        max_prompt_length: int | None = None,
+        chunk_prompts: int | None = None,
+    ):
+        if batch_size < 1 or max_new_tokens < 1:
+            raise ValueError(
+                f"PolicyTurns: batch_size and max_new_tokens must be ≥ 1, got {batch_size}, {max_new_tokens}"
+            )
+        self.policy, self.batch_size, self.max_new_tokens = policy, batch_size, max_new_tokens
+        self.temperature, self.top_p, self.greedy = temperature, top_p, greedy
+        self.max_prompt_length, self.chunk_prompts = max_prompt_length, chunk_prompts
+        self.calls = 0
+
+    def _prompt(self, sample: Sample) -> tuple[EncodedPrompt, tuple[float, float]]:
+        enc = self.policy.encoder
+        messages, cmap = prompts.policy_prompt(sample, enc.image_processor, enc.prompt_style)
+        encoded = enc.encode(messages)
+        budget = self.max_prompt_length
+        if budget is None or len(encoded.input_ids) <= budget:
+            return encoded, cmap.scale_xy
+        hw = sample.image.shape[:2]
+        build = functools.partial(prompts.build_messages, scale=cmap.scale_xy, style=enc.prompt_style)
+        fitted = truncate_history(sample, lambda m: enc.count_tokens(m, [hw]), budget, build=build)
+        if not isinstance(fitted, Sample):
+            raise ValueError(f"PolicyTurns.max_prompt_length={budget}: {fitted.reason} ({sample.key})")
+        messages, cmap = prompts.policy_prompt(fitted, enc.image_processor, enc.prompt_style)
+        return enc.encode(messages), cmap.scale_xy
+
+    def __call__(self, samples: Sequence[Sample], seed: int, state: Any = None) -> TurnOutput:
+        t0 = time.perf_counter()
+        built = [self._prompt(s) for s in samples]
+        encoded = [e for e, _ in built]
+        n = len(encoded)
+        padded = encoded + [encoded[-1]] * (self.batch_size - n)
+        t1 = time.perf_counter()
+        gen = self.policy.generate(
+            prompts=padded,
+            state=state,
+            group_size=1,
+            max_new_tokens=self.max_new_tokens,
+            temperature=self.temperature,
+            top_p=self.top_p,
+            greedy=self.greedy,
+            seed=seed,
+            chunk_prompts=self.chunk_prompts,
+        )
+        self.calls += 1
+        timings = {"prompt_s": t1 - t0, "sample_s": time.perf_counter() - t1}
+        texts = [gen.texts[i][0] for i in range(n)]
+        scales = [s for _, s in built]
+        return TurnOutput(
+            texts, scales, encoded, gen.tokens[:n, 0], gen.logprobs[:n, 0], gen.mask[:n, 0], timings
+        )
+
+
+class ScriptedTurns:
+    """A TurnPolicy without a model: `respond(sample) -> text`, answering in ORIGINAL pixels (scale 1).
+
+    `ScriptedTurns.expert()` answers the expert's advice (`sample.action`): the ceiling of a group's return.
+    No tokens: its groups can be scored and measured, not trained on.
+    """
+
+    def __init__(self, respond: Callable[[Sample], str]):
+        self.respond = respond
+        self.calls = 0
+
+    @classmethod
+    def expert(cls) -> ScriptedTurns:
+        """Answers `sample.action`, the expert's advice from the reached state, in the prompts' format."""
+        return cls(lambda s: f"<think>expert</think><answer>{s.action.to_answer()}</answer>")
+
+    def __call__(self, samples: Sequence[Sample], seed: int, state: Any = None) -> TurnOutput:
+        del seed, state
+        t0 = time.perf_counter()
+        texts = [self.respond(s) for s in samples]
+        self.calls += 1
+        return TurnOutput(texts, [(1.0, 1.0)] * len(texts), timings={"sample_s": time.perf_counter() - t0})
+
+
+def turn_seed(sampler_seed: int, turn: int) -> int:
+    """The sampler seed of turn `turn` of a group (a 31-bit int, independent across turns)."""
+    return int(np.random.SeedSequence([int(sampler_seed), int(turn)]).generate_state(1)[0] >> 1)
+
+
+class OnlineRolloutEngine:
+    """Runs online groups (module docstring).
+
+    Args:
+      turns: the TurnPolicy (PolicyTurns for the model; ScriptedTurns for a scripted agent).
+      config: OnlineConfig (G, T, the episode reward, the advantage mode).
+      reward: the reward kernel's config (the trainer's `config.reward`: the same kernel as offline).
+      parser: a name in actions.PARSERS (the trainer's `config.rollout.parser`) or a text → ParsedResponse.
+    """
+
+    def __init__(
+        self,
+        turns: TurnPolicy,
+        config: OnlineConfig,
+        reward: RewardConfig,
+        *,
+        parser: str | Callable[[str], ParsedResponse] = "answer",
+    ):
+        if not isinstance(config, OnlineConfig):
+            raise ValueError(f"config must be an OnlineConfig, got {type(config).__name__}")
+        if isinstance(parser, str) and parser not in PARSERS:
+            raise ValueError(f"parser {parser!r} is not registered; known: {sorted(PARSERS)}")
+        self.turns, self.config, self.reward = turns, config, reward
+        self.parse = PARSERS[parser] if isinstance(parser, str) else parser
+
+    def make_batch(self, make_env: Callable[[], Any]) -> EnvBatch:
+        """An EnvBatch of config.group_size environments from `make_env()`, with config.max_turns."""
+        return EnvBatch.of(make_env, self.config.group_size, self.config.max_turns)
+
+    def run(
+        self,
+        envs: EnvBatch,
+        task: Any,
+        seed: int,
+        *,
+        sampler_seed: int = 0,
+        state: Any = None,
+        source: str = "online",
+    ) -> OnlineRollout:
+        """G episodes of `task` in the world of `seed`, in lockstep, one policy call per turn.
+
+        Args:
+          envs: an EnvBatch of config.group_size environments with max_turns = config.max_turns (reused
+            across groups: environments keep their last world, see `make_batch`).
+          task: the task (envs.gui.Task for GuiEnv, data.embodied_episodes.ObjectNavEpisode for ObjectNavEnv).
+          seed: the world seed of the task.
+          sampler_seed: the group's sampling seed (turn t uses turn_seed(sampler_seed, t)).
+          state: params to sample with (PolicyTurns passes them to Policy.generate; None = the policy's).
+          source: the samples' source name (their episode_id is "<seed>/<g>").
+
+        Returns:
+          OnlineRollout.
+
+        Raises:
+          ValueError: the EnvBatch's size or turn limit disagrees with the config, or the policy returned
+            a wrong number of answers.
+        """
+        cfg = self.config
+        g_n, t_n = cfg.group_size, cfg.max_turns
+        if envs.group_size != g_n or envs.max_turns != t_n:
+            raise ValueError(
+                f"EnvBatch of {envs.group_size} envs × {envs.max_turns} turns, but OnlineConfig.group_size="
+                f"{g_n} and OnlineConfig.max_turns={t_n}"
+            )
+        tm = dict.fromkeys(_PHASES, 0.0)
+        t0 = time.perf_counter()
+        envs.reset(task, seed)
+        tm["reset_s"] = time.perf_counter() - t0
+        domain = envs.domain
+        samples: list[list[Any]] = [[None] * t_n for _ in range(g_n)]
+        texts = [[""] * t_n for _ in range(g_n)]
+        parsed: list[list[Any]] = [[None] * t_n for _ in range(g_n)]
+        invalid: list[list[Any]] = [[None] * t_n for _ in range(g_n)]
+        encoded: list[list[Any]] = [[None] * t_n for _ in range(g_n)]
+        dead = np.zeros((g_n, t_n), bool)
+        tokens = logprobs = rmask = None
+        final: list[dict[str, Any]] = [{} for _ in range(g_n)]
+        while envs.live.any():
+            t = envs.turn
+            live = np.flatnonzero(envs.live)
+            t0 = time.perf_counter()
+            advice = envs.expert_actions()
+            tm["expert_s"] += time.perf_counter() - t0
+            for g in live:
+                a = advice[g]
+                dead[g, t] = a.action is None
+                samples[g][t] = envs.observations[g].to_sample(
+                    _PLACEHOLDER[domain] if a.action is None else a.action,
+                    source=source,
+                    episode_id=f"{seed}/{g}",
+                    target_box=a.target_box,
+                )
+            out = self.turns([samples[g][t] for g in live], turn_seed(sampler_seed, t), state)
+            if len(out.texts) != len(live) or len(out.scale_xy) != len(live):
+                raise ValueError(
+                    f"the turn policy answered {len(out.texts)} of {len(live)} samples at turn {t}"
+                )
+            for k, v in (out.timings or {}).items():
+                tm[k] = tm.get(k, 0.0) + v
+            if t == 0 and out.tokens is not None:
+                shape = (g_n, t_n, out.tokens.shape[-1])
+                tokens, rmask = np.zeros(shape, np.int32), np.zeros(shape, np.int32)
+                logprobs = np.zeros(shape, np.float32)
+            if (out.tokens is None) != (tokens is None):
+                raise ValueError(f"the turn policy returned tokens at some turns only (turn {t})")
+            if tokens is not None:
+                tokens[live, t], logprobs[live, t], rmask[live, t] = out.tokens, out.logprobs, out.mask
+                for g, e in zip(live, out.prompts):
+                    encoded[g][t] = e
+            t0 = time.perf_counter()
+            actions: list[Action | None] = [None] * g_n
+            thoughts = [""] * g_n
+            for g, text, scale in zip(live, out.texts, out.scale_xy):
+                p = in_original_frame(self.parse(text), scale)
+                texts[g][t], parsed[g][t] = text, p
+                if p.status is ParseStatus.OK:
+                    actions[g], thoughts[g] = p.action, p.think or ""
+            t1 = time.perf_counter()
+            tm["parse_s"] += t1 - t0
+            step = envs.step(actions, thoughts)
+            tm["env_s"] += time.perf_counter() - t1
+            for g in live:
+                invalid[g][t] = step.infos[g]["invalid"]
+                if step.done[g]:
+                    final[g] = step.infos[g]
+        t0 = time.perf_counter()
+        mask = envs.turn_mask()  # (G, T)
+        state_ids = state_ids_from_keys(envs.state_keys, t_n)
+        flat = lambda rows: [x for row in rows for x in row]  # noqa: E731  (G, T) lists → G·T rows
+        kernel, comps, inputs = score_turns(
+            flat(samples), flat(parsed), mask.reshape(-1), dead.reshape(-1), self.reward
+        )
+        kernel, comps = kernel.reshape(g_n, t_n), {k: v.reshape(g_n, t_n) for k, v in comps.items()}
+        success = np.array([bool(f.get("success", False)) for f in final])
+        truncated = np.array([bool(f.get("truncated", False)) for f in final])
+        rewards = step_rewards(kernel, mask, dead, success, cfg)
+        if np.isfinite(rewards[mask]).all():
+            adv = np.asarray(compute_online_advantages(rewards, mask, state_ids, cfg.advantage), np.float32)
+        else:
+            adv = np.full(rewards.shape, np.nan, np.float32)
+        tm["reward_s"] += time.perf_counter() - t0
+        return OnlineRollout(
+            domain, int(seed), samples, texts, parsed, encoded if tokens is not None else None, tokens, logprobs,
+            rmask, mask, state_ids, dead, invalid, kernel, comps, rewards,
+            adv, inputs, success, truncated, mask.sum(-1), final, tm, int(envs.turn),
+        )  # fmt: skip
+
+
+def rollout_metrics(rollouts: Sequence[OnlineRollout]) -> dict[str, float]:
+    """`online_rewards.group_metrics` of the groups plus `parse/*` over their turns taken."""
+    out = group_metrics(rollouts)
+    out.update(parse_metrics([[p for row in ro.parsed for p in row if p is not None] for ro in rollouts]))
+    return out
+
+
+def to_rollout_batch(
+    rollouts: Sequence[OnlineRollout], policy: Any, *, pad_rows_to: int | None = None
+) -> RolloutBatch:
+    """The turns taken of one or more groups as a RolloutBatch of R prompts × 1 response (one row per turn).
+
+    Rows are ordered group, episode, turn. The prompts are batched again (`encoder.batch`, padded to the
+    bucket of the longest; the same EncodedPrompts the sampler saw, so the update scores exactly the
+    sampled tokens), `advantages[r, 0]` is the row's turn advantage and `rewards[r, 0]` its step reward.
+    Filler rows (to `pad_rows_to`) copy row 0 with the response mask and log-probs zeroed and the rollout
+    invalid, as `RolloutEngine.select`'s fillers: they add nothing to the loss or its normalisers.
+
+    Args:
+      rollouts: groups run with a model (PolicyTurns).
+      policy: the Policy whose encoder and config batch the prompts.
+      pad_rows_to: R is rounded up to a multiple of this (the trainer's micro-batch of rows, so every
+        micro-batch has one shape); None = exactly the turns taken.
+
+    Returns:
+      RolloutBatch; metrics = rollout_metrics + advantage/* + response/*; timings = the groups' summed.
+
+    Raises:
+      ValueError: no group, no turn taken, or a group without tokens (run by a scripted policy).
+    """
+    if not rollouts or any(ro.tokens is None for ro in rollouts):
+        raise ValueError(
+            "to_rollout_batch needs groups run with a model (PolicyTurns): no tokens to train on"
+        )
+    rows = [(k, int(g), int(t)) for k, ro in enumerate(rollouts) for g, t in zip(*np.nonzero(ro.mask))]
+    if not rows:
+        raise ValueError("to_rollout_batch: no turn was taken")
+    if pad_rows_to is not None and pad_rows_to < 1:
+        raise ValueError(f"pad_rows_to must be ≥ 1 or None, got {pad_rows_to!r}")
+    n = len(rows)
+    total = n if pad_rows_to is None else -(-n // pad_rows_to) * pad_rows_to
+    picks = rows + [rows[0]] * (total - n)
+    fill = np.arange(total) >= n  # (R,)
+    batch = policy.encoder.batch([rollouts[k].prompts[g][t] for k, g, t in picks])
+    inputs = prepare_prompts(batch, policy.config)
+
+    def take(x: Callable[[OnlineRollout], np.ndarray]) -> np.ndarray:  # each group's (G, T, …) → (R, 1, …)
+        return np.stack([np.asarray(x(rollouts[k]))[g, t] for k, g, t in picks])[:, None]
+
+    tokens, mask = take(lambda r: r.tokens), take(lambda r: r.response_mask)
+    logprobs = take(lambda r: r.logprobs)
+    logprobs[fill], mask[fill] = 0.0, 0
+    t_n = [ro.mask.shape[1] for ro in rollouts]
+    fields = {
+        f: np.stack([np.asarray(getattr(rollouts[k].reward_inputs, f))[g * t_n[k] + t] for k, g, t in picks])
+        for f in RewardInputs._fields
+    }
+    fields["valid"][fill], fields["prompt_valid"][fill] = False, False
+    rewards, adv = take(lambda r: r.rewards), take(lambda r: r.advantages)
+    rewards[fill], adv[fill] = 0.0, 0.0
+    steps = int(mask.sum(-1).max())
+    texts = [[rollouts[k].texts[g][t]] for k, g, t in picks]
+    gen = Generations(texts, tokens, logprobs, mask, inputs, batch.coords, steps)
+    lengths = mask[~fill, 0].sum(-1)
+    metrics = rollout_metrics(rollouts)
+    metrics.update(advantage_metrics(adv, ~fill[:, None]))
+    metrics.update({"response/length_mean": float(lengths.mean()), "response/length_max": float(lengths.max()),
+                    "online/rows": float(n), "online/filler_rows": float(total - n)})  # fmt: skip
+    timings = {k: sum(ro.timings.get(k, 0.0) for ro in rollouts) for k in rollouts[0].timings}
+    return RolloutBatch(
+        [rollouts[k].samples[g][t] for k, g, t in picks],
+        gen,
+        [[rollouts[k].parsed[g][t]] for k, g, t in picks],
+        RewardInputs(**fields),
+        rewards,
+        {c: take(lambda r, c=c: r.components[c]) for c in rollouts[0].components},
+        adv,
+        metrics,
+        timings,
+    )

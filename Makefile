@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 BENCH_OUT ?= runs/bench
 
-.PHONY: venv runtime baseline run run-paper quick base test test-fast lint bench eval-quick reproduce report clean gpu-check
+.PHONY: venv runtime tune baseline run run-paper quick base test test-fast lint bench eval-quick reproduce report clean gpu-check
 
 RUN_STAMP := $(VENV)/.runtime-stamp
 
@@ -91,6 +91,13 @@ baseline: runtime
 	  --seeds=$(BASE_SEEDS) --jobs=$(SWEEP_JOBS)
 	$(BIN)/python experiments/sweep_report.py --root=$(BASE_SWEEP_ROOT) --out=$(BASE_SWEEP_ROOT)/report \
 	  --metrics=$(REPORT_METRICS) --base=$(BASE_REPORT)
+
+# The baseline's tuning (configs/sweeps.py:tune: its own train data and a 996-sample validation set, never the
+# reported held-out set): the learning rate at 200 steps, then 400 and 800 steps at the chosen rate; resumable.
+TUNE_SWEEP_ROOT ?= runs/sweeps_tune
+tune: runtime
+	for s in tuning tuning_steps; do $(BIN)/python experiments/sweep.py --config=configs/sweeps.py:tune --sweep=$$s \
+	  --root=$(TUNE_SWEEP_ROOT) --seeds=1 --jobs=$(SWEEP_JOBS) || exit 1; done
 
 BASE_REPORT ?= assets/base_standin/report.json
 report: runtime

@@ -51,6 +51,7 @@ _SWEEPS = _module("sweeps")
 CASES = [
     *[("standin", "get_config", a) for a in ("", "quick", "tiny", "base")],
     *[("tiny", "get_config", a) for a in ("", "nokl")],
+    *[("online_standin", "get_config", a) for a in ("", "quick", "tiny")],
     *[("navimaster_7b", "get_config", a) for a in ("", "public_layout")],
     *[("sweeps", "get_config", a) for a in _SWEEPS.ARGS],
     *[("sweeps", "get_eval_config", a) for a in _SWEEPS.ARGS if _SWEEPS.get_eval_config(a) is not None],

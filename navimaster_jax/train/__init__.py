@@ -8,7 +8,8 @@ Public surface:
   resume, checkpoints, logging and HF export.
 * Building blocks for other drivers and benchmarks: ``TrainState`` / ``make_optimizer`` /
   ``trainable_mask`` (state.py), ``Updater`` / ``UpdateBatch`` (update.py), ``RolloutEngine`` /
-  ``RolloutBatch`` (rollout.py), ``make_mesh`` / ``state_shardings`` (sharding.py), ``Checkpointer``
+  ``RolloutBatch`` (rollout.py), ``OnlineConfig`` / ``OnlineRolloutEngine`` / ``OnlineRollouts`` (online
+  multi-turn GRPO: online_rewards.py, online.py, online_loop.py), ``make_mesh`` / ``state_shardings`` (sharding.py), ``Checkpointer``
   (checkpoint.py), ``MetricsLogger`` (logger.py). The scorer is ``models.scoring``, the pools
   ``data.pools``, SFT ``navimaster_jax.sft``, the stand-in workflow and sweeps ``navimaster_jax.workflows``.
 
@@ -26,6 +27,7 @@ _EXPORTS = {
     "TrainState": "state", "make_optimizer": "state", "trainable_mask": "state", "create_state": "state",
     "Updater": "update", "UpdateBatch": "update",
     "RolloutEngine": "rollout", "RolloutBatch": "rollout",
+    "OnlineConfig": "online_rewards", "OnlineRolloutEngine": "online", "OnlineRollouts": "online_loop",
     "make_mesh": "sharding", "state_shardings": "sharding",
     "Checkpointer": "checkpoint", "MetricsLogger": "logger", "read_metrics": "logger",
 }  # fmt: skip

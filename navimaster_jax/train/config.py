@@ -9,7 +9,9 @@ Optional settings are None, never sentinel values: `reward.theta_h = None` switc
 Units: a *rollout step* samples `rollout.prompts_per_rollout` prompts × G responses; it is consumed by
 `updates_per_rollout = prompts_per_rollout / train.prompts_per_update` optimizer steps (the public code:
 512 / 128 = 4; the paper's setting as we read it: 128 / 128 = 1). `step` in logs, checkpoints and the
-learning-rate schedule counts optimizer steps.
+learning-rate schedule counts optimizer steps. Online (`online.enabled`): a rollout step runs
+`online.groups_per_rollout` groups of `online.group_size` episodes and is one optimizer step over all their
+turns (`train.micro_batch_size` turns per micro-batch).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from navimaster_jax.advantages import AdvantageConfig
 from navimaster_jax.data.mixing import STAGES
 from navimaster_jax.objective import ObjectiveConfig
 from navimaster_jax.rewards import RewardConfig
+from navimaster_jax.train.online_rewards import OnlineConfig
 
 DTYPES = ("float32", "bfloat16")
 TRAINABLE = ("full", "language_only", "frozen_vision_tower")
@@ -357,6 +360,9 @@ class TrainConfig:
       mesh: the device mesh.
       checkpoint: checkpoints and the final export.
       log: logging.
+      online: online multi-turn GRPO in the simulators instead of the offline samples (issue #16;
+        train.online_rewards.OnlineConfig; off by default): groups of G episodes per task, one optimizer
+        step per rollout step over all their turns; needs total_steps, refuses dynamic sampling.
     """
 
     seed: int = 0
@@ -374,12 +380,16 @@ class TrainConfig:
     mesh: MeshConfig = schema.block(MeshConfig)
     checkpoint: CheckpointConfig = schema.block(CheckpointConfig)
     log: LogConfig = schema.block(LogConfig)
+    online: OnlineConfig = schema.block(OnlineConfig)
 
     def __post_init__(self):
         _at_least("config.seed", self.seed, 0)
         _choice("config.dtype", self.dtype, DTYPES)
         _choice("config.param_dtype", self.param_dtype, DTYPES)
         _at_least("config.total_steps", self.total_steps, 1)
+        if self.online.enabled:  # the offline batch layout (prompts × G per update) does not apply
+            self._check_online()
+            return
         r, t = self.rollout, self.train
         if r.prompts_per_rollout % t.prompts_per_update:
             raise ValueError(
@@ -404,9 +414,29 @@ class TrainConfig:
                 f"(whole prompts per device), got {t.micro_batch_size}"
             )
 
+    def _check_online(self) -> None:
+        if self.rollout.dynamic_sampling.enabled:
+            raise ValueError(
+                "config.rollout.dynamic_sampling.enabled must be False with config.online.enabled: online "
+                "groups are trained as sampled (dynamic sampling refills offline prompt groups only)"
+            )
+        if self.total_steps is None:
+            raise ValueError(
+                "config.total_steps must be set with config.online.enabled (online training has no data "
+                "schedule to make one pass over), got None"
+            )
+        mb, data = self.train.micro_batch_size, self.mesh.data
+        if data is not None and mb % data:
+            raise ValueError(
+                f"config.train.micro_batch_size must be a multiple of mesh.data={data} with config.online "
+                f"(turn rows per device), got {mb}"
+            )
+
     @property
     def updates_per_rollout(self) -> int:
-        """Optimizer steps per rollout step (rollout.prompts_per_rollout / train.prompts_per_update)."""
+        """Optimizer steps per rollout step (rollout.prompts_per_rollout / train.prompts_per_update; online: 1)."""
+        if self.online.enabled:
+            return 1
         return self.rollout.prompts_per_rollout // self.train.prompts_per_update
 
     @property

@@ -16,6 +16,9 @@ Non-finite rewards/advantages skip the rollout step's updates; a non-finite loss
 optimizer step (params and optimizer state kept). Both are logged with the step and counted; after
 train.max_consecutive_nonfinite skips in a row the run stops with an error.
 
+With config.online (issue #16) steps 1–2 are online_loop.OnlineRollouts: B groups of G episodes in the
+simulators, one turn per row; step 4 is then one optimizer step over all the rows.
+
 Checkpoints (checkpoint.Checkpointer) at rollout boundaries every checkpoint.every_steps optimizer
 steps and at the end; a workdir with a checkpoint resumes from it (state, mixer position, counters,
 metrics.jsonl lines). The final policy is exported to workdir/export as an HF directory.
@@ -46,6 +49,7 @@ from navimaster_jax.train import sharding as shd
 from navimaster_jax.train.checkpoint import Checkpointer
 from navimaster_jax.train.config import TrainConfig, validate
 from navimaster_jax.train.logger import MetricsLogger, write_config
+from navimaster_jax.train.online_loop import OnlineRollouts
 from navimaster_jax.train.rollout import (
     DynamicSamplingExhausted,
     RolloutBatch,
@@ -86,24 +90,10 @@ class _Run:
         if not cfg.model_path or not os.path.isdir(cfg.model_path):
             raise FileNotFoundError(f"config.model_path: model directory not found: {cfg.model_path!r}")
         encoder = PromptEncoder.from_pretrained(cfg.model_path, buckets=cfg.data.prompt_buckets)
-        d = cfg.data
-        pools, self.data_counts = load_pools(
-            d.dirs,
-            encoder,
-            max_prompt_length=d.max_prompt_length,
-            instruction_mode=d.instruction_mode,
-            parquet_scroll_convention=d.parquet_scroll_convention,
-        )
-        self.mixer = make_mixer(
-            pools, d.ratio, total=d.total_samples, stages=d.stages, epochs=d.num_epochs, seed=cfg.seed
-        )
-        per_rollout = cfg.rollout.prompts_per_rollout
-        if len(self.mixer) < per_rollout:
-            raise DataError(
-                f"config.rollout.prompts_per_rollout={per_rollout} > the {len(self.mixer)} samples "
-                f"of the data schedule (config.data)"
-            )
-        self.total_steps = cfg.total_steps or (len(self.mixer) // per_rollout) * cfg.updates_per_rollout
+        if cfg.online.enabled:  # no data schedule: tasks are drawn from the simulators (online_loop.py)
+            self.mixer, self.data_counts, self.total_steps = None, {}, cfg.total_steps
+        else:
+            self.total_steps = self._load_data(encoder)
 
         model, self.model_config = load_pretrained(cfg.model_path, jnp.dtype(cfg.param_dtype))
         compute = jnp.dtype(cfg.dtype)
@@ -112,7 +102,8 @@ class _Run:
         del model
         self.mesh = shd.make_mesh(cfg.mesh)
         shards = shd.num_batch_shards(self.mesh)
-        self.prompts_per_micro = cfg.train.micro_batch_size // cfg.rollout.group_size
+        per_prompt = 1 if cfg.online.enabled else cfg.rollout.group_size  # online: a turn row, one response
+        self.prompts_per_micro = cfg.train.micro_batch_size // per_prompt
         if self.prompts_per_micro % shards:
             raise ValueError(
                 f"config.train.micro_batch_size={cfg.train.micro_batch_size} holds "
@@ -154,6 +145,10 @@ class _Run:
             num_shards=shards,
         )
         self.engine = RolloutEngine(policy, cfg)
+        strips = os.path.join(workdir, "filmstrips") if jax.process_index() == 0 else None
+        self.online = (
+            OnlineRollouts(policy, cfg, self.prompts_per_micro, strips) if cfg.online.enabled else None
+        )
         self.sampler_dtype = jnp.dtype(cfg.sampler_dtype)
         self.ckpt = Checkpointer(workdir, cfg.checkpoint.keep)
         self.meta: dict[str, Any] = {
@@ -166,13 +161,35 @@ class _Run:
         if self.resumed_from is not None:
             self.state, meta = self.ckpt.restore(self.state)
             self.meta.update(meta)
-            self.mixer.load_state_dict(meta["mixer"])
+            if self.mixer is not None:
+                self.mixer.load_state_dict(meta["mixer"])
             logging.info("resumed from %s at step %d", self.ckpt.directory, self.resumed_from)
         self.logger = MetricsLogger(
             workdir,
             keep_lines=self.meta["metrics_lines"] if self.resumed_from is not None else None,
             primary=jax.process_index() == 0,  # one writer of metrics.jsonl and TensorBoard
         )
+
+    def _load_data(self, encoder: PromptEncoder) -> int:
+        """The offline pools and their DataMixer (self.mixer); returns the run's total optimizer steps."""
+        cfg, d = self.cfg, self.cfg.data
+        pools, self.data_counts = load_pools(
+            d.dirs,
+            encoder,
+            max_prompt_length=d.max_prompt_length,
+            instruction_mode=d.instruction_mode,
+            parquet_scroll_convention=d.parquet_scroll_convention,
+        )
+        self.mixer = make_mixer(
+            pools, d.ratio, total=d.total_samples, stages=d.stages, epochs=d.num_epochs, seed=cfg.seed
+        )
+        per_rollout = cfg.rollout.prompts_per_rollout
+        if len(self.mixer) < per_rollout:
+            raise DataError(
+                f"config.rollout.prompts_per_rollout={per_rollout} > the {len(self.mixer)} samples "
+                f"of the data schedule (config.data)"
+            )
+        return cfg.total_steps or (len(self.mixer) // per_rollout) * cfg.updates_per_rollout
 
     # --- one rollout step ----------------------------------------------------------------------------
     def next_samples(self) -> list:
@@ -205,9 +222,12 @@ class _Run:
     def rollout_step(self) -> dict[str, float]:
         cfg, r = self.cfg, self.meta["rollout_step"]
         ds = cfg.rollout.dynamic_sampling
-        samples = None if ds.enabled else self.next_samples()  # the schedule first, as before
+        offline = not ds.enabled and self.online is None
+        samples = self.next_samples() if offline else None  # the schedule first, as before
         sampler_params = cast(self.state.params, self.sampler_dtype)
-        if ds.enabled:
+        if self.online is not None:
+            ro, dynamic = self.online.run(sampler_params, r, self.state.rng), {}
+        elif ds.enabled:
             ro, dynamic = sample_dynamic(
                 self.engine, cfg, sampler_params, self.next_samples, self.state.rng, r, int(self.state.step)
             )
@@ -246,7 +266,7 @@ class _Run:
         metrics["time/logprobs_s"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        per_update = cfg.train.prompts_per_update
+        per_update = cfg.train.prompts_per_update if self.online is None else len(ro.samples)  # all rows
         update_metrics: list[dict[str, float]] = []
         if ds.enabled:
             metrics["dynamic/updates_skipped"] = 0.0
@@ -316,7 +336,8 @@ class _Run:
         self.meta["rollout_step"] += 1
         metrics["nonfinite/total"] = float(self.meta["nonfinite_total"])
         metrics["rollout_step"] = float(self.meta["rollout_step"])
-        metrics["data/position"] = float(self.mixer.position)
+        if self.mixer is not None:
+            metrics["data/position"] = float(self.mixer.position)
         self._text(ro)
         return metrics
 
@@ -340,7 +361,9 @@ class _Run:
     # --- checkpoints and export ------------------------------------------------------------------------
     def save(self) -> None:
         meta = dict(self.meta)
-        meta.update(mixer=self.mixer.state_dict(), metrics_lines=self.logger.lines)
+        meta.update(
+            mixer=None if self.mixer is None else self.mixer.state_dict(), metrics_lines=self.logger.lines
+        )
         self.ckpt.save(int(self.state.step), self.state, meta)
 
     def export(self) -> str:

@@ -23,8 +23,9 @@ and these are the choices where the offline reward says nothing:
 
 The module holds what the trainer's config schema and the engine (`train.online`) share without importing
 the rollout machinery (train/config.py can import `OnlineConfig` from here without a cycle): the config
-block, the group record `OnlineRollout`, `score_turns` (the kernel over a group's turns), `step_rewards`
-(the formula above) and `group_metrics`.
+block (with the task-drawing blocks `OnlineGuiConfig` and the embodied simulator's `EmbodiedConfig`), the
+group record `OnlineRollout`, `score_turns` (the kernel over a group's turns), `step_rewards` (the formula
+above) and `group_metrics`.
 """
 
 from __future__ import annotations
@@ -38,7 +39,10 @@ import numpy as np
 
 from navimaster_jax import schema
 from navimaster_jax.actions import Domain, ParsedResponse
+from navimaster_jax.data.collect_config import EmbodiedConfig
 from navimaster_jax.data.trajectory import Sample
+from navimaster_jax.envs.gui.layout import RESOLUTIONS, Geometry
+from navimaster_jax.envs.gui.tasks import KINDS
 from navimaster_jax.envs.protocol import (
     INVALID_OFF_IMAGE,
     INVALID_REFUSED,
@@ -58,9 +62,73 @@ from navimaster_jax.rewards import (
 if TYPE_CHECKING:  # models.tokenizer imports transformers: kept out of the config schema's imports
     from navimaster_jax.models.tokenizer import EncodedPrompt
 
-__all__ = ["INVALID_REASONS", "OnlineConfig", "OnlineRollout", "group_metrics", "score_turns", "step_rewards"]
+__all__ = [
+    "INVALID_REASONS",
+    "OnlineConfig",
+    "OnlineGuiConfig",
+    "OnlineRollout",
+    "group_metrics",
+    "score_turns",
+    "step_rewards",
+]
 
 INVALID_REASONS = (INVALID_UNPARSED, INVALID_WRONG_DOMAIN, INVALID_OFF_IMAGE, INVALID_REFUSED)
+
+
+def _fraction(name: str, value: Any) -> None:
+    if not (schema.is_finite_number(value) and 0.0 <= value <= 1.0):
+        raise ValueError(f"{name} must be a number in [0, 1], got {value!r}")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class OnlineGuiConfig:
+    """The GUI simulator's online tasks (`config.online.gui`): one phone and one task per group.
+
+    Attributes:
+      resolutions: phone resolutions drawn from, one per group: (width, height) pairs or names of
+        envs/gui/layout.RESOLUTIONS ("1080x2400").
+      scale: screenshot shrink factor in (0, 1] (the policy's pixels live in the scaled frame).
+      kinds: task kinds drawn from (envs/gui/tasks.KINDS); None = all.
+      p_start_in_app: probability that a task's phone starts inside some other app (envs.gui.sample_task).
+      use_open_app: the expert reaches an app with open_app instead of home + icon clicks.
+    """
+
+    resolutions: tuple[Any, ...] = ((1080, 2400),)
+    scale: float = 0.2
+    kinds: tuple[str, ...] | None = None
+    p_start_in_app: float = 0.3
+    use_open_app: bool = False
+
+    def __post_init__(self):
+        if not self.resolutions:
+            raise ValueError("OnlineGuiConfig.resolutions must name at least one phone resolution")
+        pairs = []
+        for i, r in enumerate(self.resolutions):
+            if isinstance(r, str) and r in RESOLUTIONS:
+                r = RESOLUTIONS[r]
+            ok = isinstance(r, list | tuple) and len(r) == 2
+            if not (ok and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in r)):
+                raise ValueError(
+                    f"OnlineGuiConfig.resolutions[{i}] must be (width, height) in pixels or one of "
+                    f"{sorted(RESOLUTIONS)}, got {r!r}"
+                )
+            pairs.append((int(r[0]), int(r[1])))
+        object.__setattr__(self, "resolutions", tuple(pairs))
+        if not (schema.is_finite_number(self.scale) and 0.0 < self.scale <= 1.0):
+            raise ValueError(f"OnlineGuiConfig.scale must be in (0, 1], got {self.scale!r}")
+        if self.kinds is not None and not self.kinds:
+            raise ValueError("OnlineGuiConfig.kinds must be None (all kinds) or name at least one kind")
+        for i, r in enumerate(pairs):
+            try:
+                Geometry.create(r, self.scale)
+            except ValueError as e:
+                raise ValueError(f"OnlineGuiConfig.resolutions[{i}] at scale={self.scale}: {e}") from None
+        for i, kind in enumerate(self.kinds or ()):
+            if kind not in KINDS:
+                raise ValueError(f"OnlineGuiConfig.kinds[{i}] must be one of {list(KINDS)}, got {kind!r}")
+        _fraction("OnlineGuiConfig.p_start_in_app", self.p_start_in_app)
+        if not isinstance(self.use_open_app, bool):
+            raise ValueError(f"OnlineGuiConfig.use_open_app must be a bool, got {self.use_open_app!r}")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -79,6 +147,17 @@ class OnlineConfig:
       step_penalty: subtracted from the reward of every turn taken, wasted ones included (≥ 0; 0 = off).
       dead_end_reward: k of a turn whose expert reports a dead end (no target to score against); the turn
         stays in the episode.
+      groups_per_rollout: B, groups (tasks × G episodes) per rollout step, each trained on; one optimizer
+        step per rollout step over all their turns (≥ 1).
+      gui_fraction: the domain mix: ⌊B · gui_fraction + ½⌋ of every step's groups are GUI tasks, the others
+        ObjectNav episodes (in [0, 1]; 1 = GUI only, 0 = embodied only).
+      gui: the GUI simulator's tasks (OnlineGuiConfig: resolutions, scale, kinds).
+      embodied: the embodied simulator and its ObjectNav episodes (data/collect_config.EmbodiedConfig:
+        camera, scene, nav, episode, visual_target; episodes_per_scene consecutive embodied groups share a
+        scene, max_attempts scenes are tried per episode).
+      success_radius: metres from the nearest view point within which an embodied stop succeeds (> 0).
+      filmstrip_every_steps: every N rollout steps the trainer writes a PNG strip of one sampled episode per
+        domain (the frames the policy saw, left to right) to workdir/filmstrips/; None = never.
     """
 
     enabled: bool = False
@@ -89,14 +168,23 @@ class OnlineConfig:
     step_weight: float = 1.0
     step_penalty: float = 0.0
     dead_end_reward: float = 0.0
+    groups_per_rollout: int = 4
+    gui_fraction: float = 0.5
+    gui: OnlineGuiConfig = schema.block(OnlineGuiConfig)
+    embodied: EmbodiedConfig = schema.block(EmbodiedConfig)
+    success_radius: float = 0.3
+    filmstrip_every_steps: int | None = 10
 
     def __post_init__(self):
         if not isinstance(self.enabled, bool):
             raise ValueError(f"OnlineConfig.enabled must be a bool, got {self.enabled!r}")
-        for name, lo in (("group_size", 2), ("max_turns", 1)):
+        for name, lo in (("group_size", 2), ("max_turns", 1), ("groups_per_rollout", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"OnlineConfig.{name} must be an integer ≥ {lo}, got {v!r}")
+        n = self.filmstrip_every_steps
+        if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
+            raise ValueError(f"OnlineConfig.filmstrip_every_steps must be None or an integer ≥ 1, got {n!r}")
         if not isinstance(self.advantage, OnlineAdvantageConfig):
             raise ValueError(
                 f"OnlineConfig.advantage must be an OnlineAdvantageConfig, got {type(self.advantage).__name__}"
@@ -109,6 +197,19 @@ class OnlineConfig:
             raise ValueError(
                 f"OnlineConfig.dead_end_reward must be a finite number, got {self.dead_end_reward!r}"
             )
+        _fraction("OnlineConfig.gui_fraction", self.gui_fraction)
+        for name, cls in (("gui", OnlineGuiConfig), ("embodied", EmbodiedConfig)):
+            if not isinstance(getattr(self, name), cls):
+                raise ValueError(
+                    f"OnlineConfig.{name} must be an {cls.__name__}, got {type(getattr(self, name)).__name__}"
+                )
+        if not (schema.is_finite_number(self.success_radius) and self.success_radius > 0):
+            raise ValueError(f"OnlineConfig.success_radius must be a number > 0, got {self.success_radius!r}")
+
+    @property
+    def gui_groups(self) -> int:
+        """GUI groups per rollout step (the first ones; the rest are embodied)."""
+        return int(self.groups_per_rollout * self.gui_fraction + 0.5)  # half up (round() rounds half even)
 
 
 class OnlineRollout(NamedTuple):

@@ -81,7 +81,7 @@ def prep_fingerprint(config: ml_collections.ConfigDict) -> str | None:
 
 # Config blocks with an `enabled` switch that were added after runs had finished: left out of the fingerprint
 # while switched off, so those runs are still found as twins.
-SWITCHED_OFF_BLOCKS = (("rollout", "dynamic_sampling"),)
+SWITCHED_OFF_BLOCKS = (("rollout", "dynamic_sampling"), ("online",))
 
 
 def run_fingerprint(run: RunSpec, config: ml_collections.ConfigDict) -> str:

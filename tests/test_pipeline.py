@@ -154,6 +154,38 @@ def test_evaluate_asks_the_agent_once_and_keeps_order():
         heldout.evaluate_heldout(samples, agent, reward, repeats=0)
 
 
+def _rec(key, reward, grounding, located=True):
+    return heldout.ScoredSample(
+        key, Domain.GUI, "", ParseStatus.OK, reward, 1.0, 1.0, grounding, None, located
+    )
+
+
+def test_headroom_hand_computed():
+    # Three located GUI samples and one unlocated, k = 2 sampled answers each.
+    keys = [("gui_grounding", "a", 0), ("gui_grounding", "b", 0), ("embodied_affordance", "c", 0)]
+    greedy = [_rec(keys[0], 2.0, 0.9), _rec(keys[1], 1.1, 0.0), _rec(keys[2], 1.1, 0.0)]
+    greedy.append(_rec(("gui_sim", "d", 0), 1.1, 0.0, located=False))  # not located: left out
+    sampled = [
+        _rec(keys[0], 2.0, 0.5), _rec(keys[0], 1.1, 0.0),  # one hit of two
+        _rec(keys[1], 1.1, 0.0), _rec(keys[1], 1.1, 0.0),  # no hit, equal rewards
+        _rec(keys[2], 1.5, 0.4), _rec(keys[2], 1.6, 0.5),  # two hits: a greedy failure GRPO can fix
+        _rec(("gui_sim", "d", 0), 1.1, 0.0), _rec(("gui_sim", "d", 0), 1.1, 0.0),
+    ]  # fmt: skip
+    h = heldout.headroom(greedy, sampled, 2)
+    assert set(h) == {"gui_grounding", "embodied_affordance", "all"}
+    assert h["gui_grounding"] == {
+        "n": 2.0, "greedy": 0.5, "sampled": 0.25, "pass@2": 0.5,
+        "greedy_fail_with_sampled_hit": 0.0, "equal_reward_groups": 0.5,
+    }  # fmt: skip
+    a = h["all"]
+    assert (a["n"], a["greedy"], a["sampled"], a["pass@2"]) == (3.0, 1 / 3, 1.5 / 3, 2 / 3)
+    assert a["greedy_fail_with_sampled_hit"] == 0.5 and a["equal_reward_groups"] == 1 / 3
+    with pytest.raises(ValueError, match="expected k=2"):
+        heldout.headroom(greedy, sampled[:-1], 2)
+    with pytest.raises(ValueError, match="not sample"):
+        heldout.headroom(greedy, sampled[2:4] + sampled[:2] + sampled[4:], 2)
+
+
 def test_table_has_the_shared_rows_and_columns():
     before = {
         "mean_reward": 0.5,
@@ -331,6 +363,17 @@ def test_pipeline_tiny_run_and_rerun_skips(tmp_path, monkeypatch):
     )  # SFT moved them
     metrics = (tmp_path / "grpo" / "metrics.jsonl").read_text()
     assert [json.loads(line)["step"] for line in metrics.splitlines()] == [1]
+
+    # The sampling headroom of the trained policy on the same held-out samples (workflows/headroom.py).
+    from navimaster_jax.workflows.headroom import measure_headroom
+
+    room = measure_headroom(cfg, str(tmp_path), model_path=models["after"], k=2)
+    assert room["num_samples"] == 2 and room["k"] == 2 and room["model"] == models["after"]
+    if "grounding_success_rate" in saved["after"]:  # the greedy half is the held-out evaluation's answer
+        assert room["families"]["all"]["greedy"] == pytest.approx(saved["after"]["grounding_success_rate"])
+        assert 0.0 <= room["families"]["all"]["sampled"] <= room["families"]["all"]["pass@2"] <= 1.0
+    else:  # no located sample among the two
+        assert room["families"] == {}
 
     # The rerun redoes no stage: no stand-in written, no episode collected, no SFT, no GRPO step, no eval.
     monkeypatch.setattr("navimaster_jax.models.standin.write_standin", _must_not_run("write a stand-in"))

@@ -162,6 +162,50 @@ def evaluate_heldout(
     return summarize(records), records
 
 
+def headroom(
+    greedy: Sequence[ScoredSample], sampled: Sequence[ScoredSample], k: int
+) -> dict[str, dict[str, float]]:
+    """How much grounding GRPO could find by sampling: per task family (the sample key's source) and "all",
+    over the located samples, greedy success, mean sampled success, pass@k (any of the k sampled answers
+    succeeds), the share of greedy failures with a sampled hit, and the share of samples whose k sampled
+    rewards are all equal (a GRPO group with zero advantage).
+
+    Args:
+      greedy: one record per sample (evaluate_heldout with a greedy agent).
+      sampled: k consecutive records per sample, the samples in the same order (repeats=k).
+      k: answers per sample in `sampled`.
+    """
+    if k < 1 or len(sampled) != k * len(greedy):
+        raise ValueError(f"sampled holds {len(sampled)} records, expected k={k} × {len(greedy)} samples")
+    rows: dict[str, list[tuple[float, float, float, bool]]] = {}
+    for i, g in enumerate(greedy):
+        group = sampled[i * k : (i + 1) * k]
+        if any(tuple(r.key) != tuple(g.key) for r in group):
+            raise ValueError(f"sampled records {i * k}..{(i + 1) * k - 1} are not sample {g.key}'s answers")
+        if not g.located:
+            continue
+        hits = [float(r.located and r.grounding > 0) for r in group]
+        equal = len({r.reward for r in group}) == 1
+        rows.setdefault(str(g.key[0]), []).append(
+            (float(g.grounding > 0), float(np.mean(hits)), max(hits), equal)
+        )
+    out = {}
+    for name, vals in [*sorted(rows.items()), ("all", [v for vs in rows.values() for v in vs])]:
+        if not vals:
+            continue
+        a = np.array([v[:3] for v in vals], float)
+        failed = a[:, 0] == 0
+        out[name] = {
+            "n": float(len(a)),
+            "greedy": float(a[:, 0].mean()),
+            "sampled": float(a[:, 1].mean()),
+            f"pass@{k}": float(a[:, 2].mean()),
+            "greedy_fail_with_sampled_hit": float(a[failed, 2].mean()) if failed.any() else 0.0,
+            "equal_reward_groups": float(np.mean([v[3] for v in vals])),
+        }
+    return out
+
+
 SAMPLED_ROWS = tuple(
     f"sampled/{m}"
     for m in (

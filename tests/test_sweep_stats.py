@@ -329,3 +329,51 @@ def test_grounding_gain_pairs_located_samples(tmp_path):
     ev = learning_evidence(str(b), str(a), str(m))
     assert ev["train_reward_slope"]["slope"] == pytest.approx(0.1)
     assert "train_reward_slope" not in learning_evidence(str(b), str(a), str(tmp_path / "none.jsonl"))
+
+
+def _write_records(path: str, rows: list[tuple[str, str, float, bool]]) -> None:
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    records = [
+        {"key": ["src", k, 0], "domain": "gui" if task == "gui" else "embodied", "task": task, "reward": 1.0,
+         "type": 1.0, "grounding": g, "located": located}
+        for k, task, g, located in rows
+    ]  # fmt: skip
+    with open(path, "w") as f:
+        json.dump({"records": records}, f)
+
+
+def test_gains_pair_each_run_with_its_start_model(tmp_path):
+    from navimaster_jax.workflows.sweeps.gains import gains_markdown, run_gains
+    from navimaster_jax.workflows.sweeps.report import collect_results
+
+    root = str(tmp_path)
+    keys = [("a", "gui"), ("b", "gui"), ("c", "affordance"), ("d", "affordance"), ("e", "navigation")]
+    before = [0.0, 0.5, 0.0, 0.0, 0.2]  # success = grounding > 0: 0, 1, 0, 0, 1
+    after = [0.3, 0.4, 0.1, 0.0, 0.0]  # 1, 1, 1, 0, 0
+    _write_records(
+        f"{root}/_prep/p1/eval/heldout_before.json", [(k, t, g, True) for (k, t), g in zip(keys, before)]
+    )
+    _write_records(
+        f"{root}/_prep/p2/eval/heldout_before.json", [("z", "gui", 1.0, True)]
+    )  # another held-out set
+    wd = f"{root}/sw/v1/seed_0"
+    _write_records(f"{wd}/eval/heldout.json", [(k, t, g, True) for (k, t), g in zip(keys, after)])
+    with open(f"{wd}/results.json", "w") as f:
+        json.dump({"variant": "v1", "overrides": {}}, f)
+    with open(f"{wd}/metrics.jsonl", "w") as f:
+        f.writelines(
+            json.dumps({"step": s, "reward/total": 0.5 + 0.1 * s + 0.01 * (-1) ** s}) + "\n"
+            for s in range(1, 6)
+        )
+    rows = run_gains(root, collect_results(root))
+    assert len(rows) == 1
+    g = rows[0]["gain"]
+    assert g["all"]["n"] == 5 and g["all"]["mean"] == pytest.approx((1 + 0 + 1 + 0 - 1) / 5)
+    assert g["gui"]["mean"] == pytest.approx(0.5) and g["gui"]["n"] == 2
+    assert g["affordance"]["mean"] == pytest.approx(0.5) and g["navigation"]["mean"] == pytest.approx(-1.0)
+    # diffs 1, 0, 1, 0, -1: mean 0.2, sd sqrt(0.7), se sqrt(0.14); t(0.975, 4) = 2.776
+    assert g["all"]["ci_low"] == pytest.approx(0.2 - 2.776445 * math.sqrt(0.14), abs=1e-5)
+    assert rows[0]["slope"]["slope"] == pytest.approx(0.1, abs=0.01) and rows[0]["slope"]["rising"]
+    md = gains_markdown(rows)
+    assert "| sw | v1 | 0 | 5 | +0.200 (" in md
+    assert gains_markdown([]) == ""

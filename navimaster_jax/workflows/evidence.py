@@ -20,18 +20,21 @@ from typing import Any
 from navimaster_jax.workflows.sweeps.claims import sample_values
 from navimaster_jax.workflows.sweeps.stats import estimate, paired, t_quantile
 
-__all__ = ["grounding_gain", "learning_evidence", "reward_slope"]
+__all__ = ["grounding_gain", "learning_evidence", "reward_slope", "train_rewards"]
 
 
-def _successes(path: str) -> dict[str, float]:
+def _successes(path: str, task: str | None = None) -> dict[str, float]:
     with open(path) as f:
         records = json.load(f).get("records") or []
+    if task is not None:
+        records = [r for r in records if r.get("task") == task]
     return sample_values(records, "heldout/grounding_success_rate") or {}
 
 
-def grounding_gain(before_json: str, after_json: str) -> dict[str, Any]:
-    """{mean, ci_low, ci_high, mde, n}: paired after − before grounding success (fractions)."""
-    diffs, _ = paired(_successes(after_json), _successes(before_json))
+def grounding_gain(before_json: str, after_json: str, task: str | None = None) -> dict[str, Any]:
+    """{mean, ci_low, ci_high, mde, n}: paired after − before grounding success (fractions), over the samples
+    of one task family ("gui", "navigation", "affordance": the records' "task") or all of them."""
+    diffs, _ = paired(_successes(after_json, task), _successes(before_json, task))
     if not diffs:
         return {"mean": None, "ci_low": None, "ci_high": None, "mde": None, "n": 0}
     est = estimate(diffs)
@@ -63,7 +66,7 @@ def reward_slope(steps: Sequence[float], rewards: Sequence[float]) -> dict[str, 
     return out
 
 
-def _train_rewards(metrics_jsonl: str) -> tuple[list[float], list[float]]:
+def train_rewards(metrics_jsonl: str) -> tuple[list[float], list[float]]:
     steps, rewards = [], []
     with open(metrics_jsonl) as f:
         for line in f:
@@ -79,5 +82,5 @@ def learning_evidence(before_json: str, after_json: str, metrics_jsonl: str | No
     """{"grounding_gain": ..., "train_reward_slope": ...} of one run (module docstring)."""
     out: dict[str, Any] = {"grounding_gain": grounding_gain(before_json, after_json)}
     if metrics_jsonl and os.path.exists(metrics_jsonl):
-        out["train_reward_slope"] = reward_slope(*_train_rewards(metrics_jsonl))
+        out["train_reward_slope"] = reward_slope(*train_rewards(metrics_jsonl))
     return out

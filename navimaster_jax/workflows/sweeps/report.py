@@ -394,6 +394,14 @@ def build_report(
     with open(summary["claims_md"], "w") as f:
         f.write(claims_md)
     md_all[4:4] = [claims_md]
+    from navimaster_jax.workflows.sweeps.gains import gains_markdown, run_gains
+
+    gains_md = gains_markdown(run_gains(root, sweeps))
+    if gains_md:
+        summary["gains_md"] = os.path.join(out_dir, "gains.md")
+        with open(summary["gains_md"], "w") as f:
+            f.write(gains_md)
+        md_all[5:5] = [gains_md]
     summary["summary_json"] = os.path.join(out_dir, "summary.json")
     write_summary(summary["summary_json"], build_summary(sweeps, summary["claims"], base_grounding))
     summary["report_md"] = os.path.join(out_dir, "report.md")

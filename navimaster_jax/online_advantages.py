@@ -16,9 +16,9 @@ hashable keys with `state_ids_from_keys`). Masked turns get advantage 0. Modes (
 Every normalisation follows advantages.py's `group_advantages`: std with `std_ddof` (1 = Bessel, as
 torch.std), ε added to it, `scale="none"` for Dr. GRPO's plain centring, and a group with fewer than 2
 members or all values equal gets exactly 0 (equality tested on the values, not on a float mean). The
-groups here are sets of equal state id (or turn index) rather than a fixed axis, so the normalisation is
-written over an id-equality matrix (`_grouped`); tests/test_online_advantages.py checks it against
-`advantages.group_advantages` where the two coincide.
+episode and step modes call it directly (one group of episodes; one group per turn index); GiGPO's anchor
+groups are sets of equal state id rather than an axis, so their normalisation is written over an
+id-equality matrix (`_grouped`), checked against `advantages.group_advantages` where the two coincide.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from navimaster_jax.advantages import group_advantages
 from navimaster_jax.schema import is_finite_number
 
 __all__ = [
@@ -121,8 +122,7 @@ def episode_advantages(rewards, mask, eps, ddof: int, scale: str = "std") -> jax
     """
     r, m = jnp.asarray(rewards, jnp.float32), jnp.asarray(mask, bool)
     ret = jnp.where(m, r, 0.0).sum(-1)  # (G,)
-    has = m.any(-1)
-    a = _grouped(ret, has, jnp.zeros(ret.shape, jnp.int32), eps, ddof, scale)  # (G,)
+    a = group_advantages(ret[None], m.any(-1)[None], eps, ddof, scale)[0]  # (G,): one group of episodes
     return jnp.where(m, a[:, None], 0.0)
 
 
@@ -135,8 +135,7 @@ def step_advantages(rewards, mask, eps, ddof: int, scale: str = "std") -> jax.Ar
       (G, T) float32; 0 at masked turns.
     """
     r, m = jnp.asarray(rewards, jnp.float32), jnp.asarray(mask, bool)
-    turn = jnp.broadcast_to(jnp.arange(r.shape[-1]), r.shape)  # (G, T) group id = turn index
-    return _grouped(r.reshape(-1), m.reshape(-1), turn.reshape(-1), eps, ddof, scale).reshape(r.shape)
+    return group_advantages(r.T, m.T, eps, ddof, scale).T  # one group per turn index
 
 
 def discounted_returns(rewards, mask, gamma) -> jax.Array:

@@ -184,6 +184,14 @@ def sweep_tuning_steps(add, arg=""):
         add(name=f"steps_{steps}", **{"total_steps": steps})
 
 
+def sweep_tuning_long(add, arg=""):
+    """The third tuning round on the "tune" setting: 1,600 steps at the baseline's rate (does the gain keep
+    growing past 800?), and 800 steps with DAPO's dynamic sampling (zero-variance groups dropped and
+    refilled: does GRPO's shrinking signal, 21 % → 39 % equal-reward groups over 800 steps, cap the gain?)."""
+    add(name="steps_1600", **{"total_steps": 1600})
+    add(name="dynamic_800", **{"total_steps": 800, "rollout.dynamic_sampling.enabled": True})
+
+
 def sweep_smoke(add, arg=""):
     """Two θd variants: the end-to-end check of the machinery (tests, `:tiny`)."""
     for px in (100, 200):

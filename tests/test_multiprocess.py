@@ -9,6 +9,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -137,3 +138,35 @@ def test_checkpoints_restore_across_process_layouts(runs, tmp_path):
         for k in want:
             np.testing.assert_allclose(got[k], want[k], rtol=1e-5, atol=1e-5, err_msg=f"{run}: {k}")
         assert [r["step"] for r in _rows(run)] == [1, 2]
+
+
+@pytest.mark.slow
+@pytest.mark.e2e
+def test_a_rank_killed_mid_run_stops_the_run_and_the_relaunch_resumes_exactly(runs, tmp_path):
+    """Rank 1 SIGKILLed while it trains step 2 (just after the step-1 checkpoint is complete): the launcher
+    ends rank 0 (blocked in a collective with the dead rank) within its grace and reports rank 1's signal;
+    the same command relaunched resumes from step 1 and ends at the uninterrupted run's params, with one
+    metrics row per step."""
+    one, _, _ = runs
+    model, data = os.path.join(os.path.dirname(one), "model"), os.path.join(os.path.dirname(one), "data")
+    wd = str(tmp_path / "killed")
+    ckpt = os.path.join(wd, "checkpoints", "1")
+    log = io.StringIO()
+    res = L.launch(_args(model, data, wd), 2, devices_per_process=2, timeout_s=600, grace_s=2.0, out=log,
+                   env={**_env(), "TOY_SIGKILL_WHEN": f"1:{ckpt}"})  # fmt: skip
+    ended = time.time()
+    text = log.getvalue()
+    assert res.status == 128 + 9 and res.first_failure == 1, text[-3000:]  # SIGKILL = 9
+    assert "[launch] rank 1 failed (exit status 137)" in text
+    killed_at = float(open(ckpt + ".killed").read())
+    assert ended - killed_at < 2.0 + 15.0, ended - killed_at  # the grace plus the poll and the teardown
+    assert not os.path.exists(os.path.join(wd, "export"))  # it did not finish
+    log = io.StringIO()
+    res = L.launch(_args(model, data, wd), 2, devices_per_process=2, timeout_s=600, out=log, env=_env())
+    assert res.status == 0, log.getvalue()[-3000:]
+    assert "resumed from" in log.getvalue()
+    want = load_file(os.path.join(one, "export", "model.safetensors"))
+    got = load_file(os.path.join(wd, "export", "model.safetensors"))
+    for k in want:
+        np.testing.assert_allclose(got[k], want[k], rtol=1e-5, atol=1e-5, err_msg=k)
+    assert [r["step"] for r in _rows(wd)] == [1, 2]

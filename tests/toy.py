@@ -156,7 +156,31 @@ def tiny_config(model_dir: str, data_dir: str, steps: int | None = None, **overr
 register_parser(TOY_PARSER, toy_parse_response)
 
 
+def _sigkill_self_when(spec: str) -> None:
+    """TOY_SIGKILL_WHEN="<rank>:<path>": process <rank> of a launched run SIGKILLs itself as soon as <path>
+    exists (e.g. the run's step-1 checkpoint: killed while it trains step 2), after writing the time to
+    <path>.killed. Tests of a rank dying mid-run (tests/test_multiprocess.py)."""
+    import signal
+    import threading
+    import time
+
+    rank, path = spec.split(":", 1)
+    if os.environ.get("JAX_PROCESS_ID", "0") != rank:
+        return
+
+    def watch():
+        while not os.path.exists(path):
+            time.sleep(0.02)
+        with open(path + ".killed", "w") as f:
+            f.write(repr(time.time()))
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 if __name__ == "__main__":
+    if os.environ.get("TOY_SIGKILL_WHEN"):
+        _sigkill_self_when(os.environ["TOY_SIGKILL_WHEN"])
     script, *rest = sys.argv[1:]
     sys.argv = [script, *rest]
     runpy.run_path(script, run_name="__main__")

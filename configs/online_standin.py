@@ -20,8 +20,18 @@ tests' setting (give model_path: a tiny stand-in declared compact, tests/test_on
 metrics.jsonl, tensorboard/, checkpoints/ (exact resume), export/, and filmstrips/ (one sampled episode
 per domain every 10 rollout steps).
 
+Offline then online (the paper's model fine-tuned online): the knob `from_offline=<workdir>` starts from an
+offline GRPO run's export (`<workdir>/export`, or `<workdir>` itself when it is an exported model), e.g.
+
+    python experiments/standin.py --config=configs/standin.py:base --workdir=runs/offline   # `make run`
+    python experiments/grpo.py --config=configs/online_standin.py:from_offline=runs/offline/grpo \
+        --workdir=runs/offline_then_online
+
+The start must carry the base's compact prompt style (an offline run from the shipped base does); the
+trainer refuses another style (models/policy.py load_weights).
+
 Config argument: a preset ("", "quick", "tiny"), then typed key=value pairs ("quick,seed=3",
-"online.advantage.mode=step", "online.gui_fraction=1.0").
+"online.advantage.mode=step", "online.gui_fraction=1.0", "from_offline=runs/offline").
 """
 
 import importlib.util
@@ -35,6 +45,25 @@ from navimaster_jax.train.config import TrainConfig, default_config
 
 PRESETS = ("", "quick", "tiny")
 _HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def offline_export(workdir: str) -> str:
+    """The exported model an online run starts from: `workdir/export` of a finished offline trainer run, or
+    `workdir` itself when it is an exported model (it holds config.json)."""
+    for path in (os.path.join(workdir, "export"), workdir):
+        if os.path.isfile(os.path.join(path, "config.json")):
+            return os.path.abspath(path)
+    raise ValueError(
+        f"configs/online_standin.py: from_offline={workdir!r} is neither a finished trainer workdir (no "
+        f"{os.path.join(workdir, 'export', 'config.json')}) nor an exported model (no config.json)"
+    )
+
+
+def _from_offline(c: ml_collections.ConfigDict, workdir: str) -> None:
+    c.model_path = offline_export(workdir)
+
+
+KNOBS = {"from_offline": _from_offline}
 
 
 def _standin():
@@ -91,4 +120,4 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     c.checkpoint.keep = 2
     c.log.text_every_steps = 1 if tiny else 10
     c.log.progress_bar = not tiny
-    return schema.apply_arg(c, pairs, TrainConfig, where="configs/online_standin.py")
+    return schema.apply_arg(c, pairs, TrainConfig, knobs=KNOBS, where="configs/online_standin.py")

@@ -151,7 +151,11 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
 # The base preset's task families (`make run`, configs/sweeps.py:base): the base corpus's grounding tasks,
 # where the base has a skill for GRPO to sharpen and every family has a held-out grounding success.
 BASE_TRAIN = {"gui_grounding": 300, "embodied_affordance": 150, "embodied_objectnav": 15}
-BASE_HELDOUT = {"gui_grounding": 100, "embodied_affordance": 100, "embodied_objectnav": 10}
+BASE_HELDOUT = {"gui_grounding": 200, "embodied_affordance": 200, "embodied_objectnav": 20}
+# GRPO steps from the base (4 prompts × G = 5 each, lr 1e-4): chosen on configs/sweeps.py:tune's validation
+# set (WORKSPACE "GRPO from the base", third tuning round): +3.7 / +6.5 / +9.0 / +9.3 points at 200 / 400 /
+# 800 / 1,600 steps.
+BASE_STEPS = 800
 
 
 def _from_base(c: ml_collections.ConfigDict) -> None:
@@ -183,7 +187,7 @@ def _from_base(c: ml_collections.ConfigDict) -> None:
     c.rollout.max_new_tokens = 32
     c.pipeline.eval.max_new_tokens = 32
     c.pipeline.eval.sampled_per_sample = 1
-    c.total_steps = 200
+    c.total_steps = BASE_STEPS
     c.rollout.prompts_per_rollout = c.train.prompts_per_update = 4
     c.optim.learning_rate = 1e-4
     c.log.text_every_steps = None

@@ -56,6 +56,8 @@ ARGS = ("", "base", "tune", "report", "quick", "tiny", "paper")
 # The base setting's held-out set (issue 13 §3: ≥ 1,000 step samples per domain family, from held-out seeds):
 # 1,000 GUI grounding and 1,000 affordance episodes of one step each, 150 ObjectNav episodes (≈ 7 steps each).
 BASE_HELDOUT = {"gui_grounding": 1000, "embodied_affordance": 1000, "embodied_objectnav": 150}
+# GRPO steps of the "base" / "tune" baseline (4 prompts × G = 5, lr 1e-4, constant): configs/standin.py
+# BASE_STEPS, chosen on the "tune" setting's validation set before the 800-step seed study ran.
 # The "tune" setting's validation set: other data (prep_seed 1), so tuning never sees BASE_HELDOUT.
 TUNE_HELDOUT = {"gui_grounding": 400, "embodied_affordance": 400, "embodied_objectnav": 60}
 _HERE = os.path.dirname(os.path.abspath(__file__))
@@ -174,7 +176,7 @@ def sweep_tuning(add, arg=""):
     never the reported held-out set) before the reward-design families run: the learning rate at the
     same rollout budget per run (200 steps × 4 prompts × G = 5). `tuning_steps`: the number of steps."""
     for lr in (1e-4, 3e-4, 1e-3):
-        add(name=f"lr_{lr:g}", **{"optim.learning_rate": lr})
+        add(name=f"lr_{lr:g}", **{"optim.learning_rate": lr, "total_steps": 200})
 
 
 def sweep_tuning_steps(add, arg=""):
@@ -190,6 +192,14 @@ def sweep_tuning_long(add, arg=""):
     refilled: does GRPO's shrinking signal, 21 % → 39 % equal-reward groups over 800 steps, cap the gain?)."""
     add(name="steps_1600", **{"total_steps": 1600})
     add(name="dynamic_800", **{"total_steps": 800, "rollout.dynamic_sampling.enabled": True})
+
+
+def sweep_dynamic_sampling(add, arg=""):
+    """Issue #15: DAPO's dynamic sampling (rollout.dynamic_sampling: groups whose G rewards are all equal are
+    dropped and refilled from the schedule, up to 4 rounds) against plain GRPO, at the same number of
+    optimizer steps (so dynamic sampling spends ≈ 2× the rollouts: it pays its sampling, not its updates)."""
+    add(name="grpo")
+    add(name="dynamic", **{"rollout.dynamic_sampling.enabled": True})
 
 
 def sweep_smoke(add, arg=""):

@@ -194,6 +194,45 @@ def test_the_expert_finds_the_bed_with_maximal_step_rewards():
     assert m["reward/depth_ok/embodied"] == 1.0
 
 
+@pytest.mark.slow
+def test_run_many_answers_every_groups_live_episodes_in_one_call_per_turn():
+    # A GUI group (send_message: several turns) and an embodied one (3 turns) in the same lockstep: one
+    # scripted call per turn over both groups' live episodes, then the GUI group's alone; each group's
+    # rollout equals the one `run` gives it by itself.
+    room = one_room_scene()
+    cam = CameraConfig(width=64, height=48, hfov_deg=90.0, camera_height=1.25, base_pitch_deg=25.0)
+    views = np.array([(3.05 + 0.1 * i, 3.05 + 0.1 * j) for i in (-1, 0, 1) for j in (-1, 0, 1)])
+    ep = emb.ObjectNavEpisode(-1, (3.05, 1.05, 0.0), Category.BED, [4], views, 1.9)
+    task = _task("send_message")
+    sizes = []
+    expert = ScriptedTurns.expert()
+
+    def counted(samples, seed, state=None):
+        sizes.append(len(samples))
+        return expert(samples, seed, state)
+
+    eng = _engine(counted, group_size=GS, max_turns=TS)
+    gui = lambda: eng.make_batch(lambda: GuiEnv(RES, SCALE))  # noqa: E731
+    house = lambda: eng.make_batch(  # noqa: E731
+        lambda: ObjectNavEnv(SimConfig(camera=cam), scene_fn=lambda seed: room)
+    )
+    a, b = eng.run_many([(gui(), task, SEED, "g"), (house(), ep, -1, "e")], sampler_seed=5)
+    n = a.turns
+    assert n > 3 and b.turns == 3 and sizes == [2 * GS] * 3 + [GS] * (n - 3)
+    sizes.clear()
+    alone = [eng.run(gui(), task, SEED, source="g"), eng.run(house(), ep, -1, source="e")]
+    assert sizes == [GS] * n + [GS] * 3  # one call per turn per group
+    for got, want in zip((a, b), alone):
+        np.testing.assert_array_equal(got.mask, want.mask)
+        np.testing.assert_array_equal(got.rewards, want.rewards)
+        assert got.texts == want.texts and got.domain is want.domain
+    share = a.timings["sample_s"] + b.timings["sample_s"]  # the shared calls' seconds, shared out
+    assert share > 0 and a.timings["sample_s"] > b.timings["sample_s"]
+    envs = gui()
+    with pytest.raises(ValueError, match="its own EnvBatch"):
+        eng.run_many([(envs, task, SEED, "g"), (envs, task, SEED, "g")])
+
+
 # ---- the tiny stand-in ----------------------------------------------------------------------------------
 
 G, T, NEW = 3, 3, 8

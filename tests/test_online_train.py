@@ -197,3 +197,28 @@ def test_a_run_resumed_after_step_1_ends_bitwise_equal_to_the_uninterrupted_run(
     assert set(new) == set(ref)
     for k in ref:  # bitwise: the same groups, the same sampler seeds, the same update
         np.testing.assert_array_equal(new[k], ref[k], err_msg=k)
+
+
+def test_from_offline_names_an_export_or_fails_naming_the_knob(tmp_path):
+    export = tmp_path / "offline" / "export"
+    export.mkdir(parents=True)
+    (export / "config.json").write_text("{}")
+    assert _config(f"tiny,from_offline={tmp_path / 'offline'}").model_path == str(export)  # a trainer workdir
+    assert _config(f"tiny,from_offline={export}").model_path == str(export)  # an exported model
+    with pytest.raises(ValueError, match=r"from_offline=.*nowhere.* neither a finished trainer workdir"):
+        _config(f"tiny,from_offline={tmp_path / 'nowhere'}")
+
+
+@pytest.mark.e2e
+@pytest.mark.slow
+def test_offline_then_online_starts_from_the_offline_runs_export(online_run, tmp_path):
+    # The fixture's run stands in for the offline one: any trainer workdir's export is a start.
+    first_dir, first_out = online_run
+    c = _config(f"tiny,from_offline={first_dir},total_steps=1")
+    c.rollout.parser = TOY_PARSER
+    out = train_and_evaluate(c, str(tmp_path / "then_online"))
+    assert json.load(open(tmp_path / "then_online" / "config.json"))["model_path"] == first_out["export_dir"]
+    start = load_file(os.path.join(first_out["export_dir"], "model.safetensors"))
+    new = load_file(os.path.join(out["export_dir"], "model.safetensors"))
+    moved = {k: float(np.abs(new[k] - start[k]).max()) for k in start}
+    assert 0 < max(moved.values()) < 0.1  # one step from the export's weights (lr 1e-3), not from elsewhere

@@ -7,7 +7,9 @@ then each turn, for every LIVE episode:
   ONE policy call for all live episodes (`PolicyTurns`: data.prompts.policy_prompt → the prompt   │
     encoder → models.policy.Policy.generate, group size 1, padded to G prompts)                  │
   parse (actions.PARSERS) → actions.in_original_frame → EnvBatch.step ────────────────────────────┘
-until every episode has ended (success, its own turn budget, or the group's T = max_turns). Then the reward
+until every episode has ended (success, its own turn budget, or the group's T = max_turns).
+`OnlineRolloutEngine.run_many` runs several groups (each its own EnvBatch) in the same lockstep, with ONE
+policy call per turn for the live episodes of all of them (the trainer's path: online_loop.py). Then the reward
 kernel scores every turn taken in one call (`online_rewards.score_turns`, the offline kernel), the step
 rewards follow `online_rewards.step_rewards`, and `compute_online_advantages` turns them into per-turn
 advantages. An unparsable or invalid answer is a wasted turn (envs/protocol.py): counted, never raised.
@@ -268,94 +270,146 @@ class OnlineRolloutEngine:
           ValueError: the EnvBatch's size or turn limit disagrees with the config, or the policy returned
             a wrong number of answers.
         """
-        cfg = self.config
+        return self.run_many([(envs, task, seed, source)], sampler_seed=sampler_seed, state=state)[0]
+
+    def run_many(
+        self, groups: Sequence[tuple[EnvBatch, Any, int, str]], *, sampler_seed: int = 0, state: Any = None
+    ) -> list[OnlineRollout]:
+        """Several groups in lockstep: each turn, ONE policy call answers the live episodes of every group.
+
+        Args:
+          groups: (envs, task, seed, source) per group, as `run`'s arguments; each its own EnvBatch.
+          sampler_seed: the call's sampling seed (turn t uses turn_seed(sampler_seed, t)); one group gives
+            exactly `run`'s rollout.
+          state: params to sample with.
+
+        Returns:
+          One OnlineRollout per group, in order. The policy call's prompt and sample seconds are shared
+          out over the groups in proportion to their live episodes at that turn.
+        """
+        if len({id(g[0]) for g in groups}) != len(groups):
+            raise ValueError("run_many: every group needs its own EnvBatch")
+        runs = [_GroupRun(self, *g) for g in groups]
+        while any(r.envs.live.any() for r in runs):
+            t = max(r.envs.turn for r in runs if r.envs.live.any())
+            active = [r for r in runs if r.envs.live.any()]
+            parts = [r.begin_turn() for r in active]
+            batch = [s for part in parts for s in part]
+            out = self.turns(batch, turn_seed(sampler_seed, t), state)
+            if len(out.texts) != len(batch) or len(out.scale_xy) != len(batch):
+                raise ValueError(
+                    f"the turn policy answered {len(out.texts)} of {len(batch)} samples at turn {t}"
+                )
+            lo = 0
+            for r, part in zip(active, parts):
+                hi = lo + len(part)
+                r.end_turn(out, slice(lo, hi), len(part) / len(batch))
+                lo = hi
+        return [r.finish() for r in runs]
+
+
+class _GroupRun:
+    """One group's episodes inside `OnlineRolloutEngine.run_many`: its records, turn by turn."""
+
+    def __init__(self, engine: OnlineRolloutEngine, envs: EnvBatch, task: Any, seed: int, source: str):
+        cfg = engine.config
         g_n, t_n = cfg.group_size, cfg.max_turns
         if envs.group_size != g_n or envs.max_turns != t_n:
             raise ValueError(
                 f"EnvBatch of {envs.group_size} envs × {envs.max_turns} turns, but OnlineConfig.group_size="
                 f"{g_n} and OnlineConfig.max_turns={t_n}"
             )
-        tm = dict.fromkeys(_PHASES, 0.0)
+        self.engine, self.envs, self.seed, self.source = engine, envs, int(seed), source
+        self.tm = dict.fromkeys(_PHASES, 0.0)
         t0 = time.perf_counter()
         envs.reset(task, seed)
-        tm["reset_s"] = time.perf_counter() - t0
+        self.tm["reset_s"] = time.perf_counter() - t0
+        self.samples: list[list[Any]] = [[None] * t_n for _ in range(g_n)]
+        self.texts = [[""] * t_n for _ in range(g_n)]
+        self.parsed: list[list[Any]] = [[None] * t_n for _ in range(g_n)]
+        self.invalid: list[list[Any]] = [[None] * t_n for _ in range(g_n)]
+        self.encoded: list[list[Any]] = [[None] * t_n for _ in range(g_n)]
+        self.dead = np.zeros((g_n, t_n), bool)
+        self.tokens = self.logprobs = self.rmask = None
+        self.final: list[dict[str, Any]] = [{} for _ in range(g_n)]
+        self.live = np.zeros(0, int)
+
+    def begin_turn(self) -> list[Sample]:
+        """The live episodes' prompt-ready samples of this turn (the expert's advice as their action)."""
+        envs, t = self.envs, self.envs.turn
+        self.live = np.flatnonzero(envs.live)
+        t0 = time.perf_counter()
+        advice = envs.expert_actions()
+        self.tm["expert_s"] += time.perf_counter() - t0
         domain = envs.domain
-        samples: list[list[Any]] = [[None] * t_n for _ in range(g_n)]
-        texts = [[""] * t_n for _ in range(g_n)]
-        parsed: list[list[Any]] = [[None] * t_n for _ in range(g_n)]
-        invalid: list[list[Any]] = [[None] * t_n for _ in range(g_n)]
-        encoded: list[list[Any]] = [[None] * t_n for _ in range(g_n)]
-        dead = np.zeros((g_n, t_n), bool)
-        tokens = logprobs = rmask = None
-        final: list[dict[str, Any]] = [{} for _ in range(g_n)]
-        while envs.live.any():
-            t = envs.turn
-            live = np.flatnonzero(envs.live)
-            t0 = time.perf_counter()
-            advice = envs.expert_actions()
-            tm["expert_s"] += time.perf_counter() - t0
-            for g in live:
-                a = advice[g]
-                dead[g, t] = a.action is None
-                samples[g][t] = envs.observations[g].to_sample(
-                    _PLACEHOLDER[domain] if a.action is None else a.action,
-                    source=source,
-                    episode_id=f"{seed}/{g}",
-                    target_box=a.target_box,
-                )
-            out = self.turns([samples[g][t] for g in live], turn_seed(sampler_seed, t), state)
-            if len(out.texts) != len(live) or len(out.scale_xy) != len(live):
-                raise ValueError(
-                    f"the turn policy answered {len(out.texts)} of {len(live)} samples at turn {t}"
-                )
-            for k, v in (out.timings or {}).items():
-                tm[k] = tm.get(k, 0.0) + v
-            if t == 0 and out.tokens is not None:
-                shape = (g_n, t_n, out.tokens.shape[-1])
-                tokens, rmask = np.zeros(shape, np.int32), np.zeros(shape, np.int32)
-                logprobs = np.zeros(shape, np.float32)
-            if (out.tokens is None) != (tokens is None):
-                raise ValueError(f"the turn policy returned tokens at some turns only (turn {t})")
-            if tokens is not None:
-                tokens[live, t], logprobs[live, t], rmask[live, t] = out.tokens, out.logprobs, out.mask
-                for g, e in zip(live, out.prompts):
-                    encoded[g][t] = e
-            t0 = time.perf_counter()
-            actions: list[Action | None] = [None] * g_n
-            thoughts = [""] * g_n
-            for g, text, scale in zip(live, out.texts, out.scale_xy):
-                p = in_original_frame(self.parse(text), scale)
-                texts[g][t], parsed[g][t] = text, p
-                if p.status is ParseStatus.OK:
-                    actions[g], thoughts[g] = p.action, p.think or ""
-            t1 = time.perf_counter()
-            tm["parse_s"] += t1 - t0
-            step = envs.step(actions, thoughts)
-            tm["env_s"] += time.perf_counter() - t1
-            for g in live:
-                invalid[g][t] = step.infos[g]["invalid"]
-                if step.done[g]:
-                    final[g] = step.infos[g]
+        for g in self.live:
+            a = advice[g]
+            self.dead[g, t] = a.action is None
+            self.samples[g][t] = envs.observations[g].to_sample(
+                _PLACEHOLDER[domain] if a.action is None else a.action,
+                source=self.source,
+                episode_id=f"{self.seed}/{g}",
+                target_box=a.target_box,
+            )
+        return [self.samples[g][t] for g in self.live]
+
+    def end_turn(self, out: TurnOutput, rows: slice, share: float) -> None:
+        """Records this group's answers (rows `rows` of the call's output) and steps its environments."""
+        live, t, g_n, t_n = self.live, self.envs.turn, *self.dead.shape
+        for k, v in (out.timings or {}).items():
+            self.tm[k] = self.tm.get(k, 0.0) + share * v
+        if t == 0 and out.tokens is not None:
+            shape = (g_n, t_n, out.tokens.shape[-1])
+            self.tokens, self.rmask = np.zeros(shape, np.int32), np.zeros(shape, np.int32)
+            self.logprobs = np.zeros(shape, np.float32)
+        if (out.tokens is None) != (self.tokens is None):
+            raise ValueError(f"the turn policy returned tokens at some turns only (turn {t})")
+        if self.tokens is not None:
+            self.tokens[live, t], self.logprobs[live, t] = out.tokens[rows], out.logprobs[rows]
+            self.rmask[live, t] = out.mask[rows]
+            for g, e in zip(live, out.prompts[rows]):
+                self.encoded[g][t] = e
+        t0 = time.perf_counter()
+        actions: list[Action | None] = [None] * g_n
+        thoughts = [""] * g_n
+        for g, text, scale in zip(live, out.texts[rows], out.scale_xy[rows]):
+            p = in_original_frame(self.engine.parse(text), scale)
+            self.texts[g][t], self.parsed[g][t] = text, p
+            if p.status is ParseStatus.OK:
+                actions[g], thoughts[g] = p.action, p.think or ""
+        t1 = time.perf_counter()
+        self.tm["parse_s"] += t1 - t0
+        step = self.envs.step(actions, thoughts)
+        self.tm["env_s"] += time.perf_counter() - t1
+        for g in live:
+            self.invalid[g][t] = step.infos[g]["invalid"]
+            if step.done[g]:
+                self.final[g] = step.infos[g]
+
+    def finish(self) -> OnlineRollout:
+        """Scores every turn taken in one kernel call; the step rewards and the advantages."""
+        cfg, envs, (g_n, t_n) = self.engine.config, self.envs, self.dead.shape
         t0 = time.perf_counter()
         mask = envs.turn_mask()  # (G, T)
         state_ids = state_ids_from_keys(envs.state_keys, t_n)
         flat = lambda rows: [x for row in rows for x in row]  # noqa: E731  (G, T) lists → G·T rows
         kernel, comps, inputs = score_turns(
-            flat(samples), flat(parsed), mask.reshape(-1), dead.reshape(-1), self.reward
+            flat(self.samples), flat(self.parsed), mask.reshape(-1), self.dead.reshape(-1), self.engine.reward
         )
         kernel, comps = kernel.reshape(g_n, t_n), {k: v.reshape(g_n, t_n) for k, v in comps.items()}
-        success = np.array([bool(f.get("success", False)) for f in final])
-        truncated = np.array([bool(f.get("truncated", False)) for f in final])
-        rewards = step_rewards(kernel, mask, dead, success, cfg)
+        success = np.array([bool(f.get("success", False)) for f in self.final])
+        truncated = np.array([bool(f.get("truncated", False)) for f in self.final])
+        rewards = step_rewards(kernel, mask, self.dead, success, cfg)
         if np.isfinite(rewards[mask]).all():
             adv = np.asarray(compute_online_advantages(rewards, mask, state_ids, cfg.advantage), np.float32)
         else:
             adv = np.full(rewards.shape, np.nan, np.float32)
-        tm["reward_s"] += time.perf_counter() - t0
+        self.tm["reward_s"] += time.perf_counter() - t0
         return OnlineRollout(
-            domain, int(seed), samples, texts, parsed, encoded if tokens is not None else None, tokens, logprobs,
-            rmask, mask, state_ids, dead, invalid, kernel, comps, rewards,
-            adv, inputs, success, truncated, mask.sum(-1), final, tm, int(envs.turn),
+            envs.domain, self.seed, self.samples, self.texts, self.parsed,
+            self.encoded if self.tokens is not None else None, self.tokens, self.logprobs, self.rmask, mask,
+            state_ids, self.dead, self.invalid, kernel, comps, rewards, adv, inputs, success, truncated,
+            mask.sum(-1), self.final, self.tm, int(envs.turn),
         )  # fmt: skip
 
 

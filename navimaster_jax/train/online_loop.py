@@ -4,7 +4,8 @@ With `config.online.enabled`, each rollout step r of `train.loop` runs B = onlin
 instead of sampling the offline data schedule:
 
   b = 0 … B−1:  draw_group_task(config, r, b) → (domain, task, world seed)   (the first ⌊B·f + ½⌋ GUI)
-                OnlineRolloutEngine.run(EnvBatch of the domain, task, seed, sampler_seed, current params)
+  OnlineRolloutEngine.run_many(the B groups, each in its own EnvBatch, current params): every turn ONE
+                sampler call answers the live episodes of all B groups (padded to B·G prompts)
   to_rollout_batch(all B groups, padded to a multiple of train.micro_batch_size turn rows)
 
 and the loop trains on that RolloutBatch as on an offline one (finite check, π_old / π_ref, the update),
@@ -18,8 +19,8 @@ Seeds. Everything a group does is a pure function of (config.seed, r, b) and the
     `embodied.episodes_per_scene` groups share a scene, attempt k of e uses the scene seed
     seed31(seed, EMB_TAG, e // episodes_per_scene, k) and rng = default_rng([seed, EMB_TAG, e, k]) for
     `sample_objectnav` (a scene without a valid episode moves to attempt k + 1, up to max_attempts);
-  * sampler: group b's seed is seed31(rollout_seed(state.rng, r), b) (turn t then folds in t,
-    `train.online.turn_seed`).
+  * sampler: the step's joint calls use group_sampler_seed(rollout_seed(state.rng, r), 0) (turn t then
+    folds in t, `train.online.turn_seed`); a row's noise follows its place in the call (group-major).
 So a run resumed from a checkpoint (which holds r = meta["rollout_step"] and state.rng) draws exactly the
 groups the killed run would have: no task-schedule state is checkpointed. Every world and scene seed has
 31 bits, below the evaluation range (eval/heldout.py: ≥ 2³¹), so training never meets a held-out world.
@@ -27,7 +28,7 @@ groups the killed run would have: no task-schedule state is checkpointed. Every 
 Filmstrips: every online.filmstrip_every_steps rollout steps, episode 0 of the step's first group of each
 domain is written as a PNG strip (`filmstrip`) to workdir/filmstrips/rollout_<r>_<domain>.png.
 
-Environments: one EnvBatch per (domain, phone resolution), reused across groups and steps. The embodied
+Environments: one EnvBatch per (domain, phone resolution, group slot b), reused across steps. The embodied
 envs and the episode sampler share one scene cache (`_SceneCache`), so a scene is generated once,
 not once per copy.
 """
@@ -197,7 +198,7 @@ class OnlineRollouts:
         self.filmstrip_dir = filmstrip_dir
         turns = PolicyTurns(
             policy,
-            batch_size=oc.group_size,
+            batch_size=oc.group_size * oc.groups_per_rollout,  # one call for every group's live episodes
             max_new_tokens=rc.max_new_tokens,
             temperature=rc.temperature,
             top_p=rc.top_p,
@@ -208,9 +209,9 @@ class OnlineRollouts:
         self._sim = ProceduralSimulator(oc.embodied.sim_config())  # the episode sampler's
         self._batches: dict[Any, EnvBatch] = {}
 
-    def batch(self, group: GroupTask) -> EnvBatch:
-        """The EnvBatch of the group's domain (and phone resolution), built on first use."""
-        key = (group.domain, group.resolution)
+    def batch(self, group: GroupTask, slot: int = 0) -> EnvBatch:
+        """The EnvBatch of the group's domain (and phone resolution) for group slot `slot`, built on first use."""
+        key = (group.domain, group.resolution, slot)
         if key not in self._batches:
             oc = self.config.online
             t_n = oc.max_turns
@@ -238,17 +239,13 @@ class OnlineRollouts:
           RolloutBatch (R rows × 1 response); timings: rollout_s (the whole step), tasks_s (drawing).
         """
         t0 = time.perf_counter()
-        step_seed, draw_s, groups = rollout_seed(rng, rollout_step), 0.0, []
+        step_seed, draw_s, specs = rollout_seed(rng, rollout_step), 0.0, []
         for b in range(self.config.online.groups_per_rollout):
             t1 = time.perf_counter()
             g = draw_group_task(self.config, rollout_step, b, scenes=self.scenes, sim=self._sim)
             draw_s += time.perf_counter() - t1
-            groups.append(
-                self.engine.run(
-                    self.batch(g), g.task, g.seed, sampler_seed=group_sampler_seed(step_seed, b),
-                    state=params, source=f"online_{g.domain.name.lower()}",
-                )
-            )  # fmt: skip
+            specs.append((self.batch(g, b), g.task, g.seed, f"online_{g.domain.name.lower()}"))
+        groups = self.engine.run_many(specs, sampler_seed=group_sampler_seed(step_seed, 0), state=params)
         every = self.config.online.filmstrip_every_steps
         if self.filmstrip_dir is not None and every is not None and rollout_step % every == 0:
             self._write_filmstrips(groups, rollout_step)

@@ -1,4 +1,4 @@
-"""The paper's ablation claims, judged on finished sweeps by paired differences: claims.md of the report.
+"""The paper's ablation claims (and issue #15's literature claims), judged on finished sweeps by paired differences: claims.md of the report.
 
 Each claim compares variants of one sweep (a "family") on a metric of the stand-in held-out evaluation
 (scored with the sweep's BASE reward, runner.HELDOUT_PROTOCOL, so every variant is judged by the same rule).
@@ -89,6 +89,13 @@ CLAIMS: tuple[Claim, ...] = (
         "ratio_5_5",
         ("ratio_0_10", "ratio_1_9", "ratio_3_7"),
         MEAN_REWARD,
+    ),
+    # Issue #15's literature claims (not the paper's), judged by the same rule.
+    *_on_both(
+        "dynamic sampling beats plain GRPO at equal optimizer steps (DAPO §3.2)",
+        "dynamic_sampling",
+        "dynamic",
+        ("grpo",),
     ),
 )
 
@@ -269,7 +276,7 @@ def _num(x: float | None, spec: str = ".4f") -> str:
 def claims_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
     """The claims table (claims.md): Δ, its 95 % CI and MDE, the required MDE and the verdict."""
     lines = [
-        "## The paper's claims on the stand-in",
+        "## The paper's claims (and issue #15's) on the stand-in",
         "",
         "Δ = winner − loser (the paper's direction), paired by seed; 95 % CI = Δ ± t_{0.975, n−1}·se and "
         "MDE = (t_{0.975, n−1} + t_{0.8, n−1})·se (80 % power, α = 0.05 two-sided) over the n paired seeds. "

@@ -202,6 +202,45 @@ def sweep_dynamic_sampling(add, arg=""):
     add(name="dynamic", **{"rollout.dynamic_sampling.enabled": True})
 
 
+def _online_overrides(mode: str, steps: int) -> dict:
+    """configs/online_standin.py's online block (G = 5 episodes, T = 10 turns, 4 groups per step, half GUI,
+    at the base's frames) as dotted overrides, with advantage.mode = `mode`, for `steps` optimizer steps."""
+    out: dict = {}
+
+    def flat(prefix: str, block) -> None:
+        for key, value in block.items():
+            if isinstance(value, dict):
+                flat(f"{prefix}.{key}", value)
+            else:
+                out[f"{prefix}.{key}"] = value
+
+    flat("online", _load("online_standin").get_config("").online.to_dict())
+    out.update({"online.advantage.mode": mode, "online.filmstrip_every_steps": None, "total_steps": steps})
+    return out
+
+
+# Turn rows an online step of configs/online_standin.py trains on (4 groups × G = 5 episodes × the mean
+# episode length), measured from the shipped base (WORKSPACE "Online multi-turn training"): the `online`
+# family gives its online variants the offline baseline's budget of sampled responses (steps × 20 rows).
+ONLINE_ROWS_PER_STEP = 160
+
+
+def sweep_online(add, arg=""):
+    """Issue #16: offline GRPO (the paper: one step of an expert trajectory per sample) against online
+    multi-turn GRPO in the simulators with the step reward, the episode reward only, and GiGPO, from the same
+    base, at the same budget of sampled responses (offline 4 prompts × G = 5 per step; online every turn
+    taken is one response). Judged on the same held-out step samples as every family; the base preset runs
+    no closed-loop suite (get_eval_config is None), so GUI task success and ObjectNav SR / SPL are not yet
+    part of it."""
+    if ONLINE_ROWS_PER_STEP is None:
+        raise ValueError("configs/sweeps.py: ONLINE_ROWS_PER_STEP is not measured yet")
+    steps = max(1, round(_load("standin").BASE_STEPS * 20 / ONLINE_ROWS_PER_STEP))
+    add(name="offline")
+    add(name="online_step", **_online_overrides("step", steps))
+    add(name="online_episode", **_online_overrides("episode", steps))
+    add(name="online_gigpo", **_online_overrides("gigpo", steps))
+
+
 def sweep_smoke(add, arg=""):
     """Two θd variants: the end-to-end check of the machinery (tests, `:tiny`)."""
     for px in (100, 200):

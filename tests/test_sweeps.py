@@ -571,3 +571,27 @@ def test_the_export_and_the_start_model_answer_one_loaded_heldout_set(tmp_path, 
     assert answered[0][1] == answered[1][1]
     wf.heldout(cfg, cfg, {"standin": "S", "heldout": "H2"}, "export", "cache", log=None)
     assert loads == ["H", "H2"]  # another held-out set is loaded
+
+
+def test_the_online_family_gives_each_variant_the_offline_budget_of_responses(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("_sweeps_cfg", SWEEPS)
+    sweeps_cfg = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sweeps_cfg)
+    runs = plan(f"{SWEEPS}:base", "online", str(tmp_path))
+    assert [r.variant for r in runs] == ["offline", "online_step", "online_episode", "online_gigpo"]
+    configs = [runner_mod.build_config(r) for r in runs]  # validated: an online block the trainer accepts
+    offline, online = configs[0], configs[1:]
+    assert not offline.online.enabled and offline.total_steps == 800
+    per_step = offline.rollout.prompts_per_rollout * offline.rollout.group_size
+    for c, mode in zip(online, ("step", "episode", "gigpo")):
+        assert c.online.enabled and c.online.advantage.mode == mode and c.online.group_size == 5
+        assert c.total_steps * sweeps_cfg.ONLINE_ROWS_PER_STEP == pytest.approx(800 * per_step, rel=0.01)
+        assert c.online.gui.scale == 0.2 and c.online.embodied.camera.width == 448  # the base's frames
+    fps = {runner_mod.run_fingerprint(r, c) for r, c in zip(runs, configs)}
+    assert len(fps) == 4  # offline is the baseline's twin; the three online runs differ
+    base = plan(f"{SWEEPS}:base", "baseline", str(tmp_path))[0]
+    assert runner_mod.run_fingerprint(base, runner_mod.build_config(base)) == runner_mod.run_fingerprint(
+        runs[0], configs[0]
+    )

@@ -18,6 +18,7 @@ from toy import TOY_PARSER, write_toy_dataset
 
 from navimaster_jax import launch as L
 from navimaster_jax.models.standin import write_standin
+from navimaster_jax.train.local_rows import SAMPLE_IDS_ENV
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TOY = os.path.join(ROOT, "tests", "toy.py")
@@ -57,6 +58,11 @@ def _rows(workdir: str) -> list[dict]:
     return [{k: v for k, v in r.items() if not k.startswith(_TIMING)} for r in rows]
 
 
+def _ids(workdir: str) -> str:
+    """Where a run of the fixture logs the sample ids each process built prompts for (local_rows)."""
+    return workdir + "_sample_ids"
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("multiprocess")
@@ -67,14 +73,15 @@ def runs(tmp_path_factory):
         [sys.executable, *_args(model, data, one)],
         capture_output=True,
         text=True,
-        env=_env(4),  # the 1 × 4 resume below reuses this run's compilations
+        env={**_env(4), SAMPLE_IDS_ENV: _ids(one)},  # the 1 × 4 resume below reuses this run's compilations
         cwd=ROOT,
         timeout=600,
     )
     assert r.returncode == 0, r.stderr[-3000:]
     log = str(root / "launch.log")
     with open(log, "w") as out:
-        res = L.launch(_args(model, data, two), 2, devices_per_process=2, timeout_s=600, out=out, env=_env())
+        env = {**_env(), SAMPLE_IDS_ENV: _ids(two)}
+        res = L.launch(_args(model, data, two), 2, devices_per_process=2, timeout_s=600, out=out, env=env)
     assert res.status == 0, open(log).read()[-3000:]
     return one, two, open(log).read()
 
@@ -105,6 +112,49 @@ def test_checkpoints_are_written_by_every_process_and_logs_once(runs):
     assert {"ocdbt.process_0", "ocdbt.process_1"} <= set(os.listdir(state))  # orbax: every process saves
     events = [f for f in os.listdir(os.path.join(two, "tensorboard")) if f.startswith("events")]
     assert len(events) == 1, events  # TensorBoard written by process 0 only
+
+
+def _sample_ids(workdir: str, process: int) -> list[dict]:
+    with open(os.path.join(_ids(workdir), f"process_{process}.jsonl")) as f:
+        return [json.loads(line) for line in f]
+
+
+@pytest.mark.slow
+@pytest.mark.e2e
+def test_each_process_builds_only_its_own_rows_of_every_batch(runs):
+    """In 2 × 2 (data × fsdp = 2 × 2, one prompt per device) process p built the prompts of rows 2p, 2p + 1 of
+    each step's batch, and of no other: the two sets are disjoint and together the whole batch, which is the
+    1 × 4 run's (the schedule stays global); one process built every prompt itself."""
+    one, two, _ = runs
+    single = _sample_ids(one, 0)
+    assert not os.path.exists(os.path.join(_ids(one), "process_1.jsonl"))
+    p0, p1 = _sample_ids(two, 0), _sample_ids(two, 1)
+    assert len(single) == len(p0) == len(p1) == 2  # one batch per rollout step
+    for s, a, b in zip(single, p0, p1):
+        assert s["batch"] == a["batch"] == b["batch"] and len(set(s["batch"])) == 4
+        assert s["built"] == s["batch"]
+        assert (a["built"], b["built"]) == (a["batch"][:2], a["batch"][2:])
+        assert not set(a["built"]) & set(b["built"])
+        assert sorted(a["built"] + b["built"]) == sorted(a["batch"])
+
+
+@pytest.mark.slow
+@pytest.mark.e2e
+def test_global_arrays_from_per_process_rows_equal_the_host_batch(runs):
+    """tests/local_rows_probe.py in 2 × 2: each process encodes its 4 of 8 prompts, and the assembled sampler
+    and scorer inputs (chunks, micro-batches across the processes' rows, ones that do not split) equal the
+    host batch of all 8 exactly."""
+    one, _, _ = runs
+    model, data = os.path.join(os.path.dirname(one), "model"), os.path.join(os.path.dirname(one), "data")
+    log = io.StringIO()
+    probe = os.path.join(ROOT, "tests", "local_rows_probe.py")
+    res = L.launch([probe, model, data], 2, devices_per_process=2, timeout_s=300, out=log, env=_env())
+    assert res.status == 0, log.getvalue()[-3000:]
+    for p in (0, 1):
+        assert (
+            f"[rank {p}] process {p}: built rows {list(range(4 * p, 4 * p + 4))}; 7 row sets"
+            in log.getvalue()
+        )
 
 
 def _from_step_one(src: str, dst: str) -> str:

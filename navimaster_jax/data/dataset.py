@@ -322,6 +322,8 @@ class DatasetReader:
         `.skipped` (line number and reason); nothing is dropped without a trace.
       load_images: if False, steps carry a (H, W, 3) zero-stride placeholder instead of the pixels (fast
         scans, e.g. for statistics; the placeholder has the right shape).
+      lazy_images: placeholders of the shape read from the PNG header, with the file in `Step.image_file`, to
+        be decoded when needed (`samples.load_image`: the trainer decodes only the prompts it builds).
     """
 
     def __init__(
@@ -330,6 +332,7 @@ class DatasetReader:
         *,
         on_error: Literal["raise", "skip"] = "raise",
         load_images: bool = True,
+        lazy_images: bool = False,
     ):
         if on_error not in ("raise", "skip"):
             raise ValueError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
@@ -338,7 +341,7 @@ class DatasetReader:
         if not self.index_path.is_file():
             raise FileNotFoundError(f"dataset index not found: {self.index_path}")
         self.on_error = on_error
-        self.load_images = load_images
+        self.load_images, self.lazy_images = load_images, lazy_images
         self.skipped: list[SkippedRecord] = []
 
     def records(self) -> Iterator[tuple[int, dict[str, Any]]]:
@@ -374,17 +377,21 @@ class DatasetReader:
     def _decode(self, rec: dict[str, Any]) -> Trajectory:
         steps = []
         for i, s in enumerate(rec["steps"]):
-            size = s.get("image_size")
-            if self.load_images:
+            size, image_file = s.get("image_size"), None
+            if self.lazy_images:  # the size from the PNG header; the pixels stay on disk
+                image_file = str(self._file(s["image"]))
+                with Image.open(image_file) as im:
+                    hw = im.size[::-1]
+            elif self.load_images:
                 with Image.open(self._file(s["image"])) as im:
                     image = np.asarray(im.convert("RGB"))
-                if size is not None and list(size) != [image.shape[1], image.shape[0]]:
-                    raise DatasetError(
-                        f"steps[{i}]: {s['image']} is {image.shape[1]}x{image.shape[0]}, record says {size}"
-                    )
+                hw = image.shape[:2]
             else:
-                w, h = size if size is not None else (0, 0)
-                image = np.broadcast_to(np.zeros((1, 1, 3), np.uint8), (h, w, 3))
+                hw = (size[1], size[0]) if size is not None else (0, 0)
+            if size is not None and list(size) != [hw[1], hw[0]]:
+                raise DatasetError(f"steps[{i}]: {s['image']} is {hw[1]}x{hw[0]}, record says {size}")
+            if image_file is not None or not self.load_images:
+                image = np.broadcast_to(np.zeros((1, 1, 3), np.uint8), (*hw, 3))
             depth = _read_depth(self._file(s["depth"])) if s.get("depth") else None
             mask = None
             if s.get("mask"):
@@ -400,6 +407,7 @@ class DatasetReader:
                     target_box=None if box is None else tuple(float(v) for v in box),
                     target_mask=mask,
                     meta=s.get("meta") or {},
+                    image_file=image_file,
                 )
             )
         return Trajectory(
@@ -413,10 +421,14 @@ class DatasetReader:
 
 
 def read_dataset(
-    root: str | os.PathLike, *, on_error: Literal["raise", "skip"] = "raise", load_images: bool = True
+    root: str | os.PathLike,
+    *,
+    on_error: Literal["raise", "skip"] = "raise",
+    load_images: bool = True,
+    lazy_images: bool = False,
 ) -> Iterator[Trajectory]:
     """Streams the trajectories of a dataset directory (see `DatasetReader`)."""
-    return iter(DatasetReader(root, on_error=on_error, load_images=load_images))
+    return iter(DatasetReader(root, on_error=on_error, load_images=load_images, lazy_images=lazy_images))
 
 
 def dataset_keys(root: str | os.PathLike) -> set[tuple[str, str]]:

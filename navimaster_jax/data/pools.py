@@ -31,7 +31,9 @@ class DataError(ValueError):
     """A dataset root is missing, malformed or yields no usable sample (the message names it)."""
 
 
-def _trajectories(root: str, counts: dict[str, int], scroll_convention: str) -> Iterator[Trajectory]:
+def _trajectories(
+    root: str, counts: dict[str, int], scroll_convention: str, lazy: bool
+) -> Iterator[Trajectory]:
     """The trajectories of one config.data.dataset_dirs entry: parquet rows or a dataset directory."""
     try:
         parquet = is_parquet_source(root)
@@ -43,7 +45,7 @@ def _trajectories(root: str, counts: dict[str, int], scroll_convention: str) -> 
                 f"config.data.dataset_dirs: dataset directory not found: {root} (expected a directory with "
                 f"{INDEX_NAME}, a .parquet file, a directory of parquet files or PATH@SPLIT)"
             )
-        yield from read_dataset(root)
+        yield from read_dataset(root, lazy_images=lazy)
         return
     stats = LoadStats()
     try:
@@ -60,6 +62,7 @@ def load_pools(
     max_prompt_length: int,
     instruction_mode: str | None = None,
     parquet_scroll_convention: str = "content",
+    lazy_images: bool = False,
 ) -> tuple[dict[str, list[Sample]], dict[str, int]]:
     """All samples of the dataset directories, history-truncated, pooled by domain.
 
@@ -69,6 +72,8 @@ def load_pools(
       max_prompt_length: token budget of a prompt (config.data.max_prompt_length).
       instruction_mode: samples_from_trajectory's mode; None = the dataset's default.
       parquet_scroll_convention: load_parquet's scroll_convention for parquet roots.
+      lazy_images: dataset directories' observations as placeholders of their shape, decoded by
+        `samples.load_image` where a prompt is built (the trainer; parquet rows are always decoded).
 
     Returns:
       ({"gui": [...], "embodied": [...]}, counts: trajectories, samples, rejected, dropped (parquet rows
@@ -85,7 +90,7 @@ def load_pools(
     pools: dict[str, list[Sample]] = {"gui": [], "embodied": []}
     counts = {"trajectories": 0, "samples": 0, "rejected": 0, "dropped": 0}
     for root in dataset_dirs:
-        for traj in _trajectories(root, counts, parquet_scroll_convention):
+        for traj in _trajectories(root, counts, parquet_scroll_convention, lazy_images):
             counts["trajectories"] += 1
             for s in samples_from_trajectory(traj, instruction_mode=instruction_mode):
                 hw = (s.image.shape[0], s.image.shape[1])

@@ -18,6 +18,9 @@ import dataclasses
 from collections.abc import Callable, Iterable
 from typing import Any
 
+import numpy as np
+from PIL import Image
+
 from navimaster_jax.actions import Domain
 from navimaster_jax.data import prompts
 from navimaster_jax.data.trajectory import Sample, Trajectory  # Sample is defined there, re-exported here
@@ -82,10 +85,20 @@ def samples_from_trajectory(traj: Trajectory, *, instruction_mode: str | None = 
         history = pairs[:i] if kind != "affordance" else []
         text = s.meta.get("history_text") if kind != "affordance" else None  # a parquet row's history column
         step = dict(image=s.image, action=s.action, thought=s.thought, depth=s.depth, target_box=s.target_box,
-                    target_mask=s.target_mask)  # fmt: skip
+                    target_mask=s.target_mask, image_file=s.image_file)  # fmt: skip
         out.append(Sample(**episode, **step, history=history, step_index=i, step_instruction=step_instr,
                           history_text=text))  # fmt: skip
     return out
+
+
+def load_image(sample: Sample) -> Sample:
+    """The sample with its observation decoded where it holds only a placeholder of its shape
+    (`image_file`, a dataset read with lazy_images); other samples as they are."""
+    if sample.image_file is None:
+        return sample
+    with Image.open(sample.image_file) as im:
+        image = np.asarray(im.convert("RGB"))  # as DatasetReader decodes it
+    return dataclasses.replace(sample, image=image, image_file=None)
 
 
 def _drop_oldest(sample: Sample, k: int) -> Sample:

@@ -43,8 +43,9 @@ from navimaster_jax.models.host_memory import to_host
 from navimaster_jax.models.loading import export_hf, load_pretrained
 from navimaster_jax.models.policy import Policy
 from navimaster_jax.models.qwen2_5_vl import QwenVL
-from navimaster_jax.models.scoring import ScoreInputs, score_inputs
+from navimaster_jax.models.scoring import ScoreInputs
 from navimaster_jax.models.tokenizer import PromptEncoder
+from navimaster_jax.train import local_rows
 from navimaster_jax.train import sharding as shd
 from navimaster_jax.train.checkpoint import Checkpointer
 from navimaster_jax.train.config import TrainConfig, validate
@@ -89,6 +90,9 @@ class _Run:
         self.cfg, self.workdir = cfg, workdir
         if not cfg.model_path or not os.path.isdir(cfg.model_path):
             raise FileNotFoundError(f"config.model_path: model directory not found: {cfg.model_path!r}")
+        self.mesh = shd.make_mesh(cfg.mesh)
+        if not cfg.online.enabled:  # the rollout batch splits over the batch shards: checked before any load
+            local_rows.check_layout(cfg.rollout.prompts_per_rollout, self.mesh)
         encoder = PromptEncoder.from_pretrained(cfg.model_path, buckets=cfg.data.prompt_buckets)
         if cfg.online.enabled:  # no data schedule: tasks are drawn from the simulators (online_loop.py)
             self.mixer, self.data_counts, self.total_steps = None, {}, cfg.total_steps
@@ -100,7 +104,6 @@ class _Run:
         self.graphdef = build_graphdef(self.model_config, compute, cfg.train.remat)
         params = nnx.state(model)
         del model
-        self.mesh = shd.make_mesh(cfg.mesh)
         shards = shd.num_batch_shards(self.mesh)
         per_prompt = 1 if cfg.online.enabled else cfg.rollout.group_size  # online: a turn row, one response
         self.prompts_per_micro = cfg.train.micro_batch_size // per_prompt
@@ -144,7 +147,7 @@ class _Run:
             batch_placement=lambda x, axis: shd.place_batch(mesh, x, axis),
             num_shards=shards,
         )
-        self.engine = RolloutEngine(policy, cfg)
+        self.engine = RolloutEngine(policy, cfg, mesh)
         strips = os.path.join(workdir, "filmstrips") if jax.process_index() == 0 else None
         self.online = (
             OnlineRollouts(policy, cfg, self.prompts_per_micro, strips) if cfg.online.enabled else None
@@ -179,6 +182,7 @@ class _Run:
             max_prompt_length=d.max_prompt_length,
             instruction_mode=d.instruction_mode,
             parquet_scroll_convention=d.parquet_scroll_convention,
+            lazy_images=True,  # decoded where a prompt is built: each process its own rows (local_rows.py)
         )
         self.mixer = make_mixer(
             pools, d.ratio, total=d.total_samples, stages=d.stages, epochs=d.num_epochs, seed=cfg.seed
@@ -401,8 +405,7 @@ def put_batch(tree: Any, mesh: Any) -> Any:
 
 def micro_score_inputs(ro: RolloutBatch, idx: np.ndarray, model_config: Any) -> ScoreInputs:
     """The scorer inputs of prompts `idx` (sorted) of a rollout batch, with just their images."""
-    gen = ro.generations
-    return score_inputs(gen.inputs, gen.tokens, gen.mask, index=idx, config=model_config)
+    return local_rows.rollout_score_inputs(ro.generations, idx, model_config)
 
 
 def make_update_batch(

@@ -21,12 +21,13 @@ from absl import logging
 from navimaster_jax.actions import PARSERS, ParsedResponse, ParseStatus, in_original_frame
 from navimaster_jax.advantages import compute_advantages, group_reward_std, informative_groups
 from navimaster_jax.data import prompts
-from navimaster_jax.data.samples import Sample
+from navimaster_jax.data.samples import Sample, load_image
 from navimaster_jax.models.policy import Generations, Policy
 from navimaster_jax.models.sampling import PrefillInputs, prepare_prompts
 from navimaster_jax.models.tokenizer import EncodedPrompt
 from navimaster_jax.objective import advantage_config_for
 from navimaster_jax.rewards import RewardInputs, RewardTarget, compute_rewards, encode_batch, reward_metrics
+from navimaster_jax.train import local_rows
 from navimaster_jax.train.config import TrainConfig
 
 
@@ -65,9 +66,15 @@ class RolloutEngine:
       config: the run config.
     """
 
-    def __init__(self, policy: Policy, config: TrainConfig):
+    def __init__(self, policy: Policy, config: TrainConfig, mesh: Any = None):
         self.policy, self.config = policy, config
         self.parse = PARSERS[config.rollout.parser]
+        # Several processes: each builds only the prompts of its own rows (train/local_rows.py); dynamic
+        # sampling's select() rebatches prompts on the host, so it keeps the whole batch everywhere.
+        self.local_rows = (
+            mesh is not None and jax.process_count() > 1 and not config.rollout.dynamic_sampling.enabled
+        )
+        self.mesh = mesh
 
     def run(self, params: Any, samples: Sequence[Sample], seed: int) -> RolloutBatch:
         """Samples G responses per prompt with `params`, rewards and advantages.
@@ -83,10 +90,7 @@ class RolloutEngine:
         rc = self.config.rollout
         encoder = self.policy.encoder
         t0 = time.perf_counter()
-        built = [prompts.policy_prompt(s, encoder.image_processor, encoder.prompt_style) for s in samples]
-        encoded = [encoder.encode(messages) for messages, _ in built]
-        gen = self.policy.generate(
-            prompts=encoded,
+        kw = dict(
             state=params,
             group_size=rc.group_size,
             max_new_tokens=rc.max_new_tokens,
@@ -95,10 +99,19 @@ class RolloutEngine:
             seed=seed,
             chunk_prompts=rc.micro_batch_prompts,
         )
+        if self.local_rows:
+            gen = local_rows.generate(self.policy, samples, self.mesh, **kw)
+            cmaps = [c[0] for c in gen.coords]  # coordinate_map(h, w) of every sample, as policy_prompt's
+        else:
+            style = encoder.prompt_style
+            built = [prompts.policy_prompt(load_image(s), encoder.image_processor, style) for s in samples]
+            local_rows.log_sample_ids(samples, range(len(samples)))
+            gen = self.policy.generate(prompts=[encoder.encode(messages) for messages, _ in built], **kw)
+            cmaps = [cmap for _, cmap in built]
         t1 = time.perf_counter()
         parsed = [
             [in_original_frame(self.parse(t), cmap.scale_xy) for t in group]
-            for group, (_, cmap) in zip(gen.texts, built)
+            for group, cmap in zip(gen.texts, cmaps)
         ]
         inputs_r = encode_batch(
             parsed, [RewardTarget.of(s) for s in samples], batch_size=len(samples), group_size=rc.group_size

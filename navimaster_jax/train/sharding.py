@@ -149,7 +149,12 @@ def put_global(x: Any, sharding: NamedSharding) -> jax.Array:
     """A host array that every process holds whole (the same batch: the data schedule is seeded) as a
     global jax.Array: each process transfers only the shards its own devices hold
     (`jax.make_array_from_callback`), so on several hosts no host ships another host's part of the batch.
-    On one host it is a plain sharded device_put."""
+    On one host it is a plain sharded device_put. A global jax.Array spanning several processes (built from
+    process-local rows, train/local_rows.py) is already placed: it is returned as it is."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        if not x.sharding.is_equivalent_to(sharding, x.ndim):
+            raise ValueError(f"a global array laid out as {x.sharding}, asked for {sharding}")
+        return x
     x = np.asarray(x)
     return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
 

@@ -220,8 +220,9 @@ def _online_overrides(mode: str, steps: int) -> dict:
 
 
 # Turn rows an online step of configs/online_standin.py trains on (4 groups × G = 5 episodes × the mean
-# episode length), measured from the shipped base (WORKSPACE "Online multi-turn training"): the `online`
-# family gives its online variants the offline baseline's budget of sampled responses (steps × 20 rows).
+# episode length), measured from the shipped base: 163 on average over the first 6 steps of the default run
+# (153-170; every GUI episode ran to T = 10, ObjectNav 5.3-7.0 turns; 2026-12-24). The `online` family gives
+# its online variants the offline baseline's budget of sampled responses (steps × 20 rows): 100 steps.
 ONLINE_ROWS_PER_STEP = 160
 
 

@@ -83,20 +83,22 @@ reproduce: runtime
 
 # Issue 13's baseline seed study (configs/sweeps.py:base, sweep_baseline): GRPO from the shipped base, BASE_SEEDS
 # seeds, one shared preparation (≥ 1,000 held-out step samples per domain family, the base evaluated once);
-# resumable. The report of its root carries summary.json's baseline_grounding_gain.
+# resumable. The report of its root carries summary.json's baseline_grounding_gain. Then issue 15's
+# dynamic_sampling family on the same seeds (its plain-GRPO variant is the baseline run, reused).
 BASE_SWEEP_ROOT ?= runs/sweeps_base
 BASE_SEEDS ?= 5
 baseline: runtime
-	$(BIN)/python experiments/sweep.py --config=configs/sweeps.py:base --sweep=baseline --root=$(BASE_SWEEP_ROOT) \
-	  --seeds=$(BASE_SEEDS) --jobs=$(SWEEP_JOBS)
+	for s in baseline dynamic_sampling; do $(BIN)/python experiments/sweep.py --config=configs/sweeps.py:base \
+	  --sweep=$$s --root=$(BASE_SWEEP_ROOT) --seeds=$(BASE_SEEDS) --jobs=$(SWEEP_JOBS) || exit 1; done
 	$(BIN)/python experiments/sweep_report.py --root=$(BASE_SWEEP_ROOT) --out=$(BASE_SWEEP_ROOT)/report \
 	  --metrics=$(REPORT_METRICS) --base=$(BASE_REPORT)
 
 # The baseline's tuning (configs/sweeps.py:tune: its own train data and a 996-sample validation set, never the
-# reported held-out set): the learning rate at 200 steps, then 400 and 800 steps at the chosen rate; resumable.
+# reported held-out set): the learning rate at 200 steps, then 400 and 800 steps at the chosen rate, then
+# 1,600 steps and 800 with dynamic sampling (tuning_long); resumable.
 TUNE_SWEEP_ROOT ?= runs/sweeps_tune
 tune: runtime
-	for s in tuning tuning_steps; do $(BIN)/python experiments/sweep.py --config=configs/sweeps.py:tune --sweep=$$s \
+	for s in tuning tuning_steps tuning_long; do $(BIN)/python experiments/sweep.py --config=configs/sweeps.py:tune --sweep=$$s \
 	  --root=$(TUNE_SWEEP_ROOT) --seeds=1 --jobs=$(SWEEP_JOBS) || exit 1; done
 
 BASE_REPORT ?= assets/base_standin/report.json

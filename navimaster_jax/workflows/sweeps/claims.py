@@ -97,6 +97,15 @@ CLAIMS: tuple[Claim, ...] = (
         "dynamic",
         ("grpo",),
     ),
+    # Issue #16: online multi-turn training against the paper's offline GRPO, and GiGPO's step-level credit
+    # (verl-agent) against episode- and step-level GRPO online, at equal sampled responses.
+    *_on_both("online GiGPO beats offline GRPO (issue #16)", "online", "online_gigpo", ("offline",)),
+    *_on_both(
+        "GiGPO beats episode- and step-level GRPO online (GiGPO, arXiv 2505.10978)",
+        "online",
+        "online_gigpo",
+        ("online_episode", "online_step"),
+    ),
 )
 
 # Issue 13 §5: the largest MDE a family held to power may have, per metric (fractions: 0.03 = 3 points).

@@ -233,8 +233,6 @@ def sweep_online(add, arg=""):
     taken is one response). Judged on the same held-out step samples as every family; the base preset runs
     no closed-loop suite (get_eval_config is None), so GUI task success and ObjectNav SR / SPL are not yet
     part of it."""
-    if ONLINE_ROWS_PER_STEP is None:
-        raise ValueError("configs/sweeps.py: ONLINE_ROWS_PER_STEP is not measured yet")
     steps = max(1, round(_load("standin").BASE_STEPS * 20 / ONLINE_ROWS_PER_STEP))
     add(name="offline")
     add(name="online_step", **_online_overrides("step", steps))

@@ -182,7 +182,9 @@ class _Run:
             max_prompt_length=d.max_prompt_length,
             instruction_mode=d.instruction_mode,
             parquet_scroll_convention=d.parquet_scroll_convention,
-            lazy_images=True,  # decoded where a prompt is built: each process its own rows (local_rows.py)
+            # Several processes: decoded where a prompt is built, each process its own rows (local_rows.py);
+            # one process decodes every image once, here.
+            lazy_images=jax.process_count() > 1,
         )
         self.mixer = make_mixer(
             pools, d.ratio, total=d.total_samples, stages=d.stages, epochs=d.num_epochs, seed=cfg.seed

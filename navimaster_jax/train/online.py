@@ -290,9 +290,8 @@ class OnlineRolloutEngine:
         if len({id(g[0]) for g in groups}) != len(groups):
             raise ValueError("run_many: every group needs its own EnvBatch")
         runs = [_GroupRun(self, *g) for g in groups]
-        while any(r.envs.live.any() for r in runs):
-            t = max(r.envs.turn for r in runs if r.envs.live.any())
-            active = [r for r in runs if r.envs.live.any()]
+        while active := [r for r in runs if r.envs.live.any()]:
+            t = active[0].envs.turn  # the groups started together and every live one steps each turn
             parts = [r.begin_turn() for r in active]
             batch = [s for part in parts for s in part]
             out = self.turns(batch, turn_seed(sampler_seed, t), state)

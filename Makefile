@@ -59,11 +59,20 @@ lint: venv
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
+# Every bench in its default setting, then the GRPO-step and rollout benches in issue 14's science baseline
+# setting (configs/standin.py:base; experiments/bench_common.py) as <name>_science.json. BENCH_LIBS are
+# modules the benches import, not benches.
+BENCH_LIBS := experiments/bench_common.py experiments/bench_trl.py
+BENCH_SCIENCE := bench_grpo_step bench_rollout
 bench: venv
 	mkdir -p $(BENCH_OUT)
-	@for b in experiments/bench_*.py; do \
+	@for b in $(filter-out $(BENCH_LIBS),$(wildcard experiments/bench_*.py)); do \
 	  name=$$(basename $$b .py); echo "== $$name"; \
 	  $(BIN)/python $$b --json $(BENCH_OUT)/$$name.json || exit 1; \
+	done
+	@for name in $(BENCH_SCIENCE); do \
+	  echo "== $$name --setting=science"; \
+	  $(BIN)/python experiments/$$name.py --setting=science --json $(BENCH_OUT)/$${name}_science.json || exit 1; \
 	done
 
 clean:

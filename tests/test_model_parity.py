@@ -130,6 +130,38 @@ def test_several_images_left_padding(request, fixture):
 
 
 @pytest.mark.slow
+@pytest.mark.slow
+@pytest.mark.parametrize("fixture", ["q25", "q2"])
+def test_query_chunked_vision_attention(request, fixture, monkeypatch):
+    """Segments longer than vision.QUERY_CHUNK attend in query chunks: still HF's numbers, and the same
+    values and gradients as one unchunked block (several images of unequal sizes, a partial last chunk)."""
+    from navimaster_jax.models import vision
+
+    hf, model, cfg = request.getfixturevalue(fixture)
+    rows = [[2, (1, 4, 4), 3, (1, 6, 10), 2], [5, (1, 10, 4), 1, (2, 4, 6)]]  # up to 60 patches a frame
+    ids, mask, grids, pv = O.build_batch(rows, seed=4)
+    vis = vision_inputs(grids, cfg.vision)
+    graphdef, state = nnx.split(model)
+
+    def tower(st):
+        return nnx.merge(graphdef, st).visual(jnp.asarray(pv), vis)
+
+    def run():  # a fresh trace each time: QUERY_CHUNK is read while tracing
+        loss = lambda st: jnp.sum(jnp.sin(tower(st)))  # noqa: E731
+        return jax.jit(tower)(state), jax.jit(jax.grad(loss))(state)
+
+    monkeypatch.setattr(vision, "QUERY_CHUNK", 10**6)
+    whole, whole_grad = run()
+    monkeypatch.setattr(vision, "QUERY_CHUNK", 16)
+    assert max(vis.full.gather.shape[1], vis.window.gather.shape[1]) > 16  # the chunked path runs
+    chunked, chunked_grad = run()
+    np.testing.assert_allclose(np.asarray(chunked), np.asarray(whole), rtol=1e-6, atol=1e-7)
+    for a, b in zip(jax.tree.leaves(chunked_grad), jax.tree.leaves(whole_grad), strict=True):
+        scale = float(np.abs(np.asarray(b)).max()) or 1.0  # dK, dV sum over the chunks in another order
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6 * scale)
+    check_all(hf, model, cfg, ids, mask, grids, pv)  # HF parity with 16-row chunks
+
+
 def test_text_only_left_padding(q25):
     hf, model, cfg = q25
     ids, mask, grids, pv = O.build_batch([[9], [5]], seed=2)

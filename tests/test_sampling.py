@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from navimaster_jax.models.draw import draw_block_size, inverse_cdf_draw, sample_tokens, top_p_filter
 from navimaster_jax.models.policy import Policy
-from navimaster_jax.models.sampling import group_slot_tables, prepare_prompts, sample_tokens, top_p_filter
+from navimaster_jax.models.sampling import group_slot_tables, prepare_prompts
 from navimaster_jax.models.standin import write_standin
 
 G, T = 3, 12
@@ -239,6 +242,53 @@ def test_sample_tokens_frequencies_follow_the_distribution():
         logits, jax.random.PRNGKey(0), jnp.float32(0.05), jnp.float32(1.0), greedy=False, use_top_p=False
     )
     assert (np.asarray(hot) == 0).mean() > 0.99  # low temperature sharpens towards the mode
+
+
+def _reference_draw(weights: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Float64 inverse CDF: the first i with w_0 + … + w_i ≥ u·Σw, and that target's distance to the
+    nearest CDF step (relative to Σw), where float32 rounding may legitimately pick a neighbour."""
+    cdf = np.cumsum(weights.astype(np.float64), axis=-1)
+    target = u.astype(np.float64) * cdf[:, -1]
+    tok = np.array([np.searchsorted(c, t, side="left") for c, t in zip(cdf, target, strict=True)])
+    gap = np.min(np.abs(cdf - target[:, None]), axis=-1) / cdf[:, -1]
+    return tok, gap
+
+
+@given(
+    rows=st.integers(1, 6),
+    vocab=st.sampled_from([7, 16, 100, 257, 4096]),
+    sharp=st.floats(0.1, 6.0),
+    zero_fraction=st.sampled_from([0.0, 0.5, 0.95]),
+    seed=st.integers(0, 2**16),
+)
+@settings(max_examples=60, deadline=None)
+def test_inverse_cdf_draw_matches_a_float64_reference(rows, vocab, sharp, zero_fraction, seed):
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(seed)
+    w = np.exp(sharp * rng.standard_normal((rows, vocab))).astype(np.float32)
+    w[rng.random((rows, vocab)) < zero_fraction] = 0.0  # a top-p filter's zeros, anywhere
+    w[np.arange(rows), rng.integers(0, vocab, rows)] += 1e-3  # every row keeps some mass
+    u = rng.uniform(np.finfo(np.float32).tiny, 1.0, rows).astype(np.float32)
+    tok = np.asarray(inverse_cdf_draw(jnp.asarray(w), jnp.asarray(u)))
+    ref, gap = _reference_draw(w, u)
+    assert (w[np.arange(rows), tok] > 0).all(), "a zero-weight token was drawn"
+    clear = gap > 1e-5  # targets not within float32 rounding of a CDF step
+    np.testing.assert_array_equal(tok[clear], ref[clear])
+
+
+def test_inverse_cdf_draw_edges():
+    import jax.numpy as jnp
+
+    assert [draw_block_size(v) for v in (4, 4096, 151936)] == [16, 64, 512]
+    w = np.zeros((4, 300), np.float32)
+    w[:, 299] = 1.0  # all mass on the last token, after padding blocks of zeros
+    w[1, 0] = 1.0  # two tokens, half each
+    w[2, 150:152] = 1.0  # mass on a block boundary-crossing pair
+    w[3] = 1.0  # uniform
+    u = np.array([0.999999, 0.25, 0.5, 0.5], np.float32)
+    tok = np.asarray(inverse_cdf_draw(jnp.asarray(w), jnp.asarray(u)))
+    assert tok[0] == 299 and tok[1] == 0 and tok[2] in (150, 151) and tok[3] == 149
 
 
 def test_bad_inputs_fail_clearly(policy, mixed):

@@ -48,6 +48,7 @@ import numpy as np
 from flax import nnx
 
 from navimaster_jax.models.config import ModelConfig
+from navimaster_jax.models.draw import sample_tokens
 from navimaster_jax.models.host_memory import release_host_memory, to_host
 from navimaster_jax.models.positions import get_rope_index
 from navimaster_jax.models.text import KVCache, mrope_cos_sin
@@ -129,66 +130,6 @@ def prepare_prompts(batch: PromptBatch, config: ModelConfig) -> PrefillInputs:
         np.asarray(counts, np.int64),
         image_rows,
     )
-
-
-def top_p_filter(logits: jax.Array, top_p: jax.Array) -> jax.Array:
-    """Nucleus filter: keep the most probable tokens while the probability mass BEFORE each is < top_p.
-
-    The top token is always kept; the rest get -inf. logits (N, V) float32, top_p scalar in (0, 1].
-    """
-    order = jnp.sort(logits, axis=-1)[:, ::-1]  # (N, V) descending
-    probs = jax.nn.softmax(order, axis=-1)
-    before = jnp.cumsum(probs, axis=-1) - probs  # mass strictly above each sorted token
-    kept = jnp.sum(before < top_p, axis=-1, keepdims=True)  # (N, 1) >= 1
-    threshold = jnp.take_along_axis(order, kept - 1, axis=-1)
-    return jnp.where(logits >= threshold, logits, -jnp.inf)
-
-
-def sample_tokens(
-    logits: jax.Array,
-    key: jax.Array,
-    temperature: jax.Array,
-    top_p: jax.Array,
-    *,
-    greedy: bool,
-    use_top_p: bool,
-    unit_temperature: bool = False,
-) -> tuple[jax.Array, jax.Array]:
-    """Draw one token per row and return it with its UNTEMPERED log-prob.
-
-    Args:
-      logits: (N, V) float32 raw model logits.
-      key: PRNG key for this step.
-      temperature: scalar > 0 (ignored when greedy).
-      top_p: scalar in (0, 1] (used only when ``use_top_p``).
-      greedy: argmax instead of sampling.
-      use_top_p: apply the nucleus filter (static, so top_p = 1 costs no sort).
-      unit_temperature: static promise that temperature == 1, so the sampling distribution's
-        exponentials are the log-prob's (one pass over V instead of two).
-
-    Returns:
-      tokens (N,) int32 and log π(token) (N,) float32 under softmax(logits).
-    """
-    m = jnp.max(logits, axis=-1, keepdims=True)  # (N, 1)
-    e = jnp.exp(logits - m)  # (N, V)
-    if greedy:
-        tok = jnp.argmax(logits, axis=-1)
-    else:
-        if unit_temperature and not use_top_p:
-            weights = e
-        else:
-            z = logits / temperature
-            if use_top_p:
-                z = top_p_filter(z, top_p)
-            weights = jnp.exp(z - jnp.max(z, axis=-1, keepdims=True))
-        # Inverse-CDF draw: one uniform per row instead of V Gumbels (threefry for (N, V) bits costs
-        # ~4x the rest of the sampling on CPU). Zero-probability tokens have flat CDF steps, never chosen.
-        cdf = jnp.cumsum(weights, axis=-1)  # (N, V), unnormalised
-        u = jax.random.uniform(key, (logits.shape[0], 1), minval=jnp.finfo(jnp.float32).tiny, maxval=1.0)
-        tok = jnp.minimum(jnp.sum(cdf < u * cdf[:, -1:], axis=-1), logits.shape[-1] - 1)
-    tok = tok.astype(jnp.int32)
-    lse = m[:, 0] + jnp.log(jnp.sum(e, axis=-1))  # (N,)
-    return tok, jnp.take_along_axis(logits, tok[:, None], axis=-1)[:, 0] - lse
 
 
 #: Fuse weights when the per-call fused copies stay below this many bytes (stand-ins yes, 7B no).

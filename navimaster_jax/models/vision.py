@@ -22,6 +22,7 @@ from navimaster_jax.models.layers import Dense, LayerNorm, RMSNorm, masked_softm
 from navimaster_jax.models.vision_index import SegmentLayout, VisionInputs
 
 VISION_EPS = 1e-6  # hard-coded in HF for every vision norm
+QUERY_CHUNK = 128  # segments longer than this attend in query chunks of this many rows
 
 
 class VisionAttention(nnx.Module):
@@ -43,11 +44,21 @@ class VisionAttention(nnx.Module):
         gather = jnp.asarray(seg.gather)
         qb, kb, vb = q[gather], k[gather], v[gather]  # (S, W, H, hd): one padded block per segment
         scale = (d // self.heads) ** -0.5
-        scores = jnp.einsum("sqhd,skhd->shqk", qb, kb, preferred_element_type=jnp.float32) * scale
-        p = masked_softmax(scores, jnp.asarray(seg.valid)[:, None, None, :]).astype(x.dtype)
-        out = rearrange(
-            jnp.einsum("shqk,skhd->sqhd", p, vb), "s q h d -> (s q) (h d)"
-        )  # (S·W, D), padding included
+        valid = jnp.asarray(seg.valid)[:, None, None, :]
+
+        def attend(qc):  # (S, Q, H, hd) queries against the whole segment
+            scores = jnp.einsum("sqhd,skhd->shqk", qc, kb, preferred_element_type=jnp.float32) * scale
+            p = masked_softmax(scores, valid).astype(x.dtype)
+            return jnp.einsum("shqk,skhd->sqhd", p, vb)
+
+        width = qb.shape[1]
+        if width <= QUERY_CHUNK:
+            out = attend(qb)
+        else:  # long segments (full attention over a big image): query chunks keep the scores in cache
+            out = jnp.concatenate(
+                [attend(qb[:, i : i + QUERY_CHUNK]) for i in range(0, width, QUERY_CHUNK)], axis=1
+            )
+        out = rearrange(out, "s q h d -> (s q) (h d)")  # (S·W, D), padding included
         return self.proj(out[jnp.asarray(seg.scatter)])  # back to (N, D), padding dropped
 
 

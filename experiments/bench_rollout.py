@@ -1,12 +1,14 @@
 r"""Rollout throughput: our jitted sampler vs transformers' PyTorch ``generate`` on the same stand-in weights.
 
-  python experiments/bench_rollout.py --json=runs/bench_rollout.json
+  python experiments/bench_rollout.py --json=runs/bench_rollout.json [--runs=3]
   python experiments/bench_rollout.py --setting=science --json=runs/bench/bench_rollout_science.json
 
 Setting (the GRPO rollout shape): the ``standin`` preset written to a temp dir, one image (224×224, then
 448×448) and a ~200-token text prompt, G = 5 rollouts, 128 new tokens forced (no early EOS), temperature
 1.0. Each side runs in its OWN subprocess (``--side=ours|hf --size=224|448``) so its peak RSS
-(``ru_maxrss``) is its own. Tokens/s = 5·128 / median wall time of a full generate call (vision + prefill
+(``ru_maxrss``) is its own; ``--runs`` processes per side (default 3), alternating ours / transformers (2
+threads) / transformers (1 thread), and every figure is the median over a side's processes (this VM's speed
+drifts by tens of per cent within minutes). Tokens/s = 5·128 / median wall time of a full generate call (vision + prefill
 + decode), after one warm-up call (median of --reps; ``*_best_*`` keys use the fastest call, the least
 load-disturbed figure on a shared VM); ours also reports the first call's extra time as compile time.
 transformers: ``generate(do_sample=True, num_return_sequences=5, min_new_tokens=128, max_new_tokens=128,
@@ -53,6 +55,7 @@ _REPS = flags.DEFINE_integer("reps", 5, "Timed repetitions per side (after one w
 _GROUP = flags.DEFINE_integer("group", 5, "Rollouts per prompt, G (bench setting; science: the config's).")
 _NEW = flags.DEFINE_integer("new_tokens", 128, "Forced new tokens (bench setting; science: the config's).")
 _THREADS = flags.DEFINE_integer("threads", 2, "torch threads of the hf side (the spec: 2).")
+_RUNS = flags.DEFINE_integer("runs", 3, "Processes per side (alternating); figures are medians over them.")
 
 _TEXT = (
     "You are a GUI agent. The screenshot shows the settings app of a phone. Task: turn on Wi-Fi, then "
@@ -221,10 +224,31 @@ def _subprocess(side: str, size: int, model_dir: str, threads: int = 2) -> dict:
         return json.load(open(f.name))
 
 
+def _median_of(results: list[dict]) -> dict:
+    """Key-wise median of numeric results (non-numeric values from the first)."""
+    out = dict(results[0])
+    for k, v in out.items():
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            out[k] = statistics.median(r[k] for r in results)
+    return out
+
+
 def _compare(size: int, model_dir: str, sfx: str) -> dict:
-    """Both sides at one shape (transformers with 2 threads and with 1), as flat keys ending in ``sfx``."""
-    ours, hf = _subprocess("ours", size, model_dir), _subprocess("hf", size, model_dir)
-    hf1 = _subprocess("hf", size, model_dir, threads=1)
+    """Both sides at one shape (transformers with 2 threads and with 1), as flat keys ending in ``sfx``.
+
+    Each side runs in --runs processes, alternating ours / hf / hf 1-thread, and every figure is the median
+    over its processes: this VM's speed drifts by tens of per cent within minutes, so one process per side
+    can land the two sides in different regimes.
+    """
+    runs = [
+        (
+            _subprocess("ours", size, model_dir),
+            _subprocess("hf", size, model_dir),
+            _subprocess("hf", size, model_dir, threads=1),
+        )
+        for _ in range(_RUNS.value)
+    ]
+    ours, hf, hf1 = (_median_of([r[i] for r in runs]) for i in range(3))
     return {
         f"ours_tokens_per_s{sfx}": ours["tokens_per_s"],
         f"hf_tokens_per_s{sfx}": hf["tokens_per_s"],

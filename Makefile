@@ -78,23 +78,41 @@ bench: venv
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis .ruff_cache
 
-# The reproduction sweeps (configs/sweeps.py:report; WORKSPACE.md "Reproduction report"): every family, one
-# seed first, then the second seed; resumable (rerun to continue), then the report into experiments/results.
-SWEEP_ROOT ?= runs/sweeps
+# The reproduction sweeps on issue 13's regime (configs/sweeps.py:base: GRPO 800 steps from the shipped base,
+# the baseline's preparation and held-out set; WORKSPACE.md "Reproduction report"), resumable (rerun to
+# continue): every family at DATA_SEEDS seeds first, then the reward-design families up to REWARD_SEEDS. The
+# root is the baseline study's, so the baseline runs (make baseline, 5 seeds) are every family's twin. Power
+# (paired seed sd of a difference, measured on dynamic_sampling: 0.0084 mean reward, 0.0275 grounding): 4
+# seeds reach issue 13's 0.02 mean-reward MDE; the 3-point grounding MDE needs ≈ 9 (REWARD_SEEDS=9). Cost:
+# ≈ 408 s of the 2-core machine per run (2026-12-24, two jobs), 12 reward-design variants × 4 seeds + 8
+# data variants × 2 seeds ≈ 7 h; the report states each claim's MDE.
+SWEEP_ROOT ?= runs/sweeps_base
 SWEEP_JOBS ?= 2
-SWEEP_FAMILIES ?= theta_d reward_mode threshold theta_h data_ratio domains lambdas data_usage reward_components
+REPRO_CONFIG ?= configs/sweeps.py:base
+REWARD_FAMILIES ?= theta_d theta_h reward_mode threshold lambdas
+DATA_FAMILIES ?= data_ratio domains data_usage reward_components
+SWEEP_FAMILIES ?= $(REWARD_FAMILIES) $(DATA_FAMILIES)
+REWARD_SEEDS ?= 4
+DATA_SEEDS ?= 2
 REPORT_METRICS ?= heldout/mean_reward,heldout/grounding_success_rate,heldout/step_success_rate,heldout/mean_distance,heldout/sampled/mean_reward,heldout/mean_reward/gui,heldout/mean_reward/embodied,train/reward/total_mean
 reproduce: runtime
-	for seeds in 1 2; do for s in $(SWEEP_FAMILIES); do \
-	  $(BIN)/python experiments/sweep.py --config=configs/sweeps.py:report --sweep=$$s --root=$(SWEEP_ROOT) \
-	    --seeds=$$seeds --jobs=$(SWEEP_JOBS) || exit 1; done; done
+	for s in $(SWEEP_FAMILIES); do \
+	  $(BIN)/python experiments/sweep.py --config=$(REPRO_CONFIG) --sweep=$$s --root=$(SWEEP_ROOT) \
+	    --seeds=$(DATA_SEEDS) --jobs=$(SWEEP_JOBS) || exit 1; done
+	for s in $(REWARD_FAMILIES); do \
+	  $(BIN)/python experiments/sweep.py --config=$(REPRO_CONFIG) --sweep=$$s --root=$(SWEEP_ROOT) \
+	    --seeds=$(REWARD_SEEDS) --jobs=$(SWEEP_JOBS) || exit 1; done
 	$(MAKE) report
+
+# The earlier reproduction (configs/sweeps.py:report: random stand-in, SFT warm start, 1–2 seeds), whose
+# report is the history in experiments/results/*.md: `make reproduce REPRO_CONFIG=configs/sweeps.py:report
+# SWEEP_ROOT=runs/sweeps`.
 
 # Issue 13's baseline seed study (configs/sweeps.py:base, sweep_baseline): GRPO from the shipped base, BASE_SEEDS
 # seeds, one shared preparation (≥ 1,000 held-out step samples per domain family, the base evaluated once);
 # resumable. The report of its root carries summary.json's baseline_grounding_gain. Then issue 15's
 # dynamic_sampling family on the same seeds (its plain-GRPO variant is the baseline run, reused).
-BASE_SWEEP_ROOT ?= runs/sweeps_base
+BASE_SWEEP_ROOT ?= $(SWEEP_ROOT)
 BASE_SEEDS ?= 5
 baseline: runtime
 	for s in baseline dynamic_sampling; do $(BIN)/python experiments/sweep.py --config=configs/sweeps.py:base \

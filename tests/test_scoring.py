@@ -11,6 +11,7 @@ import pytest
 from flax import nnx
 from oracles import full_logprobs, separate_inputs, separate_logprobs
 
+from navimaster_jax.models import text
 from navimaster_jax.models.policy import Policy
 from navimaster_jax.models.sampling import prepare_prompts
 from navimaster_jax.models.scoring import (
@@ -138,7 +139,8 @@ def test_scorer_equals_sampler_logprobs(policy, prompts, sampled):
 @pytest.fixture(scope="module")
 def scored(policy, prompts, sampled):
     """Values and parameter gradients (of Σ w·logp) of four scorers, from ONE jit (one compile): the packed
-    layout (chunk 3), the packed layout in one chunk, the stop-gradient prompt, and the one-row oracle."""
+    layout (chunk 3), the packed layout in one chunk, the stop-gradient prompt, and the one-row oracle
+    (which has no packed prompt block, so it also checks the prompt's query chunks)."""
     graphdef, params, rest = nnx.split(policy.model, nnx.Param, ...)
     batch = score_inputs(prompts, sampled.tokens, sampled.mask)
     ref = separate_inputs(batch, prompts.image_rows)
@@ -159,7 +161,14 @@ def scored(policy, prompts, sampled):
             out[name] = (values, vjp(w)[0])
         return out
 
-    return jax.tree.map(np.asarray, run(params)), m
+    # The packed prompt block attends in causal query chunks (models/text.PROMPT_QUERY_CHUNK): 24 rows here,
+    # so the 64-slot bucket runs three chunks, the last one partial; read while tracing.
+    assert batch.prompt_ids.shape[1] == 64
+    saved, text.PROMPT_QUERY_CHUNK = text.PROMPT_QUERY_CHUNK, 24
+    try:
+        return jax.tree.map(np.asarray, run(params)), m
+    finally:
+        text.PROMPT_QUERY_CHUNK = saved
 
 
 def _assert_same_grads(a, b, atol=2e-5):

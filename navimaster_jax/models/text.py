@@ -25,6 +25,9 @@ from flax import nnx
 from navimaster_jax.models.config import TextConfig
 from navimaster_jax.models.layers import Dense, RMSNorm, masked_softmax, rotate_half
 
+#: The packed layout's prompt block attends in causal query chunks of this many rows (Attention._packed).
+PROMPT_QUERY_CHUNK = 192
+
 
 class KVCache(NamedTuple):
     """Keys and values: one (B, kv_heads, S, head_dim) array per layer in each tuple. A pytree; donate it.
@@ -229,8 +232,25 @@ class Attention(nnx.Module):
         p, length = mask.prompt.shape[0], mask.prompt.shape[-1]
         g = mask.group
         scale = self.head_dim**-0.5
-        h = jax.nn.dot_product_attention(
-            q[:, :length], k[:, :length], v[:, :length], mask=mask.prompt, scale=scale, implementation="xla"
+        # The prompt block in causal query chunks: chunk [i, i + C) needs only the keys before i + C, so the
+        # scores above the diagonal are never computed, and each chunk's (heads, C, i + C) scores stay small.
+        c = min(PROMPT_QUERY_CHUNK, length)
+        spans = [
+            (i, min(i + c, length)) for i in range(0, length, c)
+        ]  # q also holds the responses: stop at L
+        h = jnp.concatenate(
+            [
+                jax.nn.dot_product_attention(
+                    q[:, i:e],
+                    k[:, :e],
+                    v[:, :e],
+                    mask=mask.prompt[:, :, i:e, :e],
+                    scale=scale,
+                    implementation="xla",
+                )
+                for i, e in spans
+            ],
+            axis=1,
         )  # (P, L, H, hd)
 
         def per_rollout(a):  # (P, G·T, heads, hd) -> (P·G, T, heads, hd)

@@ -25,6 +25,7 @@ import importlib.util
 import json
 import math
 import os
+import statistics
 from typing import Any
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -177,3 +178,15 @@ def py_reward(
         if d < theta_d and 0 <= x < w and 0 <= y < h:
             r += lambdas[2] * (1 - d / theta_d)
     return r
+
+
+def median_of(results: list[dict]) -> dict:
+    """Per numeric field, the median over a side's subprocess runs; the peak RSS of each run is kept too."""
+    out = {
+        k: statistics.median(r[k] for r in results)
+        for k, v in results[0].items()
+        if isinstance(v, int | float) and not isinstance(v, bool)
+    }
+    out.update({k: v for k, v in results[0].items() if k not in out})
+    out["peak_rss_mb_runs"] = [r["peak_rss_mb"] for r in results]
+    return out

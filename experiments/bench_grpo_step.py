@@ -66,6 +66,7 @@ from bench_common import (  # experiments/bench_common.py and bench_peak.py, bes
     BENCH_STEP,
     SETTINGS,
     bench_trajectory,
+    median_of,
     prompts_of,
     py_reward,
     read_science,
@@ -358,18 +359,6 @@ def run_torch(model_dir: str, reps: int, warmup: int, hp: dict, threads: int) ->
     return res
 
 
-def _median_of(results: list[dict]) -> dict:
-    """Per numeric field, the median over a side's subprocess runs; the peak RSS of each run is kept too."""
-    out = {
-        k: statistics.median(r[k] for r in results)
-        for k, v in results[0].items()
-        if isinstance(v, int | float) and not isinstance(v, bool)
-    }
-    out.update({k: v for k, v in results[0].items() if k not in out})
-    out["peak_rss_mb_runs"] = [r["peak_rss_mb"] for r in results]
-    return out
-
-
 def _side(side: str, model_dir: str) -> dict:
     """Runs one side in a subprocess and returns its JSON (with its peak RSS)."""
     with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
@@ -442,7 +431,7 @@ def main(argv: list[str]) -> None:
                 print(f"TRL side failed (exit {e.returncode}; its traceback is above); reporting the others")
                 sides.remove("trl")
                 del runs["trl"]
-    ours, torch_ = _median_of(runs["ours"]), _median_of(runs["torch"])
+    ours, torch_ = median_of(runs["ours"]), median_of(runs["torch"])
     out = {f"ours_{k}": v for k, v in ours.items()} | {f"torch_{k}": v for k, v in torch_.items()}
     out["speedup"] = torch_["s_per_step"] / ours["s_per_step"]
     out["rss_ratio"] = ours["peak_rss_mb"] / torch_["peak_rss_mb"]
@@ -456,7 +445,7 @@ def main(argv: list[str]) -> None:
         out["image"] = BENCH_SIZE
     out["trl_available"] = not trl_missing
     if "trl" in runs:
-        trl = _median_of(runs["trl"])
+        trl = median_of(runs["trl"])
         out |= {f"trl_{k}": v for k, v in trl.items()}
         out["speedup_vs_trl"] = trl["s_per_step"] / ours["s_per_step"]
     if _PEAK.value:  # bench_peak.py in its own process, at ours' update shapes (vision: all P images)

@@ -42,7 +42,7 @@ import tempfile
 import time
 
 from absl import app, flags
-from bench_common import SETTINGS  # experiments/bench_common.py, beside this file
+from bench_common import SETTINGS, median_of  # experiments/bench_common.py, beside this file
 
 _JSON = flags.DEFINE_string("json", None, "Write the flat result object here.")
 _SIDE = flags.DEFINE_enum("side", "both", ["both", "ours", "hf"], "Which side to run (subprocess use).")
@@ -224,15 +224,6 @@ def _subprocess(side: str, size: int, model_dir: str, threads: int = 2) -> dict:
         return json.load(open(f.name))
 
 
-def _median_of(results: list[dict]) -> dict:
-    """Key-wise median of numeric results (non-numeric values from the first)."""
-    out = dict(results[0])
-    for k, v in out.items():
-        if isinstance(v, (int, float)) and not isinstance(v, bool):
-            out[k] = statistics.median(r[k] for r in results)
-    return out
-
-
 def _compare(size: int, model_dir: str, sfx: str) -> dict:
     """Both sides at one shape (transformers with 2 threads and with 1), as flat keys ending in ``sfx``.
 
@@ -248,7 +239,7 @@ def _compare(size: int, model_dir: str, sfx: str) -> dict:
         )
         for _ in range(_RUNS.value)
     ]
-    ours, hf, hf1 = (_median_of([r[i] for r in runs]) for i in range(3))
+    ours, hf, hf1 = (median_of([r[i] for r in runs]) for i in range(3))
     return {
         f"ours_tokens_per_s{sfx}": ours["tokens_per_s"],
         f"hf_tokens_per_s{sfx}": hf["tokens_per_s"],

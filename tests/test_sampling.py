@@ -254,23 +254,29 @@ def _reference_draw(weights: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.
     return tok, gap
 
 
+_DRAW = None  # one jitted draw for the module (4 rows; one compile per vocabulary size)
+
+
 @given(
-    rows=st.integers(1, 6),
-    vocab=st.sampled_from([7, 16, 100, 257, 4096]),
+    vocab=st.sampled_from([7, 100, 257, 4096]),
     sharp=st.floats(0.1, 6.0),
     zero_fraction=st.sampled_from([0.0, 0.5, 0.95]),
     seed=st.integers(0, 2**16),
 )
-@settings(max_examples=60, deadline=None)
-def test_inverse_cdf_draw_matches_a_float64_reference(rows, vocab, sharp, zero_fraction, seed):
+@settings(max_examples=40, deadline=None)
+def test_inverse_cdf_draw_matches_a_float64_reference(vocab, sharp, zero_fraction, seed):
+    import jax
     import jax.numpy as jnp
 
+    global _DRAW
+    _DRAW = _DRAW or jax.jit(inverse_cdf_draw)
+    rows = 4
     rng = np.random.default_rng(seed)
     w = np.exp(sharp * rng.standard_normal((rows, vocab))).astype(np.float32)
     w[rng.random((rows, vocab)) < zero_fraction] = 0.0  # a top-p filter's zeros, anywhere
     w[np.arange(rows), rng.integers(0, vocab, rows)] += 1e-3  # every row keeps some mass
     u = rng.uniform(np.finfo(np.float32).tiny, 1.0, rows).astype(np.float32)
-    tok = np.asarray(inverse_cdf_draw(jnp.asarray(w), jnp.asarray(u)))
+    tok = np.asarray(_DRAW(jnp.asarray(w), jnp.asarray(u)))
     ref, gap = _reference_draw(w, u)
     assert (w[np.arange(rows), tok] > 0).all(), "a zero-weight token was drawn"
     clear = gap > 1e-5  # targets not within float32 rounding of a CDF step

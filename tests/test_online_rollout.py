@@ -22,7 +22,7 @@ from navimaster_jax.envs.embodied.scene import Category
 from navimaster_jax.envs.embodied.simulator import SimConfig
 from navimaster_jax.envs.gui import GuiSimulator, sample_task, solve
 from navimaster_jax.envs.protocol import ExpertAdvice, GuiEnv
-from navimaster_jax.models.policy import Policy
+from navimaster_jax.models.policy import Generations, Policy
 from navimaster_jax.models.standin import write_standin
 from navimaster_jax.online_advantages import OnlineAdvantageConfig, compute_online_advantages
 from navimaster_jax.rewards import RewardConfig
@@ -269,6 +269,35 @@ def tiny(tmp_path_factory):
 
     ro, live = group()
     return policy, eng, ro, live, calls, group
+
+
+def test_policy_turns_pad_to_the_smallest_row_bucket():
+    """The joint turn call pads to the smallest row bucket that holds the live samples (the trainer's: the
+    multiples of G), a call over the largest bucket makes a bigger call, and bad buckets are refused."""
+
+    class FakePolicy:
+        class encoder:  # an attribute bag standing in for the policy's encoder
+            prompt_style = "compact"
+
+        def __init__(self):
+            self.rows = []
+
+        def generate(self, *, prompts, **kwargs):
+            self.rows.append(len(prompts))
+            z = np.zeros((len(prompts), 1, 2), np.int32)
+            return Generations([["a"] for _ in prompts], z, z.astype(np.float32), z, None, None, 2)
+
+    policy = FakePolicy()
+    turns = PolicyTurns(policy, batch_size=15, max_new_tokens=2, row_buckets=(5, 10, 15))
+    turns._prompt = lambda sample: (sample, (1.0, 1.0))  # no encoder: the sample stands for its prompt
+    for n in (1, 5, 6, 11, 15, 17):
+        out = turns(list(range(n)), seed=0)
+        assert len(out.texts) == n
+    assert policy.rows == [5, 5, 10, 15, 15, 17]
+    assert PolicyTurns(policy, batch_size=4, max_new_tokens=2).row_buckets == (4,)  # the old fixed padding
+    for bad in ((), (5, 3, 15), (0, 15), (5, 10)):
+        with pytest.raises(ValueError, match="row_buckets"):
+            PolicyTurns(policy, batch_size=15, max_new_tokens=2, row_buckets=bad)
 
 
 @pytest.mark.slow

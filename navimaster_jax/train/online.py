@@ -108,13 +108,14 @@ class TurnPolicy(Protocol):
 class PolicyTurns:
     """The model policy as a TurnPolicy: ONE `Policy.generate` call (group size 1) per turn.
 
-    Prompts are built exactly as offline (`data.prompts.policy_prompt` + the policy's encoder) and padded to
-    `batch_size` prompts by repeating the last one (their answers dropped), so the jitted sampler sees one
-    batch shape per prompt bucket whatever the number of live episodes.
+    Prompts are built as offline (`data.prompts.policy_prompt` + the policy's encoder), padded with copies of
+    the last one (answers dropped) to the smallest of `row_buckets` that holds them: one batch shape per
+    (row bucket, prompt bucket), whatever the number of live episodes.
 
     Args:
       policy: a `models.policy.Policy` (its encoder, `generate`).
       batch_size: prompts per sampler call (the group size G); more live samples than this make a bigger call.
+      row_buckets: call sizes, ascending to batch_size; None = (batch_size,). The trainer's: multiples of G.
       max_new_tokens, temperature, top_p, greedy: sampling controls (`Policy.generate`).
       max_prompt_length: token budget; a longer prompt drops its oldest history steps
         (`data.samples.truncate_history`, as the offline pools do); None = no budget.
@@ -132,11 +133,15 @@ class PolicyTurns:
         greedy: bool = False,
         max_prompt_length: int | None = None,
         chunk_prompts: int | None = None,
+        row_buckets: Sequence[int] | None = None,
     ):
         if batch_size < 1 or max_new_tokens < 1:
             raise ValueError(
                 f"PolicyTurns: batch_size and max_new_tokens must be ≥ 1, got {batch_size}, {max_new_tokens}"
             )
+        self.row_buckets = b = tuple(row_buckets) if row_buckets is not None else (batch_size,)
+        if not b or list(b) != sorted(set(b)) or b[0] < 1 or b[-1] != batch_size:
+            raise ValueError(f"PolicyTurns: row_buckets must ascend from ≥ 1 to batch_size={batch_size}: {b}")
         self.policy, self.batch_size, self.max_new_tokens = policy, batch_size, max_new_tokens
         self.temperature, self.top_p, self.greedy = temperature, top_p, greedy
         self.max_prompt_length, self.chunk_prompts = max_prompt_length, chunk_prompts
@@ -162,7 +167,8 @@ class PolicyTurns:
         built = [self._prompt(s) for s in samples]
         encoded = [e for e, _ in built]
         n = len(encoded)
-        padded = encoded + [encoded[-1]] * (self.batch_size - n)
+        rows = next((b for b in self.row_buckets if b >= n), n)
+        padded = encoded + [encoded[-1]] * (rows - n)
         t1 = time.perf_counter()
         gen = self.policy.generate(
             prompts=padded,

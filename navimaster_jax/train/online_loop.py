@@ -198,7 +198,9 @@ class OnlineRollouts:
         self.filmstrip_dir = filmstrip_dir
         turns = PolicyTurns(
             policy,
-            batch_size=oc.group_size * oc.groups_per_rollout,  # one call for every group's live episodes
+            batch_size=oc.group_size * oc.groups_per_rollout,  # one call for every group's live episodes,
+            # padded to a multiple of G: the call shrinks as episodes end (experiments/bench_online.py)
+            row_buckets=[oc.group_size * k for k in range(1, oc.groups_per_rollout + 1)],
             max_new_tokens=rc.max_new_tokens,
             temperature=rc.temperature,
             top_p=rc.top_p,

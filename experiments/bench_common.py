@@ -190,3 +190,12 @@ def median_of(results: list[dict]) -> dict:
     out.update({k: v for k, v in results[0].items() if k not in out})
     out["peak_rss_mb_runs"] = [r["peak_rss_mb"] for r in results]
     return out
+
+
+def print_and_write(out: dict, path: str | None) -> None:
+    """A bench's result: printed as indented JSON, and written to `path` (its folders made) when given."""
+    print(json.dumps(out, indent=2))
+    if path:
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        with open(path, "w") as f:
+            json.dump(out, f, indent=2)

@@ -21,13 +21,13 @@ engine's own timers, and the environment's share of a turn (issue #16's "must no
 
 from __future__ import annotations
 
-import json
 import os
 import resource
 import statistics
 import time
 
 from absl import app, flags
+from bench_common import print_and_write  # experiments/bench_common.py, beside this file
 
 _STEPS = flags.DEFINE_integer("steps", 3, "Timed rollout steps per mode (after one untimed step each).")
 _JSON = flags.DEFINE_string("json", None, "Write the flat result object here.")
@@ -111,11 +111,7 @@ def main(argv):
     out["speedup_joint_per_turn"] = out["per_group_ms_per_turn"] / out["joint_ms_per_turn"]
     out["speedup_joint_vs_fixed_per_turn"] = out["joint_fixed_ms_per_turn"] / out["joint_ms_per_turn"]
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(json.dumps(out, indent=2))
-    if _JSON.value:
-        os.makedirs(os.path.dirname(os.path.abspath(_JSON.value)), exist_ok=True)
-        with open(_JSON.value, "w") as f:
-            json.dump(out, f, indent=2)
+    print_and_write(out, _JSON.value)
 
 
 if __name__ == "__main__":

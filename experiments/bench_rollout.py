@@ -42,7 +42,7 @@ import tempfile
 import time
 
 from absl import app, flags
-from bench_common import SETTINGS, median_of  # experiments/bench_common.py, beside this file
+from bench_common import SETTINGS, median_of, print_and_write  # experiments/bench_common.py, beside this file
 
 _JSON = flags.DEFINE_string("json", None, "Write the flat result object here.")
 _SIDE = flags.DEFINE_enum("side", "both", ["both", "ours", "hf"], "Which side to run (subprocess use).")
@@ -310,11 +310,7 @@ def main(argv):
             out = {}
             for size in (224, 448):
                 out |= _compare(size, model_dir, "" if size == 224 else f"_{size}")
-    print(json.dumps(out, indent=2))
-    if _JSON.value:
-        os.makedirs(os.path.dirname(os.path.abspath(_JSON.value)), exist_ok=True)
-        with open(_JSON.value, "w") as f:
-            json.dump(out, f, indent=2)
+    print_and_write(out, _JSON.value)
 
 
 if __name__ == "__main__":

@@ -155,6 +155,15 @@ def prompts_of(samples: list, image_processor: Any, style: str) -> list[tuple[li
     return [policy_prompt(s, image_processor, style) for s in samples]
 
 
+def bare_messages(messages: list) -> list:
+    """The messages with each image part reduced to a bare ``{"type": "image"}`` marker (transformers' chat
+    template and TRL take the image itself separately)."""
+    return [
+        {**m, "content": [{"type": "image"} if c["type"] == "image" else c for c in m["content"]]}
+        for m in messages
+    ]
+
+
 def py_reward(
     text: str, sample: Any, scale: tuple[float, float], theta_d: float, lambdas: tuple[float, ...]
 ) -> float:

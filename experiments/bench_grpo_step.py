@@ -70,7 +70,10 @@ from bench_common import (  # experiments/bench_common.py and bench_peak.py, bes
     prompts_of,
     py_reward,
     read_science,
+    science_model_dir,
     science_samples,
+    science_train_config,
+    write_science_data,
 )
 from bench_peak import hf_generate_flops, measure, phase_rates, subprocess_env
 
@@ -122,8 +125,6 @@ def _samples(model_dir: str) -> list:
 def _ours_config(model_dir: str, work: str, hp: dict):
     """The trainer config of ours: the bench's one-sample run, or configs/standin.py:base's own."""
     if _SETTING.value == "science":
-        from bench_common import science_train_config
-
         c = science_train_config(model_dir, read_science(_DATA.value)[0])
     else:
         from navimaster_jax.data.dataset import DatasetWriter
@@ -375,14 +376,10 @@ def _model_and_data() -> str:
     """The model directory (written or the science base) and, for the science setting, its prompts."""
     science = _SETTING.value == "science"
     if science and _DATA.value is None:
-        from bench_common import write_science_data
-
         flags.FLAGS.data_dir = write_science_data(tempfile.mkdtemp(prefix="bench_grpo_science_"))
     if _MODEL.value is not None:
         return _MODEL.value
     if science:
-        from bench_common import science_model_dir
-
         return science_model_dir()
     from navimaster_jax.models.standin import write_standin
 

@@ -42,7 +42,17 @@ import tempfile
 import time
 
 from absl import app, flags
-from bench_common import SETTINGS, median_of, print_and_write  # experiments/bench_common.py, beside this file
+from bench_common import (  # experiments/bench_common.py, beside this file
+    SETTINGS,
+    bare_messages,
+    median_of,
+    print_and_write,
+    prompts_of,
+    read_science,
+    science_model_dir,
+    science_samples,
+    write_science_data,
+)
 
 _JSON = flags.DEFINE_string("json", None, "Write the flat result object here.")
 _SIDE = flags.DEFINE_enum("side", "both", ["both", "ours", "hf"], "Which side to run (subprocess use).")
@@ -81,20 +91,12 @@ def _prompts(model_dir: str, size: int) -> tuple[list, list, tuple[int, ...] | N
     encoder's default) of the setting: the bench's one prompt at ``size``, or the science setting's four."""
     if _SETTING.value != "science":
         return [_messages()], [_image(size)], None
-    from bench_common import prompts_of, read_science, science_samples
-
     from navimaster_jax.models.processor import ImageProcessor
     from navimaster_jax.models.tokenizer import read_prompt_style
 
     samples = science_samples(model_dir, _DATA.value)
     built = prompts_of(samples, ImageProcessor.from_pretrained(model_dir), read_prompt_style(model_dir))
-    convs = [
-        [
-            {**m, "content": [{"type": "image"} if c["type"] == "image" else c for c in m["content"]]}
-            for m in msgs
-        ]
-        for msgs, _ in built
-    ]
+    convs = [bare_messages(msgs) for msgs, _ in built]
     return convs, [s.image for s in samples], tuple(read_science(_DATA.value)[1]["buckets"])
 
 
@@ -276,8 +278,6 @@ def main(argv):
     if _SIDE.value != "both":
         group, new = _GROUP.value, _NEW.value
         if science:
-            from bench_common import read_science
-
             hp = read_science(_DATA.value)[1]
             group, new = hp["group"], hp["new_tokens"]
         args = (_MODEL.value, _SIZE.value, _REPS.value, group, new)
@@ -291,8 +291,6 @@ def main(argv):
     with tempfile.TemporaryDirectory() as tmp:
         model_dir = _MODEL.value
         if science:
-            from bench_common import read_science, science_model_dir, science_samples, write_science_data
-
             if _DATA.value is None:
                 flags.FLAGS.data_dir = write_science_data(os.path.join(tmp, "science"))
             model_dir = model_dir or science_model_dir()

@@ -14,7 +14,7 @@ import statistics
 import tempfile
 import time
 
-from bench_common import prompts_of, py_reward  # experiments/bench_common.py, beside this file
+from bench_common import bare_messages, prompts_of, py_reward  # experiments/bench_common.py, beside this file
 
 
 def run_trl(model_dir: str, samples: list, hp: dict, reps: int, warmup: int, threads: int) -> dict:
@@ -53,11 +53,8 @@ def run_trl(model_dir: str, samples: list, hp: dict, reps: int, warmup: int, thr
     built = prompts_of(samples, ImageProcessor.from_pretrained(model_dir), read_prompt_style(model_dir))
     rows = []
     for i, (sample, (messages, _)) in enumerate(zip(samples, built)):
-        bare = [  # one user turn; TRL takes the image from the dataset's "image" column
-            {**m, "content": [{"type": "image"} if c["type"] == "image" else c for c in m["content"]]}
-            for m in messages
-        ]
-        rows.append({"prompt": bare, "image": Image.fromarray(sample.image), "index": i})
+        # One user turn; TRL takes the image from the dataset's "image" column.
+        rows.append({"prompt": bare_messages(messages), "image": Image.fromarray(sample.image), "index": i})
     # One prompt: the row repeated (each step draws it). Several: each epoch of the P distinct rows is one
     # step, so every step holds every prompt once (a repeated list would let a step draw a prompt twice).
     data = Dataset.from_list(rows * (warmup + reps) if len(rows) == 1 else rows)

@@ -234,10 +234,9 @@ class Attention(nnx.Module):
         scale = self.head_dim**-0.5
         # The prompt block in causal query chunks: chunk [i, i + C) needs only the keys before i + C, so the
         # scores above the diagonal are never computed, and each chunk's (heads, C, i + C) scores stay small.
+        # q also holds the responses after the L prompt slots: every span stops at L.
         c = min(PROMPT_QUERY_CHUNK, length)
-        spans = [
-            (i, min(i + c, length)) for i in range(0, length, c)
-        ]  # q also holds the responses: stop at L
+        spans = [(i, min(i + c, length)) for i in range(0, length, c)]
         h = jnp.concatenate(
             [
                 jax.nn.dot_product_attention(

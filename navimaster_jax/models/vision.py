@@ -51,13 +51,10 @@ class VisionAttention(nnx.Module):
             p = masked_softmax(scores, valid).astype(x.dtype)
             return jnp.einsum("shqk,skhd->sqhd", p, vb)
 
+        # Long segments (full attention over a big image) in query chunks: their scores stay in cache.
         width = qb.shape[1]
-        if width <= QUERY_CHUNK:
-            out = attend(qb)
-        else:  # long segments (full attention over a big image): query chunks keep the scores in cache
-            out = jnp.concatenate(
-                [attend(qb[:, i : i + QUERY_CHUNK]) for i in range(0, width, QUERY_CHUNK)], axis=1
-            )
+        chunks = [attend(qb[:, i : i + QUERY_CHUNK]) for i in range(0, width, QUERY_CHUNK)]
+        out = chunks[0] if len(chunks) == 1 else jnp.concatenate(chunks, axis=1)
         out = rearrange(out, "s q h d -> (s q) (h d)")  # (S·W, D), padding included
         return self.proj(out[jnp.asarray(seg.scatter)])  # back to (N, D), padding dropped
 

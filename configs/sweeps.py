@@ -284,11 +284,18 @@ def sweep_reward_zoo(add, arg=""):
     use it. Steps without one (embodied moveto) use each variant's fallback, which is tied to the base θd (or
     to the sparse θ̂d for hit, scaled like reward_mode's). quadratic and chebyshev reach R_G = 2, as
     published, so their training reward is on a larger scale. The held-out set is judged by the base dense
-    reward for every variant."""
+    reward for every variant. `release` is the public NaviMaster code's reward on the response text
+    (rewards/release.py): its 20 px × 10 staircase is NOT scaled to the frames (the public code has absolute
+    pixels; on the stand-in frames it reaches 200 px, ≈ 3× the scaled θd), with no depth gate and the public
+    format checks; `stepped` in reward_mode is the scaled counterpart on the kernel."""
     add(name="dense", **{"reward.variant": "dense"})
     for variant in ("gaussian", "quadratic", "chebyshev"):
         add(name=variant, **{"reward.variant": variant})
     add(name="hit", **{"reward.variant": "hit", "reward.sparse_radius": _px(20.0, arg)})
+    add(
+        name="release",
+        **{"reward.variant": "release", "reward.theta_h": None, "reward.theta_d": PAPER_THETA_D},
+    )
 
 
 def sweep_objective(add, arg=""):

@@ -120,6 +120,9 @@ def test_sweep_definitions_expand_to_paper_values_scaled():
         "data_usage",
         "domains",
         "reward_components",
+        "reward_zoo",
+        "objective",
+        "dynamic_sampling",
     ],
 )
 def test_every_shipped_sweep_validates_on_the_standin(sweep, tmp_path):

@@ -31,7 +31,7 @@ from navimaster_jax.actions import Action, ActionType, Domain, ParseStatus, in_o
 from navimaster_jax.data.samples import Sample
 from navimaster_jax.eval.agents import Agent, Query, Response
 from navimaster_jax.eval.predictions import collect_responses
-from navimaster_jax.rewards import RewardConfig, RewardTarget, compute_rewards, encode_batch
+from navimaster_jax.rewards import RewardConfig, RewardTarget, encode_batch, score_rollouts
 
 __all__ = ["SAMPLED_ROWS", "ScoredSample", "evaluate_heldout", "is_located", "score", "summarize", "table"]
 
@@ -80,8 +80,15 @@ def score(
     if not samples:
         return []
     parsed = [[in_original_frame(parse_response(r.text), r.scale_xy)] for r in responses]
-    inputs = encode_batch(parsed, [RewardTarget.of(s) for s in samples], group_size=1)
-    total, comp = compute_rewards(inputs, reward)
+    targets = [RewardTarget.of(s) for s in samples]
+    inputs = encode_batch(parsed, targets, group_size=1)
+    total, comp = score_rollouts(
+        inputs,
+        reward,
+        texts=[[r.text] for r in responses],
+        targets=targets,
+        scales=[r.scale_xy for r in responses],
+    )
     total, comp = np.asarray(total)[:, 0], {k: np.asarray(v)[:, 0] for k, v in comp.items()}
     out = []
     for i, s in enumerate(samples):

@@ -139,6 +139,9 @@ class GroundingVariant(NamedTuple):
 #: Variant name → GroundingVariant, filled by `rewards/variants.py` (which the package imports): the
 #: NaviMaster distance variants and the box-aware ones of the GUI-grounding literature.
 VARIANTS: dict[str, GroundingVariant] = {}
+#: Variants scored on the response text rather than by this kernel, name → their RewardConfig check:
+#: `release` (rewards/release.py, the public code's reward; `rewards.score_rollouts` dispatches).
+TEXT_VARIANTS: dict[str, Callable[[RewardConfig], None]] = {}
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -157,7 +160,8 @@ class RewardConfig:
     Attributes:
       variant: grounding shaping, one of VARIANTS (`variants.py`): dense (paper), sparse (hard-reward
         ablation), stepped (the public code), relative (appendix H); the box-aware gaussian (GUI-G²),
-        quadratic (SE-GUI), chebyshev (UI-AGILE) and hit (GTA1).
+        quadratic (SE-GUI), chebyshev (UI-AGILE) and hit (GTA1); or release (`release.py`: the public code's
+        reward on the response text; θh None, θd 200 and λ (0.1, 1, 1) are required).
       theta_d: θd, the distance threshold in pixels of the original frame (200, defined on ≥1280×720).
       theta_h: θh, the depth-disparity threshold in metres (1.0); None switches the depth gate off. It must
         be > 0: θh = 0 would make [p < θh] false everywhere, GUI included, i.e. no grounding reward at
@@ -182,10 +186,9 @@ class RewardConfig:
     gaussian_fallback_sigma: float | None = None
 
     def __post_init__(self):
-        if self.variant not in VARIANTS:
-            raise ValueError(
-                f"RewardConfig.variant={self.variant!r} is unknown; known variants: {sorted(VARIANTS)}"
-            )
+        if self.variant not in VARIANTS and self.variant not in TEXT_VARIANTS:
+            known = sorted({*VARIANTS, *TEXT_VARIANTS})
+            raise ValueError(f"RewardConfig.variant={self.variant!r} is unknown; known variants: {known}")
         _check_positive("theta_d", self.theta_d)
         _check_positive("sparse_radius", self.sparse_radius)
         _check_positive("relative_threshold", self.relative_threshold)
@@ -206,12 +209,14 @@ class RewardConfig:
             if not (is_finite_number(lam) and lam >= 0):
                 raise ValueError(f"RewardConfig.lambdas[{i}] must be finite and ≥ 0, got {lam!r}")
         object.__setattr__(self, "lambdas", tuple(float(x) for x in lambdas))
+        TEXT_VARIANTS.get(self.variant, lambda config: None)(self)
 
     @property
     def max_reward(self) -> float:
         """λ1 + λ2 + λ3·max R_G (max R_G = 2 for quadratic and chebyshev, else 1): the largest total."""
         lam = self.lambdas
-        return float(lam[0] + lam[1] + lam[2] * VARIANTS[self.variant].max_grounding)
+        spec = VARIANTS.get(self.variant)
+        return float(lam[0] + lam[1] + lam[2] * (spec.max_grounding if spec else 1.0))
 
     def params(self) -> RewardParams:
         """The traced numbers as float32 arrays (θh = +inf when the gate is off); cached per config."""
@@ -451,8 +456,17 @@ def compute_rewards(inputs: RewardInputs, config: RewardConfig) -> tuple[jax.Arr
       (total, components): total R (B, G) float32 and a dict of (B, G) float32 components (see
       `reward_one`); padding rows are 0 everywhere.
     """
+    _kernel_variant(config)
     pred, gt = split_inputs(inputs)
     return _rewards_jit(pred, gt, config.params(), variant=config.variant)
+
+
+def _kernel_variant(config: RewardConfig) -> None:
+    if config.variant in TEXT_VARIANTS:
+        raise ValueError(
+            f"RewardConfig.variant={config.variant!r} scores the response text, not parsed inputs: call "
+            "rewards.score_rollouts with the texts"
+        )
 
 
 def compute_rewards_multi_threshold(
@@ -476,5 +490,6 @@ def compute_rewards_multi_threshold(
     thresholds = np.asarray(theta_ds, dtype=np.float32)
     if thresholds.ndim != 1 or thresholds.size == 0 or not np.all(np.isfinite(thresholds) & (thresholds > 0)):
         raise ValueError(f"theta_ds must be a non-empty (K,) array of finite values > 0, got {theta_ds!r}")
+    _kernel_variant(config)
     pred, gt = split_inputs(inputs)
     return _rewards_multi_jit(pred, gt, config.params(), thresholds, variant=config.variant)

@@ -420,6 +420,11 @@ class TrainConfig:
                 "config.rollout.dynamic_sampling.enabled must be False with config.online.enabled: online "
                 "groups are trained as sampled (dynamic sampling refills offline prompt groups only)"
             )
+        if self.reward.variant == "release":
+            raise ValueError(
+                "config.reward.variant='release' scores whole response texts (the public code's offline "
+                "reward); the online trainer scores parsed turns: use variant='stepped' with theta_h=None"
+            )
         if self.total_steps is None:
             raise ValueError(
                 "config.total_steps must be set with config.online.enabled (online training has no data "

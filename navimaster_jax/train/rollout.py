@@ -26,7 +26,7 @@ from navimaster_jax.models.policy import Generations, Policy
 from navimaster_jax.models.sampling import PrefillInputs, prepare_prompts
 from navimaster_jax.models.tokenizer import EncodedPrompt
 from navimaster_jax.objective import advantage_config_for
-from navimaster_jax.rewards import RewardInputs, RewardTarget, compute_rewards, encode_batch, reward_metrics
+from navimaster_jax.rewards import RewardInputs, RewardTarget, encode_batch, reward_metrics, score_rollouts
 from navimaster_jax.train import local_rows
 from navimaster_jax.train.config import TrainConfig
 
@@ -113,10 +113,11 @@ class RolloutEngine:
             [in_original_frame(self.parse(t), cmap.scale_xy) for t in group]
             for group, cmap in zip(gen.texts, cmaps)
         ]
-        inputs_r = encode_batch(
-            parsed, [RewardTarget.of(s) for s in samples], batch_size=len(samples), group_size=rc.group_size
+        targets = [RewardTarget.of(s) for s in samples]
+        inputs_r = encode_batch(parsed, targets, batch_size=len(samples), group_size=rc.group_size)
+        total, comps = score_rollouts(
+            inputs_r, self.config.reward, texts=gen.texts, targets=targets, scales=[c.scale_xy for c in cmaps]
         )
-        total, comps = compute_rewards(inputs_r, self.config.reward)
         rewards = np.asarray(total, np.float32)
         comps = {k: np.asarray(v) for k, v in comps.items()}
         live = live_rollouts(inputs_r)

@@ -13,6 +13,14 @@ hashable keys with `state_ids_from_keys`). Masked turns get advantage 0. Modes (
            state id is identical, with G_it = Σ_{k ≥ t} γ^(k−t) m_ik r_ik its discounted return from that
            step (masked turns add nothing); a singleton anchor group has A^S = 0.
 
+Credit beyond the turns taken (`credit`, optional, (G, T) bool ⊇ mask): the returns sum r over the credited
+turns instead of the taken ones (R_i = Σ_t c_it r_it, G_it = Σ_{k ≥ t} γ^(k−t) c_ik r_ik), and the step mode's
+group at turn index t holds the episodes credited there; advantages still go to the taken turns only, and
+anchor groups hold taken turns only. The trainer credits a successful episode's untaken turns with the best
+reward a turn can earn (`train.online_rewards.turn_advantages`: the goal as an absorbing state), so a return
+can never grow by putting the goal off, and in the step mode an episode still going at turn t is compared
+with the ones already at the goal.
+
 Every normalisation follows advantages.py's `group_advantages`: std with `std_ddof` (1 = Bessel, as
 torch.std), ε added to it, `scale="none"` for Dr. GRPO's plain centring, and a group with fewer than 2
 members or all values equal gets exactly 0 (equality tested on the values, not on a float mean). The
@@ -107,8 +115,14 @@ def _grouped(values, mask, ids, eps, ddof, scale):
     return jnp.where(spread, dev / (jnp.sqrt(var) + eps), 0.0)
 
 
-def episode_advantages(rewards, mask, eps, ddof: int, scale: str = "std") -> jax.Array:
-    """A^E: GRPO over the G episodes' returns Σ_t m r, broadcast to their valid turns.
+def _credited(mask, credit):
+    m = jnp.asarray(mask, bool)
+    return m, (m if credit is None else m | jnp.asarray(credit, bool))
+
+
+def episode_advantages(rewards, mask, eps, ddof: int, scale: str = "std", credit=None) -> jax.Array:
+    """A^E: GRPO over the G episodes' returns Σ_t c r (c = credit, default the mask), broadcast to their
+    valid turns.
 
     Args:
       rewards: (G, T) step rewards.
@@ -116,38 +130,45 @@ def episode_advantages(rewards, mask, eps, ddof: int, scale: str = "std") -> jax
       eps: ε added to the std.
       ddof: 0 or 1 (static).
       scale: "std" or "none" (static).
+      credit: (G, T) bool or None: the turns whose reward the return sums (module docstring).
 
     Returns:
       (G, T) float32; 0 at masked turns.
     """
-    r, m = jnp.asarray(rewards, jnp.float32), jnp.asarray(mask, bool)
-    ret = jnp.where(m, r, 0.0).sum(-1)  # (G,)
+    r = jnp.asarray(rewards, jnp.float32)
+    m, c = _credited(mask, credit)
+    ret = jnp.where(c, r, 0.0).sum(-1)  # (G,)
     a = group_advantages(ret[None], m.any(-1)[None], eps, ddof, scale)[0]  # (G,): one group of episodes
     return jnp.where(m, a[:, None], 0.0)
 
 
-def step_advantages(rewards, mask, eps, ddof: int, scale: str = "std") -> jax.Array:
-    """GRPO over the rewards of each turn index t, among the episodes that took turn t.
+def step_advantages(rewards, mask, eps, ddof: int, scale: str = "std", credit=None) -> jax.Array:
+    """GRPO over the rewards of each turn index t, among the episodes that took (or are credited) turn t.
 
     Args: as `episode_advantages`.
 
     Returns:
       (G, T) float32; 0 at masked turns.
     """
-    r, m = jnp.asarray(rewards, jnp.float32), jnp.asarray(mask, bool)
-    return group_advantages(r.T, m.T, eps, ddof, scale).T  # one group per turn index
+    r = jnp.asarray(rewards, jnp.float32)
+    m, c = _credited(mask, credit)
+    return jnp.where(m, group_advantages(r.T, c.T, eps, ddof, scale).T, 0.0)  # one group per turn index
 
 
-def discounted_returns(rewards, mask, gamma) -> jax.Array:
-    """G_it = Σ_{k ≥ t} γ^(k−t) m_ik r_ik at valid turns, 0 at masked ones. (G, T) float32."""
-    r, m = jnp.asarray(rewards, jnp.float32), jnp.asarray(mask, bool)
+def discounted_returns(rewards, mask, gamma, credit=None) -> jax.Array:
+    """G_it = Σ_{k ≥ t} γ^(k−t) c_ik r_ik at valid turns (c = credit, default the mask), 0 at masked ones.
+    (G, T) float32."""
+    r = jnp.asarray(rewards, jnp.float32)
+    m, c = _credited(mask, credit)
     k = jnp.arange(r.shape[-1])
     lag = k[None, :] - k[:, None]  # (T, T): [t, k] = k − t
     disc = jnp.where(lag >= 0, jnp.power(jnp.float32(gamma), jnp.maximum(lag, 0)), 0.0)  # γ^0 = 1, also γ = 0
-    return jnp.where(m, jnp.where(m, r, 0.0) @ disc.T, 0.0)
+    return jnp.where(m, jnp.where(c, r, 0.0) @ disc.T, 0.0)
 
 
-def anchor_advantages(rewards, mask, state_ids, eps, ddof: int, scale: str = "std", gamma=0.95) -> jax.Array:
+def anchor_advantages(
+    rewards, mask, state_ids, eps, ddof: int, scale: str = "std", gamma=0.95, credit=None
+) -> jax.Array:
     """A^S: each valid step's discounted return, normalised within its anchor group (equal state id).
 
     Args:
@@ -155,36 +176,37 @@ def anchor_advantages(rewards, mask, state_ids, eps, ddof: int, scale: str = "st
       state_ids: (G, T) int state ids (read at valid turns only).
       eps, ddof, scale: as `episode_advantages`.
       gamma: γ of the returns.
+      credit: as `episode_advantages` (the returns only; anchor groups hold taken turns).
 
     Returns:
       (G, T) float32; 0 at masked turns and in singleton anchor groups.
     """
     m = jnp.asarray(mask, bool)
-    ret = discounted_returns(rewards, m, gamma)
+    ret = discounted_returns(rewards, m, gamma, credit)
     ids = jnp.asarray(state_ids, jnp.int32)
     return _grouped(ret.reshape(-1), m.reshape(-1), ids.reshape(-1), eps, ddof, scale).reshape(ret.shape)
 
 
 def gigpo_advantages(
-    rewards, mask, state_ids, eps, ddof: int, scale: str = "std", gamma=0.95, omega=1.0
+    rewards, mask, state_ids, eps, ddof: int, scale: str = "std", gamma=0.95, omega=1.0, credit=None
 ) -> jax.Array:
     """GiGPO: A = A^E + ω·A^S (module docstring). (G, T) float32, 0 at masked turns."""
-    a_e = episode_advantages(rewards, mask, eps, ddof, scale)
-    return a_e + omega * anchor_advantages(rewards, mask, state_ids, eps, ddof, scale, gamma)
+    a_e = episode_advantages(rewards, mask, eps, ddof, scale, credit)
+    return a_e + omega * anchor_advantages(rewards, mask, state_ids, eps, ddof, scale, gamma, credit)
 
 
-def _episode_mode(r, m, ids, eps, gamma, omega, ddof, scale):
+def _episode_mode(r, m, c, ids, eps, gamma, omega, ddof, scale):
     del ids, gamma, omega
-    return episode_advantages(r, m, eps, ddof, scale)
+    return episode_advantages(r, m, eps, ddof, scale, c)
 
 
-def _step_mode(r, m, ids, eps, gamma, omega, ddof, scale):
+def _step_mode(r, m, c, ids, eps, gamma, omega, ddof, scale):
     del ids, gamma, omega
-    return step_advantages(r, m, eps, ddof, scale)
+    return step_advantages(r, m, eps, ddof, scale, c)
 
 
-def _gigpo_mode(r, m, ids, eps, gamma, omega, ddof, scale):
-    return gigpo_advantages(r, m, ids, eps, ddof, scale, gamma, omega)
+def _gigpo_mode(r, m, c, ids, eps, gamma, omega, ddof, scale):
+    return gigpo_advantages(r, m, ids, eps, ddof, scale, gamma, omega, c)
 
 
 ONLINE_ADVANTAGE_FNS: dict[str, Callable[..., jax.Array]] = {
@@ -195,12 +217,12 @@ ONLINE_ADVANTAGE_FNS: dict[str, Callable[..., jax.Array]] = {
 
 
 @functools.partial(jax.jit, static_argnames=("mode", "ddof", "scale"))
-def _online_jit(rewards, mask, ids, eps, gamma, omega, mode, ddof, scale):
+def _online_jit(rewards, mask, credit, ids, eps, gamma, omega, mode, ddof, scale):
     TRACE_COUNTS["compute_online_advantages"] += 1
     fn = functools.partial(ONLINE_ADVANTAGE_FNS[mode], ddof=ddof, scale=scale)
     if rewards.ndim == 3:  # (B, G, T): one group per leading index
-        fn = jax.vmap(fn, in_axes=(0, 0, 0, None, None, None))
-    return fn(rewards, mask, ids, eps, gamma, omega)
+        fn = jax.vmap(fn, in_axes=(0, 0, 0, 0, None, None, None))
+    return fn(rewards, mask, credit, ids, eps, gamma, omega)
 
 
 def compute_online_advantages(
@@ -208,6 +230,7 @@ def compute_online_advantages(
     mask: np.ndarray | jax.Array,
     state_ids: np.ndarray | jax.Array | None,
     config: OnlineAdvantageConfig,
+    credit: np.ndarray | jax.Array | None = None,
 ) -> jax.Array:
     """Per-turn advantages of one group (G, T) or of B groups (B, G, T), after host-side checks.
 
@@ -217,13 +240,15 @@ def compute_online_advantages(
       state_ids: the same shape, integer state ids (≥ 0 at valid turns); needed by mode "gigpo", may be
         None otherwise.
       config: OnlineAdvantageConfig.
+      credit: None (the mask) or bool of the same shape: the turns whose rewards the returns sum (module
+        docstring); the mask's turns are always credited.
 
     Returns:
       float32 advantages of the rewards' shape; 0 at masked turns.
 
     Raises:
       ValueError: a shape disagrees, state ids are missing (gigpo), not integers or negative at a valid
-        turn, or a valid reward is not finite (the message names the first index).
+        turn, or a credited reward is not finite (the message names the first index).
     """
     if not isinstance(config, OnlineAdvantageConfig):
         raise ValueError(f"config must be an OnlineAdvantageConfig, got {type(config).__name__}")
@@ -248,14 +273,20 @@ def compute_online_advantages(
             at = tuple(int(x) for x in np.argwhere(neg)[0])
             raise ValueError(f"state_ids{list(at)} = {int(ids[at])} < 0 at a valid turn")
         ids = ids.astype(np.int32)
-    bad = m & ~np.isfinite(r)
+    c = m if credit is None else np.asarray(credit)
+    if c.shape != r.shape or c.dtype != bool:
+        raise ValueError(
+            f"credit must be None or bool of the rewards' shape {r.shape}, got {c.dtype} {c.shape}"
+        )
+    c = c | m
+    bad = c & ~np.isfinite(r)
     if bad.any():
         at = tuple(int(x) for x in np.argwhere(bad)[0])
         raise ValueError(
             f"non-finite reward {float(r[at])} at rewards{list(at)} (…, episode, turn); {int(bad.sum())} in all"
         )
     return _online_jit(
-        r, m, ids, np.float32(config.eps), np.float32(config.gamma), np.float32(config.omega),
+        r, m, c, ids, np.float32(config.eps), np.float32(config.gamma), np.float32(config.omega),
         mode=config.mode, ddof=config.std_ddof, scale=config.scale,
     )  # fmt: skip
 

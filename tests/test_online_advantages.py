@@ -27,8 +27,8 @@ masks = st.lists(st.sampled_from([True, True, True, False]), min_size=G * T, max
 ids_st = st.lists(st.integers(0, 3), min_size=G * T, max_size=G * T)  # few ids: anchors are common
 
 
-def run(r, m, ids=None, **kw):
-    return np.asarray(compute_online_advantages(r, m, ids, OnlineAdvantageConfig(**kw)), np.float64)
+def run(r, m, ids=None, credit=None, **kw):
+    return np.asarray(compute_online_advantages(r, m, ids, OnlineAdvantageConfig(**kw), credit), np.float64)
 
 
 def arrays(rewards, mask, ids):
@@ -51,12 +51,13 @@ def _norm(vals, eps, ddof, scale):
     return [(v - mean) if scale == "none" else (v - mean) / (std + eps) for v in vals]
 
 
-def reference(r, m, ids, mode, eps=1e-6, ddof=1, scale="std", gamma=0.95, omega=1.0):
+def reference(r, m, ids, mode, eps=1e-6, ddof=1, scale="std", gamma=0.95, omega=1.0, credit=None):
     g_n, t_n = r.shape
+    c = m if credit is None else (m | credit)  # the turns the returns sum
     r = [[float(r[i, t]) for t in range(t_n)] for i in range(g_n)]
     out = [[0.0] * t_n for _ in range(g_n)]
     valid_eps = [i for i in range(g_n) if any(m[i])]
-    returns = [sum(r[i][t] for t in range(t_n) if m[i, t]) for i in valid_eps]
+    returns = [sum(r[i][t] for t in range(t_n) if c[i, t]) for i in valid_eps]
     a_e = dict(zip(valid_eps, _norm(returns, eps, ddof, scale)))
     if mode in ("episode", "gigpo"):
         for i in valid_eps:
@@ -65,13 +66,13 @@ def reference(r, m, ids, mode, eps=1e-6, ddof=1, scale="std", gamma=0.95, omega=
                     out[i][t] = a_e[i]
     if mode == "step":
         for t in range(t_n):
-            rows = [i for i in range(g_n) if m[i, t]]
+            rows = [i for i in range(g_n) if c[i, t]]  # the credited episodes compete, the taken ones learn
             for i, a in zip(rows, _norm([r[i][t] for i in rows], eps, ddof, scale)):
-                out[i][t] = a
+                out[i][t] = a if m[i, t] else 0.0
     if mode == "gigpo":
 
         def g_ret(i, t):  # the discounted return from step (i, t)
-            return sum(gamma ** (k - t) * r[i][k] for k in range(t, t_n) if m[i, k])
+            return sum(gamma ** (k - t) * r[i][k] for k in range(t, t_n) if c[i, k])
 
         ret = [[g_ret(i, t) for t in range(t_n)] for i in range(g_n)]
         anchors: dict[int, list[tuple[int, int]]] = {}
@@ -144,11 +145,13 @@ def test_discounted_returns_by_hand():
     scale=st.sampled_from(["std", "none"]),
     gamma=st.sampled_from([0.0, 0.5, 0.95, 1.0]),
     omega=st.sampled_from([0.0, 0.5, 1.0]),
+    credit=st.one_of(st.none(), masks),
 )
-def test_matches_the_reference(rewards, mask, ids, mode, ddof, scale, gamma, omega):
+def test_matches_the_reference(rewards, mask, ids, mode, ddof, scale, gamma, omega, credit):
     r, m, s = arrays(rewards, mask, ids)
-    got = run(r, m, s, mode=mode, std_ddof=ddof, scale=scale, gamma=gamma, omega=omega)
-    want = reference(r, m, s, mode, 1e-6, ddof, scale, gamma, omega)
+    c = None if credit is None else np.asarray(credit, bool).reshape(G, T)
+    got = run(r, m, s, c, mode=mode, std_ddof=ddof, scale=scale, gamma=gamma, omega=omega)
+    want = reference(r, m, s, mode, 1e-6, ddof, scale, gamma, omega, c)
     np.testing.assert_allclose(got, want, atol=2e-4, rtol=1e-4)
     assert (got[~m] == 0).all()  # masked turns get exactly 0
 
@@ -291,3 +294,90 @@ def test_bad_input_names_the_field():
         np.testing.assert_allclose(got, run(r, m, s, mode=mode, eps=0.0, gamma=0.5), atol=1e-6)
     with pytest.raises(ValueError, match="config must be an OnlineAdvantageConfig"):
         compute_online_advantages(r, m, s, {"mode": "gigpo"})
+
+
+# ---- the absorbing-goal credit: putting the goal off never pays -------------------------------------------
+
+
+def _online(mode="episode", credit="absorbing", **kw):
+    from navimaster_jax.train.online_rewards import OnlineConfig
+
+    return OnlineConfig(advantage=OnlineAdvantageConfig(mode=mode), success_credit=credit, **kw)
+
+
+def _advantages(kernel, lengths, success, ids, config, max_reward=2.1):
+    from navimaster_jax.train.online_rewards import step_rewards, turn_advantages
+
+    mask = np.arange(kernel.shape[1])[None, :] < np.asarray(lengths)[:, None]
+    dead = np.zeros(mask.shape, bool)
+    rewards = step_rewards(kernel, mask, dead, np.asarray(success, bool), config)
+    return turn_advantages(rewards, mask, ids, np.asarray(success, bool), config, max_reward)
+
+
+def test_lingering_pays_without_the_credit_and_not_with_it():
+    # Episode 0 succeeds at once (one perfect turn, the stop: 2.1 + success 1); episode 1 never stops and
+    # earns 1.5 a turn for 5 turns. Summed step rewards: 3.1 < 7.5, so without the credit the lingering
+    # episode gets the positive advantage. With it, episode 0's 4 untaken turns count 2.1 each: 11.5 > 7.5.
+    kernel = np.array([[2.1, 0, 0, 0, 0], [1.5] * 5], np.float32)
+    ids = np.array([[0, 9, 9, 9, 9], [0, 1, 2, 3, 4]], np.int32)
+    for mode in ("episode", "gigpo"):
+        plain = _advantages(kernel, [1, 5], [True, False], ids, _online(mode, "none"))
+        assert plain[1, 0] > 0 > plain[0, 0], mode
+        credited = _advantages(kernel, [1, 5], [True, False], ids, _online(mode))
+        assert credited[0, 0] > 0 > credited[1, 0], mode
+        assert (credited[0, 1:] == 0).all()  # the credited turns get no advantage themselves
+    # The step mode: without the credit the lingering episode is alone at turns 1-4 (advantage 0); with it,
+    # it is compared there with the episode at the goal (2.1 > 1.5): negative.
+    plain = _advantages(kernel, [1, 5], [True, False], ids, _online("step", "none"))
+    credited = _advantages(kernel, [1, 5], [True, False], ids, _online("step"))
+    assert (plain[1, 1:] == 0).all() and (credited[1, 1:] < 0).all() and (credited[0, 1:] == 0).all()
+    np.testing.assert_array_equal(plain[:, 0], credited[:, 0])
+    # The credit is the best a turn can earn: step_weight · max(max_reward, dead_end_reward) − step_penalty.
+    from navimaster_jax.train.online_rewards import turn_advantages
+
+    got = turn_advantages(np.array([[1.0, 0.0], [0.5, 0.5]], np.float32), np.array([[1, 0], [1, 1]], bool),
+                          np.zeros((2, 2), np.int32), np.array([True, False]), _online(step_weight=2.0,
+                          step_penalty=0.5, dead_end_reward=3.0), 2.1)  # fmt: skip
+    # Returns 1 + (2·3 − 0.5) = 6.5 and 1.0: one group of two, so ±1/√2 (Bessel) each.
+    np.testing.assert_allclose(
+        got, [[1 / math.sqrt(2), 0], [-1 / math.sqrt(2), -1 / math.sqrt(2)]], rtol=1e-5
+    )
+    with pytest.raises(ValueError, match=r"OnlineConfig\.success_credit must be one of"):
+        _online(credit="bonus")
+    with pytest.raises(ValueError, match="credit must be None or bool"):
+        compute_online_advantages(R, M, IDS, OnlineAdvantageConfig(), M.astype(np.int32))
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    t_n=st.integers(2, 6),
+    data=st.data(),
+    mode=st.sampled_from(MODES),
+    penalty=st.sampled_from([0.0, 0.3]),
+    gamma=st.sampled_from([0.5, 0.95, 1.0]),
+)
+def test_succeeding_now_is_never_worth_less_than_going_on(t_n, data, mode, penalty, gamma):
+    # Episodes 0 and 1 share turns 0 … L−2 (the same states and scores). At turn L−1 episode 0 stops on the
+    # expert's advice (the best score) and succeeds; episode 1 does anything else there and goes on for any
+    # number of turns with any scores, succeeding or not. A third episode is arbitrary. Episode 0's advantage
+    # is at least episode 1's at every shared turn, in every mode.
+    best = 2.1
+    length = data.draw(st.integers(1, t_n), label="L")
+    scores = st.floats(0, best, allow_nan=False)
+    prefix = data.draw(st.lists(scores, min_size=length - 1, max_size=length - 1))
+    other_len = data.draw(st.integers(length, t_n), label="episode 1's length")
+    tail = data.draw(st.lists(scores, min_size=other_len - length + 1, max_size=other_len - length + 1))
+    third_len = data.draw(st.integers(1, t_n))
+    third = data.draw(st.lists(scores, min_size=third_len, max_size=third_len))
+    pad = lambda xs: xs + [0.0] * (t_n - len(xs))  # noqa: E731
+    kernel = np.array([pad([*prefix, best]), pad(prefix + tail), pad(third)], np.float32)
+    success = [True, data.draw(st.booleans()) and other_len > length, data.draw(st.booleans())]
+    ids = np.array([pad(list(range(length)))] * 2 + [[100 + t for t in range(t_n)]], np.int32)
+    ids[0, length:] = 50  # untaken turns: never read as states
+    ids[1, length:] = [60 + t for t in range(t_n - length)]
+    config = _online(mode, step_penalty=penalty)
+    config = config.__class__(
+        **{**config.__dict__, "advantage": OnlineAdvantageConfig(mode=mode, gamma=gamma)}
+    )
+    adv = _advantages(kernel, [length, other_len, third_len], success, ids, config, best)
+    assert (adv[0, :length] >= adv[1, :length] - 1e-5).all(), (adv, kernel, success)

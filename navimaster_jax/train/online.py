@@ -11,17 +11,17 @@ until every episode has ended (success, its own turn budget, or the group's T = 
 `OnlineRolloutEngine.run_many` runs several groups (each its own EnvBatch) in the same lockstep, with ONE
 policy call per turn for the live episodes of all of them (the trainer's path: online_loop.py). Then the reward
 kernel scores every turn taken in one call (`online_rewards.score_turns`, the offline kernel), the step
-rewards follow `online_rewards.step_rewards`, and `compute_online_advantages` turns them into per-turn
-advantages. An unparsable or invalid answer is a wasted turn (envs/protocol.py): counted, never raised.
+rewards follow `online_rewards.step_rewards`, `online_rewards.turn_advantages` (absorbing-goal credit) makes
+them per-turn advantages. An unparsable or invalid answer is a wasted turn (envs/protocol.py): counted, never
+raised.
 
 Everything is packed into fixed (G, T) arrays (`OnlineRollout`). For the GRPO update, each turn taken is one
 "rollout row" (its own prompt, one response): `to_rollout_batch` lays the rows of one or more groups out as
 a `train.rollout.RolloutBatch` of R prompts × 1 response, with the row's turn advantage, so the offline
 update (`loop.make_update_batch`, `update.Updater`) trains on it unchanged.
 
-Seeds: turn t of a group draws from `turn_seed(sampler_seed, t)`, so a group is a pure function of (params,
-task, seed, sampler_seed). Timings (`time/online/*`): reset, expert (the advice), prompt (build + encode),
-sample (the sampler), parse, env (EnvBatch.step) and reward (encode + kernel + advantages).
+Seeds: turn t of a group draws from `turn_seed(sampler_seed, t)`: a group is a pure function of (params, task,
+seed, sampler_seed). Timings (`time/online/*`): reset, expert, prompt, sample, parse, env and reward.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ from navimaster_jax.envs.batch import EnvBatch
 from navimaster_jax.models.policy import Generations
 from navimaster_jax.models.sampling import prepare_prompts
 from navimaster_jax.models.tokenizer import EncodedPrompt
-from navimaster_jax.online_advantages import compute_online_advantages, state_ids_from_keys
+from navimaster_jax.online_advantages import state_ids_from_keys
 from navimaster_jax.rewards import RewardConfig, RewardInputs
 from navimaster_jax.train.online_rewards import (
     OnlineConfig,
@@ -56,6 +56,7 @@ from navimaster_jax.train.online_rewards import (
     group_metrics,
     score_turns,
     step_rewards,
+    turn_advantages,
 )
 from navimaster_jax.train.rollout import RolloutBatch, advantage_metrics, parse_metrics
 
@@ -405,10 +406,7 @@ class _GroupRun:
         success = np.array([bool(f.get("success", False)) for f in self.final])
         truncated = np.array([bool(f.get("truncated", False)) for f in self.final])
         rewards = step_rewards(kernel, mask, self.dead, success, cfg)
-        if np.isfinite(rewards[mask]).all():
-            adv = np.asarray(compute_online_advantages(rewards, mask, state_ids, cfg.advantage), np.float32)
-        else:
-            adv = np.full(rewards.shape, np.nan, np.float32)
+        adv = turn_advantages(rewards, mask, state_ids, success, cfg, self.engine.reward.max_reward)
         self.tm["reward_s"] += time.perf_counter() - t0
         return OnlineRollout(
             envs.domain, self.seed, self.samples, self.texts, self.parsed,

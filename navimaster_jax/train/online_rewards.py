@@ -20,12 +20,21 @@ and these are the choices where the offline reward says nothing:
     step_penalty, it pays it).
   * truncated episode (the turn budget spent: `EnvBatch.max_turns` or the environment's `max_steps`): a
     failure. No success reward, its step rewards stand, nothing is bootstrapped (GRPO has no critic).
+  * the turns a successful episode did not need (`success_credit="absorbing"`, the default): the goal is an
+    absorbing state that earns the best reward a turn can, r_max = step_weight · max(RewardConfig.max_reward,
+    dead_end_reward) − step_penalty, on each of its T − L remaining turns (`turn_advantages`). Without it a
+    return summing step rewards grows with the episode's length, so the episode and gigpo modes would
+    favour an episode that puts the goal off (keeps earning partial step rewards instead of stopping) over
+    one that succeeds at once. With it, succeeding now is never worth less than any continuation of the
+    same turns (tests/test_online_advantages.py checks this by hypothesis). In the step mode an episode still
+    going at turn t is compared with those already at the goal. Those turns have no tokens and get no
+    advantage themselves.
 
 The module holds what the trainer's config schema and the engine (`train.online`) share without importing
 the rollout machinery (train/config.py can import `OnlineConfig` from here without a cycle): the config
 block (with the task-drawing blocks `OnlineGuiConfig` and the embodied simulator's `EmbodiedConfig`), the
 group record `OnlineRollout`, `score_turns` (the kernel over a group's turns), `step_rewards` (the formula
-above) and `group_metrics`.
+above), `turn_advantages` (with the absorbing-goal credit) and `group_metrics`.
 """
 
 from __future__ import annotations
@@ -49,7 +58,7 @@ from navimaster_jax.envs.protocol import (
     INVALID_UNPARSED,
     INVALID_WRONG_DOMAIN,
 )
-from navimaster_jax.online_advantages import OnlineAdvantageConfig
+from navimaster_jax.online_advantages import OnlineAdvantageConfig, compute_online_advantages
 from navimaster_jax.rewards import (
     RewardConfig,
     RewardInputs,
@@ -70,7 +79,9 @@ __all__ = [
     "group_metrics",
     "score_turns",
     "step_rewards",
+    "turn_advantages",
 ]
+SUCCESS_CREDIT = ("absorbing", "none")
 
 INVALID_REASONS = (INVALID_UNPARSED, INVALID_WRONG_DOMAIN, INVALID_OFF_IMAGE, INVALID_REFUSED)
 
@@ -147,6 +158,8 @@ class OnlineConfig:
       step_penalty: subtracted from the reward of every turn taken, wasted ones included (≥ 0; 0 = off).
       dead_end_reward: k of a turn whose expert reports a dead end (no target to score against); the turn
         stays in the episode.
+      success_credit: "absorbing" (a successful episode's untaken turns earn the best turn reward in the
+        returns: putting the goal off never pays; module docstring) | "none" (returns sum the turns taken).
       groups_per_rollout: B, groups (tasks × G episodes) per rollout step, each trained on; one optimizer
         step per rollout step over all their turns (≥ 1).
       gui_fraction: the domain mix: ⌊B · gui_fraction + ½⌋ of every step's groups are GUI tasks, the others
@@ -168,6 +181,7 @@ class OnlineConfig:
     step_weight: float = 1.0
     step_penalty: float = 0.0
     dead_end_reward: float = 0.0
+    success_credit: str = "absorbing"
     groups_per_rollout: int = 4
     gui_fraction: float = 0.5
     gui: OnlineGuiConfig = schema.block(OnlineGuiConfig)
@@ -198,6 +212,10 @@ class OnlineConfig:
                 f"OnlineConfig.dead_end_reward must be a finite number, got {self.dead_end_reward!r}"
             )
         _fraction("OnlineConfig.gui_fraction", self.gui_fraction)
+        if self.success_credit not in SUCCESS_CREDIT:
+            raise ValueError(
+                f"OnlineConfig.success_credit must be one of {SUCCESS_CREDIT}, got {self.success_credit!r}"
+            )
         for name, cls in (("gui", OnlineGuiConfig), ("embodied", EmbodiedConfig)):
             if not isinstance(getattr(self, name), cls):
                 raise ValueError(
@@ -336,6 +354,42 @@ def step_rewards(
     won = np.flatnonzero(np.asarray(success, bool) & (lengths > 0))
     r[won, lengths[won] - 1] += np.float32(config.success_reward)
     return np.where(mask, r, np.float32(0.0)).astype(np.float32)
+
+
+def turn_advantages(
+    rewards: np.ndarray,
+    mask: np.ndarray,
+    state_ids: np.ndarray,
+    success: np.ndarray,
+    config: OnlineConfig,
+    max_reward: float,
+) -> np.ndarray:
+    """Per-turn advantages of one group, the absorbing-goal credit included (module docstring).
+
+    Args:
+      rewards: (G, T) step rewards (`step_rewards`), 0 where no turn was taken.
+      mask: (G, T) bool, the turns taken (a prefix of each row).
+      state_ids: (G, T) int state ids (gigpo).
+      success: (G,) bool, the episodes whose task succeeded.
+      config: OnlineConfig (its success_credit, step reward weights and advantage block).
+      max_reward: the reward kernel's largest total (RewardConfig.max_reward).
+
+    Returns:
+      (G, T) float32, 0 at the turns not taken; all NaN when a reward of a turn taken is not finite (the
+      trainer's non-finite guard then skips and counts the step).
+    """
+    mask = np.asarray(mask, bool)
+    if not np.isfinite(np.asarray(rewards)[mask]).all():
+        return np.full(mask.shape, np.nan, np.float32)
+    credit = None
+    if config.success_credit == "absorbing":
+        best = np.float32(config.step_weight * max(max_reward, config.dead_end_reward) - config.step_penalty)
+        lengths = mask.sum(-1)
+        won = np.asarray(success, bool) & (lengths > 0)
+        credit = won[:, None] & (np.arange(mask.shape[1])[None, :] >= lengths[:, None])  # (G, T)
+        rewards = np.where(credit, best, rewards).astype(np.float32)
+    adv = compute_online_advantages(rewards, mask, state_ids, config.advantage, credit)
+    return np.asarray(adv, np.float32)
 
 
 def group_metrics(rollouts: Sequence[OnlineRollout]) -> dict[str, float]:

@@ -39,6 +39,9 @@ def _args(model: str, data: str, workdir: str) -> list[str]:
         "--config.train.prompts_per_update=4",
         "--config.train.micro_batch_size=8",  # 4 prompts × G = 2: one prompt per device
         "--config.total_steps=2",
+        # DAPO's dynamic sampling: each round builds its own rows per process, and so does the batch
+        # select() assembles from the rounds' informative groups (the toy rewards vary within most groups).
+        "--config.rollout.dynamic_sampling.enabled=True",
     ]
 
 
@@ -123,13 +126,15 @@ def _sample_ids(workdir: str, process: int) -> list[dict]:
 @pytest.mark.e2e
 def test_each_process_builds_only_its_own_rows_of_every_batch(runs):
     """In 2 × 2 (data × fsdp = 2 × 2, one prompt per device) process p built the prompts of rows 2p, 2p + 1 of
-    each step's batch, and of no other: the two sets are disjoint and together the whole batch, which is the
-    1 × 4 run's (the schedule stays global); one process built every prompt itself."""
+    each batch, and of no other: the two sets are disjoint and together the whole batch, which is the 1 × 4
+    run's (the schedule stays global); one process built every prompt itself. The batches are every dynamic
+    sampling round's and then the trained one select() assembled, per rollout step; over the run every
+    sample the schedule drew was built exactly once per batch it is in, by one process."""
     one, two, _ = runs
     single = _sample_ids(one, 0)
     assert not os.path.exists(os.path.join(_ids(one), "process_1.jsonl"))
     p0, p1 = _sample_ids(two, 0), _sample_ids(two, 1)
-    assert len(single) == len(p0) == len(p1) == 2  # one batch per rollout step
+    assert len(single) == len(p0) == len(p1) >= 4  # per rollout step: ≥ 1 round, then the selected batch
     for s, a, b in zip(single, p0, p1):
         assert s["batch"] == a["batch"] == b["batch"] and len(set(s["batch"])) == 4
         assert s["built"] == s["batch"]

@@ -28,8 +28,8 @@ differed in the last bits). Gathers copy values, so the arrays equal the host pa
 (tests/local_rows_probe.py; tests/test_multiprocess.py: the 2 × 2 run equals the 1 × 4 run).
 
 Used by RolloutEngine when jax.process_count() > 1 (one process keeps the host path unchanged), offline
-GRPO without dynamic sampling (its `select` rebatches prompts on the host: there every process still
-builds the whole batch). NAVIMASTER_SAMPLE_IDS_DIR=<dir> makes every process append, per rollout batch,
+GRPO, every round of dynamic sampling included; its `select` builds again, per process, the owned rows of
+the batch it assembles from the rounds' picked samples. NAVIMASTER_SAMPLE_IDS_DIR=<dir> makes every process append, per rollout batch,
 the batch's sample ids and the ids it built prompts for to <dir>/process_<i>.jsonl (tests).
 """
 

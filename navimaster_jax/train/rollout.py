@@ -69,11 +69,9 @@ class RolloutEngine:
     def __init__(self, policy: Policy, config: TrainConfig, mesh: Any = None):
         self.policy, self.config = policy, config
         self.parse = PARSERS[config.rollout.parser]
-        # Several processes: each builds only the prompts of its own rows (train/local_rows.py); dynamic
-        # sampling's select() rebatches prompts on the host, so it keeps the whole batch everywhere.
-        self.local_rows = (
-            mesh is not None and jax.process_count() > 1 and not config.rollout.dynamic_sampling.enabled
-        )
+        # Several processes: each builds only the prompts of its own rows (train/local_rows.py), in every
+        # round of dynamic sampling and again for the rows it owns of the batch select() assembles.
+        self.local_rows = mesh is not None and jax.process_count() > 1
         self.mesh = mesh
 
     def run(self, params: Any, samples: Sequence[Sample], seed: int) -> RolloutBatch:
@@ -152,7 +150,8 @@ class RolloutEngine:
     ) -> RolloutBatch:
         """One batch of groups taken from several rollout rounds (dynamic sampling).
 
-        The prompts are batched again (padded to the bucket of the longest picked one) and the advantages
+        The prompts are batched again (padded to the bucket of the longest picked one; with several processes
+        each process encodes again the picked samples of the rows it owns, as a round does) and the advantages
         recomputed over the new batch ("task" mode normalises per domain of the batch; "group" mode gives
         the rounds' own values). Metrics other than advantage/* are the first round's, all its groups:
         what the policy did on fresh prompts, comparable with a run without dynamic sampling.
@@ -169,9 +168,15 @@ class RolloutEngine:
         """
         encoder, patch_dim = self.policy.encoder, self.policy.encoder.image_processor.config.patch_dim
         gens = [ro.generations for ro in rounds]
-        encoded = [_encoded_prompt(gens[j].inputs, gens[j].coords, i, patch_dim) for j, i in picks]
-        batch = encoder.batch(encoded)
-        inputs = prepare_prompts(batch, self.policy.config)
+        picked = [rounds[j].samples[i] for j, i in picks]
+        if self.local_rows:  # each process builds again the picked prompts of the rows it owns
+            inputs = local_rows.LocalPrompts.build(picked, encoder, self.policy.config, self.mesh)
+            coords = tuple(gens[j].coords[i] for j, i in picks)
+        else:  # the host batch of the rounds' prompts, copied
+            encoded = [_encoded_prompt(gens[j].inputs, gens[j].coords, i, patch_dim) for j, i in picks]
+            batch = encoder.batch(encoded)
+            inputs, coords = prepare_prompts(batch, self.policy.config), batch.coords
+            local_rows.log_sample_ids(picked, range(len(picked)))
 
         def stack(arrays: Sequence[np.ndarray]) -> np.ndarray:
             return np.stack([np.asarray(arrays[j])[i] for j, i in picks])
@@ -181,9 +186,7 @@ class RolloutEngine:
         fill = np.arange(len(picks)) >= kept  # (B,)
         logprobs[fill], mask[fill] = 0.0, 0
         steps = max(gens[j].steps for j in {j for j, _ in picks})
-        gen = Generations(
-            [gens[j].texts[i] for j, i in picks], tokens, logprobs, mask, inputs, batch.coords, steps
-        )
+        gen = Generations([gens[j].texts[i] for j, i in picks], tokens, logprobs, mask, inputs, coords, steps)
         fields = {f: stack([getattr(ro.reward_inputs, f) for ro in rounds]) for f in RewardInputs._fields}
         fields["valid"][fill], fields["prompt_valid"][fill] = False, False
         inputs_r = RewardInputs(**fields)
@@ -193,7 +196,7 @@ class RolloutEngine:
         metrics = {**rounds[0].metrics, **advantage_metrics(adv, live_rollouts(inputs_r))}
         timings = {k: sum(ro.timings[k] for ro in rounds) for k in rounds[0].timings}
         return RolloutBatch(
-            [rounds[j].samples[i] for j, i in picks],
+            picked,
             gen,
             [rounds[j].parsed[i] for j, i in picks],
             inputs_r,

@@ -306,6 +306,17 @@ def sweep_objective(add, arg=""):
         add(name=loss_type, **{"objective.loss_type": loss_type})
 
 
+def sweep_lora_vs_full(add, arg=""):
+    """Issue #15: LoRA (optim.trainable = "lora": rank 16, α 32, no dropout, the text decoder's seven
+    projections) against full fine-tuning at the stand-in scale, the same steps and data. LoRA runs at the
+    baseline's learning rate and at 10× it (LoRA's usual larger rate; fixed here before any run, not tuned).
+    On the 128-wide stand-in, rank 16 is 1/8 of the width: far less of a restriction than on 7B (3,584)."""
+    add(name="full")
+    add(name="lora", **{"optim.trainable": "lora"})
+    lr = float(get_config(arg).optim.learning_rate) * 10
+    add(name="lora_lr10x", **{"optim.trainable": "lora", "optim.learning_rate": lr})
+
+
 def sweep_data_ratio(add, arg=""):
     """Fig. 5(a): GUI:embodied ∈ {0:10, 1:9, 3:7, 5:5}."""
     for gui, emb in ((0, 10), (1, 9), (3, 7), (5, 5)):

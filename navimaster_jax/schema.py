@@ -281,7 +281,7 @@ def _with_path(msg: str, cls: type, path: str, fields: Mapping[str, Any]) -> str
     if msg.startswith(f"{cls.__name__}."):  # "RewardConfig.theta_h must be …"
         return f"{path}.{msg[len(cls.__name__) + 1 :]}"
     head = re.split(r"[\s\[=]", msg, maxsplit=1)[0]
-    if head in fields:  # "group_size must be …"
+    if head.split(".")[0] in fields:  # "group_size must be …", "lora.rank is …" (a nested block's field)
         return f"{path}.{msg}"
     return f"{path}: {msg}"
 

@@ -123,6 +123,7 @@ def test_sweep_definitions_expand_to_paper_values_scaled():
         "reward_zoo",
         "objective",
         "dynamic_sampling",
+        "lora_vs_full",
     ],
 )
 def test_every_shipped_sweep_validates_on_the_standin(sweep, tmp_path):
@@ -545,6 +546,18 @@ def test_a_switched_off_later_block_leaves_the_run_fingerprint_alone(tmp_path):
     assert runner_mod.run_fingerprint(run, config) == before
     config = runner_mod.build_config(run)
     config.rollout.dynamic_sampling.enabled = True
+    assert runner_mod.run_fingerprint(run, config) != before
+
+
+def test_an_unused_lora_block_leaves_the_run_fingerprint_alone(tmp_path):
+    run = plan(f"{SWEEPS}:base", "baseline", str(tmp_path))[0]
+    config = runner_mod.build_config(run)
+    before = runner_mod.run_fingerprint(run, config)
+    assert config.optim.trainable != "lora"
+    del config.optim["lora"]  # a config from before optim.lora existed
+    assert runner_mod.run_fingerprint(run, config) == before
+    config = runner_mod.build_config(run)
+    config.optim.trainable = "lora"
     assert runner_mod.run_fingerprint(run, config) != before
 
 

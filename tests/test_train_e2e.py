@@ -153,15 +153,15 @@ def test_resume_after_sigkill(reference_run, assets, tmp_path):
 
 
 def test_nonfinite_rewards_skip_then_stop(assets, tmp_path, monkeypatch):
-    real = rollout_mod.compute_rewards
+    real = rollout_mod.score_rollouts
     calls = []
 
-    def poisoned(inputs, config):
-        total, comps = real(inputs, config)
+    def poisoned(inputs, config, **texts):
+        total, comps = real(inputs, config, **texts)
         calls.append(1)
         return total * np.nan if len(calls) >= 2 else total, comps  # rollout step 2 onward: NaN
 
-    monkeypatch.setattr(rollout_mod, "compute_rewards", poisoned)
+    monkeypatch.setattr(rollout_mod, "score_rollouts", poisoned)
     # Two updates of one prompt per rollout step (π_old recomputed by the scorer, as "auto" decides).
     c = _config(
         assets,

@@ -1,4 +1,4 @@
-"""Sharding rules, and one update step on an 8-device CPU mesh equal to the same step on one device."""
+"""Sharding rules, and one update step (full, and LoRA) on an 8-device CPU mesh equal to the same step on one device."""
 
 from __future__ import annotations
 
@@ -31,6 +31,10 @@ def test_param_spec_rules():
     assert shd.param_spec("x/kernel", (big + 1, 3), 2) == P()  # nothing divides
     assert shd.param_spec("norm/weight", (3584,), 8) == P()  # small tensors are replicated
     assert shd.param_spec("x/kernel", (4096, 4096), 1) == P()
+    # LoRA adapters split their layer's side, never the rank (16 divides by 8 too).
+    assert shd.param_spec("l/0/mlp/down_proj/lora/a", (18944, 16), 8) == P("fsdp", None)
+    assert shd.param_spec("l/0/mlp/gate_proj/lora/b", (16, 18944), 8) == P(None, "fsdp")
+    assert shd.param_spec("l/0/self_attn/k_proj/lora/b", (16, 512), 8) == P()  # small: replicated
 
 
 def test_make_mesh_errors():
@@ -83,6 +87,30 @@ for name, devices, mesh_cfg in [("one", jax.devices()[:1], MeshConfig(data=1, fs
         sharded=sum(1 for x in jax.tree.leaves(state.params) if x.sharding.spec != jax.sharding.PartitionSpec()),
         devices=len({d for x in jax.tree.leaves(state.params) for d in x.devices()}),
         params=[np.asarray(x).tolist() for x in jax.tree.leaves(state.params)])
+# LoRA: the adapters (the whole state) sharded by their rules and the frozen base beside it; the same step
+# on one and eight devices, and the sampler's merged weights laid out like the base.
+from navimaster_jax.models.lora import LoraConfig
+from navimaster_jax.train.config import OptimConfig, TrainConfig
+from navimaster_jax.train.lora_state import split_policy
+lora_run = TrainConfig(dtype="float32", param_dtype="float32",
+                       optim=OptimConfig(trainable="lora", lora=LoraConfig(rank=8)))
+for name, devices, mesh_cfg in [("one", jax.devices()[:1], MeshConfig(data=1, fsdp=1, distributed="off")),
+                                ("eight", jax.devices(), MeshConfig(data=2, fsdp=4, distributed="off"))]:
+    mesh = shd.make_mesh(mesh_cfg, devices)
+    w = split_policy(lora_run, graphdef, m, mesh)
+    state = create_state(jax.tree.map(lambda x: x + 0.05, w.trained), tx, seed=0)  # B ≠ 0: A gets gradients
+    sharding = shd.state_shardings(state, mesh)
+    state = jax.device_put(state, sharding)
+    up = Updater(w.graphdef, tx, ObjectiveConfig(beta=0.01), trainable_mask(state.params, "lora"),
+                 state_sharding=sharding, frozen=w.frozen)
+    state, metrics = up.step(state, [put_batch(b, mesh) for b in batches], norms_of(batches))
+    merged = w.full(state.params, jnp.float32)
+    results[name]["lora"] = dict(
+        loss=float(metrics["loss"]), grad_norm=float(metrics["grad_norm"]),
+        sharded=sum(1 for x in jax.tree.leaves(state.params) if x.sharding.spec != jax.sharding.PartitionSpec()),
+        merged_layout=all(a.sharding == b.sharding for a, b in zip(jax.tree.leaves(merged), jax.tree.leaves(w.frozen))),
+        params=[np.asarray(x).tolist() for x in jax.tree.leaves(state.params)],
+        merged=[np.asarray(x).tolist() for x in jax.tree.leaves(merged)])
 # Rollouts: the sampler splits its prompts over the mesh and decodes the same tokens as on one device.
 from navimaster_jax.models.sampling import PrefillInputs, Sampler
 from navimaster_jax.models.positions import get_rope_index
@@ -125,6 +153,13 @@ def test_eight_device_step_equals_one_device(tmp_path):
     assert eight["grad_norm"] == pytest.approx(one["grad_norm"], rel=1e-4)
     for a, b in zip(eight["params"], one["params"]):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+    # LoRA: the adapters sharded too, the same step, and merged sampler weights laid out like the base.
+    l1, l8 = one["lora"], eight["lora"]
+    assert l8["sharded"] > 10 and l1["sharded"] == 0 and l8["merged_layout"] and l1["merged_layout"]
+    assert l8["loss"] == pytest.approx(l1["loss"], rel=1e-5, abs=1e-7)
+    assert l8["grad_norm"] == pytest.approx(l1["grad_norm"], rel=1e-4)
+    for a, b in zip(l8["params"] + l8["merged"], l1["params"] + l1["merged"]):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
     # Rollouts split over the 8 devices (one prompt each), with the single device's greedy tokens and
     # log-probs, and the same sampled tokens for the same seed.
     r1, r8 = one["rollout"], eight["rollout"]

@@ -3,7 +3,8 @@
 Written here rather than taken from ``nnx.Linear`` so the parameter names, layouts and dtype rules are
 exactly the ones the HF key table (keymap.py) and the parity tests assume:
 
-* ``Dense.kernel`` is (in, out) (= torch ``weight.T``), ``Dense.bias`` (out,) or absent;
+* ``Dense.kernel`` is (in, out) (= torch ``weight.T``), ``Dense.bias`` (out,) or absent; ``Dense.lora`` is
+  None or a LoRA adapter (models/lora.py) whose output is added after the bias;
 * norms compute their statistics in float32 and cast back to the activation dtype before the affine
   step, as HF's Qwen RMSNorm does.
 
@@ -19,19 +20,29 @@ from flax import nnx
 
 
 class Dense(nnx.Module):
-    """y = x @ kernel (+ bias). kernel (in, out)."""
+    """y = x @ kernel (+ bias) (+ lora(x)). kernel (in, out)."""
 
     def __init__(self, din: int, dout: int, *, bias: bool, dtype: jnp.dtype, rngs: nnx.Rngs):
         self.kernel = nnx.Param(
             jax.random.normal(rngs.params(), (din, dout), jnp.float32).astype(dtype) * 0.02
         )
         self.bias = nnx.Param(jnp.zeros((dout,), dtype)) if bias else None
+        self.lora = nnx.data(None)  # lora.attach sets a LoRA here
 
     def __call__(self, x: jax.Array) -> jax.Array:
         y = jnp.einsum("...i,io->...o", x, self.kernel[...])
         if self.bias is not None:
             y = y + self.bias[...]
+        if self.lora is not None:  # added last: a zero B leaves y bit-identical
+            y = y + self.lora(x)
         return y
+
+    def weight(self) -> jax.Array:
+        """The effective (in, out) kernel: the kernel, plus A B · α / r with an adapter (fused decode paths)."""
+        if self.lora is None:
+            return self.kernel[...]
+        w = self.kernel[...]
+        return (w.astype(jnp.float32) + self.lora.delta()).astype(w.dtype)
 
 
 class RMSNorm(nnx.Module):

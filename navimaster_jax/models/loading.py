@@ -12,7 +12,8 @@ is ignored (the head is the embedding table), as transformers does.
 
 ``export_hf(model, config, out_dir, source_dir=None)`` writes config.json + model.safetensors in the saved
 layout that ``Qwen2_5_VLForConditionalGeneration.from_pretrained`` (or Qwen2-VL's) loads, and copies the
-tokenizer / preprocessor / generation files from ``source_dir``.
+tokenizer / preprocessor / generation files from ``source_dir``. A model with LoRA adapters (lora.py) is
+written merged: each adapted kernel as W + A B · α / r, the adapters themselves not at all.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from flax import nnx
 from safetensors import safe_open
 from safetensors.numpy import save_file
 
-from navimaster_jax.models import keymap
+from navimaster_jax.models import keymap, lora
 from navimaster_jax.models.config import ModelConfig, ModelConfigError, from_hf_dict, to_hf_dict
 from navimaster_jax.models.qwen2_5_vl import QwenVL
 
@@ -222,7 +223,7 @@ def export_hf(
     export never leaves a half-written directory that passes for a model.
 
     Args:
-      model: the model to export.
+      model: the model to export (adapters, if any, merged into their kernels first).
       config: its config.
       out_dir: target directory (replaced if it exists).
       source_dir: if given, tokenizer/preprocessor/generation files found there are copied over.
@@ -236,6 +237,8 @@ def export_hf(
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     dtype = np.dtype(dtype or model.dtype)
+    if lora.adapted(model):
+        model = lora.merged(model)
     tensors = {}
     for path, var in nnx.to_flat_state(nnx.state(model, nnx.Param)):
         key, transform = keymap.path_to_hf(path)

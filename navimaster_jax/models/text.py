@@ -114,7 +114,7 @@ class Attention(nnx.Module):
 
     def fused_qkv(self) -> tuple[jax.Array, jax.Array]:
         """The (kernel, bias) of FusedProjections.qkv for this layer (a copy of the weights)."""
-        wq, wk, wv = self.q_proj.kernel[...], self.k_proj.kernel[...], self.v_proj.kernel[...]
+        wq, wk, wv = self.q_proj.weight(), self.k_proj.weight(), self.v_proj.weight()  # adapters folded in
         bq, bk, bv = self.q_proj.bias[...], self.k_proj.bias[...], self.v_proj.bias[...]
         h, kvh = self.heads, self.kv_heads
         w = jnp.concatenate([wq, wk, wv, _rotate_columns(wq, h), _rotate_columns(wk, kvh)], -1)
@@ -281,7 +281,7 @@ class MLP(nnx.Module):
 
     def fused_gate_up(self) -> jax.Array:
         """(D, 2F) [gate | up] kernel (FusedProjections.gate_up)."""
-        return jnp.concatenate([self.gate_proj.kernel[...], self.up_proj.kernel[...]], -1)
+        return jnp.concatenate([self.gate_proj.weight(), self.up_proj.weight()], -1)
 
     def __call__(self, x, fused_gate_up: jax.Array | None = None):
         if fused_gate_up is None:

@@ -9,7 +9,8 @@ Public surface:
 * Building blocks for other drivers and benchmarks: ``TrainState`` / ``make_optimizer`` /
   ``trainable_mask`` (state.py), ``Updater`` / ``UpdateBatch`` (update.py), ``RolloutEngine`` /
   ``RolloutBatch`` (rollout.py), ``OnlineConfig`` / ``OnlineRolloutEngine`` / ``OnlineRollouts`` (online
-  multi-turn GRPO: online_rewards.py, online.py, online_loop.py), ``make_mesh`` / ``state_shardings`` (sharding.py), ``Checkpointer``
+  multi-turn GRPO: online_rewards.py, online.py, online_loop.py), ``PolicyWeights`` / ``split_policy``
+  (lora_state.py: what the state trains and what stays frozen, LoRA), ``make_mesh`` / ``state_shardings`` (sharding.py), ``Checkpointer``
   (checkpoint.py), ``MetricsLogger`` (logger.py). The scorer is ``models.scoring``, the pools
   ``data.pools``, SFT ``navimaster_jax.sft``, the stand-in workflow and sweeps ``navimaster_jax.workflows``.
 
@@ -25,7 +26,7 @@ _EXPORTS = {
     "default_config": "config", "validate": "config", "TrainConfig": "config",
     "train_and_evaluate": "loop", "NonFiniteError": "loop", "DynamicSamplingExhausted": "loop",
     "TrainState": "state", "make_optimizer": "state", "trainable_mask": "state", "create_state": "state",
-    "Updater": "update", "UpdateBatch": "update",
+    "Updater": "update", "UpdateBatch": "update", "PolicyWeights": "lora_state", "split_policy": "lora_state",
     "RolloutEngine": "rollout", "RolloutBatch": "rollout",
     "OnlineConfig": "online_rewards", "OnlineRolloutEngine": "online", "OnlineRollouts": "online_loop",
     "make_mesh": "sharding", "state_shardings": "sharding",

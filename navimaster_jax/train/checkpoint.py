@@ -7,7 +7,8 @@ A checkpoint at optimizer step s holds
          counters, and the number of metrics.jsonl lines written up to this checkpoint (a resumed run
          truncates the file there, so no line is lost or duplicated).
 Orbax writes into a temporary directory and renames it when complete, so a run killed mid-save leaves
-the previous checkpoint as the latest one.
+the previous checkpoint as the latest one. A LoRA run's state holds only the adapters (train/lora_state.py):
+its checkpoints are adapter-only, and the frozen base is read from model_path again on resume and export.
 """
 
 from __future__ import annotations
@@ -128,7 +129,8 @@ def export_checkpoint(run_dir: str | os.PathLike, out_dir: str | os.PathLike, st
     """Writes the policy of a run's checkpoint as an HF directory (for evaluation of any checkpoint).
 
     The run's config.json names the base model (`model_path`); its architecture, tokenizer and processor
-    files are reused, and the checkpoint's parameters replace the weights.
+    files are reused, and the checkpoint's parameters replace the weights. A LoRA run's checkpoint holds the
+    adapters only: they are attached to the base (config.json's optim.lora) and merged into its kernels.
 
     Args:
       run_dir: a GRPO/SFT workdir (holding config.json and checkpoints/).
@@ -146,14 +148,17 @@ def export_checkpoint(run_dir: str | os.PathLike, out_dir: str | os.PathLike, st
 
     from flax import nnx
 
+    from navimaster_jax.models import lora
     from navimaster_jax.models.loading import export_hf, load_pretrained
+    from navimaster_jax.train.lora_state import lora_config_of
 
     run_dir = os.path.abspath(os.fspath(run_dir))
     cfg_path = os.path.join(run_dir, "config.json")
     if not os.path.isfile(cfg_path):
         raise FileNotFoundError(f"{run_dir}: no config.json (not a training workdir)")
     with open(cfg_path) as f:
-        model_path = json.load(f).get("model_path")
+        run_config = json.load(f)
+    model_path = run_config.get("model_path")
     if not model_path or not os.path.isdir(model_path):
         raise FileNotFoundError(
             f"{cfg_path}: model_path {model_path!r} (the run's base model) is not a directory"
@@ -174,9 +179,19 @@ def export_checkpoint(run_dir: str | os.PathLike, out_dir: str | os.PathLike, st
         return tree
 
     model, config = load_pretrained(model_path)
+    lora_config = lora_config_of(run_config)
+    if lora_config is not None:  # the adapters' values come from the checkpoint below
+        lora.attach(model, lora_config, nnx.Rngs(0))
     graphdef, state = nnx.split(model)
+    params = strip(restored["params"])
+    want = len(jax.tree.leaves(state if lora_config is None else nnx.state(model, lora.LoraParam)))
+    if len(jax.tree.leaves(params)) != want:  # e.g. a LoRA checkpoint of other target modules
+        raise ValueError(
+            f"{run_dir}/checkpoints/{step}: {len(jax.tree.leaves(params))} parameter arrays, the run's model "
+            f"({model_path}{', LoRA' if lora_config else ''}) has {want}"
+        )
     try:
-        nnx.replace_by_pure_dict(state, strip(restored["params"]))
+        nnx.replace_by_pure_dict(state, params)
     except (KeyError, ValueError, TypeError) as err:
         raise ValueError(f"{run_dir}/checkpoints/{step}: parameters do not fit {model_path}: {err}") from None
     export_hf(nnx.merge(graphdef, state), config, out_dir, source_dir=model_path)

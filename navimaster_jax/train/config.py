@@ -26,12 +26,13 @@ from navimaster_jax import schema
 from navimaster_jax.actions.parser import PARSERS
 from navimaster_jax.advantages import AdvantageConfig
 from navimaster_jax.data.mixing import STAGES
+from navimaster_jax.models.lora import LoraConfig, check_unused
 from navimaster_jax.objective import ObjectiveConfig
 from navimaster_jax.rewards import RewardConfig
 from navimaster_jax.train.online_rewards import OnlineConfig
 
 DTYPES = ("float32", "bfloat16")
-TRAINABLE = ("full", "language_only", "frozen_vision_tower")
+TRAINABLE = ("full", "language_only", "frozen_vision_tower", "lora")
 SCHEDULES = ("linear", "constant", "cosine")
 OLD_LOGPROBS = ("auto", "sampler", "recompute")
 DISTRIBUTED = ("auto", "on", "off")
@@ -235,7 +236,9 @@ class OptimConfig:
       b2: Adam β2.
       eps: Adam ε.
       max_grad_norm: global-norm gradient clipping; None = off.
-      trainable: full | language_only (all of `visual` frozen) | frozen_vision_tower (the merger trains).
+      trainable: full | language_only (all of `visual` frozen) | frozen_vision_tower (the merger trains) |
+        lora (only the adapters of `lora` train; the base stays frozen, in the compute dtype).
+      lora: LoRA's rank, α, dropout and target modules (models/lora.LoraConfig); only with trainable=lora.
     """
 
     learning_rate: float = 1e-6
@@ -248,6 +251,7 @@ class OptimConfig:
     eps: float = 1e-8
     max_grad_norm: float | None = 1.0
     trainable: str = "full"
+    lora: LoraConfig = schema.block(LoraConfig)
 
     def __post_init__(self):
         _finite("learning_rate", self.learning_rate, 0.0)
@@ -261,6 +265,7 @@ class OptimConfig:
         if self.max_grad_norm is not None:
             _finite("max_grad_norm", self.max_grad_norm, 0.0, strict=True)
         _choice("trainable", self.trainable, TRAINABLE)
+        check_unused(self.lora, self.trainable)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

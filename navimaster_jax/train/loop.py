@@ -45,7 +45,7 @@ from navimaster_jax.models.policy import Policy
 from navimaster_jax.models.qwen2_5_vl import QwenVL
 from navimaster_jax.models.scoring import ScoreInputs
 from navimaster_jax.models.tokenizer import PromptEncoder
-from navimaster_jax.train import local_rows
+from navimaster_jax.train import local_rows, lora_state
 from navimaster_jax.train import sharding as shd
 from navimaster_jax.train.checkpoint import Checkpointer
 from navimaster_jax.train.config import TrainConfig, validate
@@ -59,7 +59,7 @@ from navimaster_jax.train.rollout import (
     sample_dynamic,
 )
 from navimaster_jax.train.state import TrainState, create_state, make_optimizer, trainable_mask
-from navimaster_jax.train.update import UpdateBatch, Updater, cast
+from navimaster_jax.train.update import UpdateBatch, Updater
 
 __all__ = [
     "DataError",
@@ -102,7 +102,8 @@ class _Run:
         model, self.model_config = load_pretrained(cfg.model_path, jnp.dtype(cfg.param_dtype))
         compute = jnp.dtype(cfg.dtype)
         self.graphdef = build_graphdef(self.model_config, compute, cfg.train.remat)
-        params = nnx.state(model)
+        self.weights = lora_state.split_policy(cfg, self.graphdef, model, self.mesh)
+        params = self.weights.trained
         del model
         shards = shd.num_batch_shards(self.mesh)
         per_prompt = 1 if cfg.online.enabled else cfg.rollout.group_size  # online: a turn row, one response
@@ -130,12 +131,13 @@ class _Run:
         )
         del params, state
         self.updater = Updater(
-            self.graphdef,
+            self.weights.graphdef,
             self.tx,
             cfg.objective,
             self.mask,
             compute_dtype=compute,
             state_sharding=self.state_sharding,
+            frozen=self.weights.frozen,
         )
         # RolloutBatch are data-parallel like the update: each device decodes its share of the prompts.
         mesh = self.mesh
@@ -230,7 +232,7 @@ class _Run:
         ds = cfg.rollout.dynamic_sampling
         offline = not ds.enabled and self.online is None
         samples = self.next_samples() if offline else None  # the schedule first, as before
-        sampler_params = cast(self.state.params, self.sampler_dtype)
+        sampler_params = self.weights.full(self.state.params, self.sampler_dtype)
         if self.online is not None:
             ro, dynamic = self.online.run(sampler_params, r, self.state.rng), {}
         elif ds.enabled:
@@ -373,7 +375,7 @@ class _Run:
         self.ckpt.save(int(self.state.step), self.state, meta)
 
     def export(self) -> str:
-        model = nnx.merge(self.graphdef, cast(self.state.params, jnp.dtype(self.cfg.dtype)))
+        model = self.weights.model(self.state.params, jnp.dtype(self.cfg.dtype))
         out = os.path.join(self.workdir, "export")
         return str(export_hf(model, self.model_config, out, source_dir=self.cfg.model_path))
 

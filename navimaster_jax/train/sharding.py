@@ -34,10 +34,13 @@ from navimaster_jax.train.state import path_str
 DATA, FSDP = "data", "fsdp"
 BATCH_AXES = (DATA, FSDP)
 #: (path regex, dim to shard over fsdp). The vocabulary axis of the embedding and head is the largest
-#: and splits evenly for Qwen's 152064 ids; other tensors fall back to the largest divisible dim.
+#: and splits evenly for Qwen's 152064 ids; LoRA adapters (A (in, r), B (r, out), models/lora.py) split
+#: their layer's side, never the rank; other tensors fall back to the largest divisible dim.
 PARAM_RULES: tuple[tuple[str, int], ...] = (
     (r"embed_tokens$", 0),
     (r"lm_head/kernel$", 1),
+    (r"/lora/a$", 0),
+    (r"/lora/b$", 1),
 )
 MIN_SHARD_ELEMENTS = 2**14
 

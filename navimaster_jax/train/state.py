@@ -7,7 +7,9 @@ update step and donated, so nothing mutable lives on a module. `params` is the `
 Trainable subsets (config.optim.trainable) are labels computed from parameter paths:
   full                 every parameter trains;
   language_only        everything under `visual/` is frozen (tower and merger);
-  frozen_vision_tower  `visual/patch_embed` and `visual/blocks` are frozen, the merger trains.
+  frozen_vision_tower  `visual/patch_embed` and `visual/blocks` are frozen, the merger trains;
+  lora                 only LoRA adapters (`…/lora/a`, `…/lora/b`, models/lora.py) train; the trainer's state
+                       then holds the adapters alone and the frozen base beside it (train/lora_state.py).
 Frozen leaves get `optax.set_to_zero` (no Adam moments are allocated for them) and the update step keeps
 their old values by selection, so they stay bit-identical (x + 0.0 would flip a −0.0). The whole optimizer
 is wrapped in `skip_nonfinite` (optax.apply_if_finite's contract without its lax.cond): a step with a
@@ -32,6 +34,7 @@ FROZEN_PATTERNS: dict[str, tuple[str, ...]] = {
     "full": (),
     "language_only": (r"^visual/",),
     "frozen_vision_tower": (r"^visual/patch_embed/", r"^visual/blocks/"),
+    "lora": (r"^(?!(.*/)?lora/[ab]$)",),  # everything but the adapter weights
 }
 
 

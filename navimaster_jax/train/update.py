@@ -15,6 +15,10 @@ which turns the step into a zero update and keeps its inner state; a non-finite 
 gradients so it skips too. `_apply` reports `finite = 0` and the loop counts, logs and, after
 train.max_consecutive_nonfinite skips in a row, stops. Frozen leaves (state.trainable_mask) are always
 returned unchanged (selected, so even a −0.0 stays bit-identical).
+
+LoRA (optim.trainable = "lora", train/lora_state.py): `params` are the adapters and `frozen` the base, merged
+into one model inside the loss, so gradients and the accumulator exist for the adapters only; a step's
+micro-batch m drops adapter inputs with lora.dropout_key(rng, step, m) when lora.dropout > 0.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
+from navimaster_jax.models import lora
 from navimaster_jax.models.scoring import DEFAULT_CHUNK, ScoreInputs, response_logprobs
 from navimaster_jax.objective import ObjectiveConfig, grpo_loss
 from navimaster_jax.train.state import TrainState, last_step_finite
@@ -68,6 +73,8 @@ class Updater:
       chunk: T-chunk of the vocabulary projection.
       state_sharding: optional TrainState of NamedShardings (sharding.state_shardings); pins the output
         layout of the update so donated buffers keep their mesh layout step after step.
+      frozen: params merged with the trained ones in every forward pass but never differentiated (the base
+        under LoRA adapters), or None (the state's params are the whole model).
     """
 
     def __init__(
@@ -80,8 +87,10 @@ class Updater:
         compute_dtype: Any = jnp.float32,
         chunk: int = DEFAULT_CHUNK,
         state_sharding: Any = None,
+        frozen: Any = None,
     ):
         self.graphdef, self.tx, self.objective, self.mask, self.chunk = graphdef, tx, objective, mask, chunk
+        self.frozen = frozen
         self.compute_dtype = jnp.dtype(compute_dtype)
         self.trace_counts: collections.Counter[str] = collections.Counter()
         grad_out = apply_out = None
@@ -98,8 +107,15 @@ class Updater:
         self._score = jax.jit(self._score_impl)
 
     # --- jitted bodies -------------------------------------------------------------------------------
-    def _loss(self, params, batch: UpdateBatch, norms):
-        model = nnx.merge(self.graphdef, cast(params, self.compute_dtype))
+    def _model(self, params, frozen):
+        trained = cast(params, self.compute_dtype)
+        if frozen is None:
+            return nnx.merge(self.graphdef, trained)
+        return nnx.merge(self.graphdef, cast(frozen, self.compute_dtype), trained)
+
+    def _loss(self, params, batch: UpdateBatch, norms, frozen=None, key=None):
+        model = self._model(params, frozen)
+        lora.set_dropout_keys(model, key)  # a no-op without adapters that drop
         logp = response_logprobs(model, batch.score, chunk=self.chunk)  # (N, T)
         mask = jnp.asarray(batch.score.mask).reshape(logp.shape)
         loss, metrics = grpo_loss(
@@ -115,9 +131,12 @@ class Updater:
         )
         return loss, metrics
 
-    def _grad_impl(self, params, acc, batch: UpdateBatch, norms):
+    def _grad_impl(self, params, acc, batch: UpdateBatch, norms, frozen=None, key=None):
         self.trace_counts["grad"] += 1
-        (loss, metrics), grads = jax.value_and_grad(self._loss, has_aux=True)(params, batch, norms)
+        key = None if key is None else lora.dropout_key(*key)  # key = (state.rng, state.step, micro-batch)
+        (loss, metrics), grads = jax.value_and_grad(self._loss, has_aux=True)(
+            params, batch, norms, frozen, key
+        )
         grads = jax.tree.map(lambda g, m: g if m else jnp.zeros_like(g), grads, self.mask)
         w = metrics["num_tokens"]
         sums = {k: metrics[k] * w for k in _TOKEN_METRICS}
@@ -146,11 +165,9 @@ class Updater:
         )
         return TrainState(state.step + 1, params, opt_state, state.rng), metrics
 
-    def _score_impl(self, params, score: ScoreInputs):
+    def _score_impl(self, params, score: ScoreInputs, frozen=None):
         self.trace_counts["score"] += 1
-        return response_logprobs(
-            nnx.merge(self.graphdef, cast(params, self.compute_dtype)), score, chunk=self.chunk
-        )
+        return response_logprobs(self._model(params, frozen), score, chunk=self.chunk)
 
     # --- host entry points ---------------------------------------------------------------------------
     def _zeros_impl(self, params):
@@ -167,7 +184,7 @@ class Updater:
 
     def score(self, params: Any, score: ScoreInputs) -> jax.Array:
         """(P·G, T) log-probs of the responses under `params` (π_old recomputation, π_ref)."""
-        return self._score(params, score)
+        return self._score(params, score, self.frozen)
 
     def step(self, state: TrainState, batches: Sequence[UpdateBatch], norms: Any) -> tuple[TrainState, dict]:
         """One optimizer step over micro-batches whose losses sum to the full-batch loss.
@@ -185,6 +202,6 @@ class Updater:
             raise ValueError("Updater.step needs at least one micro-batch")
         norms = jnp.asarray(norms, jnp.float32)
         acc = self.zeros_like_acc(state.params)
-        for b in batches:
-            acc = self._grad(state.params, acc, b, norms)
+        for i, b in enumerate(batches):
+            acc = self._grad(state.params, acc, b, norms, self.frozen, (state.rng, state.step, i))
         return self._apply(state, acc)

@@ -16,6 +16,11 @@ Counts, per device of a (data, fsdp) mesh with the sharding rules of sharding.py
               `fused_attention`; the chunked vocabulary projection adds chunk·V·4 bytes per sequence.
   kv_cache    the sampler's cache for one rollout micro-batch: prefix (B, L) + suffix (B·G, T) slots.
 
+With optim.trainable = "lora" (train/lora_state.py) the trained leaves are the adapters: params = the frozen
+base in the compute dtype + the adapters' masters; compute = the sampler's merged copy of the whole model
+(W + A B · α / r, sampler dtype; the loss casts only the adapters); reference = a compute copy of the
+initial adapters (the base is shared); grads and optimizer count the adapters only.
+
 It is an estimate for planning (which knobs make 7B fit 80 GB), not a measurement.
 """
 
@@ -29,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from navimaster_jax.models import lora
 from navimaster_jax.models.config import ModelConfig, from_hf_dict
 from navimaster_jax.models.qwen2_5_vl import QwenVL
 from navimaster_jax.train import sharding as shd
@@ -69,6 +75,11 @@ def _abstract_params(mc: ModelConfig) -> Any:
     return nnx.state(nnx.eval_shape(lambda: QwenVL(mc, dtype=jnp.float32, rngs=nnx.Rngs(0))))
 
 
+def _abstract_adapters(params: Any, config: lora.LoraConfig) -> dict[str, jax.ShapeDtypeStruct]:
+    """ShapeDtypeStructs of the LoRA adapters that `config` attaches (lora.adapter_shapes), by path."""
+    return {k: jax.ShapeDtypeStruct(s, jnp.float32) for k, s in lora.adapter_shapes(params, config).items()}
+
+
 def memory_plan(
     config: TrainConfig,
     num_devices: int,
@@ -87,7 +98,7 @@ def memory_plan(
 
     Returns:
       {"params", "compute", "reference", "grads", "optimizer", "activations", "kv_cache", "total"} in GiB,
-      plus "num_params" (count) and the mesh sizes.
+      plus "num_params" (the model's), "num_trained" (the adapters' with LoRA) and the mesh sizes.
     """
     mc = model_config or from_hf_dict(QWEN2_5_VL_7B)
     fsdp = config.mesh.fsdp
@@ -95,22 +106,22 @@ def memory_plan(
     if data * fsdp != num_devices:
         raise ValueError(f"config.mesh data×fsdp = {data}×{fsdp} ≠ {num_devices} devices")
     params = _abstract_params(mc)
-    specs = jax.tree_util.tree_map_with_path(
-        lambda p, x: shd.param_spec(shd.path_str(p), tuple(x.shape), fsdp), params
-    )
     mesh_shape = {shd.DATA: data, shd.FSDP: fsdp}
-    mask = trainable_mask(params, config.optim.trainable)
-    trainable = jax.tree.map(lambda x, m: x if m else jax.ShapeDtypeStruct((0,), x.dtype), params, mask)
     p_bytes, c_bytes = _BYTES[config.param_dtype], _BYTES[config.dtype]
-    out = {
-        "params": _per_device_bytes(params, specs, mesh_shape, p_bytes),
-        "compute": 0
-        if config.param_dtype == config.dtype
-        else _per_device_bytes(params, specs, mesh_shape, c_bytes),
-        "reference": _per_device_bytes(params, specs, mesh_shape, c_bytes) if config.needs_reference else 0,
-        "grads": _per_device_bytes(params, specs, mesh_shape, 4),
-        "optimizer": 2 * _per_device_bytes(trainable, specs, mesh_shape, p_bytes),
-    }
+    if config.optim.trainable == "lora":
+        out, trained = _lora_items(config, params, mesh_shape)
+    else:
+        trained = params
+        nbytes = functools.partial(_per_device_bytes, params, _specs(params, fsdp), mesh_shape)
+        mask = trainable_mask(params, config.optim.trainable)
+        trainable = jax.tree.map(lambda x, m: x if m else jax.ShapeDtypeStruct((0,), x.dtype), params, mask)
+        out = {
+            "params": nbytes(p_bytes),
+            "compute": 0 if config.param_dtype == config.dtype else nbytes(c_bytes),
+            "reference": nbytes(c_bytes) if config.needs_reference else 0,
+            "grads": nbytes(4),
+            "optimizer": 2 * _per_device_bytes(trainable, _specs(params, fsdp), mesh_shape, p_bytes),
+        }
     t = mc.text
     seqs = config.train.micro_batch_size // (data * fsdp) or 1  # sequences per device per micro-batch
     g = config.rollout.group_size
@@ -137,8 +148,32 @@ def memory_plan(
     gib = {k: v / GIB for k, v in out.items()}
     gib["total"] = sum(gib.values())
     gib["num_params"] = float(sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params)))
+    gib["num_trained"] = float(sum(int(np.prod(x.shape)) for x in jax.tree.leaves(trained)))
     gib["mesh_data"], gib["mesh_fsdp"] = float(data), float(fsdp)
     return gib
+
+
+def _specs(tree: Any, fsdp: int) -> Any:
+    return jax.tree_util.tree_map_with_path(
+        lambda p, x: shd.param_spec(shd.path_str(p), tuple(x.shape), fsdp), tree
+    )
+
+
+def _lora_items(config: TrainConfig, params: Any, mesh_shape: dict[str, int]) -> tuple[dict[str, int], Any]:
+    """Bytes per device of the weight items with LoRA (module docstring), and the adapters' shapes."""
+    adapters = _abstract_adapters(params, config.optim.lora)
+    fsdp = mesh_shape[shd.FSDP]
+    base = functools.partial(_per_device_bytes, params, _specs(params, fsdp), mesh_shape)
+    adapter = functools.partial(_per_device_bytes, adapters, _specs(adapters, fsdp), mesh_shape)
+    p_bytes, c_bytes = _BYTES[config.param_dtype], _BYTES[config.dtype]
+    out = {
+        "params": base(c_bytes) + adapter(p_bytes),
+        "compute": base(_BYTES[config.sampler_dtype]) + (adapter(c_bytes) if p_bytes != c_bytes else 0),
+        "reference": adapter(c_bytes) if config.needs_reference else 0,
+        "grads": adapter(4),
+        "optimizer": 2 * adapter(p_bytes),
+    }
+    return out, adapters
 
 
 def format_plan(plan: dict[str, float]) -> str:
@@ -146,8 +181,11 @@ def format_plan(plan: dict[str, float]) -> str:
     rows = ["| item | GiB / device |", "| --- | ---: |"]
     for k in ("params", "compute", "reference", "grads", "optimizer", "activations", "kv_cache", "total"):
         rows.append(f"| {k} | {plan[k]:.2f} |")
+    trained = (
+        "" if plan["num_trained"] == plan["num_params"] else f" ({plan['num_trained'] / 1e6:.1f} M trained)"
+    )
     rows.append(
-        f"\n{plan['num_params'] / 1e9:.2f} B parameters; mesh data={plan['mesh_data']:.0f} "
+        f"\n{plan['num_params'] / 1e9:.2f} B parameters{trained}; mesh data={plan['mesh_data']:.0f} "
         f"fsdp={plan['mesh_fsdp']:.0f}"
     )
     return "\n".join(rows)

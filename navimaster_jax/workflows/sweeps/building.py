@@ -82,6 +82,9 @@ def prep_fingerprint(config: ml_collections.ConfigDict) -> str | None:
 # Config blocks with an `enabled` switch that were added after runs had finished: left out of the fingerprint
 # while switched off, so those runs are still found as twins.
 SWITCHED_OFF_BLOCKS = (("rollout", "dynamic_sampling"), ("online",))
+# Blocks that only a sibling field's value uses (path, field, value), likewise left out while unused:
+# optim.lora (issue #15) applies only with optim.trainable = "lora".
+UNUSED_UNLESS = ((("optim", "lora"), "trainable", "lora"),)
 
 
 def run_fingerprint(run: RunSpec, config: ml_collections.ConfigDict) -> str:
@@ -95,6 +98,12 @@ def run_fingerprint(run: RunSpec, config: ml_collections.ConfigDict) -> str:
         block = parent.get(path[-1]) if isinstance(parent, dict) else None
         if isinstance(block, dict) and not block.get("enabled", False):
             del parent[path[-1]]
+    for path, field, value in UNUSED_UNLESS:
+        parent = flat
+        for part in path[:-1]:
+            parent = parent.get(part) if isinstance(parent, dict) else None
+        if isinstance(parent, dict) and parent.get(field) != value:
+            parent.pop(path[-1], None)
     blob = json.dumps(
         spec_mod.jsonable({"config": flat, "eval": None if ev is None else ev.to_dict()}),
         sort_keys=True,

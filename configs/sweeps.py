@@ -298,6 +298,19 @@ def sweep_reward_zoo(add, arg=""):
     )
 
 
+def sweep_paper_vs_release(add, arg=""):
+    """Issue #15: the paper's reward (dense R_G with the depth gate, θd scaled to the frames) against the one
+    the public NaviMaster code trains with (`release`: the 20 px × 10 staircase in absolute pixels, no depth
+    gate, its own text parse and format checks, look_down grounding 0, input_text type 0.5 on a wrong text).
+    The two variants of reward_zoo that matter most to a NaviMaster user, as a family of their own so they can
+    be run at more seeds than the whole zoo; the held-out set is judged by the base dense reward for both."""
+    add(name="dense", **{"reward.variant": "dense"})
+    add(
+        name="release",
+        **{"reward.variant": "release", "reward.theta_h": None, "reward.theta_d": PAPER_THETA_D},
+    )
+
+
 def sweep_objective(add, arg=""):
     """Issue #15: the GRPO-family objectives, one config field apart (objective.LOSS_TYPES): grpo (the
     paper), dr_grpo (R − mean R, constant normaliser), dapo (clip-higher 0.28, token-level, no KL), gspo

@@ -124,6 +124,7 @@ def test_sweep_definitions_expand_to_paper_values_scaled():
         "objective",
         "dynamic_sampling",
         "lora_vs_full",
+        "paper_vs_release",
     ],
 )
 def test_every_shipped_sweep_validates_on_the_standin(sweep, tmp_path):

@@ -92,6 +92,12 @@ CLAIMS: tuple[Claim, ...] = (
     ),
     # Issue #15's literature claims (not the paper's), judged by the same rule.
     *_on_both(
+        "the paper's dense reward beats the public code's (release) reward",
+        "paper_vs_release",
+        "dense",
+        ("release",),
+    ),
+    *_on_both(
         "dynamic sampling beats plain GRPO at equal optimizer steps (DAPO §3.2)",
         "dynamic_sampling",
         "dynamic",

@@ -759,8 +759,14 @@ def test_layering_of_actions_and_rewards() -> None:
         },
         "rewards/metrics.py": {"navimaster_jax.actions.space", "navimaster_jax.rewards.kernel"},
         "rewards/variants.py": {"navimaster_jax.rewards.kernel"},  # registers into kernel.VARIANTS
+        # the public code's reward on the text: registers into kernel.TEXT_VARIANTS
+        "rewards/release.py": {
+            "navimaster_jax.actions.space",
+            "navimaster_jax.rewards.inputs",
+            "navimaster_jax.rewards.kernel",
+        },
         "rewards/__init__.py": {
-            f"navimaster_jax.rewards.{m}" for m in ("kernel", "inputs", "metrics", "variants")
+            f"navimaster_jax.rewards.{m}" for m in ("kernel", "inputs", "metrics", "variants", "release")
         },
     }
     assert {str(p.relative_to(pkg)) for p in (pkg / "actions").glob("*.py")} | {

@@ -205,8 +205,7 @@ def merged(model: nnx.Module) -> nnx.Module:
     # Fresh Variables: nnx.merge would reuse `model`'s, and set_value below would then write through to it.
     out = nnx.merge(graphdef, jax.tree.map(lambda x: x, state))
     for _, dense in adapted(out):
-        w = dense.kernel[...]
-        dense.kernel.set_value((w.astype(jnp.float32) + dense.lora.delta()).astype(w.dtype))
+        dense.kernel.set_value(dense.weight())  # W + A B · α / r, summed in float32
         dense.lora = None
     return out
 

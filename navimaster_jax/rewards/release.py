@@ -147,9 +147,7 @@ def first_action(text: str) -> Any:
         return _NOTHING
     try:
         value = json.loads(match.group(2).strip())
-    except ValueError:  # json.JSONDecodeError, and RecursionError's cousin for absurd nesting is below
-        return _NOTHING
-    except RecursionError:
+    except (ValueError, RecursionError):  # JSONDecodeError; absurdly deep nesting
         return _NOTHING
     if isinstance(value, list):
         return value[0] if value else _NOTHING
@@ -279,10 +277,9 @@ def grounding_score(
 
 def score_response(text: str, gt: ReleaseTarget, scale: tuple[float, float] = (1.0, 1.0)) -> ReleaseScore:
     """The public `agent_compute_score` of one decoded response (float64)."""
-    elem = first_action(text)
-    f = format_score(elem) if elem is not _NOTHING else 0.0
-    t = type_score(elem, gt) if elem is not _NOTHING else 0.0
-    g, d = grounding_score(elem, gt, scale) if elem is not _NOTHING else (0.0, None)
+    elem = first_action(text)  # each score is 0 for the sentinel (no action in it)
+    f, t = format_score(elem), type_score(elem, gt)
+    g, d = grounding_score(elem, gt, scale)
     return ReleaseScore(g + FORMAT_WEIGHT * f + t, f, t, g, d)
 
 

@@ -28,7 +28,7 @@ from navimaster_jax.advantages import AdvantageConfig
 from navimaster_jax.data.mixing import STAGES
 from navimaster_jax.models.lora import LoraConfig, check_unused
 from navimaster_jax.objective import ObjectiveConfig
-from navimaster_jax.rewards import RewardConfig
+from navimaster_jax.rewards import TEXT_VARIANTS, RewardConfig
 from navimaster_jax.train.online_rewards import OnlineConfig
 
 DTYPES = ("float32", "bfloat16")
@@ -425,10 +425,11 @@ class TrainConfig:
                 "config.rollout.dynamic_sampling.enabled must be False with config.online.enabled: online "
                 "groups are trained as sampled (dynamic sampling refills offline prompt groups only)"
             )
-        if self.reward.variant == "release":
+        if self.reward.variant in TEXT_VARIANTS:
             raise ValueError(
-                "config.reward.variant='release' scores whole response texts (the public code's offline "
-                "reward); the online trainer scores parsed turns: use variant='stepped' with theta_h=None"
+                f"config.reward.variant={self.reward.variant!r} scores whole response texts (the public "
+                "code's offline reward); the online trainer scores parsed turns: use variant='stepped' with "
+                "theta_h=None"
             )
         if self.total_steps is None:
             raise ValueError(

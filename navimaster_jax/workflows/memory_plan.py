@@ -112,7 +112,8 @@ def memory_plan(
         out, trained = _lora_items(config, params, mesh_shape)
     else:
         trained = params
-        nbytes = functools.partial(_per_device_bytes, params, _specs(params, fsdp), mesh_shape)
+        specs = _specs(params, fsdp)
+        nbytes = functools.partial(_per_device_bytes, params, specs, mesh_shape)
         mask = trainable_mask(params, config.optim.trainable)
         trainable = jax.tree.map(lambda x, m: x if m else jax.ShapeDtypeStruct((0,), x.dtype), params, mask)
         out = {
@@ -120,7 +121,7 @@ def memory_plan(
             "compute": 0 if config.param_dtype == config.dtype else nbytes(c_bytes),
             "reference": nbytes(c_bytes) if config.needs_reference else 0,
             "grads": nbytes(4),
-            "optimizer": 2 * _per_device_bytes(trainable, _specs(params, fsdp), mesh_shape, p_bytes),
+            "optimizer": 2 * _per_device_bytes(trainable, specs, mesh_shape, p_bytes),
         }
     t = mc.text
     seqs = config.train.micro_batch_size // (data * fsdp) or 1  # sequences per device per micro-batch

@@ -9,6 +9,7 @@ from __future__ import annotations
 import itertools
 import math
 
+import jax
 import numpy as np
 import pytest
 from toy import TOY_PARSER, one_room_scene
@@ -26,6 +27,8 @@ from navimaster_jax.models.policy import Generations, Policy
 from navimaster_jax.models.standin import write_standin
 from navimaster_jax.online_advantages import OnlineAdvantageConfig, compute_online_advantages
 from navimaster_jax.rewards import RewardConfig
+from navimaster_jax.train.config import MeshConfig
+from navimaster_jax.train.local_rows import LocalPrompts
 from navimaster_jax.train.loop import make_update_batch
 from navimaster_jax.train.online import (
     OnlineConfig,
@@ -37,6 +40,7 @@ from navimaster_jax.train.online import (
     to_rollout_batch,
     turn_seed,
 )
+from navimaster_jax.train.sharding import make_mesh
 
 SEED = 3
 RES, SCALE = (720, 1280), 0.2  # 144x256 screenshots
@@ -289,7 +293,7 @@ def test_policy_turns_pad_to_the_smallest_row_bucket():
 
     policy = FakePolicy()
     turns = PolicyTurns(policy, batch_size=15, max_new_tokens=2, row_buckets=(5, 10, 15))
-    turns._prompt = lambda sample: (sample, (1.0, 1.0))  # no encoder: the sample stands for its prompt
+    turns.encode = lambda sample: (sample, (1.0, 1.0))  # no encoder: the sample stands for its prompt
     for n in (1, 5, 6, 11, 15, 17):
         out = turns(list(range(n)), seed=0)
         assert len(out.texts) == n
@@ -339,6 +343,43 @@ def test_sampler_logprobs_equal_the_scorer_through_the_rollout_batch(tiny):
     # The offline update's batch builder takes it as it is (1 response per prompt).
     ub = make_update_batch(rb, np.arange(4), gen.logprobs, None, policy.config)
     assert ub.old_logp.shape == (4, NEW) and ub.advantages.shape == (4,)
+
+
+@pytest.mark.slow
+def test_per_process_rows_give_the_host_paths_group_and_update_batch(tiny):
+    """PolicyTurns with a mesh (the trainer's path with several processes: train/local_rows.py, here one
+    process on a 1-device mesh, so it owns every row) samples the host path's group exactly, and
+    to_rollout_batch with the mesh gives the update the host batch's inputs, also where a row's prompt was
+    built by another process (None in this one's records: encoded again)."""
+    policy, eng, ro, *_ = tiny
+    mesh = make_mesh(MeshConfig(data=1, fsdp=1), jax.devices()[:1])
+    turns = PolicyTurns(policy, batch_size=G, max_new_tokens=NEW, max_prompt_length=1024, mesh=mesh)
+    local = OnlineRolloutEngine(turns, eng.config, REWARD, parser=TOY_PARSER)
+    budgets = itertools.count(1)
+    envs = local.make_batch(lambda: GuiEnv(RES, SCALE, max_steps=next(budgets)))
+    lr = local.run(envs, _task("switch", 0.0), SEED, sampler_seed=11)
+    for name in ("tokens", "logprobs", "response_mask", "rewards", "advantages", "mask"):
+        np.testing.assert_array_equal(getattr(lr, name), getattr(ro, name), err_msg=name)
+    assert lr.texts == ro.texts
+    for g, t in zip(*np.nonzero(lr.mask)):
+        np.testing.assert_array_equal(lr.prompts[g][t].input_ids, ro.prompts[g][t].input_ids)
+    lr.prompts[1][0] = None  # as if another process had built it
+    host = to_rollout_batch([ro], policy, pad_rows_to=4)
+    rb = to_rollout_batch([lr], policy, pad_rows_to=4, mesh=mesh, encode=turns.encode)
+    assert isinstance(rb.generations.inputs, LocalPrompts)
+    for idx in (np.arange(4), np.arange(4, 8)):
+        a = make_update_batch(host, idx, host.generations.logprobs, None, policy.config)
+        b = make_update_batch(rb, idx, rb.generations.logprobs, None, policy.config)
+        for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree.leaves(b)):
+            np.testing.assert_array_equal(np.asarray(y), np.asarray(x), err_msg=str(path))
+    with pytest.raises(ValueError, match="PolicyTurns row bucket=3"):
+        PolicyTurns(policy, batch_size=3, max_new_tokens=2, mesh=_FourShards())
+
+
+class _FourShards:
+    """A stand-in mesh of four batch shards on one process (PolicyTurns checks its row buckets on it)."""
+
+    devices = np.array([[type("Device", (), {"process_index": 0})() for _ in range(2)] for _ in range(2)])
 
 
 @pytest.mark.slow

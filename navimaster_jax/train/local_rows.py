@@ -51,7 +51,7 @@ from navimaster_jax.models import scoring
 from navimaster_jax.models.policy import Generations
 from navimaster_jax.models.sampling import PrefillInputs, SampleOutput, prepare_prompts
 from navimaster_jax.models.scoring import ScoreInputs
-from navimaster_jax.models.tokenizer import choose_bucket
+from navimaster_jax.models.tokenizer import EncodedPrompt, choose_bucket
 from navimaster_jax.models.vision_index import vision_inputs
 from navimaster_jax.train import sharding as shd
 
@@ -177,16 +177,32 @@ class LocalPrompts(NamedTuple):
         model_config: Any,
         mesh: Any,
         gather: Callable[[np.ndarray], np.ndarray] = allgather,
+        *,
+        encode: Callable[[int, Sample], EncodedPrompt] | None = None,
+        kind: str = "rollout",
     ) -> LocalPrompts:
-        """Builds and encodes the prompts of this process's rows only; the rest comes from the gathers."""
+        """Builds and encodes the prompts of this process's rows only; the rest comes from the gathers.
+
+        Args:
+          samples: the batch's B samples (whole on every process; only the own rows' images are read).
+          encoder, model_config, mesh: the policy's prompt encoder and model config, the trainer's mesh.
+          gather: the host all-gather (tests pass a fake).
+          encode: (row, sample) → EncodedPrompt of an own row; default the offline prompt of the sample
+            (`data.prompts.policy_prompt` of its image decoded now, `samples.load_image`). The online
+            trainer passes its turn encoder (history truncated to the token budget).
+          kind: the batch's kind in the NAVIMASTER_SAMPLE_IDS_DIR log (`log_sample_ids`).
+        """
         b = len(samples)
         own = process_rows(mesh, b)
-        processor, style = encoder.image_processor, encoder.prompt_style
+        if encode is None:
+            processor, style = encoder.image_processor, encoder.prompt_style
+
+            def encode(i: int, s: Sample) -> EncodedPrompt:
+                return encoder.encode(prompts.policy_prompt(load_image(s), processor, style)[0])
+
         # The only images decoded and prompts built here: this process's rows.
-        encoded = [
-            encoder.encode(prompts.policy_prompt(load_image(samples[i]), processor, style)[0]) for i in own
-        ]
-        log_sample_ids(samples, own)
+        encoded = [encode(int(i), samples[i]) for i in own]
+        log_sample_ids(samples, own, kind)
         meta = np.zeros((b, 2), np.int64)  # (B, [tokens, images]); other processes' rows stay 0
         meta[own] = [[len(e.input_ids), len(e.grid_thw)] for e in encoded]
         meta = gather(meta).sum(0)
@@ -325,10 +341,15 @@ def generate(
     top_p: float,
     seed: int,
     chunk_prompts: int | None,
+    greedy: bool = False,
+    encode: Callable[[int, Sample], EncodedPrompt] | None = None,
+    kind: str = "rollout",
 ) -> Generations:
     """`Policy.generate(prompts=…)` of the rollout batch with per-process prompts: the same sampler calls
-    (chunks of chunk_prompts rows, chunk i seeded seed + i), the same outputs, whole on every process."""
-    lp = LocalPrompts.build(samples, policy.encoder, policy.config, mesh)
+    (chunks of chunk_prompts rows, chunk i seeded seed + i), the same outputs, whole on every process.
+    encode, kind: `LocalPrompts.build`'s."""
+    lp = LocalPrompts.build(samples, policy.encoder, policy.config, mesh, encode=encode, kind=kind)
+    state = policy.state if state is None else state
     b = len(samples)
     chunk = b if not chunk_prompts or chunk_prompts >= b else int(chunk_prompts)
     outs = []
@@ -347,6 +368,7 @@ def generate(
                 max_new_tokens=max_new_tokens,
                 temperature=temperature,
                 top_p=top_p,
+                greedy=greedy,
                 seed=seed + i,
             )
         )
@@ -372,13 +394,20 @@ def sample_id(s: Sample) -> str:
     return f"{s.source}/{s.episode_id}/{s.step_index}"
 
 
-def log_sample_ids(samples: Sequence[Sample], built: Sequence[int]) -> None:
+def log_sample_ids(samples: Sequence[Sample], built: Sequence[int], kind: str = "rollout") -> None:
     """With NAVIMASTER_SAMPLE_IDS_DIR set: one JSON line per batch in <dir>/process_<i>.jsonl, the batch's
-    sample ids and those of the rows this process built prompts for."""
+    kind ("rollout": an offline rollout batch or dynamic-sampling round; "selected": the batch dynamic
+    sampling assembles; "turn": an online sampler call; "update": the online update's rows), its sample ids,
+    those of the rows this process built prompts for, and those rows' indices (padded batches repeat ids)."""
     root = os.environ.get(SAMPLE_IDS_ENV)
     if not root:
         return
     os.makedirs(root, exist_ok=True)
-    line = {"batch": [sample_id(s) for s in samples], "built": [sample_id(samples[int(i)]) for i in built]}
+    line = {
+        "kind": kind,
+        "batch": [sample_id(s) for s in samples],
+        "built": [sample_id(samples[int(i)]) for i in built],
+        "rows": [int(i) for i in built],
+    }
     with open(os.path.join(root, f"process_{jax.process_index()}.jsonl"), "a") as f:
         f.write(json.dumps(line) + "\n")

@@ -152,7 +152,7 @@ class _Run:
         self.engine = RolloutEngine(policy, cfg, mesh)
         strips = os.path.join(workdir, "filmstrips") if jax.process_index() == 0 else None
         self.online = (
-            OnlineRollouts(policy, cfg, self.prompts_per_micro, strips) if cfg.online.enabled else None
+            OnlineRollouts(policy, cfg, self.prompts_per_micro, strips, mesh) if cfg.online.enabled else None
         )
         self.sampler_dtype = jnp.dtype(cfg.sampler_dtype)
         self.ckpt = Checkpointer(workdir, cfg.checkpoint.keep)

@@ -26,10 +26,9 @@ seed, sampler_seed). Timings (`time/online/*`): reset, expert, prompt, sample, p
 
 from __future__ import annotations
 
-import functools
 import time
 from collections.abc import Callable, Sequence
-from typing import Any, NamedTuple, Protocol
+from typing import Any
 
 import numpy as np
 
@@ -42,14 +41,13 @@ from navimaster_jax.actions import (
     ParseStatus,
     in_original_frame,
 )
-from navimaster_jax.data import prompts
-from navimaster_jax.data.samples import Sample, truncate_history
+from navimaster_jax.data.samples import Sample
 from navimaster_jax.envs.batch import EnvBatch
 from navimaster_jax.models.policy import Generations
 from navimaster_jax.models.sampling import prepare_prompts
-from navimaster_jax.models.tokenizer import EncodedPrompt
 from navimaster_jax.online_advantages import state_ids_from_keys
 from navimaster_jax.rewards import RewardConfig, RewardInputs
+from navimaster_jax.train import local_rows
 from navimaster_jax.train.online_rewards import (
     OnlineConfig,
     OnlineRollout,
@@ -58,6 +56,7 @@ from navimaster_jax.train.online_rewards import (
     step_rewards,
     turn_advantages,
 )
+from navimaster_jax.train.online_turns import PolicyTurns, ScriptedTurns, TurnOutput, TurnPolicy
 from navimaster_jax.train.rollout import RolloutBatch, advantage_metrics, parse_metrics
 
 __all__ = [
@@ -76,143 +75,6 @@ __all__ = [
 #: The prompt's target at a dead end (never shown, never scored; a scripted expert answers it).
 _PLACEHOLDER = {Domain.GUI: Action(ActionType.WAIT), Domain.EMBODIED: Action(ActionType.STOP)}
 _PHASES = ("reset_s", "expert_s", "prompt_s", "sample_s", "parse_s", "env_s", "reward_s")
-
-
-class TurnOutput(NamedTuple):
-    """One policy call's answers for N live episodes.
-
-    Attributes:
-      texts: (N) the responses.
-      scale_xy: (N) (sx, sy) of the frame each answer's pixels live in (x_answer = sx · x_original).
-      prompts: (N) the EncodedPrompt the sampler saw, or None (a policy without a model).
-      tokens: (N, L) int32 response ids (pad after EOS), or None.
-      logprobs: (N, L) float32 untempered sampler log-probs (0 where masked), or None.
-      mask: (N, L) int32, 1 up to and including EOS, or None.
-      timings: seconds of this call: prompt_s (build + encode), sample_s (the sampler).
-    """
-
-    texts: list[str]
-    scale_xy: list[tuple[float, float]]
-    prompts: list[EncodedPrompt] | None = None
-    tokens: np.ndarray | None = None
-    logprobs: np.ndarray | None = None
-    mask: np.ndarray | None = None
-    timings: dict[str, float] | None = None
-
-
-class TurnPolicy(Protocol):
-    """What answers one turn: N prompt-ready samples → TurnOutput of N answers, in order."""
-
-    def __call__(self, samples: Sequence[Sample], seed: int, state: Any = None) -> TurnOutput: ...
-
-
-class PolicyTurns:
-    """The model policy as a TurnPolicy: ONE `Policy.generate` call (group size 1) per turn.
-
-    Prompts are built as offline (`data.prompts.policy_prompt` + the policy's encoder), padded with copies of
-    the last one (answers dropped) to the smallest of `row_buckets` that holds them: one batch shape per
-    (row bucket, prompt bucket), whatever the number of live episodes.
-
-    Args:
-      policy: a `models.policy.Policy` (its encoder, `generate`).
-      batch_size: prompts per sampler call (the group size G); more live samples than this make a bigger call.
-      row_buckets: call sizes, ascending to batch_size; None = (batch_size,). The trainer's: multiples of G.
-      max_new_tokens, temperature, top_p, greedy: sampling controls (`Policy.generate`).
-      max_prompt_length: token budget; a longer prompt drops its oldest history steps
-        (`data.samples.truncate_history`, as the offline pools do); None = no budget.
-      chunk_prompts: `Policy.generate`'s chunk_prompts.
-    """
-
-    def __init__(
-        self,
-        policy: Any,
-        *,
-        batch_size: int,
-        max_new_tokens: int,
-        temperature: float = 1.0,
-        top_p: float = 1.0,
-        greedy: bool = False,
-        max_prompt_length: int | None = None,
-        chunk_prompts: int | None = None,
-        row_buckets: Sequence[int] | None = None,
-    ):
-        if batch_size < 1 or max_new_tokens < 1:
-            raise ValueError(
-                f"PolicyTurns: batch_size and max_new_tokens must be ≥ 1, got {batch_size}, {max_new_tokens}"
-            )
-        self.row_buckets = b = tuple(row_buckets) if row_buckets is not None else (batch_size,)
-        if not b or list(b) != sorted(set(b)) or b[0] < 1 or b[-1] != batch_size:
-            raise ValueError(f"PolicyTurns: row_buckets must ascend from ≥ 1 to batch_size={batch_size}: {b}")
-        self.policy, self.batch_size, self.max_new_tokens = policy, batch_size, max_new_tokens
-        self.temperature, self.top_p, self.greedy = temperature, top_p, greedy
-        self.max_prompt_length, self.chunk_prompts = max_prompt_length, chunk_prompts
-        self.calls = 0
-
-    def _prompt(self, sample: Sample) -> tuple[EncodedPrompt, tuple[float, float]]:
-        enc = self.policy.encoder
-        messages, cmap = prompts.policy_prompt(sample, enc.image_processor, enc.prompt_style)
-        encoded = enc.encode(messages)
-        budget = self.max_prompt_length
-        if budget is None or len(encoded.input_ids) <= budget:
-            return encoded, cmap.scale_xy
-        hw = sample.image.shape[:2]
-        build = functools.partial(prompts.build_messages, scale=cmap.scale_xy, style=enc.prompt_style)
-        fitted = truncate_history(sample, lambda m: enc.count_tokens(m, [hw]), budget, build=build)
-        if not isinstance(fitted, Sample):
-            raise ValueError(f"PolicyTurns.max_prompt_length={budget}: {fitted.reason} ({sample.key})")
-        messages, cmap = prompts.policy_prompt(fitted, enc.image_processor, enc.prompt_style)
-        return enc.encode(messages), cmap.scale_xy
-
-    def __call__(self, samples: Sequence[Sample], seed: int, state: Any = None) -> TurnOutput:
-        t0 = time.perf_counter()
-        built = [self._prompt(s) for s in samples]
-        encoded = [e for e, _ in built]
-        n = len(encoded)
-        rows = next((b for b in self.row_buckets if b >= n), n)
-        padded = encoded + [encoded[-1]] * (rows - n)
-        t1 = time.perf_counter()
-        gen = self.policy.generate(
-            prompts=padded,
-            state=state,
-            group_size=1,
-            max_new_tokens=self.max_new_tokens,
-            temperature=self.temperature,
-            top_p=self.top_p,
-            greedy=self.greedy,
-            seed=seed,
-            chunk_prompts=self.chunk_prompts,
-        )
-        self.calls += 1
-        timings = {"prompt_s": t1 - t0, "sample_s": time.perf_counter() - t1}
-        texts = [gen.texts[i][0] for i in range(n)]
-        scales = [s for _, s in built]
-        return TurnOutput(
-            texts, scales, encoded, gen.tokens[:n, 0], gen.logprobs[:n, 0], gen.mask[:n, 0], timings
-        )
-
-
-class ScriptedTurns:
-    """A TurnPolicy without a model: `respond(sample) -> text`, answering in ORIGINAL pixels (scale 1).
-
-    `ScriptedTurns.expert()` answers the expert's advice (`sample.action`): the ceiling of a group's return.
-    No tokens: its groups can be scored and measured, not trained on.
-    """
-
-    def __init__(self, respond: Callable[[Sample], str]):
-        self.respond = respond
-        self.calls = 0
-
-    @classmethod
-    def expert(cls) -> ScriptedTurns:
-        """Answers `sample.action`, the expert's advice from the reached state, in the prompts' format."""
-        return cls(lambda s: f"<think>expert</think><answer>{s.action.to_answer()}</answer>")
-
-    def __call__(self, samples: Sequence[Sample], seed: int, state: Any = None) -> TurnOutput:
-        del seed, state
-        t0 = time.perf_counter()
-        texts = [self.respond(s) for s in samples]
-        self.calls += 1
-        return TurnOutput(texts, [(1.0, 1.0)] * len(texts), timings={"sample_s": time.perf_counter() - t0})
 
 
 def turn_seed(sampler_seed: int, turn: int) -> int:
@@ -424,7 +286,12 @@ def rollout_metrics(rollouts: Sequence[OnlineRollout]) -> dict[str, float]:
 
 
 def to_rollout_batch(
-    rollouts: Sequence[OnlineRollout], policy: Any, *, pad_rows_to: int | None = None
+    rollouts: Sequence[OnlineRollout],
+    policy: Any,
+    *,
+    pad_rows_to: int | None = None,
+    mesh: Any = None,
+    encode: Callable[[Sample], Any] | None = None,
 ) -> RolloutBatch:
     """The turns taken of one or more groups as a RolloutBatch of R prompts × 1 response (one row per turn).
 
@@ -439,6 +306,9 @@ def to_rollout_batch(
       policy: the Policy whose encoder and config batch the prompts.
       pad_rows_to: R is rounded up to a multiple of this (the trainer's micro-batch of rows, so every
         micro-batch has one shape); None = exactly the turns taken.
+      mesh, encode: several processes (PolicyTurns with a mesh): the rows become `local_rows.LocalPrompts`
+        on `mesh`, each process holding its own rows' prompts: the ones it encoded at the turn, the others
+        encoded again by `encode(sample)` (PolicyTurns.encode: the same prompt, the same token budget).
 
     Returns:
       RolloutBatch; metrics = rollout_metrics + advantage/* + response/*; timings = the groups' summed.
@@ -459,8 +329,21 @@ def to_rollout_batch(
     total = n if pad_rows_to is None else -(-n // pad_rows_to) * pad_rows_to
     picks = rows + [rows[0]] * (total - n)
     fill = np.arange(total) >= n  # (R,)
-    batch = policy.encoder.batch([rollouts[k].prompts[g][t] for k, g, t in picks])
-    inputs = prepare_prompts(batch, policy.config)
+    samples = [rollouts[k].samples[g][t] for k, g, t in picks]
+    encoded = [rollouts[k].prompts[g][t] for k, g, t in picks]
+    if mesh is not None:
+        if encode is None:
+            raise ValueError("to_rollout_batch: a mesh needs encode= (PolicyTurns.encode)")
+        inputs = local_rows.LocalPrompts.build(
+            samples, policy.encoder, policy.config, mesh,
+            encode=lambda i, s: encoded[i] if encoded[i] is not None else encode(s)[0], kind="update",
+        )  # fmt: skip
+        processor = policy.encoder.image_processor
+        coords = tuple((processor.coordinate_map(*s.image.shape[:2]),) for s in samples)
+    else:
+        batch = policy.encoder.batch(encoded)
+        inputs, coords = prepare_prompts(batch, policy.config), batch.coords
+        local_rows.log_sample_ids(samples, range(len(samples)), "update")
 
     def take(x: Callable[[OnlineRollout], np.ndarray]) -> np.ndarray:  # each group's (G, T, …) → (R, 1, …)
         return np.stack([np.asarray(x(rollouts[k]))[g, t] for k, g, t in picks])[:, None]
@@ -478,7 +361,7 @@ def to_rollout_batch(
     rewards[fill], adv[fill] = 0.0, 0.0
     steps = int(mask.sum(-1).max())
     texts = [[rollouts[k].texts[g][t]] for k, g, t in picks]
-    gen = Generations(texts, tokens, logprobs, mask, inputs, batch.coords, steps)
+    gen = Generations(texts, tokens, logprobs, mask, inputs, coords, steps)
     lengths = mask[~fill, 0].sum(-1)
     metrics = rollout_metrics(rollouts)
     metrics.update(advantage_metrics(adv, ~fill[:, None]))
@@ -486,7 +369,7 @@ def to_rollout_batch(
                     "online/rows": float(n), "online/filler_rows": float(total - n)})  # fmt: skip
     timings = {k: sum(ro.timings.get(k, 0.0) for ro in rollouts) for k in rollouts[0].timings}
     return RolloutBatch(
-        [rollouts[k].samples[g][t] for k, g, t in picks],
+        samples,
         gen,
         [[rollouts[k].parsed[g][t]] for k, g, t in picks],
         RewardInputs(**fields),

@@ -28,6 +28,11 @@ groups the killed run would have: no task-schedule state is checkpointed. Every 
 Filmstrips: every online.filmstrip_every_steps rollout steps, episode 0 of the step's first group of each
 domain is written as a PNG strip (`filmstrip`) to workdir/filmstrips/rollout_<r>_<domain>.png.
 
+Several processes (`mesh` given and jax.process_count() > 1): every process draws the same tasks and steps
+every environment (the parsed answers come from the sampler's outputs, whole on every process), so the
+groups, rewards, advantages and metrics are the whole step's; only the prompts are split: each sampler call
+and the update's rows are `train.local_rows.LocalPrompts`, each process encoding its own rows' prompts.
+
 Environments: one EnvBatch per (domain, phone resolution, group slot b), reused across steps. The embodied
 envs and the episode sampler share one scene cache (`_SceneCache`), so a scene is generated once,
 not once per copy.
@@ -53,6 +58,7 @@ from navimaster_jax.envs.embodied.simulator import ProceduralSimulator
 from navimaster_jax.envs.gui.tasks import sample_task
 from navimaster_jax.envs.gui.world import make_world
 from navimaster_jax.envs.protocol import GuiEnv
+from navimaster_jax.train import sharding as shd
 from navimaster_jax.train.config import TrainConfig
 from navimaster_jax.train.online import OnlineRollout, OnlineRolloutEngine, PolicyTurns, to_rollout_batch
 from navimaster_jax.train.rollout import RolloutBatch, rollout_seed
@@ -188,23 +194,38 @@ class OnlineRollouts:
       config: the run config (online.enabled).
       rows_per_micro: the RolloutBatch's rows are padded to a multiple of this (the update's micro-batch).
       filmstrip_dir: where filmstrips go (online.filmstrip_every_steps); None = nowhere.
+      mesh: the trainer's mesh: the sampler calls' row buckets are multiples of G rounded up to its batch
+        shards, and with several processes each builds only its own rows' prompts (train/online_turns.py,
+        `to_rollout_batch`); None = one device.
     """
 
     def __init__(
-        self, policy: Any, config: TrainConfig, rows_per_micro: int, filmstrip_dir: str | None = None
+        self,
+        policy: Any,
+        config: TrainConfig,
+        rows_per_micro: int,
+        filmstrip_dir: str | None = None,
+        mesh: Any = None,
     ):
         oc, rc = config.online, config.rollout
         self.policy, self.config, self.rows_per_micro = policy, config, rows_per_micro
         self.filmstrip_dir = filmstrip_dir
-        turns = PolicyTurns(
+        self.mesh = mesh if mesh is not None and jax.process_count() > 1 else None
+        shards = 1 if mesh is None else shd.num_batch_shards(mesh)
+        # One call for every group's live episodes, padded to a multiple of G (and of the batch shards): the
+        # call shrinks as episodes end (experiments/bench_online.py).
+        buckets = sorted(
+            {-(-oc.group_size * k // shards) * shards for k in range(1, oc.groups_per_rollout + 1)}
+        )
+        self.turns = turns = PolicyTurns(
             policy,
-            batch_size=oc.group_size * oc.groups_per_rollout,  # one call for every group's live episodes,
-            # padded to a multiple of G: the call shrinks as episodes end (experiments/bench_online.py)
-            row_buckets=[oc.group_size * k for k in range(1, oc.groups_per_rollout + 1)],
+            batch_size=buckets[-1],
+            row_buckets=buckets,
             max_new_tokens=rc.max_new_tokens,
             temperature=rc.temperature,
             top_p=rc.top_p,
             max_prompt_length=config.data.max_prompt_length,
+            mesh=self.mesh,
         )
         self.engine = OnlineRolloutEngine(turns, oc, config.reward, parser=rc.parser)
         self.scenes = _SceneCache(oc.embodied.scene)
@@ -251,7 +272,9 @@ class OnlineRollouts:
         every = self.config.online.filmstrip_every_steps
         if self.filmstrip_dir is not None and every is not None and rollout_step % every == 0:
             self._write_filmstrips(groups, rollout_step)
-        ro = to_rollout_batch(groups, self.policy, pad_rows_to=self.rows_per_micro)
+        ro = to_rollout_batch(
+            groups, self.policy, pad_rows_to=self.rows_per_micro, mesh=self.mesh, encode=self.turns.encode
+        )
         return ro._replace(timings={"rollout_s": time.perf_counter() - t0, "tasks_s": draw_s})
 
     def _write_filmstrips(self, groups: list[OnlineRollout], rollout_step: int) -> None:

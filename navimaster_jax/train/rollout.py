@@ -170,13 +170,15 @@ class RolloutEngine:
         gens = [ro.generations for ro in rounds]
         picked = [rounds[j].samples[i] for j, i in picks]
         if self.local_rows:  # each process builds again the picked prompts of the rows it owns
-            inputs = local_rows.LocalPrompts.build(picked, encoder, self.policy.config, self.mesh)
+            inputs = local_rows.LocalPrompts.build(
+                picked, encoder, self.policy.config, self.mesh, kind="selected"
+            )
             coords = tuple(gens[j].coords[i] for j, i in picks)
         else:  # the host batch of the rounds' prompts, copied
             encoded = [_encoded_prompt(gens[j].inputs, gens[j].coords, i, patch_dim) for j, i in picks]
             batch = encoder.batch(encoded)
             inputs, coords = prepare_prompts(batch, self.policy.config), batch.coords
-            local_rows.log_sample_ids(picked, range(len(picked)))
+            local_rows.log_sample_ids(picked, range(len(picked)), "selected")
 
         def stack(arrays: Sequence[np.ndarray]) -> np.ndarray:
             return np.stack([np.asarray(arrays[j])[i] for j, i in picks])

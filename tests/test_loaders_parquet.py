@@ -20,8 +20,8 @@ from navimaster_jax.data.dataset import DatasetWriter
 from navimaster_jax.data.loaders.common import LoaderError, LoadStats
 from navimaster_jax.data.loaders.parquet import is_parquet_source, load_parquet, parquet_files, split_spec
 from navimaster_jax.data.pools import DataError, load_pools
-from navimaster_jax.data.samples import samples_from_trajectory
-from navimaster_jax.data.trajectory import Step, Trajectory
+from navimaster_jax.data.samples import load_image, samples_from_trajectory
+from navimaster_jax.data.trajectory import EncodedImage, Step, Trajectory
 from navimaster_jax.eval.agents import make_agent
 from navimaster_jax.eval.config import validate
 from navimaster_jax.eval.runner import evaluate
@@ -278,6 +278,51 @@ class _FakeEncoder:
     @staticmethod
     def count_tokens(messages, sizes):
         return sum(len(c.get("text", "")) for m in messages for c in m["content"])
+
+
+def _noisy_png(seed: int, w: int = W, h: int = H) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(np.random.default_rng(seed).integers(0, 256, (h, w, 3), np.uint8)).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def test_lazy_images_keep_rows_encoded_until_load_image_decodes_the_eager_pixels(tmp_path):
+    """lazy_images (the trainer with several processes): every observation a zero-stride placeholder of the
+    header's size, its bytes (struct or binary column) or its file kept in image_file; load_image decodes the
+    eager loader's pixels exactly. A header that does not parse fails at load, bytes that do not decode fail
+    in load_image, each naming file, row and column."""
+    (tmp_path / "mixed" / "shots").mkdir(parents=True)
+    (tmp_path / "mixed" / "shots" / "a.png").write_bytes(_noisy_png(2, 64, 72))
+    rows = [_gui(image={"bytes": _noisy_png(0), "path": None}), _gui(image=_noisy_png(1, 80, 50)),
+            _gui(image="shots/a.png")]  # fmt: skip
+    for name, row in zip("abc", rows):  # one column type per file: a struct, a binary, a path
+        _write(tmp_path / "mixed" / f"{name}.parquet", [row])
+    path = tmp_path / "mixed"
+    eager, lazy = list(load_parquet(path)), list(load_parquet(path, lazy_images=True))
+    assert len(eager) == len(lazy) == 3
+    for a, b in zip(eager, lazy):
+        (sa,), (sb,) = samples_from_trajectory(a), samples_from_trajectory(b)
+        assert sb.image.shape == sa.image.shape and sb.image.strides[:2] == (0, 0) and sb.image_file
+        assert sb.action == sa.action and sb.history_text == sa.history_text
+        got = load_image(sb)
+        assert got.image_file is None and load_image(sa) is sa
+        np.testing.assert_array_equal(got.image, sa.image)
+    assert isinstance(lazy[0].steps[0].image_file, EncodedImage) and lazy[2].steps[0].image_file.endswith(
+        "a.png"
+    )
+    with pytest.raises(LoaderError, match=r"t\.parquet row 0: column 'image': cannot decode image"):
+        list(load_parquet(_write(tmp_path / "t.parquet", [_gui(image=b"not a png")]), lazy_images=True))
+    with pytest.raises(LoaderError, match=r"row 0: column 'image': missing screenshot .*gone\.png"):
+        list(load_parquet(_write(tmp_path / "t.parquet", [_gui(image="gone.png")]), lazy_images=True))
+    cut = _noisy_png(3)
+    (traj,) = load_parquet(
+        _write(tmp_path / "t.parquet", [_gui(image=cut[: len(cut) // 2])]), lazy_images=True
+    )
+    (sample,) = samples_from_trajectory(traj)  # the header parses; the body is cut
+    with pytest.raises(LoaderError, match=r"t\.parquet row 0: column 'image': cannot decode image"):
+        load_image(sample)
+    pools, _ = load_pools([str(path)], _FakeEncoder(), max_prompt_length=100_000, lazy_images=True)
+    assert all(s.image_file is not None for s in pools["gui"]) and len(pools["gui"]) == 3
 
 
 def test_training_pools_read_parquet_and_dataset_dirs(tmp_path):

@@ -49,7 +49,7 @@ def _trajectories(
         return
     stats = LoadStats()
     try:
-        yield from load_parquet(root, scroll_convention=scroll_convention, stats=stats)
+        yield from load_parquet(root, scroll_convention=scroll_convention, stats=stats, lazy_images=lazy)
     except (LoaderError, FileNotFoundError) as e:
         raise DataError(f"config.data.dataset_dirs: {e}") from None
     counts["dropped"] += sum(stats.dropped_steps.values())  # rows without a unified action (complete, …)
@@ -73,7 +73,8 @@ def load_pools(
       instruction_mode: samples_from_trajectory's mode; None = the dataset's default.
       parquet_scroll_convention: load_parquet's scroll_convention for parquet roots.
       lazy_images: dataset directories' observations as placeholders of their shape, decoded by
-        `samples.load_image` where a prompt is built (the trainer; parquet rows are always decoded).
+        `samples.load_image` where a prompt is built (the trainer with several processes); parquet rows keep
+        their encoded bytes (data/loaders/parquet.py).
 
     Returns:
       ({"gui": [...], "embodied": [...]}, counts: trajectories, samples, rejected, dropped (parquet rows

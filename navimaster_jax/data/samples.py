@@ -23,7 +23,12 @@ from PIL import Image
 
 from navimaster_jax.actions import Domain
 from navimaster_jax.data import prompts
-from navimaster_jax.data.trajectory import Sample, Trajectory  # Sample is defined there, re-exported here
+from navimaster_jax.data.loaders.common import LoaderError, decode_rgb
+from navimaster_jax.data.trajectory import (  # Sample: defined there, re-exported
+    EncodedImage,
+    Sample,
+    Trajectory,
+)
 
 DEFAULT_MAX_PROMPT_LENGTH = 7000
 CountTokens = Callable[[list[dict[str, Any]]], int]
@@ -93,11 +98,25 @@ def samples_from_trajectory(traj: Trajectory, *, instruction_mode: str | None = 
 
 def load_image(sample: Sample) -> Sample:
     """The sample with its observation decoded where it holds only a placeholder of its shape
-    (`image_file`, a dataset read with lazy_images); other samples as they are."""
-    if sample.image_file is None:
+    (`image_file`: a dataset directory's file, or a parquet row's `EncodedImage`, read with lazy_images);
+    other samples as they are.
+
+    Raises:
+      LoaderError: a parquet row's bytes do not decode, or decode to another size than their header's
+        (names file, row and column).
+    """
+    source = sample.image_file
+    if source is None:
         return sample
-    with Image.open(sample.image_file) as im:
-        image = np.asarray(im.convert("RGB"))  # as DatasetReader decodes it
+    if isinstance(source, EncodedImage):
+        image = decode_rgb(source.data, source.where)  # as the eager parquet loader decodes it
+        if image.shape != sample.image.shape:
+            raise LoaderError(
+                f"{source.where}: decodes to {image.shape}, its header said {sample.image.shape}"
+            )
+    else:
+        with Image.open(source) as im:
+            image = np.asarray(im.convert("RGB"))  # as DatasetReader decodes it
     return dataclasses.replace(sample, image=image, image_file=None)
 
 

@@ -11,11 +11,23 @@ The on-disk format (JSONL + PNG/.npy, streaming reader, appending writer) lives 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from navimaster_jax.actions import Action, Domain
+
+
+class EncodedImage(NamedTuple):
+    """A parquet row's observation kept encoded (PNG / JPEG bytes) until a prompt needs its pixels.
+
+    Attributes:
+      data: the encoded bytes.
+      where: "<file> row <i>: column 'image'", named if the bytes cannot be decoded.
+    """
+
+    data: bytes
+    where: str
 
 
 @dataclasses.dataclass
@@ -30,8 +42,9 @@ class Step:
       target_box: ground-truth element box (x0, y0, x1, y1) in pixels, where known (GUI).
       target_mask: ground-truth region mask bool (H, W), where known (affordance samples).
       meta: free-form JSON-serialisable metadata (source ids, pose, step index in the source, ...).
-      image_file: where the pixels are when `image` is only a placeholder of their shape (a dataset read with
-        lazy_images; `samples.load_image` decodes them), else None.
+      image_file: where the pixels are when `image` is only a placeholder of their shape (lazy_images): the
+        file of a dataset directory's observation, or a parquet row's encoded bytes (`EncodedImage`);
+        `samples.load_image` decodes them. Else None.
     """
 
     image: np.ndarray
@@ -41,7 +54,7 @@ class Step:
     target_box: tuple[float, float, float, float] | None = None
     target_mask: np.ndarray | None = None
     meta: dict[str, Any] = dataclasses.field(default_factory=dict)
-    image_file: str | None = None
+    image_file: str | EncodedImage | None = None
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -92,7 +105,8 @@ class Sample:
       history_start: how many oldest history steps truncation dropped (history[0] is step history_start).
       history_text: the source's own history string, shown verbatim before any `history` lines (parquet
         rows carry earlier steps only as text); None when the source has none. Truncation cannot cut it.
-      image_file: the observation's file when `image` is a placeholder of its shape (Step.image_file).
+      image_file: the observation's file or encoded bytes when `image` is a placeholder of its shape
+        (Step.image_file).
     """
 
     instruction: str
@@ -111,7 +125,7 @@ class Sample:
     step_instruction: str | None = None
     history_start: int = 0
     history_text: str | None = None
-    image_file: str | None = None
+    image_file: str | EncodedImage | None = None
 
     @property
     def key(self) -> tuple[str, str, int]:

@@ -51,6 +51,7 @@ unreadable file or a missing path always raises.
 from __future__ import annotations
 
 import dataclasses
+import io
 import math
 import os
 import re
@@ -59,6 +60,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from PIL import Image
 
 from navimaster_jax.actions import Action, ActionType, Direction, Domain
 from navimaster_jax.data.loaders.common import (
@@ -69,7 +71,7 @@ from navimaster_jax.data.loaders.common import (
     load_rgb,
 )
 from navimaster_jax.data.loaders.parquet_paths import is_parquet_source, parquet_files, split_spec
-from navimaster_jax.data.trajectory import Step, Trajectory
+from navimaster_jax.data.trajectory import EncodedImage, Step, Trajectory
 
 __all__ = [
     "GUI_TASK_TYPES",
@@ -317,37 +319,59 @@ def _target(row: dict[str, Any], frame: RowFrame, task_type: str, where: str):
     return _new_action(where, "gt_bbox", ActionType.MOVETO, point=centre), (x0, y0, x1, y1)
 
 
-def _image(row: dict[str, Any], base: Path, where: str) -> np.ndarray:
+def _image(
+    row: dict[str, Any], base: Path, where: str, lazy: bool
+) -> tuple[np.ndarray, str | EncodedImage | None]:
+    """The row's observation and, lazy, where its pixels stay (`Step.image_file`): the image is then a
+    zero-stride placeholder of the size in its header (the bytes kept encoded, or the file on disk)."""
     v = _col(row, "image", where)
     where_col = f"{where}: column 'image'"
-    path = None
+    path = data = None
     if isinstance(v, dict):  # the HF Image feature: {'bytes': …, 'path': …}
         if v.get("bytes"):
-            return decode_rgb(bytes(v["bytes"]), where_col)
+            data = bytes(v["bytes"])
         path = v.get("path")
     elif isinstance(v, bytes | bytearray):
-        return decode_rgb(bytes(v), where_col)
+        data = bytes(v)
     elif isinstance(v, str):
         path = v
-    if not isinstance(path, str) or not path:
+    if data is None and (not isinstance(path, str) or not path):
         raise LoaderError(
             f"{where_col}: expected image bytes, {{'bytes': ...}} or a path, got {type(v).__name__}"
         )
+    if not lazy:
+        if data is not None:
+            return decode_rgb(data, where_col), None
+        try:
+            return load_rgb(base / path), None  # an absolute path stays absolute
+        except FileNotFoundError as e:
+            raise LoaderError(f"{where_col}: {e}") from None
+    source = EncodedImage(data, where_col) if data is not None else str(base / path)
     try:
-        return load_rgb(base / path)  # an absolute path stays absolute
-    except FileNotFoundError as e:
-        raise LoaderError(f"{where_col}: {e}") from None
+        with Image.open(io.BytesIO(data) if data is not None else source) as im:
+            w, h = im.size  # the header only: the pixels are decoded where a prompt is built
+    except FileNotFoundError:
+        raise LoaderError(f"{where_col}: missing screenshot {source}") from None
+    except Exception as e:  # PIL raises several unrelated types for bad bytes
+        raise LoaderError(f"{where_col}: cannot decode image: {e}") from None
+    return np.broadcast_to(np.zeros((1, 1, 3), np.uint8), (h, w, 3)), source
 
 
 def _row(
-    row: dict[str, Any], task_type: str, file: Path, i: int, source: str | None, convention: str
+    row: dict[str, Any],
+    task_type: str,
+    file: Path,
+    i: int,
+    source: str | None,
+    convention: str,
+    lazy: bool = False,
 ) -> Trajectory:
     where = f"{file} row {i}"
     kind = TASK_TYPES[task_type]
     instruction = _text(row, "instruction", where).replace("<image>", "").strip()
     if not instruction:
         raise _bad(where, "instruction", "is empty")
-    image = _image(row, file.parent, where)
+    image, image_file = _image(row, file.parent, where, lazy)
     frame = RowFrame(row, image.shape[1], image.shape[0], where)
     box = None
     if kind.task == "affordance":
@@ -367,7 +391,7 @@ def _row(
     if kind.task is not None:
         meta["task"] = kind.task
     meta.update({c: row[c] for c in _META_COLUMNS if isinstance(row.get(c), str)})
-    step = Step(image=image, action=action, target_box=box, meta=step_meta)
+    step = Step(image=image, action=action, target_box=box, meta=step_meta, image_file=image_file)
     return Trajectory(instruction, kind.domain, [step], source or kind.source, f"{file.stem}-{i}", meta)
 
 
@@ -401,6 +425,7 @@ def load_parquet(
     stats: LoadStats | None = None,
     limit: int | None = None,
     batch_size: int = 64,
+    lazy_images: bool = False,
 ) -> Iterator[Trajectory]:
     """Streams the rows of NaviMaster / GUI-R1 parquet files as one-step Trajectories (module docstring).
 
@@ -419,6 +444,10 @@ def load_parquet(
       stats: optional LoadStats filled in while iterating (episodes = steps = rows yielded).
       limit: stop after this many yielded rows.
       batch_size: rows decoded per batch.
+      lazy_images: each observation a zero-stride placeholder of the size in its header, its encoded bytes
+        (or its file) in `Step.image_file`; `samples.load_image` decodes it where a prompt is built (the
+        trainer with several processes: each decodes only its own rows). A header that does not parse
+        still fails here.
     Returns:
       An iterator of one-step Trajectories; episode_id = "<file stem>-<row index>".
     """
@@ -449,7 +478,7 @@ def load_parquet(
                         )
                     if task_types is not None and t not in task_types:
                         continue
-                    traj = _row(row, t, file, i, source, scroll_convention)
+                    traj = _row(row, t, file, i, source, scroll_convention, lazy_images)
                 except _DropRow as d:
                     stats.dropped_steps[d.args[0]] += 1
                     continue

@@ -29,6 +29,9 @@ def _online_args(model: str, workdir: str) -> list[str]:
         f"--config.model_path={model}",
         f"--config.rollout.parser={TOY_PARSER}",
         "--config.mesh.fsdp=2",  # 2 groups × G = 2 episodes: 4 rows per turn call, one per device
+        # LoRA: adapters trained and checkpointed by every process, the frozen base sharded across both, the
+        # sampler's merged weights and the merged export (process 0) built from arrays of two processes.
+        "--config.optim.trainable=lora",
     ]
 
 
@@ -51,7 +54,8 @@ def online_runs(tmp_path_factory):
 @pytest.mark.slow
 @pytest.mark.e2e
 def test_online_grpo_in_two_processes_trains_as_one_and_splits_every_prompt(online_runs):
-    """The online trainer in 2 × 2 equals 1 × 4 (every metric, every exported weight), and each process
+    """The online trainer (LoRA) in 2 × 2 equals 1 × 4 (every metric, every exported merged weight; only the
+    adapted projections moved from the base), and each process
     encoded the prompts of exactly its own rows of every turn's sampler call and of every update batch:
     disjoint, together the whole call, which is the 1 × 4 run's; over the run every turn taken was sampled
     from a prompt built once and trained on from one built once."""
@@ -64,6 +68,12 @@ def test_online_grpo_in_two_processes_trains_as_one_and_splits_every_prompt(onli
             assert rb[k] == pytest.approx(ra[k], rel=1e-5, abs=1e-6), k
     pa = load_file(os.path.join(one, "export", "model.safetensors"))
     pb = load_file(os.path.join(two, "export", "model.safetensors"))
+    base = load_file(os.path.join(os.path.dirname(one), "model", "model.safetensors"))
+    changed = {k for k in base if not np.array_equal(base[k], pb[k])}  # LoRA: only the adapted projections
+    projections = ("q", "k", "v", "o", "gate", "up", "down")  # lora.TEXT_TARGETS, 2 layers
+    adapted = {f"model.layers.{i}.{m}.{p}_proj.weight" for i in (0, 1) for m, ps in
+               (("self_attn", projections[:4]), ("mlp", projections[4:])) for p in ps}  # fmt: skip
+    assert changed == adapted and len(adapted) == 14
     for k in pa:  # lr 1e-3 Adam: a near-zero gradient's last bits move its step (seen: 1.1e-6, 1 of 8192)
         np.testing.assert_allclose(pb[k], pa[k], rtol=1e-5, atol=1e-5, err_msg=k)
     single, p0, p1 = _sample_ids(one, 0), _sample_ids(two, 0), _sample_ids(two, 1)

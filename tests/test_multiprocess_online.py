@@ -74,8 +74,8 @@ def test_online_grpo_in_two_processes_trains_as_one_and_splits_every_prompt(onli
     adapted = {f"model.layers.{i}.{m}.{p}_proj.weight" for i in (0, 1) for m, ps in
                (("self_attn", projections[:4]), ("mlp", projections[4:])) for p in ps}  # fmt: skip
     assert changed == adapted and len(adapted) == 14
-    for k in pa:  # lr 1e-3 Adam: a near-zero gradient's last bits move its step (seen: 1.1e-6, 1 of 8192)
-        np.testing.assert_allclose(pb[k], pa[k], rtol=1e-5, atol=1e-5, err_msg=k)
+    for k in pa:  # seen: 9.3e-9 at most (full fine-tuning at lr 1e-3: one Adam step 1.1e-6 apart)
+        np.testing.assert_allclose(pb[k], pa[k], rtol=1e-5, atol=1e-6, err_msg=k)
     single, p0, p1 = _sample_ids(one, 0), _sample_ids(two, 0), _sample_ids(two, 1)
     kinds = [line["kind"] for line in single]
     assert kinds.count("update") == 2 and kinds.count("turn") >= 2 and set(kinds) == {"turn", "update"}

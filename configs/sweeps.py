@@ -152,6 +152,29 @@ def get_eval_config(arg: str = "") -> ml_collections.ConfigDict | None:
     return c
 
 
+def eval_online(arg: str = "") -> ml_collections.ConfigDict | None:
+    """The `online` family's evaluator (issue #16: closed-loop GUI task success and ObjectNav SR / SPL on
+    held-out seeds), for every variant, the offline one included; the stand-in's held-out step evaluation
+    runs as well. Sizes: 48 GUI tasks within 20 actions, 160 ObjectNav episodes within VLMnav's 40 steps
+    (an SR near the base's ≈ 10 % has a ±4.6-point standard error per run at 160 episodes). `tiny`: a
+    smoke size; `paper`: the 7B's dataset suites (get_eval_config)."""
+    preset, _ = _split(arg)
+    if preset == "paper":
+        return get_eval_config(arg)
+    small = preset in ("quick", "tiny")
+    c = _load("eval_standin").get_config("quick" if small else "")
+    c.suites = "gui_sim_loop,objectnav"
+    if preset == "tiny":
+        c.gui_sim.num_tasks, c.gui_sim.max_steps = 1, 2
+        c.objectnav.num_episodes, c.objectnav.max_steps = 1, 2
+        c.policy.batch_size, c.policy.max_new_tokens = 1, 4
+        c.report.case_study_per_suite = 1
+    elif not small:
+        c.gui_sim.num_tasks, c.gui_sim.max_steps = 48, 20
+        c.objectnav.num_episodes, c.objectnav.max_steps = 160, 40
+    return c
+
+
 def theta_scale(arg: str = "") -> float:
     """Base θd / the paper's 200 px: the factor mapping the paper's pixel thresholds to the base config."""
     return float(get_config(arg).reward.theta_d) / PAPER_THETA_D
@@ -230,9 +253,8 @@ def sweep_online(add, arg=""):
     """Issue #16: offline GRPO (the paper: one step of an expert trajectory per sample) against online
     multi-turn GRPO in the simulators with the step reward, the episode reward only, and GiGPO, from the same
     base, at the same budget of sampled responses (offline 4 prompts × G = 5 per step; online every turn
-    taken is one response). Judged on the same held-out step samples as every family; the base preset runs
-    no closed-loop suite (get_eval_config is None), so GUI task success and ObjectNav SR / SPL are not yet
-    part of it."""
+    taken is one response). Judged on the same held-out step samples as every family and, closed loop
+    (`eval_online`, every variant), on GUI task success and ObjectNav SR / SPL in held-out worlds."""
     steps = max(1, round(_load("standin").BASE_STEPS * 20 / ONLINE_ROWS_PER_STEP))
     add(name="offline")
     add(name="online_step", **_online_overrides("step", steps))

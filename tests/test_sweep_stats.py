@@ -377,3 +377,19 @@ def test_gains_pair_each_run_with_its_start_model(tmp_path):
     md = gains_markdown(rows)
     assert "| sw | v1 | 0 | 5 | +0.200 (" in md
     assert gains_markdown([]) == ""
+
+
+def test_the_online_claims_are_judged_closed_loop_too():
+    """The shipped online claims include the issue's closed-loop metrics (the family's evaluator writes them
+    as eval/<suite>/<metric>, in percent): paired over seeds like any metric."""
+    from navimaster_jax.workflows.sweeps.claims import CLAIMS
+
+    metric = "eval/objectnav/SR"
+    ours = [c for c in CLAIMS if c.sweep == "online" and c.metric == metric]
+    assert {c.losers for c in ours} == {("offline",), ("online_episode", "online_step")}
+    assert {c.metric for c in CLAIMS if c.sweep == "online"} >= {
+        "eval/objectnav/SPL", "eval/gui_sim_loop/SR", "heldout/mean_reward"
+    }  # fmt: skip
+    rows = _rows("online_gigpo", [20.0, 15.0, 25.0], metric) + _rows("offline", [10.0, 10.0, 12.5], metric)
+    (row,) = evaluate_claims({"online": rows}, [c for c in ours if c.losers == ("offline",)])
+    assert row["delta"] == pytest.approx(27.5 / 3) and row["n_seeds"] == 3 and row["ci_basis"] == "seeds"

@@ -607,8 +607,17 @@ def test_the_online_family_gives_each_variant_the_offline_budget_of_responses(tm
         assert c.total_steps * sweeps_cfg.ONLINE_ROWS_PER_STEP == pytest.approx(800 * per_step, rel=0.01)
         assert c.online.gui.scale == 0.2 and c.online.embodied.camera.width == 448  # the base's frames
     fps = {runner_mod.run_fingerprint(r, c) for r, c in zip(runs, configs)}
-    assert len(fps) == 4  # offline is the baseline's twin; the three online runs differ
+    assert len(fps) == 4
+    # Every variant, offline included, is judged closed loop (the family's own evaluator, eval_online):
+    # GUI task success and ObjectNav SR / SPL in held-out worlds; the other families keep the base's none.
+    for r in runs:
+        ev = runner_mod.build_eval_config(r)
+        assert ev.suites == "gui_sim_loop,objectnav" and ev.objectnav.num_episodes == 160
+        assert ev.objectnav.max_steps == 40 and ev.gui_sim.num_tasks == 48
     base = plan(f"{SWEEPS}:base", "baseline", str(tmp_path))[0]
-    assert runner_mod.run_fingerprint(base, runner_mod.build_config(base)) == runner_mod.run_fingerprint(
-        runs[0], configs[0]
-    )
+    assert runner_mod.build_eval_config(base) is None
+    assert runner_mod.build_config(base).to_dict() == configs[0].to_dict()  # the same training as offline
+    assert runner_mod.run_fingerprint(base, runner_mod.build_config(base)) not in fps  # but not its twin
+    # --eval_config still decides over a family's evaluator.
+    none = plan(f"{SWEEPS}:base", "online", str(tmp_path), eval_config="none")
+    assert runner_mod.build_eval_config(none[0]) is None

@@ -45,7 +45,8 @@ def build_config(run: RunSpec) -> ml_collections.ConfigDict:
 
 
 def build_eval_config(run: RunSpec) -> ml_collections.ConfigDict | None:
-    """The evaluator's config for a run (None = evaluation off)."""
+    """The evaluator's config for a run (None = evaluation off): --eval_config's file, else the sweep config
+    file's `eval_<sweep>(arg)` (a family's own evaluator) if it has one, else its `get_eval_config(arg)`."""
     if run.eval_config == "none":
         return None
     if run.eval_config:
@@ -53,7 +54,8 @@ def build_eval_config(run: RunSpec) -> ml_collections.ConfigDict | None:
         config = spec_mod.load_module(path).get_config(arg)
     else:
         path, arg = spec_mod.split_config_arg(run.config)
-        fn = getattr(spec_mod.load_module(path), "get_eval_config", None)
+        module = spec_mod.load_module(path)
+        fn = getattr(module, f"eval_{run.sweep}", None) or getattr(module, "get_eval_config", None)
         if fn is None:
             return None
         config = fn(arg)

@@ -40,6 +40,12 @@ class Claim(NamedTuple):
 
 
 MEAN_REWARD, GROUNDING = "heldout/mean_reward", "heldout/grounding_success_rate"
+# Closed-loop metrics of the evaluator (percent, as eval/ reports them).
+_CLOSED_LOOP = (
+    ("ObjectNav SR", "eval/objectnav/SR"),
+    ("ObjectNav SPL", "eval/objectnav/SPL"),
+    ("GUI task success", "eval/gui_sim_loop/SR"),
+)
 
 
 def _on_both(text: str, sweep: str, winner: str, losers: tuple[str, ...]) -> tuple[Claim, Claim]:
@@ -106,6 +112,27 @@ CLAIMS: tuple[Claim, ...] = (
     # Issue #16: online multi-turn training against the paper's offline GRPO, and GiGPO's step-level credit
     # (verl-agent) against episode- and step-level GRPO online, at equal sampled responses.
     *_on_both("online GiGPO beats offline GRPO (issue #16)", "online", "online_gigpo", ("offline",)),
+    # Closed loop (configs/sweeps.py eval_online): the issue's own metrics, paired over seeds.
+    *(
+        Claim(
+            f"online GiGPO beats offline GRPO on {name} (issue #16)",
+            "online",
+            "online_gigpo",
+            ("offline",),
+            m,
+        )
+        for name, m in _CLOSED_LOOP
+    ),
+    *(
+        Claim(
+            f"GiGPO beats episode- and step-level GRPO online on {name} (GiGPO, arXiv 2505.10978)",
+            "online",
+            "online_gigpo",
+            ("online_episode", "online_step"),
+            m,
+        )
+        for name, m in _CLOSED_LOOP
+    ),
     *_on_both(
         "GiGPO beats episode- and step-level GRPO online (GiGPO, arXiv 2505.10978)",
         "online",

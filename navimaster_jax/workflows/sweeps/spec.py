@@ -7,6 +7,8 @@ A sweep config file (configs/sweeps.py) holds, big_vision style::
     def sweep_theta_d(add):                  # one function per sweep family
         for px in (100, 200, 300, 400):
             add(name=f"theta_d_{px}", **{"reward.theta_d": px * 0.35})
+    def eval_online(arg): ...                # optional: one family's own evaluator (here `online`'s),
+                                             # used instead of get_eval_config for its runs
 
 `expand(module, "theta_d")` calls the function with an `add` that records `Variant(name, overrides)`;
 `apply_overrides(config, overrides)` writes the dotted fields into a copy of the base config and refuses

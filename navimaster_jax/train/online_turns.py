@@ -144,17 +144,7 @@ class PolicyTurns:
         padded = encoded + [encoded[-1]] * (rows - n)
         local_rows.log_sample_ids(list(samples) + [samples[-1]] * (rows - n), range(rows), "turn")
         t1 = time.perf_counter()
-        gen = self.policy.generate(
-            prompts=padded,
-            state=state,
-            group_size=1,
-            max_new_tokens=self.max_new_tokens,
-            temperature=self.temperature,
-            top_p=self.top_p,
-            greedy=self.greedy,
-            seed=seed,
-            chunk_prompts=self.chunk_prompts,
-        )
+        gen = self.policy.generate(prompts=padded, state=state, seed=seed, **self._sampling())
         self.calls += 1
         timings = {"prompt_s": t1 - t0, "sample_s": time.perf_counter() - t1}
         texts = [gen.texts[i][0] for i in range(n)]
@@ -162,6 +152,13 @@ class PolicyTurns:
         return TurnOutput(
             texts, scales, encoded, gen.tokens[:n, 0], gen.logprobs[:n, 0], gen.mask[:n, 0], timings
         )
+
+    def _sampling(self) -> dict[str, Any]:
+        """The sampler's keyword arguments of every turn call (one response per prompt)."""
+        return dict(
+            group_size=1, max_new_tokens=self.max_new_tokens, temperature=self.temperature, top_p=self.top_p,
+            greedy=self.greedy, chunk_prompts=self.chunk_prompts,
+        )  # fmt: skip
 
     def _rows(self, n: int) -> int:
         return next((b for b in self.row_buckets if b >= n), n)
@@ -179,10 +176,15 @@ class PolicyTurns:
 
         t0 = time.perf_counter()
         gen = local_rows.generate(
-            self.policy, padded, self.mesh, state=state, group_size=1, max_new_tokens=self.max_new_tokens,
-            temperature=self.temperature, top_p=self.top_p, seed=seed, chunk_prompts=self.chunk_prompts,
-            greedy=self.greedy, encode=encode, kind="turn",
-        )  # fmt: skip
+            self.policy,
+            padded,
+            self.mesh,
+            state=state,
+            seed=seed,
+            encode=encode,
+            kind="turn",
+            **self._sampling(),
+        )
         self.calls += 1
         timings = {"prompt_s": spent[0], "sample_s": time.perf_counter() - t0 - spent[0]}
         processor = self.policy.encoder.image_processor

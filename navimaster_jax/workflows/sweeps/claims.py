@@ -103,6 +103,9 @@ CLAIMS: tuple[Claim, ...] = (
         "dense",
         ("release",),
     ),
+    # LoRA (rank 16, at the full run's learning rate and at 10×) against full fine-tuning: "no effect
+    # detected" is the verdict that says LoRA matches at this scale.
+    *_on_both("full fine-tuning beats LoRA (issue #15)", "lora_vs_full", "full", ("lora", "lora_lr10x")),
     *_on_both(
         "dynamic sampling beats plain GRPO at equal optimizer steps (DAPO §3.2)",
         "dynamic_sampling",

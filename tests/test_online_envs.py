@@ -4,6 +4,8 @@ wasted turns, exact state keys, dead ends, the batch's live mask and turn limit,
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import math
 
 import numpy as np
@@ -314,6 +316,77 @@ def test_embodied_replans_after_non_expert_actions(room):
     actions, info = _run_expert(env)
     assert info["success"] and actions[-1].type is ActionType.STOP
     assert env.simulator.pose.pitch == pytest.approx(math.radians(25.0))  # the moveto reset the pitch
+
+
+class _HabitatLike:
+    """A simulator as ObjectNavEnv sees Habitat through envs/embodied/habitat.HabitatSimulator: the Simulator
+    protocol plus base_pose, pose, done, camera and distance_traveled; no scene, no grid, frames without
+    instance or category maps (−1: Habitat without category_of); a copy keeps its own pose (as the adapter
+    re-applies its pose at every observation). Backed by a ProceduralSimulator of one room."""
+
+    def __init__(self, room):
+        self._inner, self._room, self.camera = ProceduralSimulator(SimConfig(camera=CAM)), room, CAM
+
+    def __copy__(self):
+        new = object.__new__(type(self))
+        new.__dict__.update(self.__dict__, _inner=copy.copy(self._inner))
+        return new
+
+    def reset(self, scene, pose):
+        assert scene is None  # the simulator's own scene
+        return self._blank(self._inner.reset(self._room, pose))
+
+    def observe(self):
+        return self._blank(self._inner.observe())
+
+    def step(self, action):
+        return self._blank(self._inner.step(action))
+
+    def geodesic_distance(self, a, b):
+        return self._inner.geodesic_distance(a, b)
+
+    def shortest_path(self, a, b):
+        return self._inner.shortest_path(a, b)
+
+    def base_pose(self, x, z, yaw):
+        return self._inner.base_pose(x, z, yaw)
+
+    pose = property(lambda self: self._inner.pose)
+    done = property(lambda self: self._inner.done)
+    distance_traveled = property(lambda self: self._inner.distance_traveled)
+
+    @staticmethod
+    def _blank(obs):
+        return obs._replace(instance=np.full_like(obs.instance, -1), category=np.full_like(obs.category, -1))
+
+
+def test_a_simulator_without_our_scene_runs_the_same_episodes(room):
+    """ObjectNavEnv over a protocol-only simulator (the Habitat adapter's interface: no scene, grid or
+    category maps; the goal objects' centres from the episode) gives the procedural env's state keys and
+    distances, its expert walks to the goal and stops with the same actions, and recovers after looking
+    down twice (the floor judged by depth alone); an episode without object centres is refused there."""
+    ep = dataclasses.replace(ROOM_EP, object_centers=np.asarray(room.center)[[4]])
+    np.testing.assert_allclose(
+        emb.episode_from_meta(ep.to_meta()).object_centers, ep.object_centers, atol=1e-4
+    )
+    assert emb.episode_from_meta(ROOM_EP.to_meta()).object_centers is None
+    ours, other = _room_env(room), ObjectNavEnv(SimConfig(camera=CAM), simulator=_HabitatLike(room))
+    for env in (ours, other):
+        env.reset(ep, -1)
+    assert other.state_key() == ours.state_key() == ("embodied", -1, 10, 30, 0, 25)
+    assert other.distance_to_goal() == pytest.approx(ours.distance_to_goal())
+    want, info_ours = _run_expert(ours)
+    got, info = _run_expert(other)
+    assert got == want and info["success"] and info["path_length"] == pytest.approx(info_ours["path_length"])
+    other.reset(dataclasses.replace(ep, start=(3.05, 0.45, 0.0)), -1)
+    for a in (ActionType.LOOK_DOWN, ActionType.LOOK_DOWN):  # 85°: Algorithm 1 fails, the recovery walks
+        other.step(Action(a))
+    advice = other.expert_action()
+    assert advice.action.type is ActionType.MOVETO and advice.instruction.startswith("recovery")
+    _, info = _run_expert(other)
+    assert info["success"]
+    with pytest.raises(ValueError, match="object_centers is None"):
+        other.reset(ROOM_EP, -1)
 
 
 @pytest.fixture(scope="module")

@@ -93,6 +93,9 @@ class ObjectNavEpisode:
     instance_ids: list[int]
     view_points: np.ndarray  # (K, 2) floor points
     geodesic_distance: float
+    # (len(instance_ids), 3) world centres of the instances, for a simulator without our scene (Habitat:
+    # the episode's goal objects); None = read them from the procedural scene.
+    object_centers: np.ndarray | None = None
 
     def to_meta(self) -> dict:
         return {
@@ -103,6 +106,11 @@ class ObjectNavEpisode:
             "instance_ids": self.instance_ids,
             "view_points": np.round(self.view_points, 3).tolist(),
             "geodesic_distance": round(self.geodesic_distance, 4),
+            **(
+                {}
+                if self.object_centers is None
+                else {"object_centers": np.round(self.object_centers, 4).tolist()}
+            ),
         }
 
 
@@ -129,6 +137,9 @@ def episode_from_meta(meta: dict) -> ObjectNavEpisode:
         instance_ids=[int(i) for i in meta["instance_ids"]],
         view_points=np.asarray(meta["view_points"], float).reshape(-1, 2),
         geodesic_distance=float(meta["geodesic_distance"]),
+        object_centers=(
+            np.asarray(meta["object_centers"], float).reshape(-1, 3) if "object_centers" in meta else None
+        ),
     )
 
 

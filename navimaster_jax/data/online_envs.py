@@ -1,5 +1,5 @@
-"""`ObjectNavEnv`: the online `Env` (envs/protocol.py) over `ProceduralSimulator`, with Algorithm 1 as the
-expert from the agent's current pose.
+"""`ObjectNavEnv`: the online `Env` (envs/protocol.py) over `ProceduralSimulator` or any other `Simulator`
+(`envs/embodied/habitat.HabitatSimulator`), with Algorithm 1 as the expert from the agent's current pose.
 
 Why here and not in envs/: the expert is Algorithm 1 (`data.visual_target`) and the task type is
 `data.embodied_episodes.ObjectNavEpisode`; envs/ may import neither (DESIGN.md's layering), so the adapter
@@ -30,6 +30,15 @@ which only takes the discrete values base + k·pitch_step (clamped at max_pitch_
 Success (`info["success"]`): the agent called stop with the geodesic distance to the nearest view point
 below `success_radius` (0.3 m, VLMnav's radius, eval/objectnav.py); the last turn's info also carries
 distance_to_goal, path_length and stopped.
+
+Another simulator (`simulator=`, e.g. Habitat): what the env then reads is the `Simulator` protocol
+(reset, observe, step, geodesic_distance, shortest_path) plus base_pose, pose, done, camera and
+distance_traveled, and `copy.copy(simulator)` must give a probe whose steps leave the original's pose alone
+(HabitatSimulator re-applies its own pose at every observation). Without our scene and grid: the episode's
+`object_centers` give the object to face (the instance whose centre is nearest the goal view point), the
+geodesic distances come from `geodesic_distance` per view point, the state key quantises x and z to
+`SimConfig.cell_size` cells from the origin, and a frame without a category map (−1 everywhere, Habitat
+without `category_of`) takes a path point as floor by its depth alone, as Algorithm 1 does.
 """
 
 from __future__ import annotations
@@ -83,7 +92,8 @@ class _Probe:
 
 
 class ObjectNavEnv(EnvBase):
-    """`Env` over `ProceduralSimulator`: `reset(task: ObjectNavEpisode, seed)`, seed = the scene seed.
+    """`Env` over `ProceduralSimulator` (or `simulator`): `reset(task: ObjectNavEpisode, seed)`, seed = the
+    scene seed.
 
     The episode ends at stop or after `max_steps` turns. See the module docstring for the expert, the
     state key and success.
@@ -96,6 +106,9 @@ class ObjectNavEnv(EnvBase):
       heading_bins: yaw sectors of the state key.
       scene_fn: scene seed → Scene (default `generate_scene(seed, config.scene)`; tests pass hand-made
         scenes). The last scene is kept, so G resets to one seed build it once per env.
+      simulator: another simulator to run in (module docstring; its scene is its own, scene_fn and
+        config.scene are unused, config.cell_size quantises the state key); None = a ProceduralSimulator of
+        config.
     """
 
     domain = Domain.EMBODIED
@@ -110,6 +123,7 @@ class ObjectNavEnv(EnvBase):
         success_radius: float = 0.3,
         heading_bins: int = 4,
         scene_fn: Callable[[int], Scene] | None = None,
+        simulator: Any = None,
     ):
         super().__init__(max_steps)
         ok = isinstance(success_radius, int | float) and math.isfinite(success_radius) and success_radius > 0
@@ -123,13 +137,14 @@ class ObjectNavEnv(EnvBase):
         self.episode_config = episode or EpisodeConfig()
         self.success_radius, self.heading_bins = float(success_radius), heading_bins
         self._scene_fn = scene_fn or (lambda s: generate_scene(s, self.config.scene))
-        self._sim = ProceduralSimulator(self.config)
+        self._sim = ProceduralSimulator(self.config) if simulator is None else simulator
+        self._procedural = isinstance(self._sim, ProceduralSimulator)  # our scene and grid are there
         self._scene: Scene | None = None
         self._scene_seed: int | None = None
         self.task: ObjectNavEpisode | None = None
 
     @property
-    def simulator(self) -> ProceduralSimulator:
+    def simulator(self) -> Any:
         self._require_started()
         return self._sim
 
@@ -146,7 +161,14 @@ class ObjectNavEnv(EnvBase):
             )
         if len(task.view_points) == 0:
             raise ValueError("ObjectNavEnv.reset: task.view_points is empty (no goal to reach)")
-        if self._scene is None or self._scene_seed != seed:
+        if not self._procedural and task.object_centers is None:
+            raise ValueError(
+                "ObjectNavEnv.reset: task.object_centers is None, but a simulator other than "
+                "ProceduralSimulator has no scene to read the goal objects' centres from"
+            )
+        if not self._procedural:
+            self._scene_seed = seed  # the simulator's own scene
+        elif self._scene is None or self._scene_seed != seed:
             self._scene, self._scene_seed = self._scene_fn(seed), seed
         x, z, yaw = task.start
         self._sim.reset(self._scene, self._sim.base_pose(x, z, yaw))
@@ -179,35 +201,43 @@ class ObjectNavEnv(EnvBase):
     def distance_to_goal(self) -> float:
         """Geodesic metres from the agent to the nearest view point (inf if none is reachable)."""
         self._require_started()
+        return float(self._view_point_distances().min())
+
+    def _view_point_distances(self) -> np.ndarray:
+        """(K,) geodesic metres from the agent to each view point (inf where unreachable)."""
         sim = self._sim
-        dist = sim.grid.distances_from((sim.pose.x, sim.pose.z))
-        return float(min(dist[sim.grid.to_cell(p)] for p in self.task.view_points))
+        here = (sim.pose.x, sim.pose.z)
+        if self._procedural:  # one grid search for all of them
+            dist = sim.grid.distances_from(here)
+            return np.array([dist[sim.grid.to_cell(p)] for p in self.task.view_points], float)
+        return np.array([sim.geodesic_distance(here, tuple(p)) for p in self.task.view_points], float)
 
     def state_key(self) -> Hashable:
         self._require_started()
         p = self._sim.pose
-        row, col = self._sim.grid.to_cell((p.x, p.z))
+        if self._procedural:
+            row, col = self._sim.grid.to_cell((p.x, p.z))
+        else:
+            cell = self.config.cell_size
+            row, col = math.floor(p.z / cell), math.floor(p.x / cell)
         heading = round(p.yaw / (2 * math.pi / self.heading_bins)) % self.heading_bins
         return ("embodied", self._scene_seed, int(row), int(col), int(heading), round(math.degrees(p.pitch)))
 
     def _expert(self) -> ExpertAdvice:
         sim, ep, cfg = self._sim, self.task, self.episode_config
         here = np.array([sim.pose.x, sim.pose.z])
-        dist = sim.grid.distances_from(here)
-        d = np.array([dist[sim.grid.to_cell(p)] for p in ep.view_points])
+        d = self._view_point_distances()
         if not np.isfinite(d).any():
             return ExpertAdvice(None, dead_end="no view point of the goal is reachable from here")
         goal = ep.view_points[int(np.argmin(d))]
-        inst = min(ep.instance_ids, key=lambda i: float(footprint_distance(goal[0], goal[1], sim.scene, i)))
+        look_at = self._object_to_face(goal)
         try:
             path = sim.shortest_path(here, goal)
         except UnreachableError as e:
             return ExpertAdvice(None, dead_end=str(e))
         wps = waypoints_along(path, cfg.step_length)
         try:
-            steps = collect_visual_target_steps(
-                _Probe(sim), wps, config=cfg.visual_target, look_at=sim.scene.center[inst]
-            )
+            steps = collect_visual_target_steps(_Probe(sim), wps, config=cfg.visual_target, look_at=look_at)
             return ExpertAdvice(steps[0].action)  # no moveto left: view actions toward the object, or stop
         except _FirstAction as first:
             return ExpertAdvice(first.action)
@@ -217,6 +247,15 @@ class ObjectNavEnv(EnvBase):
         if walk is None:
             return ExpertAdvice(None, dead_end=f"Algorithm 1: {failure}; no path point in view")
         return ExpertAdvice(walk, instruction=f"recovery: {failure}")
+
+    def _object_to_face(self, goal: np.ndarray) -> np.ndarray:
+        """The world centre of the episode's instance nearest the goal view point (module docstring)."""
+        ep, sim = self.task, self._sim
+        if ep.object_centers is not None:  # by centre distance (no footprints without our scene)
+            centers = np.asarray(ep.object_centers, float).reshape(-1, 3)
+            return centers[int(np.argmin(np.hypot(centers[:, 0] - goal[0], centers[:, 2] - goal[1])))]
+        inst = min(ep.instance_ids, key=lambda i: float(footprint_distance(goal[0], goal[1], sim.scene, i)))
+        return sim.scene.center[inst]
 
     def _walk_visible(self, path: np.ndarray) -> Action | None:
         """moveto the farthest point of `path` that the current frame shows (module docstring), or None."""
@@ -234,7 +273,8 @@ class ObjectNavEnv(EnvBase):
             if not pitched and np.linalg.norm(dense[k] - here) < vt.min_move:
                 continue
             col, row = int(px[k, 0]), int(px[k, 1])
-            floor = int(obs.category[row, col]) == Category.FLOOR
+            cat = int(obs.category[row, col])
+            floor = cat == Category.FLOOR or cat < 0  # −1: no category map, the depth alone decides
             if floor and abs(float(obs.depth[row, col]) - w) <= vt.occlusion_tol + 0.03 * w:
                 return Action(ActionType.MOVETO, point=(float(col), float(row)))
         return None

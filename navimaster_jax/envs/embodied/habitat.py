@@ -19,6 +19,12 @@ yaw + π. The depth sensor returns z-depth, matching our convention. Action sema
 `simulator.py`: moveto back-projects the pixel, snaps the floor point to the navmesh and walks the
 `ShortestPath` to it; the semantic sensor's object ids become the instance map (category ids are left
 −1 unless `category_of` maps an instance id to a `scene.Category`).
+
+Online training (`data.online_envs.ObjectNavEnv(simulator=HabitatSimulator(...))`): `pose`, `done` and
+`distance_traveled` (the walked path lengths since reset) are what the env reads beside the protocol, and
+episodes carry their goal objects' centres (`ObjectNavEpisode.object_centers`). `copy.copy` of the adapter
+shares the habitat simulator but keeps its own pose: every observation re-applies the pose of the copy it
+comes from, so Algorithm 1's scratch probe leaves this adapter's agent where it was.
 """
 
 from __future__ import annotations
@@ -78,6 +84,13 @@ class HabitatSimulator:
         self._sim = habitat_sim.Simulator(habitat_sim.Configuration(sim_cfg, [agent_cfg]))
         self._pose: Pose | None = None
         self.done = False
+        self.distance_traveled = 0.0
+
+    @property
+    def pose(self) -> Pose:
+        if self._pose is None:
+            raise RuntimeError("simulator used before reset(scene, pose)")
+        return self._pose
 
     def base_pose(self, x: float, z: float, yaw: float) -> Pose:
         return Pose(float(x), float(z), float(yaw), math.radians(self.camera.base_pitch_deg))
@@ -86,7 +99,7 @@ class HabitatSimulator:
         """`scene` is ignored (one habitat scene per adapter); raises ValueError off the navmesh."""
         if not self._sim.pathfinder.is_navigable(self._vec(pose.x, pose.z)):
             raise ValueError(f"reset: start pose ({pose.x:.3f}, {pose.z:.3f}) is not on the navmesh")
-        self.done = False
+        self.done, self.distance_traveled = False, 0.0
         return self._apply(pose)
 
     def observe(self) -> Observation:
@@ -115,6 +128,7 @@ class HabitatSimulator:
         world = camera_to_world(backproject(np.asarray(action.point, float), d, self.camera), p, self.camera)
         target = self._sim.pathfinder.snap_point(self._vec(world[0], world[2]))
         path = self.shortest_path((p.x, p.z), (target[0], target[2]))
+        self.distance_traveled += float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
         end = path[-1]
         dx, dz = end[0] - p.x, end[1] - p.z
         yaw = math.atan2(dx, dz) if math.hypot(dx, dz) > 1e-6 else p.yaw

@@ -155,9 +155,10 @@ def get_eval_config(arg: str = "") -> ml_collections.ConfigDict | None:
 def eval_online(arg: str = "") -> ml_collections.ConfigDict | None:
     """The `online` family's evaluator (issue #16: closed-loop GUI task success and ObjectNav SR / SPL on
     held-out seeds), for every variant, the offline one included; the stand-in's held-out step evaluation
-    runs as well. Sizes: 48 GUI tasks within 20 actions, 160 ObjectNav episodes within VLMnav's 40 steps
-    (an SR near the base's ≈ 10 % has a ±4.6-point standard error per run at 160 episodes). `tiny`: a
-    smoke size; `paper`: the 7B's dataset suites (get_eval_config)."""
+    runs as well. Sizes from issue #13 §3's rule (a standard error of at most 3 points per run):
+    sqrt(p(1 − p)/n) ≤ 0.03 holds for SR ≤ 20 % at 180 GUI tasks (within 20 actions) and SR ≤ 30 % at 240
+    ObjectNav episodes (VLMnav's 40 steps); the shipped base scores 0 % and ≈ 12 % there. `tiny`: a smoke
+    size; `paper`: the 7B's dataset suites (get_eval_config)."""
     preset, _ = _split(arg)
     if preset == "paper":
         return get_eval_config(arg)
@@ -170,8 +171,8 @@ def eval_online(arg: str = "") -> ml_collections.ConfigDict | None:
         c.policy.batch_size, c.policy.max_new_tokens = 1, 4
         c.report.case_study_per_suite = 1
     elif not small:
-        c.gui_sim.num_tasks, c.gui_sim.max_steps = 48, 20
-        c.objectnav.num_episodes, c.objectnav.max_steps = 160, 40
+        c.gui_sim.num_tasks, c.gui_sim.max_steps = 180, 20
+        c.objectnav.num_episodes, c.objectnav.max_steps = 240, 40
     return c
 
 

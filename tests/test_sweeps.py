@@ -612,8 +612,10 @@ def test_the_online_family_gives_each_variant_the_offline_budget_of_responses(tm
     # GUI task success and ObjectNav SR / SPL in held-out worlds; the other families keep the base's none.
     for r in runs:
         ev = runner_mod.build_eval_config(r)
-        assert ev.suites == "gui_sim_loop,objectnav" and ev.objectnav.num_episodes == 160
-        assert ev.objectnav.max_steps == 40 and ev.gui_sim.num_tasks == 48
+        assert ev.suites == "gui_sim_loop,objectnav" and ev.objectnav.num_episodes == 240
+        assert ev.objectnav.max_steps == 40 and ev.gui_sim.num_tasks == 180
+        for n, p in ((ev.gui_sim.num_tasks, 0.2), (ev.objectnav.num_episodes, 0.3)):
+            assert (p * (1 - p) / n) ** 0.5 <= 0.03  # issue #13 §3: SE ≤ 3 points at these success rates
     base = plan(f"{SWEEPS}:base", "baseline", str(tmp_path))[0]
     assert runner_mod.build_eval_config(base) is None
     assert runner_mod.build_config(base).to_dict() == configs[0].to_dict()  # the same training as offline

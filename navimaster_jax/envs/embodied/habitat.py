@@ -22,7 +22,12 @@ yaw + π. The depth sensor returns z-depth, matching our convention. Action sema
 
 Online training (`data.online_envs.ObjectNavEnv(simulator=HabitatSimulator(...))`): `pose`, `done` and
 `distance_traveled` (the walked path lengths since reset) are what the env reads beside the protocol, and
-episodes carry their goal objects' centres (`ObjectNavEpisode.object_centers`). `copy.copy` of the adapter
+episodes carry their goal objects' centres (`ObjectNavEpisode.object_centers`);
+`data.habitat_episodes.load_habitat_objectnav(<content>.json.gz)` reads HM3D ObjectNav episodes so::
+
+    for h in load_habitat_objectnav("objectnav_hm3d_v2/val/content/TEEsavR23oF.json.gz"):
+        env = ObjectNavEnv(simulator=HabitatSimulator(h.scene_id, cam), max_steps=40)
+        obs = env.reset(h.episode, h.episode.scene_seed) `copy.copy` of the adapter
 shares the habitat simulator but keeps its own pose: every observation re-applies the pose of the copy it
 comes from, so Algorithm 1's scratch probe leaves this adapter's agent where it was.
 """

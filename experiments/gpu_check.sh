@@ -12,6 +12,9 @@
 #                          without fused attention) against device 0's real bytes_limit ("fits")
 #   6. gpu_check.json      each step's exit status and seconds, the files above
 #
+# Dry-run on this CPU VM (2026-12-25, two sweep jobs on the cores): every step passes; see WORKSPACE
+# "Scaling" for the seconds. An accelerator has not run it yet.
+#
 # Each step has its own time limit (timeout), so one hung step cannot eat the rest; a failed step is
 # recorded and the script goes on. Exit status: 0 when every step passed.
 set -uo pipefail
@@ -61,12 +64,25 @@ else
   SECONDS_TAKEN[parity]=0
 fi
 
-for size in 448 896; do
-  step "bench_rollout_$size" 150 "$PY" experiments/bench_rollout.py --side=ours --size="$size" \
-    --result="$OUT/bench_rollout_$size.json"
-done
+# The benches' own sides (--side=ours) take the model they run: the stand-in, written once here, and a copy
+# whose image processor admits 896² (the stand-in's caps images at 448² pixels: 896² would bench 448² again).
+step standin 120 "$PY" -c "
+import json, shutil
+from navimaster_jax.models.standin import write_standin
+src = write_standin('$OUT/standin', 'standin', 0)
+shutil.copytree(src, '$OUT/standin_896', dirs_exist_ok=True)
+path = '$OUT/standin_896/preprocessor_config.json'
+cfg = json.load(open(path))
+cfg['size']['longest_edge'] = 896 * 896
+json.dump(cfg, open(path, 'w'), indent=2)
+print(src)
+"
+step bench_rollout_448 150 "$PY" experiments/bench_rollout.py --side=ours --size=448 \
+  --model_dir="$OUT/standin" --result="$OUT/bench_rollout_448.json"
+step bench_rollout_896 150 "$PY" experiments/bench_rollout.py --side=ours --size=896 \
+  --model_dir="$OUT/standin_896" --result="$OUT/bench_rollout_896.json"
 step bench_grpo_step 150 "$PY" experiments/bench_grpo_step.py --side=ours --nopeak --notrl \
-  --result="$OUT/bench_grpo_step.json"
+  --model_dir="$OUT/standin" --result="$OUT/bench_grpo_step.json"
 
 step memory_plan 180 "$PY" -c "
 import json, importlib.util, jax

@@ -377,8 +377,15 @@ def generate(
         max(o.steps for o in outs),
     )  # fmt: skip
     texts = [[policy.decode(out.tokens[r, g], out.mask[r, g]) for g in range(group_size)] for r in range(b)]
-    coords = tuple((policy.encoder.image_processor.coordinate_map(*s.image.shape[:2]),) for s in samples)
-    return Generations(texts, out.tokens, out.logprobs, out.mask, lp, coords, out.steps)
+    return Generations(
+        texts, out.tokens, out.logprobs, out.mask, lp, coords_of(samples, policy.encoder), out.steps
+    )
+
+
+def coords_of(samples: Sequence[Sample], encoder: Any) -> tuple:
+    """Generations.coords of per-process rows: each sample's one `coordinate_map(h, w)` (as policy_prompt's),
+    computed from the image shape alone, so every process has every row's."""
+    return tuple((encoder.image_processor.coordinate_map(*s.image.shape[:2]),) for s in samples)
 
 
 def rollout_score_inputs(gen: Generations, rows: np.ndarray, model_config: Any) -> ScoreInputs:

@@ -338,8 +338,7 @@ def to_rollout_batch(
             samples, policy.encoder, policy.config, mesh,
             encode=lambda i, s: encoded[i] if encoded[i] is not None else encode(s)[0], kind="update",
         )  # fmt: skip
-        processor = policy.encoder.image_processor
-        coords = tuple((processor.coordinate_map(*s.image.shape[:2]),) for s in samples)
+        coords = local_rows.coords_of(samples, policy.encoder)
     else:
         batch = policy.encoder.batch(encoded)
         inputs, coords = prepare_prompts(batch, policy.config), batch.coords

@@ -187,8 +187,7 @@ class PolicyTurns:
         )
         self.calls += 1
         timings = {"prompt_s": spent[0], "sample_s": time.perf_counter() - t0 - spent[0]}
-        processor = self.policy.encoder.image_processor
-        scales = [processor.coordinate_map(*s.image.shape[:2]).scale_xy for s in samples]
+        scales = [gen.coords[i][0].scale_xy for i in range(n)]  # the maps local_rows.generate computed
         return TurnOutput(
             [gen.texts[i][0] for i in range(n)], scales, [built.get(i) for i in range(n)],
             gen.tokens[:n, 0], gen.logprobs[:n, 0], gen.mask[:n, 0], timings,

@@ -27,9 +27,11 @@ episodes carry their goal objects' centres (`ObjectNavEpisode.object_centers`);
 
     for h in load_habitat_objectnav("objectnav_hm3d_v2/val/content/TEEsavR23oF.json.gz"):
         env = ObjectNavEnv(simulator=HabitatSimulator(h.scene_id, cam), max_steps=40)
-        obs = env.reset(h.episode, h.episode.scene_seed) `copy.copy` of the adapter
-shares the habitat simulator but keeps its own pose: every observation re-applies the pose of the copy it
-comes from, so Algorithm 1's scratch probe leaves this adapter's agent where it was.
+        obs = env.reset(h.episode, h.episode.scene_seed)
+
+`copy.copy` of the adapter shares the habitat simulator but keeps its own pose: every observation
+re-applies the pose of the copy it comes from, so Algorithm 1's scratch probe leaves this adapter's agent
+where it was.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ from navimaster_jax.envs.embodied.camera import (
     in_image,
     wrap_angle,
 )
+from navimaster_jax.envs.embodied.navgrid import path_length
 from navimaster_jax.envs.embodied.simulator import Observation
 
 
@@ -133,7 +136,7 @@ class HabitatSimulator:
         world = camera_to_world(backproject(np.asarray(action.point, float), d, self.camera), p, self.camera)
         target = self._sim.pathfinder.snap_point(self._vec(world[0], world[2]))
         path = self.shortest_path((p.x, p.z), (target[0], target[2]))
-        self.distance_traveled += float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+        self.distance_traveled += path_length(path)
         end = path[-1]
         dx, dz = end[0] - p.x, end[1] - p.z
         yaw = math.atan2(dx, dz) if math.hypot(dx, dz) > 1e-6 else p.yaw

@@ -117,22 +117,14 @@ CLAIMS: tuple[Claim, ...] = (
     *_on_both("online GiGPO beats offline GRPO (issue #16)", "online", "online_gigpo", ("offline",)),
     # Closed loop (configs/sweeps.py eval_online): the issue's own metrics, paired over seeds.
     *(
-        Claim(
-            f"online GiGPO beats offline GRPO on {name} (issue #16)",
-            "online",
-            "online_gigpo",
-            ("offline",),
-            m,
-        )
-        for name, m in _CLOSED_LOOP
-    ),
-    *(
-        Claim(
-            f"GiGPO beats episode- and step-level GRPO online on {name} (GiGPO, arXiv 2505.10978)",
-            "online",
-            "online_gigpo",
-            ("online_episode", "online_step"),
-            m,
+        Claim(f"{text} on {name} ({source})", "online", "online_gigpo", losers, m)
+        for text, losers, source in (
+            ("online GiGPO beats offline GRPO", ("offline",), "issue #16"),
+            (
+                "GiGPO beats episode- and step-level GRPO online",
+                ("online_episode", "online_step"),
+                "GiGPO, arXiv 2505.10978",
+            ),
         )
         for name, m in _CLOSED_LOOP
     ),

@@ -47,7 +47,9 @@ def get_config(arg: str = "") -> ml_collections.ConfigDict:
     c.train_sources, c.heldout_sources = n, h
     c.thought_words = 0
     c.max_prompt_length = 256 if tiny else 384
-    c.prompt_buckets = (128, 256) if tiny else (256, 384)
+    # tiny: one bucket, so each frame size is one compile (with (128, 256) the embodied prompts split over
+    # both: 3 compiles; measured alone, optimised XLA: 75.6 → 66.3 s for the tiny build, the same learning)
+    c.prompt_buckets = (256,) if tiny else (256, 384)
     t = c.pretrain
     t.steps = 160 if tiny else 600 if small else 2500
     t.batch_size = 8 if tiny else 16

@@ -57,7 +57,40 @@ TORCH_ORACLE_MODULES = frozenset(
 )
 
 
+# The longest groups, longest first (seconds in the whole suite on the 2-core VM, 2026-12-25: 202, 137, ≈130
+# for the torch-oracle modules, then 74 … 42). Workers take groups in collection order, so these start first
+# and the short modules fill in behind them; in pytest-xdist's default order (groups with the most tests
+# first) the multi-process and base-pretraining modules, which have few tests, came last and the suite ended
+# on one busy worker beside an idle one.
+LONGEST_FIRST = (
+    "test_multiprocess",
+    "test_base",
+    "torch-oracle",
+    "test_lora",
+    "test_train_e2e",
+    "test_sweeps",
+    "test_train_sharding",
+    "test_multiprocess_online",
+    "test_pipeline",
+    "test_sft",
+    "test_dynamic_sampling",
+    "test_scoring",
+    "test_online_train",
+)
+
+
+def _group(item) -> str:
+    stem = item.path.stem
+    return "torch-oracle" if stem in TORCH_ORACLE_MODULES else stem
+
+
+def pytest_configure(config):
+    if hasattr(config.option, "loadscopereorder"):  # pytest-xdist: keep the collection order below
+        config.option.loadscopereorder = False
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        stem = item.path.stem
-        item.add_marker(pytest.mark.xdist_group("torch-oracle" if stem in TORCH_ORACLE_MODULES else stem))
+        item.add_marker(pytest.mark.xdist_group(_group(item)))
+    rank = {g: i for i, g in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(_group(item), len(rank)))  # stable: the rest keep their order

@@ -38,7 +38,8 @@ def _args(model: str, data: str, workdir: str) -> list[str]:
         "--config.rollout.prompts_per_rollout=4",
         "--config.train.prompts_per_update=4",
         "--config.train.micro_batch_size=8",  # 4 prompts × G = 2: one prompt per device
-        "--config.total_steps=2",
+        "--config.total_steps=3",  # the kill test resumes step 1's checkpoint in 2 × 2, dies in step 3
+        "--config.checkpoint.keep=3",
         # DAPO's dynamic sampling: each round builds its own rows per process, and so does the batch
         # select() assembles from the rounds' informative groups (the toy rewards vary within most groups).
         "--config.rollout.dynamic_sampling.enabled=True",
@@ -94,7 +95,7 @@ def runs(tmp_path_factory):
 def test_two_processes_train_exactly_as_one(runs):
     one, two, log = runs
     a, b = _rows(one), _rows(two)
-    assert [r["step"] for r in a] == [r["step"] for r in b] == [1, 2]  # written once, by process 0
+    assert [r["step"] for r in a] == [r["step"] for r in b] == [1, 2, 3]  # written once, by process 0
     for ra, rb in zip(a, b):
         assert ra.keys() == rb.keys()
         for k in ra:  # the same rollouts (toy rewards hash the sampled text) and the same losses
@@ -104,14 +105,14 @@ def test_two_processes_train_exactly_as_one(runs):
     assert pa.keys() == pb.keys()
     for k in pa:
         np.testing.assert_allclose(pb[k], pa[k], rtol=1e-5, atol=1e-6, err_msg=k)
-    assert "[rank 1]" in log and "finished at step 2" in log
+    assert "[rank 1]" in log and "finished at step 3" in log
 
 
 @pytest.mark.slow
 @pytest.mark.e2e
 def test_checkpoints_are_written_by_every_process_and_logs_once(runs):
     _, two, _ = runs
-    state = os.path.join(two, "checkpoints", "2", "state")
+    state = os.path.join(two, "checkpoints", "3", "state")
     assert {"ocdbt.process_0", "ocdbt.process_1"} <= set(os.listdir(state))  # orbax: every process saves
     events = [f for f in os.listdir(os.path.join(two, "tensorboard")) if f.startswith("events")]
     assert len(events) == 1, events  # TensorBoard written by process 0 only
@@ -163,65 +164,52 @@ def test_global_arrays_from_per_process_rows_equal_the_host_batch(runs):
 
 
 def _from_step_one(src: str, dst: str) -> str:
-    """A copy of run `src` as it was after step 1 (its step-1 checkpoint; step 2 and the export removed)."""
+    """A copy of run `src` as it was after step 1 (its step-1 checkpoint; later ones and the export removed)."""
     shutil.copytree(src, dst)
-    shutil.rmtree(os.path.join(dst, "checkpoints", "2"))
+    for later in ("2", "3"):
+        shutil.rmtree(os.path.join(dst, "checkpoints", later))
     shutil.rmtree(os.path.join(dst, "export"))
     return dst
 
 
-@pytest.mark.slow
-@pytest.mark.e2e
-def test_checkpoints_restore_across_process_layouts(runs, tmp_path):
-    """A 1 × 4 checkpoint resumed by 2 processes × 2 devices, and a 2 × 2 one resumed by 1 × 4, both finish
-    with the uninterrupted run's params (orbax reshards on restore)."""
-    one, two, _ = runs
-    model, data = os.path.join(os.path.dirname(one), "model"), os.path.join(os.path.dirname(one), "data")
-    a = _from_step_one(one, str(tmp_path / "one_then_two"))
-    log = io.StringIO()
-    res = L.launch(_args(model, data, a), 2, devices_per_process=2, timeout_s=600, out=log,
-                   env=_env())  # fmt: skip
-    assert res.status == 0, log.getvalue()[-3000:]
-    assert "resumed from" in log.getvalue()
-    b = _from_step_one(two, str(tmp_path / "two_then_one"))
-    r = subprocess.run([sys.executable, *_args(model, data, b)], capture_output=True, text=True, env=_env(4),
-                       cwd=ROOT, timeout=600)  # fmt: skip
-    assert r.returncode == 0 and "resumed from" in r.stderr, r.stderr[-3000:]
-    want = load_file(os.path.join(one, "export", "model.safetensors"))
-    for run in (a, b):
-        got = load_file(os.path.join(run, "export", "model.safetensors"))
-        for k in want:
-            np.testing.assert_allclose(got[k], want[k], rtol=1e-5, atol=1e-5, err_msg=f"{run}: {k}")
-        assert [r["step"] for r in _rows(run)] == [1, 2]
+def _assert_params_equal(run: str, want_run: str) -> None:
+    want = load_file(os.path.join(want_run, "export", "model.safetensors"))
+    got = load_file(os.path.join(run, "export", "model.safetensors"))
+    assert got.keys() == want.keys()
+    for k in want:
+        np.testing.assert_allclose(got[k], want[k], rtol=1e-5, atol=1e-5, err_msg=f"{run}: {k}")
 
 
 @pytest.mark.slow
 @pytest.mark.e2e
-def test_a_rank_killed_mid_run_stops_the_run_and_the_relaunch_resumes_exactly(runs, tmp_path):
-    """Rank 1 SIGKILLed while it trains step 2 (just after the step-1 checkpoint is complete): the launcher
-    ends rank 0 (blocked in a collective with the dead rank) within its grace and reports rank 1's signal;
-    the same command relaunched resumes from step 1 and ends at the uninterrupted run's params, with one
-    metrics row per step."""
+def test_checkpoints_restore_across_layouts_and_a_rank_killed_mid_run_stops_the_run(runs, tmp_path):
+    """The 1 × 4 run's step-1 checkpoint resumed by 2 processes × 2 devices (orbax reshards on restore),
+    which train step 2 and checkpoint it; rank 1 is then SIGKILLed while it trains step 3: the launcher ends
+    rank 0 (blocked in a collective with the dead rank) within its grace and reports rank 1's signal. The
+    same arguments relaunched in 1 process × 4 devices resume the 2 × 2 checkpoint of step 2 (resharded
+    again) and end at the uninterrupted run's params, with its metrics and one row per step."""
     one, _, _ = runs
     model, data = os.path.join(os.path.dirname(one), "model"), os.path.join(os.path.dirname(one), "data")
-    wd = str(tmp_path / "killed")
-    ckpt = os.path.join(wd, "checkpoints", "1")
+    wd = _from_step_one(one, str(tmp_path / "killed"))
+    ckpt = os.path.join(wd, "checkpoints", "2")
     log = io.StringIO()
     res = L.launch(_args(model, data, wd), 2, devices_per_process=2, timeout_s=600, grace_s=2.0, out=log,
                    env={**_env(), "TOY_SIGKILL_WHEN": f"1:{ckpt}"})  # fmt: skip
     ended = time.time()
     text = log.getvalue()
     assert res.status == 128 + 9 and res.first_failure == 1, text[-3000:]  # SIGKILL = 9
-    assert "[launch] rank 1 failed (exit status 137)" in text
+    assert "resumed from" in text and "[launch] rank 1 failed (exit status 137)" in text
     killed_at = float(open(ckpt + ".killed").read())
     assert ended - killed_at < 2.0 + 15.0, ended - killed_at  # the grace plus the poll and the teardown
     assert not os.path.exists(os.path.join(wd, "export"))  # it did not finish
-    log = io.StringIO()
-    res = L.launch(_args(model, data, wd), 2, devices_per_process=2, timeout_s=600, out=log, env=_env())
-    assert res.status == 0, log.getvalue()[-3000:]
-    assert "resumed from" in log.getvalue()
-    want = load_file(os.path.join(one, "export", "model.safetensors"))
-    got = load_file(os.path.join(wd, "export", "model.safetensors"))
-    for k in want:
-        np.testing.assert_allclose(got[k], want[k], rtol=1e-5, atol=1e-5, err_msg=k)
-    assert [r["step"] for r in _rows(wd)] == [1, 2]
+    assert {"ocdbt.process_0", "ocdbt.process_1"} <= set(os.listdir(os.path.join(ckpt, "state")))
+    r = subprocess.run([sys.executable, *_args(model, data, wd)], capture_output=True, text=True, env=_env(4),
+                       cwd=ROOT, timeout=600)  # fmt: skip
+    assert r.returncode == 0 and "resumed from" in r.stderr, r.stderr[-3000:]
+    _assert_params_equal(wd, one)
+    got, want = _rows(wd), _rows(one)
+    assert [r["step"] for r in got] == [1, 2, 3]
+    for rg, rw in zip(got, want):  # step 2 trained in 2 × 2 from the 1 × 4 checkpoint, step 3 in 1 × 4 again
+        assert rg.keys() == rw.keys()
+        for k in rw:
+            assert rg[k] == pytest.approx(rw[k], rel=1e-5, abs=1e-6), k

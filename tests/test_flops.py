@@ -27,9 +27,10 @@ from flax import nnx
 from navimaster_jax.models import flops
 from navimaster_jax.models.config import from_hf_dict
 from navimaster_jax.models.qwen2_5_vl import QwenVL
+from navimaster_jax.models.sampling import group_slot_tables
 from navimaster_jax.models.scoring import ScoreInputs, response_logprobs
 from navimaster_jax.models.standin import get_preset, hf_config
-from navimaster_jax.models.text import GroupCache, KVCache, mrope_cos_sin
+from navimaster_jax.models.text import mrope_cos_sin
 from navimaster_jax.models.vision_index import vision_inputs
 
 CFG = from_hf_dict(hf_config(get_preset("tiny")))
@@ -131,12 +132,12 @@ def test_decode_matches_hand_count():
 
 def test_rollout_is_prefill_plus_decode_over_the_group_cache():
     # 1 prompt of L = 24, G = 3, T = 8, the loop stopped after 5 tokens: vision + prefill (24 × 24, last
-    # logits) + 4 decode steps of 3 rows, each query over 24 prompt + 8 own slots, fused projections.
+    # logits) + 4 decode steps of 3 rows over 24 + 3·8 = 48 slots, fused projections.
     prefill = HAND_VISION + 2 * hand_text_layer(24, 24 * 24) + 2 * 1 * 64 * 1024
-    decode = 2 * hand_text_layer(12, 12 * 32, fused=True) + 2 * 12 * 64 * 1024
+    decode = 2 * hand_text_layer(12, 12 * 48, fused=True) + 2 * 12 * 64 * 1024
     assert flops.rollout_flops(CFG, 24, 3, 8, steps=5, grid_thw=GRID) == prefill + decode
     full = flops.rollout_flops(CFG, 24, 3, 8, grid_thw=GRID)
-    assert full - prefill == 2 * hand_text_layer(21, 21 * 32, fused=True) + 2 * 21 * 64 * 1024
+    assert full - prefill == 2 * hand_text_layer(21, 21 * 48, fused=True) + 2 * 21 * 64 * 1024
 
 
 def test_packed_score_matches_hand_count():
@@ -220,21 +221,20 @@ def test_vision_and_packed_scorer_equal_the_dots_xla_runs(model):
 def test_decode_step_equals_the_dots_of_the_sampler_step(model):
     gd, st = model
     b, g, length, t = 1, 3, 16, 8
-    prompt_ok = jnp.ones((b, length), bool)
+    slots = length + g * t
+    owner, _ = group_slot_tables(length, g, t)
+    allowed = jnp.broadcast_to(jnp.asarray(owner < g), (b, 1, g, 1, slots))  # every slot visible
 
     def step(st, x, cache):
         m = nnx.merge(gd, st)
         cos, sin = mrope_cos_sin(CFG.text, jnp.zeros((3, b * g, 1), jnp.int32), x.dtype)  # (N, 1, hd)
         fused = m.language_model.fused_projections()
-        h, _ = m.language_model.decode_group(x, cos, sin, cache, prompt_ok, t - 1, fused)
+        h, _ = m.language_model.decode_group(x, cos, sin, cache, allowed, length, fused)
         return h @ m.lm_head_weight()
 
-    prompt = jax.eval_shape(lambda: nnx.merge(gd, st).init_cache(b, length))
-    own = tuple(jax.ShapeDtypeStruct((b, a.shape[1], g, t, a.shape[3]), a.dtype) for a in prompt.k)
-    cache = GroupCache(prompt, KVCache(own, own))
+    cache = jax.eval_shape(lambda: nnx.merge(gd, st).init_cache(b, slots))
     lowered = jax.jit(step).lower(st, jax.ShapeDtypeStruct((b * g, CFG.text.hidden_size), jnp.float32), cache)
-    # fused_projections() itself is a concatenation (no dot), so the step is exactly one decode step: each
-    # query scores the L prompt slots and its rollout's T own slots.
+    # fused_projections() itself is a concatenation (no dot), so the step is exactly one decode step.
     assert hlo_dot_flops(lowered) == flops.decode_flops(
-        CFG, length, 1, batch=b * g, cache_len=length + t, fused=True
+        CFG, length, 1, batch=b * g, cache_len=slots, fused=True
     )

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from navimaster_jax.models.draw import draw_block_size, inverse_cdf_draw, sample_tokens, top_p_filter
 from navimaster_jax.models.policy import Policy
-from navimaster_jax.models.sampling import prepare_prompts
+from navimaster_jax.models.sampling import group_slot_tables, prepare_prompts
 from navimaster_jax.models.standin import write_standin
 
 G, T = 3, 12
@@ -206,6 +206,12 @@ def test_no_retrace_within_a_bucket(policy, mixed, text_only):
     other = policy.encode(msgs, [[_image(56, 84, 1)], []])  # same bucket, same image grid
     _gen(policy, prepare_prompts(other, policy.config), seed=4, temperature=0.8)
     assert dict(policy.sampler.trace_counts) == before
+
+
+def test_group_slot_tables_hand_case():
+    owner, step = group_slot_tables(2, 3, 2)
+    np.testing.assert_array_equal(owner, [-1, -1, 0, 1, 2, 0, 1, 2])
+    np.testing.assert_array_equal(step, [-1, -1, 0, 0, 0, 1, 1, 1])
 
 
 def test_top_p_filter_hand_case():

@@ -148,7 +148,7 @@ def decode_flops(
       batch: rows decoded together.
       cache_len: None = a growing cache (transformers' DynamicCache): step i's query attends the
         context_len + i + 1 keys that exist then. An int = a preallocated cache whose every slot is
-        scored at every step (our sampler's group cache: L prompt + T own slots per query).
+        scored at every step (our sampler's group cache: S = L + G·T).
       fused: the projections are the sampler's fused q/k/v/rotated weights (models.text.FusedProjections).
 
     Returns:
@@ -177,8 +177,8 @@ def rollout_flops(
     """Matmul FLOPs of one ``Sampler.generate`` call with the shared prompt cache (models/sampling.py).
 
     The vision tower and the prefill run once per prompt (into an L-slot cache, last-position logits
-    give token 0); then ``steps − 1`` decode steps of all B·G rows, each query scoring the L prompt slots
-    and the T own slots of its rollout (models/text.GroupCache).
+    give token 0); then ``steps − 1`` decode steps of all B·G rows, each scoring every slot of the
+    S = L + G·T group cache.
 
     Args:
       config: the model config.
@@ -198,13 +198,9 @@ def rollout_flops(
     prefill = forward_flops(
         config, prompt_len, batch=prompts, key_len=prompt_len, head_positions=1, grid_thw=grid_thw
     )
+    slots = prompt_len + group * max_new_tokens
     decode = decode_flops(
-        config,
-        prompt_len,
-        max(steps - 1, 0),
-        batch=prompts * group,
-        cache_len=prompt_len + max_new_tokens,
-        fused=fused,
+        config, prompt_len, max(steps - 1, 0), batch=prompts * group, cache_len=slots, fused=fused
     )
     return prefill + decode
 

@@ -7,22 +7,19 @@ Flow of :meth:`Sampler.generate` (B prompts, G rollouts each, N = B·G sequences
 2. ``vision`` and ``prefill`` (jits; one compile per image grids / per (B, L)): the vision tower and the
    decoder run ONCE per prompt over the B prompts, writing an L-slot prompt cache. The last prompt
    position's logits give step 0's distribution.
-3. ``decode`` (jit; one compile per (B, G, L, T, static flags)): the prompt cache stays as the prefill
-   wrote it and each rollout gets T own slots (a *group cache*, models/text.GroupCache); step 0's token is
-   drawn G times from the B prefill distributions; then a ``lax.while_loop`` feeds token s-1 and draws
-   token s. The loop exits early once every row has emitted an EOS (unless ``force_length``).
+3. ``decode`` (jit; one compile per (B, G, L, T, static flags)): the prompt cache is copied once into a
+   per-prompt *group cache* of S = L + G·T slots; step 0's token is drawn G times from the B prefill
+   distributions; then a ``lax.while_loop`` feeds token s-1 and draws token s. The loop exits early once every row has emitted an EOS (unless ``force_length``).
 
 How the G rollouts share the prompt (``shared_prefix=True``, the default). The prompt's keys/values are
-identical for the G rollouts, so they are stored once, (KV, L, hd) per prompt, and rollout g's token s
-goes to its own slot s of a (KV, G, T, hd) block. Each decode step runs all G rollouts' queries of a KV
-head as one (G·heads_per_kv, hd) × (hd, L) matmul against the prompt (valid slots only), and each
-rollout's queries against its own T slots (0..s visible), with one softmax over both (shared max and
-sum). Cache memory is B·(L + G·T) slots instead of B·G·(L + T), the prompt part is read once per prompt
-instead of G times, a query scores L + T slots (an earlier layout interleaved the G rollouts in one
-L + G·T buffer and masked the others away: 28 % more attention time at the 448² bench shape, ≈ 3 % more
-per call), and a step
-is a handful of larger kernels (on CPU, decode is bound by per-kernel overhead, not FLOPs). q/k/v (with
-rotate_half folded into permuted weight columns) and gate/up are fused into single matmuls once per call.
+identical for the G rollouts, so they are stored once: the group cache of prompt b is (KV, S, hd) with
+the prompt in slots [0, L) and rollout g's token s in slot ``L + s·G + g`` (step-major, so one step writes
+ONE contiguous (KV, G, hd) slice). Each decode step runs all G rollouts' queries of a KV head as one
+(G·heads_per_kv, hd) × (hd, S) matmul against that cache; a (G, S) mask lets rollout g see the valid
+prompt slots and its own earlier slots only. Cache memory is B·(L + G·T) slots instead of
+B·G·(L + T), the prompt part is read once per prompt instead of G times, and a step is a handful of
+larger kernels (on CPU, decode is bound by per-kernel overhead, not FLOPs). q/k/v (with rotate_half
+folded into permuted weight columns) and gate/up are fused into single matmuls once per call.
 With ``shared_prefix=False`` the reference path runs instead: prompts (and their images) are repeated G
 times before the prefill and decoding uses the model's own cached forward over an (N, L + T) cache —
 G× the vision, prefill work and prompt memory; kept for tests and as the benchmark's baseline.
@@ -54,7 +51,7 @@ from navimaster_jax.models.config import ModelConfig
 from navimaster_jax.models.draw import sample_tokens
 from navimaster_jax.models.host_memory import release_host_memory, to_host
 from navimaster_jax.models.positions import get_rope_index
-from navimaster_jax.models.text import GroupCache, KVCache, mrope_cos_sin
+from navimaster_jax.models.text import KVCache, mrope_cos_sin
 from navimaster_jax.models.tokenizer import PromptBatch
 from navimaster_jax.models.vision_index import VisionInputs, vision_inputs
 
@@ -146,6 +143,17 @@ def fused_weight_bytes(cfg: Any, itemsize: int) -> int:
     return per_layer * cfg.num_layers * itemsize
 
 
+def group_slot_tables(prompt_len: int, group: int, n_new: int) -> tuple[np.ndarray, np.ndarray]:
+    """Owner rollout and step of every slot of a group cache (-1 on the L prompt slots).
+
+    Slot ``L + s·G + g`` holds rollout g's token s, so the G keys of one step are contiguous.
+    """
+    j = np.arange(prompt_len + group * n_new) - prompt_len
+    owner = np.where(j >= 0, j % group, -1).astype(np.int32)
+    step = np.where(j >= 0, j // group, -1).astype(np.int32)
+    return owner, step
+
+
 class Sampler:
     """Jitted prefill + while_loop decode for one model graph; params are passed in (never closed over).
 
@@ -198,8 +206,8 @@ class Sampler:
         self._vision = jax.jit(self._vision_impl)
         self._prefill = jax.jit(self._prefill_impl, static_argnames=("cache_len",))
         statics = ("group", "n_new", "shared", "greedy", "force_length", "use_top_p", "unit_temperature")
-        # Shared path: the (B, KV, L, hd) prompt cache is read by every step as it is, beside own slots the
-        # decode jit creates (so the prefill attends over L slots, not L + G·T). Reference path: the prefill's full
+        # Shared path: the (B, KV, L, hd) prompt cache is copied once into the larger group cache inside the
+        # decode jit (so the prefill attends over L slots, not L + G·T). Reference path: the prefill's full
         # cache is donated, carried and returned by the while_loop, so XLA updates it in place.
         self._decode_shared = jax.jit(self._decode_impl, static_argnames=statics)
         self._decode_full = jax.jit(self._decode_impl, donate_argnames=("cache",), static_argnames=statics)
@@ -244,11 +252,10 @@ class Sampler:
         n_rows = start_pos.shape[0]  # N = B·G
         prompt_len = mask.shape[1]
         if shared:
-            # The prompt's cache as the prefill wrote it, and zeroed own slots for every rollout (GroupCache).
-            own = tuple(
-                jnp.zeros((a.shape[0], a.shape[1], group, n_new, a.shape[3]), a.dtype) for a in cache.k
+            grow = ((0, 0), (0, 0), (0, group * n_new), (0, 0))  # (B, KV, L, hd) -> (B, KV, L + G·T, hd)
+            caches = KVCache(
+                tuple(jnp.pad(a, grow) for a in cache.k), tuple(jnp.pad(a, grow) for a in cache.v)
             )
-            caches = GroupCache(cache, KVCache(own, tuple(jnp.zeros_like(a) for a in own)))
             lm = model.language_model
             # Loop invariants, built once per call: the fused projections (a weight copy, small models only),
             # the embedding table, the head and the rotary tables of every step (the three M-RoPE axes are
@@ -259,7 +266,8 @@ class Sampler:
             cos_all, sin_all = mrope_cos_sin(
                 self.config.text, jnp.broadcast_to(steps[None], (3, *steps.shape)), embed.dtype
             )  # (N, T, hd)
-            prompt_ok = mask.astype(bool)  # (B, L)
+            owner, step_of = (jnp.asarray(a) for a in group_slot_tables(prompt_len, group, n_new))
+            prompt_ok = jnp.pad(mask.astype(bool), ((0, 0), (0, group * n_new)))  # (B, S)
         else:
             caches = cache
 
@@ -289,6 +297,8 @@ class Sampler:
             s, tok, done, caches, out_tok, out_lp, out_mask = carry
             pos = start_pos + s - 1  # token s-1 sits at n_valid + delta + s - 1
             if shared:
+                own = (owner[None] == jnp.arange(group)[:, None]) & (step_of[None] <= s - 1)  # (G, S)
+                allowed = (prompt_ok[:, None] | own[None])[:, None, :, None, :]  # (B, 1, G, 1, S)
                 cos = jax.lax.dynamic_slice_in_dim(cos_all, s - 1, 1, axis=1)  # (N, 1, hd)
                 sin = jax.lax.dynamic_slice_in_dim(sin_all, s - 1, 1, axis=1)
                 h, caches = lm.decode_group(
@@ -296,8 +306,8 @@ class Sampler:
                     cos,
                     sin,
                     caches,
-                    prompt_ok,
-                    s - 1,
+                    allowed,
+                    prompt_len + (s - 1) * group,
                     fused,
                 )  # the model's own layers
                 logits = jnp.einsum("nd,dv->nv", h, head, preferred_element_type=jnp.float32)
@@ -375,7 +385,7 @@ class Sampler:
             if pv is not None:
                 pv, vis = self._repeat_images(inputs, g)
         self.prefill_rows.append(int(ids.shape[0]))
-        # Shared: B rows of L slots (and G·T own slots made inside decode). Reference: N rows of L + T.
+        # Shared: B rows of L slots (grown to L + G·T inside decode). Reference: N rows of L + T.
         cache_len = n if shared_prefix else n + t_new
         start = np.repeat(inputs.n_valid + inputs.rope_deltas, g).astype(np.int32)  # (N,) position of step 0
         place = self.batch_placement

@@ -42,18 +42,6 @@ class KVCache(NamedTuple):
     v: tuple[jax.Array, ...]
 
 
-class GroupCache(NamedTuple):
-    """The sampler's cache for G rollouts of each of B prompts (Attention.decode_group): the prompt's keys and
-    values once, `prompt` (B, KV, L, hd) per layer, and each rollout's own tokens, `own` (B, KV, G, T, hd) per
-    layer (token t of rollout g at [:, :, g, t]). A query scores the L prompt slots and the T slots of its
-    own rollout, not the L + G·T of one buffer that interleaves the rollouts (whose other rollouts' slots a
-    mask threw away): at the 448² bench shape (L = 512, G = 5, T = 128) the attention alone took 28 % less
-    time per step in a micro-benchmark; whole generate calls ≈ 3 % less (WORKSPACE.md, issue 14)."""
-
-    prompt: KVCache
-    own: KVCache
-
-
 class PackedMask(NamedTuple):
     """Masks of the packed group layout (models/scoring.py): each row is a prompt of L tokens followed by
     G responses of T tokens; the shapes carry L, G and T.
@@ -192,55 +180,47 @@ class Attention(nnx.Module):
         out = jnp.einsum("bkgls,bksd->blkgd", p, cv.astype(x.dtype))  # head j = kv*G + g
         return self.o_proj(rearrange(out, "b l k g d -> b l (k g d)")), cache
 
-    def decode_group(self, x, cos, sin, kv: tuple[jax.Array, ...], prompt_ok, step, fused=None):
-        """One decode step of the G rollouts of B prompts over their group cache (GroupCache).
+    def decode_group(self, x, cos, sin, kv: tuple[jax.Array, jax.Array], allowed, slot, fused=None):
+        """One decode step of the G rollouts of B prompts over their group caches (models/sampling.py).
 
         Args:
           x: (N, D) normed inputs, N = B·G, rollout-major within a prompt.
           cos, sin: (N, 1, hd) rotary tables of this step's positions.
-          kv: this layer's (prompt keys, prompt values) (B, KV, L, hd) and (own keys, own values)
-            (B, KV, G, T, hd).
-          prompt_ok: (B, L) bool, the valid (non-padding) prompt slots.
-          step: t, the index of this step's token in each rollout (its keys go to own slot t; the queries
-            see own slots 0..t).
+          kv: this layer's (B, KV, S, hd) keys and values, S = L + G·T: the prompt once, then the
+            rollouts' tokens interleaved step-major (slot L + s·G + g holds rollout g's token s).
+          allowed: (B, 1, G, 1, S) bool, which slots each rollout's queries may see at this step.
+          slot: first slot of this step's G keys (L + s·G).
           fused: fused_qkv() weights, or None.
 
         Returns:
-          (attention output (N, D), updated (own keys, own values)).
+          (attention output (N, D), updated (k, v)).
         """
-        pk, pv, ok, ov = kv
-        b, kvh, length, hd = pk.shape
-        g, n_new, qn = ok.shape[2], ok.shape[3], self.heads // kvh
+        ck, cv = kv
+        b, kvh, n_slots, hd = ck.shape
+        g, qn = x.shape[0] // b, self.heads // kvh
         q, k, v = self.qkv(x, cos, sin, fused)  # (N, H, hd), (N, KV, hd)
-        q = rearrange(q, "(b g) (k q) d -> b k g q d", b=b, k=kvh)  # per KV head, the G rollouts' queries
-        at = (0, 0, 0, step, 0)
-        ok = jax.lax.dynamic_update_slice(
-            ok, rearrange(k, "(b g) k d -> b k g 1 d", b=b).astype(ok.dtype), at
+        # Per KV head, the G rollouts' queries / keys sit together.
+        q = rearrange(q, "(b g) (k q) d -> b k (g q) d", b=b, k=kvh)
+        ck = jax.lax.dynamic_update_slice(
+            ck, rearrange(k, "(b g) k d -> b k g d", b=b).astype(ck.dtype), (0, 0, slot, 0)
         )
-        ov = jax.lax.dynamic_update_slice(
-            ov, rearrange(v, "(b g) k d -> b k g 1 d", b=b).astype(ov.dtype), at
+        cv = jax.lax.dynamic_update_slice(
+            cv, rearrange(v, "(b g) k d -> b k g d", b=b).astype(cv.dtype), (0, 0, slot, 0)
         )
-        scale = hd**-0.5
-        # The prompt slots: all G rollouts of a prompt in ONE (G·Q, hd) x (hd, L) matmul per KV head.
-        sp = jnp.einsum(
-            "bkqd,bkld->bkql",
-            q.reshape(b, kvh, g * qn, hd),
-            pk.astype(q.dtype),
-            preferred_element_type=jnp.float32,
+        # All G rollouts of a prompt in ONE (G·Q, hd) x (hd, S) matmul per KV head; the mask keeps each
+        # rollout on the shared prompt slots plus its own earlier tokens.
+        sc = (
+            jnp.einsum("bkqd,bksd->bkqs", q, ck.astype(q.dtype), preferred_element_type=jnp.float32)
+            * hd**-0.5
         )
-        sp = jnp.where(prompt_ok[:, None, None, None, :], sp.reshape(b, kvh, g, qn, length) * scale, -jnp.inf)
-        # Each rollout's own slots 0..t.
-        so = jnp.einsum("bkgqd,bkgtd->bkgqt", q, ok.astype(q.dtype), preferred_element_type=jnp.float32)
-        so = jnp.where(jnp.arange(n_new) <= step, so * scale, -jnp.inf)
-        # One softmax over both blocks: a shared max and sum; normalised after the value products.
-        m = jnp.maximum(sp.max(-1, keepdims=True), so.max(-1, keepdims=True))
-        ep, eo = jnp.exp(sp - m), jnp.exp(so - m)
+        sc = jnp.where(allowed, sc.reshape(b, kvh, g, qn, n_slots), -jnp.inf)  # (B, KV, G, Q, S)
+        e = jnp.exp(sc - sc.max(-1, keepdims=True))
+        # Normalise after the value product: (G·Q, hd) divisions instead of (G·Q, S).
         o = jnp.einsum(
-            "bkql,bkld->bkqd", ep.reshape(b, kvh, g * qn, length).astype(x.dtype), pv.astype(x.dtype)
-        ).reshape(b, kvh, g, qn, hd)
-        o = o + jnp.einsum("bkgqt,bkgtd->bkgqd", eo.astype(x.dtype), ov.astype(x.dtype))
-        o = o / (ep.sum(-1, keepdims=True) + eo.sum(-1, keepdims=True)).astype(x.dtype)
-        return self.o_proj(rearrange(o, "b k g q d -> (b g) (k q d)")), (ok, ov)
+            "bkqs,bksd->bkqd", e.reshape(b, kvh, g * qn, n_slots).astype(x.dtype), cv.astype(x.dtype)
+        )
+        o = o.reshape(b, kvh, g, qn, hd) / e.sum(-1, keepdims=True).astype(x.dtype)
+        return self.o_proj(rearrange(o, "b k g q d -> (b g) (k q d)")), (ck, cv)
 
     def _packed(self, q, k, v, mask: PackedMask):
         """Attention of the packed layout: the prompt over itself, each rollout over prompt + itself.
@@ -325,10 +305,10 @@ class DecoderLayer(nnx.Module):
         x = x + a
         return x + self.mlp(self.post_attention_layernorm(x)), cache
 
-    def decode_group(self, x, cos, sin, kv, prompt_ok, step, fused: FusedProjections | None = None):
+    def decode_group(self, x, cos, sin, kv, allowed, slot, fused: FusedProjections | None = None):
         """The same layer for one group-cache decode step (Attention.decode_group): x (N, D)."""
         a, kv = self.self_attn.decode_group(
-            self.input_layernorm(x), cos, sin, kv, prompt_ok, step, None if fused is None else fused.qkv
+            self.input_layernorm(x), cos, sin, kv, allowed, slot, None if fused is None else fused.qkv
         )
         x = x + a
         return x + self.mlp(self.post_attention_layernorm(x), None if fused is None else fused.gate_up), kv
@@ -417,35 +397,26 @@ class TextModel(nnx.Module):
         )
 
     def decode_group(
-        self,
-        x,
-        cos,
-        sin,
-        cache: GroupCache,
-        prompt_ok,
-        step,
-        fused: tuple[FusedProjections, ...] | None = None,
-    ) -> tuple[jax.Array, GroupCache]:
+        self, x, cos, sin, cache: KVCache, allowed, slot, fused: tuple[FusedProjections, ...] | None = None
+    ) -> tuple[jax.Array, KVCache]:
         """One group-cache decode step through every layer and the final norm (DecoderLayer.decode_group).
 
         Args:
           x: (N, D) embeddings of the tokens fed at this step, N = B·G.
           cos, sin: (N, 1, hd) rotary tables.
-          cache: the group cache (prompt (B, KV, L, hd) and own (B, KV, G, T, hd) per layer).
-          prompt_ok: (B, L) bool, the valid prompt slots.
-          step: t, this step's token index within each rollout.
+          cache: the group caches, per layer (B, KV, L + G·T, hd).
+          allowed: (B, 1, G, 1, S) visibility of the slots for each rollout.
+          slot: first slot of this step's G keys.
           fused: fused_projections(), or None for the separate kernels.
 
         Returns:
-          (hidden (N, D) after the final norm, the cache with this step's own keys and values).
+          (hidden (N, D) after the final norm, updated cache).
         """
         ks, vs = [], []
-        p, own = cache.prompt, cache.own
         for i, layer in enumerate(self.layers):
             x, (k, v) = layer.decode_group(
-                x, cos, sin, (p.k[i], p.v[i], own.k[i], own.v[i]), prompt_ok, step,
-                None if fused is None else fused[i],
-            )  # fmt: skip
+                x, cos, sin, (cache.k[i], cache.v[i]), allowed, slot, None if fused is None else fused[i]
+            )
             ks.append(k)
             vs.append(v)
-        return self.norm(x), GroupCache(p, KVCache(tuple(ks), tuple(vs)))
+        return self.norm(x), KVCache(tuple(ks), tuple(vs))

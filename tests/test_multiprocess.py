@@ -62,6 +62,14 @@ def _rows(workdir: str) -> list[dict]:
     return [{k: v for k, v in r.items() if not k.startswith(_TIMING)} for r in rows]
 
 
+def _assert_rows_equal(got: list[dict], want: list[dict]) -> None:
+    """Metrics rows (timings dropped) pairwise with the same keys and values (rel 1e-5, abs 1e-6)."""
+    for rg, rw in zip(got, want):
+        assert rg.keys() == rw.keys()
+        for k in rw:
+            assert rg[k] == pytest.approx(rw[k], rel=1e-5, abs=1e-6), k
+
+
 def _ids(workdir: str) -> str:
     """Where a run of the fixture logs the sample ids each process built prompts for (local_rows)."""
     return workdir + "_sample_ids"
@@ -96,10 +104,7 @@ def test_two_processes_train_exactly_as_one(runs):
     one, two, log = runs
     a, b = _rows(one), _rows(two)
     assert [r["step"] for r in a] == [r["step"] for r in b] == [1, 2, 3]  # written once, by process 0
-    for ra, rb in zip(a, b):
-        assert ra.keys() == rb.keys()
-        for k in ra:  # the same rollouts (toy rewards hash the sampled text) and the same losses
-            assert rb[k] == pytest.approx(ra[k], rel=1e-5, abs=1e-6), k
+    _assert_rows_equal(b, a)  # the same rollouts (toy rewards hash the sampled text) and the same losses
     pa = load_file(os.path.join(one, "export", "model.safetensors"))
     pb = load_file(os.path.join(two, "export", "model.safetensors"))
     assert pa.keys() == pb.keys()
@@ -209,7 +214,4 @@ def test_checkpoints_restore_across_layouts_and_a_rank_killed_mid_run_stops_the_
     _assert_params_equal(wd, one)
     got, want = _rows(wd), _rows(one)
     assert [r["step"] for r in got] == [1, 2, 3]
-    for rg, rw in zip(got, want):  # step 2 trained in 2 × 2 from the 1 × 4 checkpoint, step 3 in 1 × 4 again
-        assert rg.keys() == rw.keys()
-        for k in rw:
-            assert rg[k] == pytest.approx(rw[k], rel=1e-5, abs=1e-6), k
+    _assert_rows_equal(got, want)  # step 2 trained in 2 × 2 from the 1 × 4 checkpoint, step 3 in 1 × 4 again

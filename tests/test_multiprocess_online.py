@@ -12,7 +12,7 @@ import sys
 import numpy as np
 import pytest
 from safetensors.numpy import load_file
-from test_multiprocess import ROOT, TOY, _env, _ids, _rows, _sample_ids
+from test_multiprocess import ROOT, TOY, _assert_rows_equal, _env, _ids, _rows, _sample_ids
 from toy import TOY_PARSER, tiny_assets
 
 from navimaster_jax import launch as L
@@ -62,10 +62,7 @@ def test_online_grpo_in_two_processes_trains_as_one_and_splits_every_prompt(onli
     one, two = online_runs
     a, b = _rows(one), _rows(two)
     assert [r["step"] for r in a] == [r["step"] for r in b] == [1, 2]
-    for ra, rb in zip(a, b):
-        assert ra.keys() == rb.keys()
-        for k in ra:
-            assert rb[k] == pytest.approx(ra[k], rel=1e-5, abs=1e-6), k
+    _assert_rows_equal(b, a)
     pa = load_file(os.path.join(one, "export", "model.safetensors"))
     pb = load_file(os.path.join(two, "export", "model.safetensors"))
     base = load_file(os.path.join(os.path.dirname(one), "model", "model.safetensors"))

@@ -201,6 +201,19 @@ def median_of(results: list[dict]) -> dict:
     return out
 
 
+def paired_speedups(ours: list[dict], base: list[dict], key: str = "tokens_per_s") -> dict:
+    """Per round, ours[key] / base[key] of the two processes run back to back, and their median.
+
+    On this VM a process's speed swings by up to 2× minutes apart, and the two sides' medians over
+    processes can fall in different phases; the ratio of adjacent processes shares the phase. Returns
+    ``{"median": …, "runs": [...], "low": min, "high": max}``.
+    """
+    if len(ours) != len(base) or not ours:
+        raise ValueError(f"paired_speedups needs one base run per run of ours, got {len(ours)} and {len(base)}")
+    runs = [o[key] / b[key] for o, b in zip(ours, base)]
+    return {"median": statistics.median(runs), "runs": runs, "low": min(runs), "high": max(runs)}
+
+
 def print_and_write(out: dict, path: str | None) -> None:
     """A bench's result: printed as indented JSON, and written to `path` (its folders made) when given."""
     print(json.dumps(out, indent=2))

@@ -8,7 +8,8 @@ Setting (the GRPO rollout shape): the ``standin`` preset written to a temp dir, 
 1.0. Each side runs in its OWN subprocess (``--side=ours|hf --size=224|448``) so its peak RSS
 (``ru_maxrss``) is its own; ``--runs`` processes per side (default 3), alternating ours / transformers (2
 threads) / transformers (1 thread), and every figure is the median over a side's processes (this VM's speed
-drifts by tens of per cent within minutes). Tokens/s = 5·128 / median wall time of a full generate call (vision + prefill
+drifts by tens of per cent within minutes); ``speedup_paired`` is the median of each round's ours / transformers
+ratio (adjacent processes, the same phase of the VM). Tokens/s = 5·128 / median wall time of a full generate call (vision + prefill
 + decode), after one warm-up call (median of --reps; ``*_best_*`` keys use the fastest call, the least
 load-disturbed figure on a shared VM); ours also reports the first call's extra time as compile time.
 transformers: ``generate(do_sample=True, num_return_sequences=5, min_new_tokens=128, max_new_tokens=128,
@@ -46,6 +47,7 @@ from bench_common import (  # experiments/bench_common.py, beside this file
     SETTINGS,
     bare_messages,
     median_of,
+    paired_speedups,
     print_and_write,
     prompts_of,
     read_science,
@@ -242,10 +244,14 @@ def _compare(size: int, model_dir: str, sfx: str) -> dict:
         for _ in range(_RUNS.value)
     ]
     ours, hf, hf1 = (median_of([r[i] for r in runs]) for i in range(3))
+    paired = paired_speedups([r[0] for r in runs], [r[1] for r in runs])
     return {
         f"ours_tokens_per_s{sfx}": ours["tokens_per_s"],
         f"hf_tokens_per_s{sfx}": hf["tokens_per_s"],
         f"speedup{sfx}": ours["tokens_per_s"] / hf["tokens_per_s"],
+        # Per round, ours over the transformers process run right after it (the same VM phase).
+        f"speedup_paired{sfx}": paired["median"],
+        f"speedup_paired_runs{sfx}": paired["runs"],
         f"ours_peak_rss_mb{sfx}": ours["peak_rss_mb"],
         f"hf_peak_rss_mb{sfx}": hf["peak_rss_mb"],
         f"ours_compile_s{sfx}": ours["compile_s"],

@@ -92,3 +92,13 @@ def test_bad_setting_is_refused(bench):
     )
     assert proc.returncode != 0
     assert "--setting=sciense" in proc.stderr and "<bench|science>" in proc.stderr, proc.stderr
+
+
+def test_paired_speedups_are_per_round_ratios():
+    """Hand case: rounds (ours, base) = (10, 2), (6, 3), (9, 1) tokens/s: ratios 5, 2, 9, median 5."""
+    ours = [{"tokens_per_s": v} for v in (10.0, 6.0, 9.0)]
+    base = [{"tokens_per_s": v} for v in (2.0, 3.0, 1.0)]
+    got = bench_common.paired_speedups(ours, base)
+    assert got == {"median": 5.0, "runs": [5.0, 2.0, 9.0], "low": 2.0, "high": 9.0}
+    with pytest.raises(ValueError, match="one base run per run of ours, got 3 and 2"):
+        bench_common.paired_speedups(ours, base[:2])

@@ -393,3 +393,27 @@ def test_the_online_claims_are_judged_closed_loop_too():
     rows = _rows("online_gigpo", [20.0, 15.0, 25.0], metric) + _rows("offline", [10.0, 10.0, 12.5], metric)
     (row,) = evaluate_claims({"online": rows}, [c for c in ours if c.losers == ("offline",)])
     assert row["delta"] == pytest.approx(27.5 / 3) and row["n_seeds"] == 3 and row["ci_basis"] == "seeds"
+
+
+def test_every_claim_names_a_shipped_family_and_its_variants():
+    """A claim whose sweep or variant name is misspelt would read "missing" forever: each must match a
+    `sweep_<name>` family of configs/sweeps.py and the variant names that family adds."""
+    import importlib.util
+
+    from navimaster_jax.workflows.sweeps.claims import CLAIMS
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    spec = importlib.util.spec_from_file_location("sweeps_cfg", os.path.join(root, "configs", "sweeps.py"))
+    sweeps = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sweeps)
+    families: dict[str, set[str]] = {}
+    for c in CLAIMS:
+        if c.sweep not in families:
+            fn = getattr(sweeps, f"sweep_{c.sweep}", None)
+            assert fn is not None, f"claim {c.text!r}: no family sweep_{c.sweep} in configs/sweeps.py"
+            names: set[str] = set()
+            fn(lambda name, **_: names.add(name))
+            families[c.sweep] = names
+        missing = {c.winner, *c.losers} - families[c.sweep]
+        assert not missing, f"claim {c.text!r}: {sorted(missing)} not variants of {c.sweep}"
+    assert {"reward_zoo", "objective"} <= set(families)

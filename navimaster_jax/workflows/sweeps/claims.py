@@ -103,6 +103,35 @@ CLAIMS: tuple[Claim, ...] = (
         "dense",
         ("release",),
     ),
+    # The grounding-reward zoo (issue #15): each continuous box-aware reward's paper reports it beats a
+    # binary hit reward; GTA1 reports the plain hit reward is enough ("no effect detected" would agree with
+    # it). And the question no source asks: does NaviMaster's dense reward beat them all?
+    *(
+        claim
+        for variant, source in (
+            ("gaussian", "GUI-G², arXiv 2507.15846"),
+            ("quadratic", "SE-GUI, arXiv 2505.12370"),
+            ("chebyshev", "UI-AGILE, arXiv 2507.22025"),
+        )
+        for claim in _on_both(f"{variant} beats the binary hit reward ({source})", "reward_zoo", variant, ("hit",))
+    ),
+    *_on_both(
+        "the paper's dense reward beats the literature's box-aware rewards (issue #15)",
+        "reward_zoo",
+        "dense",
+        ("gaussian", "quadratic", "chebyshev", "hit"),
+    ),
+    # The GRPO-family objectives (issue #15): each paper's claim that its objective beats GRPO.
+    *(
+        claim
+        for variant, source in (
+            ("dr_grpo", "Dr. GRPO, arXiv 2503.20783"),
+            ("dapo", "DAPO, arXiv 2503.14476"),
+            ("gspo", "GSPO, arXiv 2507.18071"),
+            ("cispo", "CISPO, arXiv 2506.13585"),
+        )
+        for claim in _on_both(f"{variant} beats GRPO ({source})", "objective", variant, ("grpo",))
+    ),
     # LoRA (rank 16, at the full run's learning rate and at 10×) against full fine-tuning: "no effect
     # detected" is the verdict that says LoRA matches at this scale.
     *_on_both("full fine-tuning beats LoRA (issue #15)", "lora_vs_full", "full", ("lora", "lora_lr10x")),

@@ -209,7 +209,9 @@ def paired_speedups(ours: list[dict], base: list[dict], key: str = "tokens_per_s
     ``{"median": …, "runs": [...], "low": min, "high": max}``.
     """
     if len(ours) != len(base) or not ours:
-        raise ValueError(f"paired_speedups needs one base run per run of ours, got {len(ours)} and {len(base)}")
+        raise ValueError(
+            f"paired_speedups needs one base run per run of ours, got {len(ours)} and {len(base)}"
+        )
     runs = [o[key] / b[key] for o, b in zip(ours, base)]
     return {"median": statistics.median(runs), "runs": runs, "low": min(runs), "high": max(runs)}
 

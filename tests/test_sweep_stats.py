@@ -412,8 +412,38 @@ def test_every_claim_names_a_shipped_family_and_its_variants():
             fn = getattr(sweeps, f"sweep_{c.sweep}", None)
             assert fn is not None, f"claim {c.text!r}: no family sweep_{c.sweep} in configs/sweeps.py"
             names: set[str] = set()
-            fn(lambda name, **_: names.add(name))
+            fn(lambda name, _names=names, **_: _names.add(name))
             families[c.sweep] = names
         missing = {c.winner, *c.losers} - families[c.sweep]
         assert not missing, f"claim {c.text!r}: {sorted(missing)} not variants of {c.sweep}"
     assert {"reward_zoo", "objective"} <= set(families)
+
+
+def test_breakdowns_pair_the_claims_variants_on_each_domain_metric():
+    """Hand case: a − b on GUI grounding = 0.1, 0.3, 0.2, 0.4, 0.0 over 5 seeds (the verdict test's case:
+    mean 0.2, CI [0.0037, 0.3963], so it excludes 0); on affordance a − b = ±0.01 alternating (CI spans 0);
+    a metric neither side has gives no row, a pair without runs no table."""
+    from navimaster_jax.workflows.sweeps.breakdowns import breakdown_rows, breakdowns_markdown, claim_pairs
+
+    gui, aff = "heldout/grounding_success_rate/gui", "heldout/grounding_success_rate/affordance"
+    base = [0.5, 0.52, 0.48, 0.51, 0.49]
+    rows = []
+    for k, (b, d) in enumerate(zip(base, [0.1, 0.3, 0.2, 0.4, 0.0])):
+        e = 0.01 if k % 2 else -0.01
+        rows.append({"variant": "a", "seed": k, "metrics": {gui: b + d, aff: 0.3 + e}})
+        rows.append({"variant": "b", "seed": k, "metrics": {gui: b, aff: 0.3}})
+    claims = (
+        Claim("a beats b", "fam", "a", ("b", "c"), "heldout/mean_reward"),
+        Claim("a beats b on grounding", "fam", "a", ("b",), "heldout/grounding_success_rate"),
+    )
+    assert claim_pairs(claims) == [("fam", "a", "b"), ("fam", "a", "c")]
+    out = breakdown_rows({"fam": rows}, claims)
+    assert [r["metric"] for r in out] == [gui, aff]  # no "c" runs, no other metrics
+    g, a = out
+    assert g["delta"] == pytest.approx(0.2) and g["ci_low"] == pytest.approx(0.00368, abs=1e-5)
+    assert g["excludes_zero"] and g["n_seeds"] == 5 and g["ci_basis"] == "seeds"
+    assert a["delta"] == pytest.approx(-0.002) and a["ci_low"] < 0 < a["ci_high"] and not a["excludes_zero"]
+    md = breakdowns_markdown(out)
+    assert "### fam: a − b" in md and "| grounding success, GUI | 5 | +0.2000 * |" in md
+    assert "| grounding success, affordance | 5 | -0.0020 | [" in md
+    assert breakdowns_markdown([]) == ""

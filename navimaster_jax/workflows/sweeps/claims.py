@@ -113,7 +113,9 @@ CLAIMS: tuple[Claim, ...] = (
             ("quadratic", "SE-GUI, arXiv 2505.12370"),
             ("chebyshev", "UI-AGILE, arXiv 2507.22025"),
         )
-        for claim in _on_both(f"{variant} beats the binary hit reward ({source})", "reward_zoo", variant, ("hit",))
+        for claim in _on_both(
+            f"{variant} beats the binary hit reward ({source})", "reward_zoo", variant, ("hit",)
+        )
     ),
     *_on_both(
         "the paper's dense reward beats the literature's box-aware rewards (issue #15)",

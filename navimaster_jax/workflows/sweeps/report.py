@@ -12,6 +12,7 @@ only) and each run's metrics.jsonl, and writes into out_dir (default ROOT/report
   <sweep>_metrics.png              otherwise the metrics per variant (categorical x)
   claims.md                        the paper's claims judged on these sweeps by paired differences with a
                                    95 % CI and MDE (sweeps/claims.py, stats.py), also at the top of report.md
+  breakdowns.md                    the claims' pairs on the per-domain held-out metrics (sweeps/breakdowns.py)
   summary.json                     the headline numbers and every claim's verdict (sweeps/summary.py)
 
 Spread: std is the sample standard deviation over seeds (ddof = 1; 0 for one seed); min–max is in the CSV.
@@ -361,7 +362,7 @@ def build_report(
 
     Returns:
       {"out_dir", "sweeps": {sweep: {"variants", "csv", "md", "png": [...]}}, "claims", "claims_md",
-      "summary_json", "report_md"}.
+      "breakdowns_md" and "gains_md" (when there is something to write), "summary_json", "report_md"}.
 
     Raises:
       FileNotFoundError: root missing; ValueError: no finished run under root.
@@ -394,6 +395,13 @@ def build_report(
     with open(summary["claims_md"], "w") as f:
         f.write(claims_md)
     md_all[4:4] = [claims_md]
+    from navimaster_jax.workflows.sweeps.breakdowns import breakdown_rows, breakdowns_markdown
+
+    breakdowns_md = breakdowns_markdown(breakdown_rows(sweeps))
+    if breakdowns_md:
+        summary["breakdowns_md"] = os.path.join(out_dir, "breakdowns.md")
+        with open(summary["breakdowns_md"], "w") as f:
+            f.write(breakdowns_md)
     from navimaster_jax.workflows.sweeps.gains import gains_markdown, run_gains
 
     gains_md = gains_markdown(run_gains(root, sweeps))
@@ -402,6 +410,8 @@ def build_report(
         with open(summary["gains_md"], "w") as f:
             f.write(gains_md)
         md_all[5:5] = [gains_md]
+    if breakdowns_md:  # after the claims and the gains: the detail behind the claims' verdicts
+        md_all.insert(6 if gains_md else 5, breakdowns_md)
     summary["summary_json"] = os.path.join(out_dir, "summary.json")
     write_summary(summary["summary_json"], build_summary(sweeps, summary["claims"], base_grounding))
     summary["report_md"] = os.path.join(out_dir, "report.md")

@@ -334,12 +334,26 @@ def sweep_paper_vs_release(add, arg=""):
     )
 
 
+# The objective family's rollout size: 4 optimizer steps per rollout (the public code's 512 / 128), so
+# three of every four updates are off-policy and the ratio clips can act.
+OBJECTIVE_UPDATES_PER_ROLLOUT = 4
+
+
 def sweep_objective(add, arg=""):
     """Issue #15: the GRPO-family objectives, one config field apart (objective.LOSS_TYPES): grpo (the
     paper), dr_grpo (R − mean R, constant normaliser), dapo (clip-higher 0.28, token-level, no KL), gspo
-    (sequence ratio, ε 3e-4 / 4e-4), cispo (clipped, stopped IS weight on a REINFORCE token loss)."""
+    (sequence ratio, ε 3e-4 / 4e-4), cispo (clipped, stopped IS weight on a REINFORCE token loss).
+
+    Not in the base regime as it stands: there one rollout feeds one optimizer step, so π_old = π_θ and the
+    ratio is 1 up to the sampler's rounding; every loss type's gradient is then the plain policy gradient
+    (tests/test_objective_variants.py, on-policy), so dapo and cispo would repeat grpo's runs and gspo
+    would differ only in weighting sequences by 1/|y_i|. Every variant, grpo included, samples
+    OBJECTIVE_UPDATES_PER_ROLLOUT × the update's prompts per rollout (π_old recomputed by the scorer), the
+    same optimizer steps, prompts per update and data, so the clips see off-policy ratios as in the public
+    code; this family's grpo is therefore its own baseline, not a twin of the base runs."""
+    rollout = int(get_config(arg).train.prompts_per_update) * OBJECTIVE_UPDATES_PER_ROLLOUT
     for loss_type in ("grpo", "dr_grpo", "dapo", "gspo", "cispo"):
-        add(name=loss_type, **{"objective.loss_type": loss_type})
+        add(name=loss_type, **{"objective.loss_type": loss_type, "rollout.prompts_per_rollout": rollout})
 
 
 def sweep_lora_vs_full(add, arg=""):

@@ -108,6 +108,22 @@ def test_sweep_definitions_expand_to_paper_values_scaled():
     }
 
 
+def test_the_objective_family_runs_off_policy_in_the_base_regime(tmp_path):
+    """On-policy (one update per rollout, the base regime) every loss type's gradient is grpo's: the family
+    samples 4 updates' prompts per rollout for every variant, so π_old is recomputed and the clips can act."""
+    from navimaster_jax.train.config import validate
+
+    runs = plan(f"{SWEEPS}:base", "objective", str(tmp_path), seeds=1)
+    assert [r.variant for r in runs] == ["grpo", "dr_grpo", "dapo", "gspo", "cispo"]
+    for r in runs:
+        cfg = runner_mod.build_config(r).copy_and_resolve_references()
+        for block in ("pipeline", "sft"):  # the stand-in pipeline's blocks, not the trainer's
+            del cfg[block]
+        t = validate(cfg)
+        assert (t.updates_per_rollout, t.recompute_old_logprobs, t.train.prompts_per_update) == (4, True, 4)
+        assert t.objective.loss_type == r.variant
+
+
 @pytest.mark.parametrize(
     "sweep",
     [

@@ -1,7 +1,8 @@
 r"""Tables (CSV, Markdown) and plots (PNG) of every sweep under a root, from its run directories alone.
 
   python experiments/sweep_report.py --root=runs/sweeps [--out=runs/sweeps/report] \
-      [--metrics=eval/gui_sim/navimaster/SR,heldout/mean_reward] [--base=runs/base/results.json]
+      [--metrics=eval/gui_sim/navimaster/SR,heldout/mean_reward] [--base=runs/base/results.json] \
+      [--sweeps=reward_zoo]   # one family's own report
 
 Writes OUT/<sweep>.csv (mean, std, min, max, n over seeds of every metric), OUT/<sweep>.md and OUT/report.md
 (headline metrics, mean ± sample std), OUT/<sweep>_reward_curves.png and OUT/<sweep>_vs_<field>.png or
@@ -22,6 +23,11 @@ _OUT = flags.DEFINE_string("out", None, "Output directory (default ROOT/report).
 _METRICS = flags.DEFINE_list(
     "metrics", [], "Headline metrics for Markdown and plots (default SR/GR/SPL/reward)."
 )
+_SWEEPS = flags.DEFINE_list(
+    "sweeps",
+    None,
+    "Only these sweeps (a family's own report: its tables, plots, claims and gains); default every sweep.",
+)
 _BASE = flags.DEFINE_string(
     "base",
     None,
@@ -34,7 +40,7 @@ def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     try:
-        out = build_report(_ROOT.value, _OUT.value, _METRICS.value or None, _BASE.value)
+        out = build_report(_ROOT.value, _OUT.value, _METRICS.value or None, _BASE.value, _SWEEPS.value)
     except (FileNotFoundError, ValueError) as e:
         sys.exit(f"error: {e}")
     for sweep, s in out["sweeps"].items():

@@ -447,3 +447,21 @@ def test_breakdowns_pair_the_claims_variants_on_each_domain_metric():
     assert "### fam: a − b" in md and "| grounding success, GUI | 5 | +0.2000 * |" in md
     assert "| grounding success, affordance | 5 | -0.0020 | [" in md
     assert breakdowns_markdown([]) == ""
+
+
+def test_a_family_report_holds_that_family_and_its_claims_only(tmp_path):
+    root = str(tmp_path / "sweeps")
+    for k in range(2):
+        held = {"mean_reward": 0.6 + 0.01 * k, "grounding_success_rate": 0.3, "n": 90}
+        _write_run(root, "reward_mode", "dense", k, held, {"reward.variant": "dense"})
+        _write_run(root, "theta_h", "theta_h_1", k, held, {"reward.theta_h": 1.0})
+        _write_run(root, "theta_h", "theta_h_0.1", k, held, {"reward.theta_h": 0.1})
+    out = build_report(root, str(tmp_path / "out"), ["heldout/mean_reward"], only=["theta_h"])
+    assert list(out["sweeps"]) == ["theta_h"]
+    assert {r["sweep"] for r in out["claims"]} == {"theta_h"} and len(out["claims"]) == 2
+    assert "reward_mode" not in open(out["report_md"]).read()
+    assert not os.path.exists(tmp_path / "out" / "reward_mode.csv")
+    with pytest.raises(
+        ValueError, match=r"no finished runs for \['theta_d'\]; root has \['reward_mode', 'theta_h'\]"
+    ):
+        build_report(root, str(tmp_path / "out2"), only=["theta_h", "theta_d"])

@@ -350,8 +350,9 @@ def build_report(
     out_dir: str | None = None,
     metrics: Sequence[str] | None = None,
     base_grounding: str | None = None,
+    only: Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    """Tables and plots of every sweep under root.
+    """Tables and plots of every sweep under root (or of the `only` ones, with their claims alone).
 
     Args:
       root: the sweep root (as given to experiments/sweep.py).
@@ -359,17 +360,27 @@ def build_report(
       metrics: headline metric names for Markdown and plots (default: SR/GR/SPL and reward metrics).
       base_grounding: a JSON file with the base model's held-out grounding per domain family, for
         summary.json (summary.build_summary); None: null there.
+      only: sweep names to report (a family's own report: its tables, plots, claims and gains only);
+        None = every sweep under root.
 
     Returns:
       {"out_dir", "sweeps": {sweep: {"variants", "csv", "md", "png": [...]}}, "claims", "claims_md",
       "breakdowns_md" and "gains_md" (when there is something to write), "summary_json", "report_md"}.
 
     Raises:
-      FileNotFoundError: root missing; ValueError: no finished run under root.
+      FileNotFoundError: root missing; ValueError: no finished run under root, or an `only` name without
+        finished runs there.
     """
     sweeps = collect_results(root)
     if not sweeps:
         raise ValueError(f"--root={root}: no finished run (no <sweep>/<variant>/seed_<k>/{RESULTS})")
+    if only is not None:
+        unknown = [n for n in only if n not in sweeps]
+        if unknown or not only:
+            raise ValueError(
+                f"--sweeps={','.join(only)}: no finished runs for {unknown}; root has {sorted(sweeps)}"
+            )
+        sweeps = {n: sweeps[n] for n in only}
     out_dir = out_dir or os.path.join(root, "report")
     os.makedirs(out_dir, exist_ok=True)
     summary: dict[str, Any] = {"out_dir": out_dir, "sweeps": {}}
@@ -386,10 +397,11 @@ def build_report(
         pngs = plot_sweep(out_dir, sweep, rows, variants, shown, table, overrides)
         md_all += [md] + [f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in pngs] + [""]
         summary["sweeps"][sweep] = {"variants": variants, "csv": csv_path, "md": md_path, "png": pngs}
-    from navimaster_jax.workflows.sweeps.claims import claims_markdown, evaluate_claims
+    from navimaster_jax.workflows.sweeps.claims import CLAIMS, claims_markdown, evaluate_claims
     from navimaster_jax.workflows.sweeps.summary import build_summary, write_summary
 
-    summary["claims"] = evaluate_claims(sweeps)
+    claims = CLAIMS if only is None else tuple(c for c in CLAIMS if c.sweep in sweeps)
+    summary["claims"] = evaluate_claims(sweeps, claims)
     claims_md = claims_markdown(summary["claims"])
     summary["claims_md"] = os.path.join(out_dir, "claims.md")
     with open(summary["claims_md"], "w") as f:
@@ -397,7 +409,7 @@ def build_report(
     md_all[4:4] = [claims_md]
     from navimaster_jax.workflows.sweeps.breakdowns import breakdown_rows, breakdowns_markdown
 
-    breakdowns_md = breakdowns_markdown(breakdown_rows(sweeps))
+    breakdowns_md = breakdowns_markdown(breakdown_rows(sweeps, claims))
     if breakdowns_md:
         summary["breakdowns_md"] = os.path.join(out_dir, "breakdowns.md")
         with open(summary["breakdowns_md"], "w") as f:

@@ -332,3 +332,33 @@ def test_policy_generate_texts_and_score(policy):
     assert ro.coords[0][0].original_size == (56, 84) and ro.coords[1] == ()
     lp = policy.score(ro)
     np.testing.assert_allclose(lp * ro.mask, ro.logprobs, atol=1e-5)
+
+
+def test_heap_trimmer_trims_only_after_the_resident_set_grows():
+    """Hand sequence of resident sizes (MiB), growth_mb = 64: the first call sets the base (400); 450 and
+    464 stay within 64 of it; 470 trims (the base becomes the post-trim 420); 480 stays; 490 trims again.
+    Without a readable resident set every call trims (the old behaviour)."""
+    from navimaster_jax.models.host_memory import HeapTrimmer
+
+    sizes = iter([400, 450, 464, 470, 420, 480, 490, 430])
+    trims = []
+    t = HeapTrimmer(64.0, resident=lambda: next(sizes), trim=lambda: trims.append(1))
+    assert [t() for _ in range(6)] == [False, False, False, True, False, True]
+    assert t.trims == len(trims) == 2 and t.base == 430
+    blind = HeapTrimmer(64.0, resident=lambda: None, trim=lambda: trims.append(1))
+    assert blind() and blind() and blind.trims == 2
+    with pytest.raises(ValueError, match="growth_mb must be ≥ 0"):
+        HeapTrimmer(-1.0)
+
+
+def test_a_sampler_call_leaves_the_heap_to_its_trimmer(policy, mixed, monkeypatch):
+    """Each generate asks the sampler's HeapTrimmer (not malloc_trim directly), and not at all with
+    trim_memory off."""
+    sampler = policy.sampler
+    calls = []
+    monkeypatch.setattr(sampler, "trimmer", lambda: calls.append(1) or False)
+    _gen(policy, mixed[1], seed=0)
+    assert calls == [1]
+    monkeypatch.setattr(sampler, "trim_memory", False)
+    _gen(policy, mixed[1], seed=0)
+    assert calls == [1]

@@ -49,7 +49,7 @@ from flax import nnx
 
 from navimaster_jax.models.config import ModelConfig
 from navimaster_jax.models.draw import sample_tokens
-from navimaster_jax.models.host_memory import release_host_memory, to_host
+from navimaster_jax.models.host_memory import HeapTrimmer, to_host
 from navimaster_jax.models.positions import get_rope_index
 from navimaster_jax.models.text import KVCache, mrope_cos_sin
 from navimaster_jax.models.tokenizer import PromptBatch
@@ -162,7 +162,9 @@ class Sampler:
       config: its ModelConfig.
       eos_ids: token ids that end a response.
       pad_id: id written after a row's EOS.
-      trim_memory: call :func:`release_host_memory` after every generate (a few ms).
+      trim_memory: return freed heap to the OS after a generate once the resident set has grown by
+        host_memory.TRIM_GROWTH_MB since the last trim (`HeapTrimmer`: a trim costs a few ms, and the next
+        call faults the pages back in).
       fuse_weights: fuse q/k/v(+RoPE) and gate/up into single matmuls per decode call; None = only when
         the fused copies are under FUSE_MAX_BYTES (the CPU stand-ins), never for 3B/7B.
 
@@ -194,6 +196,7 @@ class Sampler:
         self.eos_ids = np.asarray(list(eos_ids), np.int32)
         self.pad_id = int(pad_id)
         self.trim_memory = trim_memory
+        self.trimmer = HeapTrimmer()
         if fuse_weights is None:
             fuse_weights = fused_weight_bytes(config.text, 4) <= FUSE_MAX_BYTES
         self.fuse_weights = bool(fuse_weights)
@@ -418,7 +421,7 @@ class Sampler:
         steps = int(to_host(out[3]))
         del out, cache, logits, emb
         if self.trim_memory:
-            release_host_memory()
+            self.trimmer()
         return SampleOutput(tok, lp, m, steps)
 
     def _repeat_images(self, inputs: PrefillInputs, g: int) -> tuple[np.ndarray, VisionInputs]:

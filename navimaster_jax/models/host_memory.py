@@ -29,8 +29,10 @@ def release_host_memory() -> None:
     """Return freed heap pages to the OS (glibc ``malloc_trim(0)``; a no-op elsewhere).
 
     XLA:CPU runs each execution's temporaries on pool threads, so they land in per-thread malloc arenas;
-    freed but not returned, they add up to one copy per arena: without this a rollout worker's RSS grew
-    by ~140 MB over six 448² generate calls on the stand-in (423 → 567 MB), with it it stays at ~440 MB.
+    freed but not returned, they add up to one copy per arena (a rollout worker once grew by ~140 MB over
+    six 448² generate calls on the stand-in; on 2026-12-25's code it levels off ≈ 60 MB above a trimmed
+    heap). The sampler calls it through `HeapTrimmer`, the compiler listener (runtime.py) after every
+    compilation.
     """
     if _MALLOC_TRIM is not None:
         _MALLOC_TRIM(0)

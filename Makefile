@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 BENCH_OUT ?= runs/bench
 
-.PHONY: venv runtime tune baseline run run-paper quick base test test-fast lint bench eval-quick reproduce report clean gpu-check
+.PHONY: venv runtime tune baseline run run-paper quick base test test-fast lint bench eval-quick reproduce report archive restore clean gpu-check
 
 RUN_STAMP := $(VENV)/.runtime-stamp
 
@@ -127,6 +127,16 @@ TUNE_SWEEP_ROOT ?= runs/sweeps_tune
 tune: runtime
 	for s in tuning tuning_steps tuning_long; do $(BIN)/python experiments/sweep.py --config=configs/sweeps.py:tune --sweep=$$s \
 	  --root=$(TUNE_SWEEP_ROOT) --seeds=1 --jobs=$(SWEEP_JOBS) || exit 1; done
+
+# Finished sweep runs as committed archives (experiments/results/runs/<sweep>.tar.gz, no checkpoints;
+# workflows/sweeps/archive.py), and back under SWEEP_ROOT so `make reproduce` / `make report` go on from them.
+ARCHIVE_DIR ?= experiments/results/runs
+archive: runtime
+	$(BIN)/python experiments/sweep_archive.py --root=$(SWEEP_ROOT) --out=$(ARCHIVE_DIR)
+
+restore: runtime
+	$(if $(wildcard $(ARCHIVE_DIR)/*.tar.gz),$(BIN)/python experiments/sweep_archive.py --root=$(SWEEP_ROOT) \
+	  $(patsubst %,--restore=%,$(wildcard $(ARCHIVE_DIR)/*.tar.gz)),@echo "no archives in $(ARCHIVE_DIR)")
 
 BASE_REPORT ?= assets/base_standin/report.json
 report: runtime

@@ -5,6 +5,8 @@ r"""Run an ablation sweep: one GRPO run per variant × seed, then the evaluator 
   python experiments/sweep.py --config=configs/sweeps.py:tiny --sweep=smoke --root=/tmp/sw \
       --set=model_path=/tmp/tiny_model --set=data.dataset_dirs=/tmp/quick_data
   python experiments/sweep.py --config=configs/sweeps.py --list          # the sweeps and their variants
+  python experiments/sweep.py --config=configs/sweeps.py:base --sweep=reward_zoo --root=runs/sweeps_base \
+      --seeds=4 --variants=dense,hit                                     # some of a family's variants
 
 Runs land in ROOT/<sweep>/<variant>/seed_<k>/ (navimaster_jax/workflows/sweeps/runner.py); a rerun skips finished
 runs and resumes interrupted ones from their checkpoints. Then: python experiments/sweep_report.py --root=ROOT.
@@ -41,6 +43,9 @@ _EVAL_SET = flags.DEFINE_multi_string("eval_set", [], "FIELD=VALUE override of t
 _CACHE = flags.DEFINE_string(
     "compile_cache", "auto", "XLA compilation cache dir; 'auto' = ROOT/_jax_cache, '' = off."
 )
+_VARIANTS = flags.DEFINE_list(
+    "variants", None, "Only these of the sweep's variants (default all); later runs add the others."
+)
 _LIST = flags.DEFINE_bool("list", False, "List the sweeps and their variants, then exit.")
 
 
@@ -67,6 +72,7 @@ def main(argv):
             set_overrides=dict(parse_assignment(s) for s in _SET.value),
             eval_config=_EVAL.value,
             eval_set=dict(parse_assignment(s) for s in _EVAL_SET.value),
+            variants=_VARIANTS.value,
         )
         cache = _CACHE.value
         if cache == "auto":

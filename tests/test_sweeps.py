@@ -639,3 +639,34 @@ def test_the_online_family_gives_each_variant_the_offline_budget_of_responses(tm
     # --eval_config still decides over a family's evaluator.
     none = plan(f"{SWEEPS}:base", "online", str(tmp_path), eval_config="none")
     assert runner_mod.build_eval_config(none[0]) is None
+
+
+def test_a_subset_of_variants_runs_alone_and_keeps_the_family_in_sweep_json(tmp_path):
+    """--variants: only the named variants are planned, in the family's order; unknown names fail with the
+    family's list; sweep.json keeps the variants and seeds an earlier run of the family listed."""
+    root = str(tmp_path)
+    runs = plan(f"{SWEEPS}:base", "reward_zoo", root, seeds=2, variants=["hit", "dense"])
+    assert [runner_mod.label(r) for r in runs] == ["dense/seed_0", "dense/seed_1", "hit/seed_0", "hit/seed_1"]
+    with pytest.raises(
+        SweepError, match=r"\['gauss'\] not in sweep 'reward_zoo'; it has \['dense', 'gaussian'"
+    ):
+        plan(f"{SWEEPS}:base", "reward_zoo", root, variants=["dense", "gauss"])
+    with pytest.raises(SweepError, match=r"none given"):
+        plan(f"{SWEEPS}:base", "reward_zoo", root, variants=[])
+    earlier = {
+        "variants": [{"name": "gaussian", "overrides": {"reward.variant": "gaussian"}}],
+        "seeds": [0, 1, 2],
+    }
+    os.makedirs(os.path.join(root, "reward_zoo"))
+    json.dump(earlier, open(os.path.join(root, "reward_zoo", "sweep.json"), "w"))
+    for r in runs:  # finished runs are skipped: run_sweep only writes sweep.json
+        os.makedirs(r.workdir)
+        json.dump(
+            {"overrides": runner_mod.spec_mod.jsonable(dict(r.overrides))},
+            open(r.workdir + "/results.json", "w"),
+        )
+    out = run_sweep(runs[:2], jobs=1, log=lambda _: None)
+    assert out == {"skipped": ["dense/seed_0", "dense/seed_1"], "ran": []}
+    meta = json.load(open(os.path.join(root, "reward_zoo", "sweep.json")))
+    assert [v["name"] for v in meta["variants"]] == ["gaussian", "dense"] and meta["seeds"] == [0, 1, 2]
+    assert meta["variants"][1]["overrides"] == {"reward.variant": "dense"}

@@ -40,7 +40,7 @@ from navimaster_jax.workflows.sweeps.building import (
     run_fingerprint,
 )
 from navimaster_jax.workflows.sweeps.parallel import run_parallel
-from navimaster_jax.workflows.sweeps.runs import RESULTS, RunSpec, label, read_results, write_json
+from navimaster_jax.workflows.sweeps.runs import RESULTS, RunSpec, label, read_json, read_results, write_json
 from navimaster_jax.workflows.sweeps.spec import SweepError
 
 __all__ = [
@@ -93,6 +93,7 @@ def plan(
     set_overrides: Mapping[str, Any] | None = None,
     eval_config: str = "",
     eval_set: Mapping[str, Any] | None = None,
+    variants: Sequence[str] | None = None,
 ) -> list[RunSpec]:
     """Expands a sweep into run specs and validates every config (and the eval config) before any run.
 
@@ -104,6 +105,7 @@ def plan(
       set_overrides: dotted-field overrides for every variant.
       eval_config: see RunSpec.eval_config.
       eval_set: dotted-field overrides of the eval config.
+      variants: only these of the family's variants (None: all), in the family's order.
 
     Returns:
       The runs, variant-major.
@@ -114,7 +116,15 @@ def plan(
     if seeds < 1:
         raise SweepError(f"--seeds must be ≥ 1, got {seeds}")
     path, arg = spec_mod.split_config_arg(config)
-    variants = spec_mod.expand(spec_mod.load_module(path), sweep, arg)
+    family = spec_mod.expand(spec_mod.load_module(path), sweep, arg)
+    if variants is not None:
+        unknown = [n for n in variants if n not in {v.name for v in family}]
+        if unknown or not variants:
+            raise SweepError(
+                f"--variants: {unknown or 'none given'} not in sweep {sweep!r}; it has {[v.name for v in family]}"
+            )
+        family = [v for v in family if v.name in set(variants)]
+    variants = family
     # Absolute paths: subprocess runs and later resumes need not start in the same directory.
     config = _absolute(config)
     if eval_config and eval_config != "none":
@@ -406,13 +416,16 @@ def run_sweep(
     if runs:
         os.makedirs(os.path.dirname(os.path.dirname(runs[0].workdir)), exist_ok=True)
         sweep_dir = os.path.dirname(os.path.dirname(runs[0].workdir))
-        variants = {r.variant: spec_mod.jsonable(dict(r.overrides)) for r in runs}
+        # A run of some variants (--variants) or seeds keeps the ones an earlier run listed.
+        earlier = read_json(os.path.join(sweep_dir, "sweep.json")) or {}
+        variants = {v["name"]: v["overrides"] for v in earlier.get("variants", []) if "name" in v}
+        variants.update({r.variant: spec_mod.jsonable(dict(r.overrides)) for r in runs})
         write_json(
             os.path.join(sweep_dir, "sweep.json"),
             {
                 "sweep": runs[0].sweep,
                 "config": runs[0].config,
-                "seeds": sorted({r.seed for r in runs}),
+                "seeds": sorted({r.seed for r in runs} | set(earlier.get("seeds", []))),
                 "set": spec_mod.jsonable(dict(runs[0].set_overrides)),
                 "variants": [{"name": n, "overrides": o} for n, o in variants.items()],
             },

@@ -38,13 +38,17 @@ def label(run: RunSpec) -> str:
     return f"{run.variant}/seed_{run.seed}"
 
 
-def read_results(workdir: str) -> dict[str, Any] | None:
-    """The run's results.json, or None when the run has not finished."""
-    path = os.path.join(workdir, RESULTS)
+def read_json(path: str) -> Any:
+    """The JSON file's content, or None when there is no such file."""
     if not os.path.isfile(path):
         return None
     with open(path) as f:
         return json.load(f)
+
+
+def read_results(workdir: str) -> dict[str, Any] | None:
+    """The run's results.json, or None when the run has not finished."""
+    return read_json(os.path.join(workdir, RESULTS))
 
 
 def write_json(path: str, obj: Any) -> None:

@@ -14,6 +14,7 @@ runs and resumes interrupted ones from their checkpoints. Then: python experimen
 picks another eval config file ("none" = no evaluation). A bad field fails before any run starts.
 """
 
+import os
 import sys
 
 from absl import app, flags
@@ -46,6 +47,12 @@ _CACHE = flags.DEFINE_string(
 _VARIANTS = flags.DEFINE_list(
     "variants", None, "Only these of the sweep's variants (default all); later runs add the others."
 )
+_ARCHIVE = flags.DEFINE_string(
+    "archive",
+    None,
+    "After each finished run, rewrite DIR/<sweep>.tar.gz (experiments/sweep_archive.py), e.g. "
+    "experiments/results/runs, so a machine lost mid-sweep leaves its finished runs behind.",
+)
 _LIST = flags.DEFINE_bool("list", False, "List the sweeps and their variants, then exit.")
 
 
@@ -76,10 +83,13 @@ def main(argv):
         )
         cache = _CACHE.value
         if cache == "auto":
-            import os
-
             cache = os.path.join(_ROOT.value, "_jax_cache")
-        out = run_sweep(runs, jobs=_JOBS.value, compile_cache=cache or None)
+        on_done = None
+        if _ARCHIVE.value:
+            from navimaster_jax.workflows.sweeps.archive import archive_after
+
+            on_done = archive_after(_ROOT.value, _SWEEP.value, _ARCHIVE.value)
+        out = run_sweep(runs, jobs=_JOBS.value, compile_cache=cache or None, on_done=on_done)
         print(
             f"sweep {_SWEEP.value}: ran {len(out['ran'])}, skipped {len(out['skipped'])} (finished earlier)"
         )

@@ -9,7 +9,8 @@ import tarfile
 import pytest
 
 from navimaster_jax.workflows.sweeps import build_report
-from navimaster_jax.workflows.sweeps.archive import ArchiveError, archive, archive_all, restore
+from navimaster_jax.workflows.sweeps.archive import ArchiveError, archive, archive_after, archive_all, restore
+from navimaster_jax.workflows.sweeps.runs import RunSpec
 
 
 def _write(path, obj):
@@ -167,3 +168,17 @@ def test_corrupt_or_foreign_archives_fail_with_the_file_named(tmp_path):
         archive(src, "theta_d", str(tmp_path / "x.tar.gz"))
     with pytest.raises(ArchiveError, match=r"sweep root not found"):
         archive_all(str(tmp_path / "nowhere"), str(tmp_path / "arch"))
+
+
+def test_archive_after_rewrites_the_family_archive_after_each_finished_run(tmp_path):
+    src = str(tmp_path / "src")
+    _fake_root(src)
+    lines = []
+    on_done = archive_after(src, "reward_mode", str(tmp_path / "arch"), log=lines.append)
+    run = RunSpec(
+        "c.py", "reward_mode", "dense", 1, {}, {}, os.path.join(src, "reward_mode", "dense", "seed_1")
+    )
+    on_done(run)
+    path = str(tmp_path / "arch" / "reward_mode.tar.gz")
+    assert lines == [f"[sweep] dense/seed_1: archived (6 runs in {path})"]
+    assert restore(path, str(tmp_path / "dst"))["restored"][-1] == "sparse/seed_2"

@@ -335,8 +335,10 @@ def test_rerun_skips_finished_and_resumes_unfinished(tiny_sweep, toy_set, monkey
     target = runs[1].workdir
     before = read_metrics(target)
     os.remove(os.path.join(target, "results.json"))
-    assert run_sweep(again, jobs=1) == {"skipped": ["theta_d_100/seed_0"], "ran": ["theta_d_200/seed_0"]}
-    assert calls == ["theta_d_200"]
+    finished = []
+    out = run_sweep(again, jobs=1, on_done=lambda r: finished.append(r.variant))
+    assert out == {"skipped": ["theta_d_100/seed_0"], "ran": ["theta_d_200/seed_0"]}
+    assert calls == ["theta_d_200"] and finished == ["theta_d_200"]  # on_done: only the runs finished here
     # Rows equal to the timing fields: no step was trained again (a redone step has other timings).
     assert read_metrics(target) == before and [r["step"] for r in before] == [1, 2]
     assert json.load(open(os.path.join(target, "results.json")))["train"]["step"] == 2
@@ -385,8 +387,10 @@ def test_parallel_jobs_report_failed_runs_with_their_logs(assets, tmp_path):
     # the workers are fresh processes without the toy parser.
     bad = dict(assets, model_path=str(tmp_path / "no_model"))
     runs = plan(f"{SWEEPS}:tiny", "smoke", str(tmp_path / "root"), set_overrides=bad, eval_config="none")
+    finished = []
     with pytest.raises(SweepRunError) as err:
-        run_sweep(runs, jobs=2)
+        run_sweep(runs, jobs=2, on_done=finished.append)
+    assert finished == []  # a failed run is never reported done (nor archived)
     for r in runs:
         assert f"{r.variant}/seed_0 (exit 1, log {r.workdir}/sweep.log)" in str(err.value)
         assert "model directory not found" in open(os.path.join(r.workdir, "sweep.log")).read()
@@ -670,3 +674,30 @@ def test_a_subset_of_variants_runs_alone_and_keeps_the_family_in_sweep_json(tmp_
     meta = json.load(open(os.path.join(root, "reward_zoo", "sweep.json")))
     assert [v["name"] for v in meta["variants"]] == ["gaussian", "dense"] and meta["seeds"] == [0, 1, 2]
     assert meta["variants"][1]["overrides"] == {"reward.variant": "dense"}
+
+
+def test_run_parallel_calls_on_done_for_each_run_that_finished(tmp_path, monkeypatch):
+    """Subprocess runs: on_done gets a run only when its process exited 0 and wrote results.json."""
+    import subprocess
+
+    from navimaster_jax.workflows.sweeps import parallel
+
+    def fake_spawn(run, env):
+        os.makedirs(run.workdir, exist_ok=True)
+        code = {
+            "ok": "open('results.json', 'w').write('{}')",
+            "crash": "raise SystemExit(3)",
+            "silent": "pass",
+        }
+        logf = open(os.path.join(run.workdir, "sweep.log"), "a")
+        return subprocess.Popen([sys.executable, "-c", code[run.variant]], cwd=run.workdir), logf
+
+    monkeypatch.setattr(parallel, "spawn", fake_spawn)
+    runs = [
+        runner_mod.RunSpec("c.py", "s", v, 0, {}, {}, str(tmp_path / v / "seed_0"))
+        for v in ("ok", "crash", "silent")
+    ]
+    finished = []
+    failed = parallel.run_parallel(runs, 2, log=lambda _: None, poll_s=0.05, on_done=finished.append)
+    assert [r.variant for r in finished] == ["ok"]
+    assert [f.split(" ")[0] for f in failed] == ["crash/seed_0", "silent/seed_0"]

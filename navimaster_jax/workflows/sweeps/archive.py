@@ -22,7 +22,7 @@ import io
 import json
 import os
 import tarfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from navimaster_jax.workflows.sweeps.runs import RESULTS
@@ -220,3 +220,17 @@ def archive_all(root: str, out_dir: str, sweeps: Sequence[str] | None = None) ->
             and _finished_runs(root, s)
         ]
     return [archive(root, s, os.path.join(out_dir, f"{s}.tar.gz")) for s in sweeps]
+
+
+def archive_after(
+    root: str, sweep: str, out_dir: str, log: Callable[[str], None] = print
+) -> Callable[[Any], None]:
+    """The runner's on_done callback of `experiments/sweep.py --archive=DIR`: rewrites DIR/<sweep>.tar.gz
+    with every finished run of the family after each run that finishes."""
+    target = os.path.join(out_dir, f"{sweep}.tar.gz")
+
+    def on_done(run: Any) -> None:
+        m = archive(root, sweep, target)
+        log(f"[sweep] {run.variant}/seed_{run.seed}: archived ({len(m['runs'])} runs in {target})")
+
+    return on_done

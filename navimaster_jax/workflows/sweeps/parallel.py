@@ -41,6 +41,7 @@ def run_parallel(
     compile_cache: str | None = None,
     log: Callable[[str], None] = print,
     poll_s: float = 0.5,
+    on_done: Callable[[RunSpec], None] | None = None,
 ) -> list[str]:
     """Runs every run, at most `jobs` at once; returns the failed ones as "variant/seed_k (exit, log)".
 
@@ -50,6 +51,7 @@ def run_parallel(
       compile_cache: persistent XLA compilation cache directory passed to the children (None = off).
       log: progress lines.
       poll_s: seconds between process polls.
+      on_done: called with each run that finished (exit 0 and its results.json written).
     """
     env = dict(os.environ)
     if compile_cache:
@@ -78,4 +80,6 @@ def run_parallel(
                 log(f"[sweep] {label(r)}: FAILED (exit {proc.returncode})")
             else:
                 log(f"[sweep] {label(r)}: done")
+                if on_done is not None:
+                    on_done(r)
     return failed

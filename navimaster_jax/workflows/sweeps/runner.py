@@ -396,6 +396,7 @@ def run_sweep(
     jobs: int = 1,
     compile_cache: str | None = None,
     log: Callable[[str], None] = print,
+    on_done: Callable[[RunSpec], None] | None = None,
 ) -> dict[str, list[str]]:
     """Runs the planned runs, skipping finished ones; N at a time in subprocesses when jobs > 1.
 
@@ -404,6 +405,7 @@ def run_sweep(
       jobs: parallel runs (1 = in this process).
       compile_cache: persistent XLA compilation cache directory (None = off).
       log: progress lines.
+      on_done: called with each run that finished here (e.g. experiments/sweep.py --archive).
 
     Returns:
       {"skipped": [...], "ran": [...]} as "variant/seed_k".
@@ -463,8 +465,11 @@ def run_sweep(
             except Exception:  # one broken variant must not cost the others: report at the end
                 log(f"[sweep] {label(r)}: FAILED\n{traceback.format_exc()}")
                 failed.append(f"{label(r)} (see the traceback above)")
+                continue
+            if on_done is not None:
+                on_done(r)
     else:
-        failed = run_parallel(prepared, jobs, compile_cache=compile_cache, log=log)
+        failed = run_parallel(prepared, jobs, compile_cache=compile_cache, log=log, on_done=on_done)
     if failed:
         raise SweepRunError("runs failed: " + "; ".join(failed))
     return {"skipped": skipped, "ran": [label(r) for r in prepared]}

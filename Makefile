@@ -98,10 +98,10 @@ REPORT_METRICS ?= heldout/mean_reward,heldout/grounding_success_rate,heldout/ste
 reproduce: runtime
 	for s in $(SWEEP_FAMILIES); do \
 	  $(BIN)/python experiments/sweep.py --config=$(REPRO_CONFIG) --sweep=$$s --root=$(SWEEP_ROOT) \
-	    --seeds=$(DATA_SEEDS) --jobs=$(SWEEP_JOBS) || exit 1; done
+	    --seeds=$(DATA_SEEDS) --jobs=$(SWEEP_JOBS) --archive=$(ARCHIVE_DIR) || exit 1; done
 	for s in $(REWARD_FAMILIES); do \
 	  $(BIN)/python experiments/sweep.py --config=$(REPRO_CONFIG) --sweep=$$s --root=$(SWEEP_ROOT) \
-	    --seeds=$(REWARD_SEEDS) --jobs=$(SWEEP_JOBS) || exit 1; done
+	    --seeds=$(REWARD_SEEDS) --jobs=$(SWEEP_JOBS) --archive=$(ARCHIVE_DIR) || exit 1; done
 	$(MAKE) report
 
 # The earlier reproduction (configs/sweeps.py:report: random stand-in, SFT warm start, 1–2 seeds), whose
@@ -116,7 +116,8 @@ BASE_SWEEP_ROOT ?= $(SWEEP_ROOT)
 BASE_SEEDS ?= 5
 baseline: runtime
 	for s in baseline dynamic_sampling; do $(BIN)/python experiments/sweep.py --config=configs/sweeps.py:base \
-	  --sweep=$$s --root=$(BASE_SWEEP_ROOT) --seeds=$(BASE_SEEDS) --jobs=$(SWEEP_JOBS) || exit 1; done
+	  --sweep=$$s --root=$(BASE_SWEEP_ROOT) --seeds=$(BASE_SEEDS) --jobs=$(SWEEP_JOBS) \
+	  --archive=experiments/results/runs/$(notdir $(BASE_SWEEP_ROOT)) || exit 1; done
 	$(BIN)/python experiments/sweep_report.py --root=$(BASE_SWEEP_ROOT) --out=$(BASE_SWEEP_ROOT)/report \
 	  --metrics=$(REPORT_METRICS) --base=$(BASE_REPORT)
 
@@ -128,9 +129,10 @@ tune: runtime
 	for s in tuning tuning_steps tuning_long; do $(BIN)/python experiments/sweep.py --config=configs/sweeps.py:tune --sweep=$$s \
 	  --root=$(TUNE_SWEEP_ROOT) --seeds=1 --jobs=$(SWEEP_JOBS) || exit 1; done
 
-# Finished sweep runs as committed archives (experiments/results/runs/<sweep>.tar.gz, no checkpoints;
-# workflows/sweeps/archive.py), and back under SWEEP_ROOT so `make reproduce` / `make report` go on from them.
-ARCHIVE_DIR ?= experiments/results/runs
+# Finished sweep runs as committed archives (experiments/results/runs/<root name>/<sweep>.tar.gz, no checkpoints;
+# workflows/sweeps/archive.py; `make reproduce` and `make baseline` rewrite them after every finished run), and
+# back under SWEEP_ROOT so `make reproduce` / `make report` go on from them.
+ARCHIVE_DIR ?= experiments/results/runs/$(notdir $(SWEEP_ROOT))
 archive: runtime
 	$(BIN)/python experiments/sweep_archive.py --root=$(SWEEP_ROOT) --out=$(ARCHIVE_DIR)
 

@@ -129,7 +129,7 @@ tune: runtime
 	for s in tuning tuning_steps tuning_long; do $(BIN)/python experiments/sweep.py --config=configs/sweeps.py:tune --sweep=$$s \
 	  --root=$(TUNE_SWEEP_ROOT) --seeds=1 --jobs=$(SWEEP_JOBS) || exit 1; done
 
-# Finished sweep runs as committed archives (experiments/results/runs/<root name>/<sweep>.tar.gz, no checkpoints;
+# Finished sweep runs as committed archives (experiments/results/runs/<root name>/<sweep>/<variant>/seed_<k>.tar.gz, no checkpoints;
 # workflows/sweeps/archive.py; `make reproduce` and `make baseline` rewrite them after every finished run), and
 # back under SWEEP_ROOT so `make reproduce` / `make report` go on from them.
 ARCHIVE_DIR ?= experiments/results/runs/$(notdir $(SWEEP_ROOT))
@@ -137,8 +137,8 @@ archive: runtime
 	$(BIN)/python experiments/sweep_archive.py --root=$(SWEEP_ROOT) --out=$(ARCHIVE_DIR)
 
 restore: runtime
-	$(if $(wildcard $(ARCHIVE_DIR)/*.tar.gz),$(BIN)/python experiments/sweep_archive.py --root=$(SWEEP_ROOT) \
-	  $(patsubst %,--restore=%,$(wildcard $(ARCHIVE_DIR)/*.tar.gz)),@echo "no archives in $(ARCHIVE_DIR)")
+	$(if $(wildcard $(ARCHIVE_DIR)),$(BIN)/python experiments/sweep_archive.py --root=$(SWEEP_ROOT) \
+	  --restore=$(ARCHIVE_DIR),@echo "no archives in $(ARCHIVE_DIR)")
 
 BASE_REPORT ?= assets/base_standin/report.json
 report: runtime

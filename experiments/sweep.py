@@ -50,8 +50,8 @@ _VARIANTS = flags.DEFINE_list(
 _ARCHIVE = flags.DEFINE_string(
     "archive",
     None,
-    "After each finished run, rewrite DIR/<sweep>.tar.gz (experiments/sweep_archive.py), e.g. "
-    "experiments/results/runs, so a machine lost mid-sweep leaves its finished runs behind.",
+    "After each finished run, archive the family's finished runs into DIR (experiments/sweep_archive.py), "
+    "e.g. experiments/results/runs/sweeps_base, so a machine lost mid-sweep leaves its finished runs behind.",
 )
 _LIST = flags.DEFINE_bool("list", False, "List the sweeps and their variants, then exit.")
 

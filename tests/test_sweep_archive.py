@@ -1,5 +1,6 @@
 """Sweep archives (workflows/sweeps/archive.py): a round trip rebuilds the same report under another root,
-the bytes are reproducible, restores keep finished runs and refuse conflicts, corrupt archives fail clearly."""
+the bytes are reproducible and unchanged runs are not rewritten, restores keep finished runs and refuse
+conflicts, corrupt archives fail clearly."""
 
 import io
 import json
@@ -80,14 +81,15 @@ def _fake_root(root):
 
 
 def test_a_round_trip_rebuilds_the_same_report_under_another_root(tmp_path):
-    src, dst = str(tmp_path / "src"), str(tmp_path / "dst")
+    src, dst, arch = str(tmp_path / "src"), str(tmp_path / "dst"), str(tmp_path / "arch")
     _fake_root(src)
-    manifests = archive_all(src, str(tmp_path / "arch"))
+    manifests = archive_all(src, arch)
     assert [m["sweep"] for m in manifests] == ["reward_mode", "theta_h"]
     assert manifests[0]["runs"] == [f"{v}/seed_{k}" for v in ("dense", "sparse") for k in range(3)]
-    for m in manifests:
-        r = restore(str(tmp_path / "arch" / f"{m['sweep']}.tar.gz"), dst)
-        assert r["restored"] == m["runs"] and r["kept"] == []
+    assert os.path.isfile(os.path.join(arch, "reward_mode", "dense", "seed_2.tar.gz"))
+    assert os.path.isfile(os.path.join(arch, "_prep", "fp1.tar.gz"))
+    r = restore(arch, dst)
+    assert len(r["restored"]) == 7 and r["kept"] == [] and "theta_h/theta_h_1/seed_0" in r["restored"]
     assert not os.path.exists(os.path.join(dst, "reward_mode", "dense", "seed_3"))
     assert not os.path.exists(os.path.join(dst, "reward_mode", "dense", "seed_0", "checkpoints"))
     assert not os.path.exists(os.path.join(dst, "_prep", "fp1", "standin"))
@@ -107,32 +109,40 @@ def test_a_round_trip_rebuilds_the_same_report_under_another_root(tmp_path):
     assert open(a["sweeps"]["reward_mode"]["csv"]).read() == open(b["sweeps"]["reward_mode"]["csv"]).read()
 
 
-def test_archiving_the_same_runs_twice_gives_the_same_bytes(tmp_path):
-    src = str(tmp_path / "src")
+def test_the_same_runs_give_the_same_bytes_and_only_new_runs_are_written(tmp_path):
+    src, arch = str(tmp_path / "src"), str(tmp_path / "arch")
     _fake_root(src)
-    archive(src, "reward_mode", str(tmp_path / "a.tar.gz"))
+    os.remove(os.path.join(src, "reward_mode", "sparse", "seed_2", "results.json"))  # not finished yet
+    first = archive(src, "reward_mode", arch)
+    assert len(first["written"]) == 7  # sweep.json, 5 runs, the preparation
+    path = os.path.join(arch, "reward_mode", "dense", "seed_0.tar.gz")
+    before = open(path, "rb").read()
     os.utime(os.path.join(src, "reward_mode", "dense", "seed_0", "results.json"), (1, 1))
-    archive(src, "reward_mode", str(tmp_path / "b.tar.gz"))
-    assert (tmp_path / "a.tar.gz").read_bytes() == (tmp_path / "b.tar.gz").read_bytes()
+    _write(
+        os.path.join(src, "reward_mode", "sparse", "seed_2", "results.json"), {"variant": "sparse", "seed": 2}
+    )
+    again = archive(src, "reward_mode", arch)
+    assert again["written"] == [os.path.join("reward_mode", "sparse", "seed_2.tar.gz")]
+    assert open(path, "rb").read() == before
 
 
 def test_a_restore_keeps_identical_finished_runs_and_refuses_different_ones(tmp_path):
-    src, dst = str(tmp_path / "src"), str(tmp_path / "dst")
+    src, dst, arch = str(tmp_path / "src"), str(tmp_path / "dst"), str(tmp_path / "arch")
     _fake_root(src)
-    path = str(tmp_path / "rm.tar.gz")
-    archive(src, "reward_mode", path)
-    restore(path, dst)
-    again = restore(path, dst)
+    archive(src, "reward_mode", arch)
+    restore(arch, dst)
+    again = restore(arch, dst)
     assert again["restored"] == [] and len(again["kept"]) == 6
     bad = os.path.join(dst, "reward_mode", "sparse", "seed_1", "results.json")
     _write(bad, {"variant": "sparse", "seed": 1, "heldout": {"mean_reward": 0.0}})
     os.remove(os.path.join(dst, "reward_mode", "dense", "seed_2", "results.json"))
-    with pytest.raises(ArchiveError, match=r"differ from the archive's: sparse/seed_1"):
-        restore(path, dst)
+    with pytest.raises(ArchiveError, match=r"differ from the archive's: reward_mode/sparse/seed_1"):
+        restore(arch, dst)
     assert not os.path.exists(os.path.join(dst, "reward_mode", "dense", "seed_2", "results.json"))
 
 
 def _tar(path, members):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
     with tarfile.open(path, "w:gz") as tar:
         for name, data in members.items():
             info = tarfile.TarInfo(name)
@@ -143,42 +153,40 @@ def _tar(path, members):
 def test_corrupt_or_foreign_archives_fail_with_the_file_named(tmp_path):
     src = str(tmp_path / "src")
     _fake_root(src)
-    good = tmp_path / "good.tar.gz"
+    good = tmp_path / "good"
     archive(src, "reward_mode", str(good))
-    cut = tmp_path / "cut.tar.gz"
-    cut.write_bytes(good.read_bytes()[:200])
-    with pytest.raises(ArchiveError, match=r"cut\.tar\.gz: not a readable sweep archive"):
-        restore(str(cut), str(tmp_path / "dst"))
-    _tar(str(tmp_path / "plain.tar.gz"), {"x/results.json": b"{}"})
-    with pytest.raises(ArchiveError, match=r"plain\.tar\.gz: no ARCHIVE\.json"):
-        restore(str(tmp_path / "plain.tar.gz"), str(tmp_path / "dst"))
-    manifest = json.dumps({"sweep": "s", "runs": ["v/seed_0"]}).encode()
-    _tar(str(tmp_path / "up.tar.gz"), {"ARCHIVE.json": manifest, "s/../../etc/x": b"x"})
-    with pytest.raises(ArchiveError, match=r"member 's/\.\./\.\./etc/x' is not a plain relative file"):
-        restore(str(tmp_path / "up.tar.gz"), str(tmp_path / "dst"))
-    _tar(str(tmp_path / "short.tar.gz"), {"ARCHIVE.json": manifest})
-    with pytest.raises(
-        ArchiveError, match=r"run 'v/seed_0' is listed in ARCHIVE\.json but its results\.json"
-    ):
-        restore(str(tmp_path / "short.tar.gz"), str(tmp_path / "dst"))
-    _tar(str(tmp_path / "bad.tar.gz"), {"ARCHIVE.json": b"{not json"})
-    with pytest.raises(ArchiveError, match=r"ARCHIVE\.json is corrupt"):
-        restore(str(tmp_path / "bad.tar.gz"), str(tmp_path / "dst"))
+    run = good / "reward_mode" / "dense" / "seed_0.tar.gz"
+    run.write_bytes(run.read_bytes()[:100])
+    with pytest.raises(ArchiveError, match=r"seed_0\.tar\.gz: not a readable sweep archive"):
+        restore(str(good), str(tmp_path / "dst"))
+    cases = {
+        "up": ({"../../etc/x": b"x"}, r"member '\.\./\.\./etc/x' is not a plain relative file"),
+        "short": ({"metrics.jsonl": b""}, r"seed_0\.tar\.gz: no results\.json"),
+        "bad": ({"results.json": b"{not json"}, r"results\.json is corrupt"),
+    }
+    for name, (members, message) in cases.items():
+        _tar(str(tmp_path / name / "fam" / "v" / "seed_0.tar.gz"), members)
+        with pytest.raises(ArchiveError, match=message):
+            restore(str(tmp_path / name), str(tmp_path / "dst"))
+    os.makedirs(tmp_path / "empty" / "fam")
+    with pytest.raises(ArchiveError, match=r"no archived run"):
+        restore(str(tmp_path / "empty"), str(tmp_path / "dst"))
+    with pytest.raises(ArchiveError, match=r"archive directory not found"):
+        restore(str(tmp_path / "nowhere"), str(tmp_path / "dst"))
     with pytest.raises(ArchiveError, match=r"no family 'theta_d' under"):
-        archive(src, "theta_d", str(tmp_path / "x.tar.gz"))
+        archive(src, "theta_d", str(tmp_path / "x"))
     with pytest.raises(ArchiveError, match=r"sweep root not found"):
         archive_all(str(tmp_path / "nowhere"), str(tmp_path / "arch"))
 
 
-def test_archive_after_rewrites_the_family_archive_after_each_finished_run(tmp_path):
-    src = str(tmp_path / "src")
+def test_archive_after_archives_the_family_after_each_finished_run(tmp_path):
+    src, arch = str(tmp_path / "src"), str(tmp_path / "arch")
     _fake_root(src)
     lines = []
-    on_done = archive_after(src, "reward_mode", str(tmp_path / "arch"), log=lines.append)
+    on_done = archive_after(src, "reward_mode", arch, log=lines.append)
     run = RunSpec(
         "c.py", "reward_mode", "dense", 1, {}, {}, os.path.join(src, "reward_mode", "dense", "seed_1")
     )
     on_done(run)
-    path = str(tmp_path / "arch" / "reward_mode.tar.gz")
-    assert lines == [f"[sweep] dense/seed_1: archived (6 runs in {path})"]
-    assert restore(path, str(tmp_path / "dst"))["restored"][-1] == "sparse/seed_2"
+    assert lines == [f"[sweep] dense/seed_1: archived in {arch} (6 runs of reward_mode)"]
+    assert len(restore(arch, str(tmp_path / "dst"))["restored"]) == 6

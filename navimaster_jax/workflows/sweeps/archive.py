@@ -1,18 +1,22 @@
-"""Sweep archives: a family's finished runs as one small, deterministic .tar.gz that can be committed, and
-restored under any root so that the report rebuilds and the sweep resumes where it stopped.
+"""Sweep archives: finished runs as small, deterministic files that can be committed, and restored under any
+root so that the report rebuilds and the sweep resumes where it stopped.
 
 A sweep root holds checkpoints and exports (tens of MB per run) that a report never reads. An archive keeps
-only what the report and the runner's resume read (ARCHIVED_RUN_FILES per finished run, the family's
-sweep.json, and each preparation's held-out evaluation of the start model, PREP_FILES), so a family of
-two dozen runs is a few MB. The members are sorted and carry no timestamps or owners, and the gzip header
-no mtime: archiving the same runs twice gives the same bytes, which keeps a committed archive's history
-small.
+only what the report and the runner's resume read, one file per finished run, so a run is written once and
+a committed archive's history grows by the new runs only::
 
-`restore` writes an archive's runs under a root: a run that is already finished there with the same
+    DIR/<sweep>/sweep.json                   the family's expansion (variants, overrides, seeds)
+    DIR/<sweep>/<variant>/seed_<k>.tar.gz    ARCHIVED_RUN_FILES of one finished run, relative to its workdir
+    DIR/_prep/<fingerprint>.tar.gz           PREP_FILES of one preparation (the start model's held-out answers)
+
+The members are sorted and carry no timestamps or owners, and the gzip header no mtime: archiving the same
+run twice gives the same bytes, and an unchanged run's file is not rewritten.
+
+`restore` writes an archive directory's runs under a root: a run already finished there with the same
 results.json is left alone, one finished with a different results.json is a conflict (an error naming
-it, nothing written), and an unfinished one (an interrupted run's checkpoints) gets the archived files, so
-the runner then skips it as done. A twin reuse (results.json "reused_from", an absolute workdir) is
-stored relative to the archived root and rewritten to the new root on restore.
+it, nothing written), and an unfinished one (an interrupted run's checkpoints) gets the archived files with
+its results.json last, so the runner then skips it as done. A twin reuse (results.json "reused_from", an
+absolute workdir) is stored relative to the archived root and rewritten to the new root on restore.
 """
 
 from __future__ import annotations
@@ -27,7 +31,6 @@ from typing import Any
 
 from navimaster_jax.workflows.sweeps.runs import RESULTS
 
-MANIFEST = "ARCHIVE.json"
 ARCHIVED_RUN_FILES = (
     RESULTS,
     "config.json",
@@ -37,6 +40,7 @@ ARCHIVED_RUN_FILES = (
     os.path.join("eval", "results.md"),
 )
 PREP_FILES = (os.path.join("eval", "heldout_before.json"),)
+SUFFIX = ".tar.gz"
 _REL_PREFIX = "<root>/"  # how a stored "reused_from" names the archived root
 
 
@@ -44,8 +48,16 @@ class ArchiveError(ValueError):
     """A corrupt archive, a conflict with a finished run, or a sweep root without finished runs."""
 
 
+def _families(root: str) -> list[str]:
+    return [
+        s
+        for s in sorted(os.listdir(root))
+        if not s.startswith(("_", ".")) and s != "report" and os.path.isdir(os.path.join(root, s))
+    ]
+
+
 def _finished_runs(root: str, sweep: str) -> list[str]:
-    """The family's finished run directories, relative to root ("<sweep>/<variant>/seed_<k>"), sorted."""
+    """The family's finished runs as "<variant>/seed_<k>", sorted."""
     sdir = os.path.join(root, sweep)
     out = []
     for variant in sorted(os.listdir(sdir)):
@@ -54,36 +66,81 @@ def _finished_runs(root: str, sweep: str) -> list[str]:
             continue
         for sd in sorted(os.listdir(vdir)):
             if sd.startswith("seed_") and os.path.isfile(os.path.join(vdir, sd, RESULTS)):
-                out.append(os.path.join(sweep, variant, sd))
+                out.append(f"{variant}/{sd}")
     return out
 
 
-def _read_json(path: str) -> Any:
-    with open(path) as f:
-        return json.load(f)
+def _read(path: str) -> bytes:
+    with open(path, "rb") as f:
+        return f.read()
 
 
-def _relative_results(results: dict[str, Any], root: str) -> dict[str, Any]:
-    twin = results.get("reused_from")
-    if isinstance(twin, str) and os.path.isabs(twin):
-        rel = os.path.relpath(twin, root)
-        if not rel.startswith(".."):
-            results = dict(results, reused_from=_REL_PREFIX + rel)
-    return results
+def _tar_bytes(files: dict[str, bytes]) -> bytes:
+    """A gzipped tar of `files` (name → bytes) with sorted members, no timestamps and no owners."""
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w", format=tarfile.PAX_FORMAT) as tar:
+        for name in sorted(files):
+            info = tarfile.TarInfo(name)
+            info.size = len(files[name])
+            info.mode = 0o644
+            tar.addfile(info, io.BytesIO(files[name]))
+    out = io.BytesIO()
+    with gzip.GzipFile(fileobj=out, mode="wb", mtime=0, filename="") as gz:
+        gz.write(buf.getvalue())
+    return out.getvalue()
 
 
-def _add(tar: tarfile.TarFile, name: str, data: bytes) -> None:
-    info = tarfile.TarInfo(name)
-    info.size = len(data)
-    info.mode = 0o644
-    tar.addfile(info, io.BytesIO(data))  # mtime 0, uid/gid 0, no owner names: reproducible bytes
+def _write_if_changed(path: str, data: bytes) -> bool:
+    """Writes `data` atomically unless the file already holds it; True if written."""
+    if os.path.isfile(path) and _read(path) == data:
+        return False
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path + ".tmp", "wb") as f:
+        f.write(data)
+    os.replace(path + ".tmp", path)
+    return True
 
 
-def archive(root: str, sweep: str, out: str) -> dict[str, Any]:
-    """Writes the family `sweep`'s finished runs under `root` to the archive `out` (.tar.gz).
+def _untar(path: str) -> dict[str, bytes]:
+    try:
+        with tarfile.open(path, mode="r:gz") as tar:
+            members = {}
+            for m in tar.getmembers():
+                if not m.isfile() or os.path.isabs(m.name) or ".." in m.name.split("/"):
+                    raise ArchiveError(f"{path}: member {m.name!r} is not a plain relative file")
+                members[m.name] = tar.extractfile(m).read()
+    except (tarfile.TarError, OSError, EOFError) as e:
+        raise ArchiveError(f"{path}: not a readable sweep archive ({e})") from e
+    return members
+
+
+def _run_files(root: str, sweep: str, run: str) -> dict[str, bytes]:
+    workdir = os.path.join(root, sweep, run)
+    files = {}
+    for name in ARCHIVED_RUN_FILES:
+        path = os.path.join(workdir, name)
+        if not os.path.isfile(path):
+            continue
+        if name == RESULTS:
+            with open(path) as f:
+                results = json.load(f)
+            twin = results.get("reused_from")
+            if isinstance(twin, str) and os.path.isabs(twin):
+                rel = os.path.relpath(twin, os.path.abspath(root))
+                if not rel.startswith(".."):
+                    results["reused_from"] = _REL_PREFIX + rel
+            files[name] = json.dumps(results, indent=2, sort_keys=True).encode()
+        else:
+            files[name] = _read(path)
+    return files
+
+
+def archive(root: str, sweep: str, out_dir: str) -> dict[str, Any]:
+    """Archives the family `sweep`'s finished runs under `root` into `out_dir` (module docstring layout),
+    with every preparation's PREP_FILES.
 
     Returns:
-      The manifest: {"sweep", "runs": ["<variant>/seed_<k>", ...], "files": n}.
+      {"sweep", "runs": ["<variant>/seed_<k>", ...], "written": [files rewritten, relative to out_dir]}.
     Raises:
       ArchiveError: the root holds no family `sweep`, or it has no finished run.
     """
@@ -93,144 +150,118 @@ def archive(root: str, sweep: str, out: str) -> dict[str, Any]:
     runs = _finished_runs(root, sweep)
     if not runs:
         raise ArchiveError(f"{sdir}: no finished run (no */seed_*/{RESULTS}) to archive")
-    files: dict[str, bytes] = {}
+    outputs = {}
     if os.path.isfile(os.path.join(sdir, "sweep.json")):
-        with open(os.path.join(sdir, "sweep.json"), "rb") as f:
-            files[os.path.join(sweep, "sweep.json")] = f.read()
+        outputs[os.path.join(sweep, "sweep.json")] = _read(os.path.join(sdir, "sweep.json"))
     for run in runs:
-        for name in ARCHIVED_RUN_FILES:
-            path = os.path.join(root, run, name)
-            if not os.path.isfile(path):
-                continue
-            if name == RESULTS:
-                data = _relative_results(_read_json(path), os.path.abspath(root))
-                files[os.path.join(run, name)] = json.dumps(data, indent=2, sort_keys=True).encode()
-            else:
-                with open(path, "rb") as f:
-                    files[os.path.join(run, name)] = f.read()
+        outputs[os.path.join(sweep, run + SUFFIX)] = _tar_bytes(_run_files(root, sweep, run))
     prep_root = os.path.join(root, "_prep")
     for fp in sorted(os.listdir(prep_root)) if os.path.isdir(prep_root) else []:
-        for name in PREP_FILES:
-            path = os.path.join(prep_root, fp, name)
-            if os.path.isfile(path):
-                with open(path, "rb") as f:
-                    files[os.path.join("_prep", fp, name)] = f.read()
-    manifest = {"sweep": sweep, "runs": [os.path.relpath(r, sweep) for r in runs], "files": len(files)}
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    buf = io.BytesIO()
-    with tarfile.open(fileobj=buf, mode="w", format=tarfile.PAX_FORMAT) as tar:
-        _add(tar, MANIFEST, json.dumps(manifest, indent=2, sort_keys=True).encode())
-        for name in sorted(files):
-            _add(tar, name, files[name])
-    with open(out + ".tmp", "wb") as f, gzip.GzipFile(fileobj=f, mode="wb", mtime=0, filename="") as gz:
-        gz.write(buf.getvalue())
-    os.replace(out + ".tmp", out)
-    return manifest
-
-
-def _read_archive(path: str) -> tuple[dict[str, Any], dict[str, bytes]]:
-    try:
-        with tarfile.open(path, mode="r:gz") as tar:
-            members = {}
-            for m in tar.getmembers():
-                parts = m.name.split("/")
-                if not m.isfile() or os.path.isabs(m.name) or ".." in parts:
-                    raise ArchiveError(f"{path}: member {m.name!r} is not a plain relative file")
-                members[m.name] = tar.extractfile(m).read()
-    except (tarfile.TarError, OSError, EOFError) as e:
-        raise ArchiveError(f"{path}: not a readable sweep archive ({e})") from e
-    if MANIFEST not in members:
-        raise ArchiveError(f"{path}: no {MANIFEST} (not written by sweep_archive.py)")
-    try:
-        manifest = json.loads(members.pop(MANIFEST))
-        sweep, runs = manifest["sweep"], manifest["runs"]
-    except (ValueError, KeyError, TypeError) as e:
-        raise ArchiveError(f"{path}: {MANIFEST} is corrupt ({e})") from e
-    for run in runs:
-        if os.path.join(sweep, run, RESULTS) not in members:
-            raise ArchiveError(f"{path}: run {run!r} is listed in {MANIFEST} but its {RESULTS} is missing")
-    return manifest, members
-
-
-def restore(path: str, root: str) -> dict[str, Any]:
-    """Writes the archive's runs under `root` (module docstring: finished runs kept, conflicts refused).
-
-    Returns:
-      {"sweep", "restored": [runs written], "kept": [runs already finished there, identical]}.
-    Raises:
-      ArchiveError: a corrupt archive, or a finished run under root whose results.json differs.
-    """
-    manifest, members = _read_archive(path)
-    sweep = manifest["sweep"]
-    root_abs = os.path.abspath(root)
-    for name, data in list(members.items()):
-        if name.endswith("/" + RESULTS) and name.startswith(sweep + "/"):
-            res = json.loads(data)
-            twin = res.get("reused_from")
-            if isinstance(twin, str) and twin.startswith(_REL_PREFIX):
-                res["reused_from"] = os.path.join(root_abs, twin[len(_REL_PREFIX) :])
-            members[name] = json.dumps(res, indent=2, sort_keys=True).encode()
-    kept, restored, conflicts = [], [], []
-    for run in manifest["runs"]:
-        dest = os.path.join(root, sweep, run, RESULTS)
-        if os.path.isfile(dest):
-            same = _read_json(dest) == json.loads(members[os.path.join(sweep, run, RESULTS)])
-            (kept if same else conflicts).append(run)
-        else:
-            restored.append(run)
-    if conflicts:
-        raise ArchiveError(
-            f"{path}: finished runs under {root} differ from the archive's: {', '.join(conflicts)} "
-            "(remove them or restore into another root)"
-        )
-    skip = {os.path.join(sweep, run) for run in kept}
-    for name in sorted(members):
-        if any(name.startswith(s + "/") for s in skip):
-            continue
-        dest = os.path.join(root, name)
-        if name.startswith("_prep/") and os.path.isfile(dest):
-            continue  # the preparation's own evaluation stays (the same held-out set by its fingerprint)
-        if name == os.path.join(sweep, "sweep.json") and os.path.isfile(dest):
-            continue
-        if name.endswith("/" + RESULTS):
-            continue  # written last, per run, below: the DONE marker
-        os.makedirs(os.path.dirname(dest), exist_ok=True)
-        with open(dest, "wb") as f:
-            f.write(members[name])
-    for run in restored:
-        dest = os.path.join(root, sweep, run, RESULTS)
-        with open(dest + ".tmp", "wb") as f:
-            f.write(members[os.path.join(sweep, run, RESULTS)])
-        os.replace(dest + ".tmp", dest)
-    return {"sweep": sweep, "restored": restored, "kept": kept}
+        paths = [os.path.join(prep_root, fp, n) for n in PREP_FILES]
+        if all(os.path.isfile(p) for p in paths):
+            outputs[os.path.join("_prep", fp + SUFFIX)] = _tar_bytes(
+                {n: _read(p) for n, p in zip(PREP_FILES, paths)}
+            )
+    written = [
+        name for name in sorted(outputs) if _write_if_changed(os.path.join(out_dir, name), outputs[name])
+    ]
+    return {"sweep": sweep, "runs": runs, "written": written}
 
 
 def archive_all(root: str, out_dir: str, sweeps: Sequence[str] | None = None) -> list[dict[str, Any]]:
-    """archive() for each named family (default: every family under root with a finished run) into
-    out_dir/<sweep>.tar.gz."""
+    """archive() for each named family (default: every family under root with a finished run)."""
     if not os.path.isdir(root):
         raise ArchiveError(f"--root: sweep root not found: {root}")
     if sweeps is None:
-        sweeps = [
-            s
-            for s in sorted(os.listdir(root))
-            if not s.startswith(("_", "."))
-            and s != "report"
-            and os.path.isdir(os.path.join(root, s))
-            and _finished_runs(root, s)
-        ]
-    return [archive(root, s, os.path.join(out_dir, f"{s}.tar.gz")) for s in sweeps]
+        sweeps = [s for s in _families(root) if _finished_runs(root, s)]
+    return [archive(root, s, out_dir) for s in sweeps]
 
 
 def archive_after(
     root: str, sweep: str, out_dir: str, log: Callable[[str], None] = print
 ) -> Callable[[Any], None]:
-    """The runner's on_done callback of `experiments/sweep.py --archive=DIR`: rewrites DIR/<sweep>.tar.gz
-    with every finished run of the family after each run that finishes."""
-    target = os.path.join(out_dir, f"{sweep}.tar.gz")
+    """The runner's on_done callback of `experiments/sweep.py --archive=DIR`: archives the family's finished
+    runs (only new or changed files are written) after each run that finishes."""
 
     def on_done(run: Any) -> None:
-        m = archive(root, sweep, target)
-        log(f"[sweep] {run.variant}/seed_{run.seed}: archived ({len(m['runs'])} runs in {target})")
+        m = archive(root, sweep, out_dir)
+        log(
+            f"[sweep] {run.variant}/seed_{run.seed}: archived in {out_dir} ({len(m['runs'])} runs of {sweep})"
+        )
 
     return on_done
+
+
+def _archived_runs(archive_dir: str) -> list[tuple[str, str, str]]:
+    """(sweep, "<variant>/seed_<k>", path) of every run file under archive_dir, sorted."""
+    out = []
+    for sweep in _families(archive_dir):
+        sdir = os.path.join(archive_dir, sweep)
+        for variant in sorted(os.listdir(sdir)):
+            vdir = os.path.join(sdir, variant)
+            if not os.path.isdir(vdir):
+                continue
+            for name in sorted(os.listdir(vdir)):
+                if name.startswith("seed_") and name.endswith(SUFFIX):
+                    out.append((sweep, f"{variant}/{name[: -len(SUFFIX)]}", os.path.join(vdir, name)))
+    return out
+
+
+def restore(archive_dir: str, root: str) -> dict[str, Any]:
+    """Writes the archive directory's runs under `root` (module docstring: finished runs kept, conflicts
+    refused before anything is written).
+
+    Returns:
+      {"restored": ["<sweep>/<variant>/seed_<k>", ...], "kept": [...]} (runs written / already there).
+    Raises:
+      ArchiveError: no archive there, a corrupt run file, or a finished run under root that differs.
+    """
+    if not os.path.isdir(archive_dir):
+        raise ArchiveError(f"--restore: archive directory not found: {archive_dir}")
+    runs = _archived_runs(archive_dir)
+    if not runs:
+        raise ArchiveError(f"{archive_dir}: no archived run (<sweep>/<variant>/seed_<k>{SUFFIX})")
+    root_abs = os.path.abspath(root)
+    plan, kept, conflicts = [], [], []
+    for sweep, run, path in runs:
+        files = _untar(path)
+        if RESULTS not in files:
+            raise ArchiveError(f"{path}: no {RESULTS} (not a finished run's archive)")
+        try:
+            results = json.loads(files[RESULTS])
+        except ValueError as e:
+            raise ArchiveError(f"{path}: {RESULTS} is corrupt ({e})") from e
+        twin = results.get("reused_from")
+        if isinstance(twin, str) and twin.startswith(_REL_PREFIX):
+            results["reused_from"] = os.path.join(root_abs, twin[len(_REL_PREFIX) :])
+        files[RESULTS] = json.dumps(results, indent=2, sort_keys=True).encode()
+        dest = os.path.join(root, sweep, run)
+        label = f"{sweep}/{run}"
+        if os.path.isfile(os.path.join(dest, RESULTS)):
+            with open(os.path.join(dest, RESULTS)) as f:
+                (kept if json.load(f) == results else conflicts).append(label)
+        else:
+            plan.append((label, dest, files))
+    if conflicts:
+        raise ArchiveError(
+            f"{archive_dir}: finished runs under {root} differ from the archive's: {', '.join(conflicts)} "
+            "(remove them or restore into another root)"
+        )
+    for sweep in _families(archive_dir):
+        meta = os.path.join(archive_dir, sweep, "sweep.json")
+        dest = os.path.join(root, sweep, "sweep.json")
+        if os.path.isfile(meta) and not os.path.isfile(dest):
+            _write_if_changed(dest, _read(meta))
+    prep_dir = os.path.join(archive_dir, "_prep")
+    for name in sorted(os.listdir(prep_dir)) if os.path.isdir(prep_dir) else []:
+        if name.endswith(SUFFIX):
+            for member, data in _untar(os.path.join(prep_dir, name)).items():
+                dest = os.path.join(root, "_prep", name[: -len(SUFFIX)], member)
+                if not os.path.isfile(dest):  # the preparation's own evaluation stays (same held-out set)
+                    _write_if_changed(dest, data)
+    for _, dest, files in plan:
+        for member in sorted(files):
+            if member != RESULTS:
+                _write_if_changed(os.path.join(dest, member), files[member])
+        _write_if_changed(os.path.join(dest, RESULTS), files[RESULTS])  # last: the DONE marker
+    return {"restored": [label for label, _, _ in plan], "kept": kept}

@@ -29,7 +29,7 @@ import tarfile
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from navimaster_jax.workflows.sweeps.runs import RESULTS
+from navimaster_jax.workflows.sweeps.runs import RESULTS, family_dirs
 
 ARCHIVED_RUN_FILES = (
     RESULTS,
@@ -46,14 +46,6 @@ _REL_PREFIX = "<root>/"  # how a stored "reused_from" names the archived root
 
 class ArchiveError(ValueError):
     """A corrupt archive, a conflict with a finished run, or a sweep root without finished runs."""
-
-
-def _families(root: str) -> list[str]:
-    return [
-        s
-        for s in sorted(os.listdir(root))
-        if not s.startswith(("_", ".")) and s != "report" and os.path.isdir(os.path.join(root, s))
-    ]
 
 
 def _finished_runs(root: str, sweep: str) -> list[str]:
@@ -173,7 +165,7 @@ def archive_all(root: str, out_dir: str, sweeps: Sequence[str] | None = None) ->
     if not os.path.isdir(root):
         raise ArchiveError(f"--root: sweep root not found: {root}")
     if sweeps is None:
-        sweeps = [s for s in _families(root) if _finished_runs(root, s)]
+        sweeps = [s for s in family_dirs(root) if _finished_runs(root, s)]
     return [archive(root, s, out_dir) for s in sweeps]
 
 
@@ -195,7 +187,7 @@ def archive_after(
 def _archived_runs(archive_dir: str) -> list[tuple[str, str, str]]:
     """(sweep, "<variant>/seed_<k>", path) of every run file under archive_dir, sorted."""
     out = []
-    for sweep in _families(archive_dir):
+    for sweep in family_dirs(archive_dir):
         sdir = os.path.join(archive_dir, sweep)
         for variant in sorted(os.listdir(sdir)):
             vdir = os.path.join(sdir, variant)
@@ -247,7 +239,7 @@ def restore(archive_dir: str, root: str) -> dict[str, Any]:
             f"{archive_dir}: finished runs under {root} differ from the archive's: {', '.join(conflicts)} "
             "(remove them or restore into another root)"
         )
-    for sweep in _families(archive_dir):
+    for sweep in family_dirs(archive_dir):
         meta = os.path.join(archive_dir, sweep, "sweep.json")
         dest = os.path.join(root, sweep, "sweep.json")
         if os.path.isfile(meta) and not os.path.isfile(dest):

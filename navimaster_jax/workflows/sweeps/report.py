@@ -30,6 +30,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from navimaster_jax.workflows.sweeps.runner import RESULTS
+from navimaster_jax.workflows.sweeps.runs import family_dirs
 
 HEADLINE_SUFFIXES = ("/SR", "/GR", "/SPL", "/SR_habitat", "heldout/mean_reward", "train/reward/total")
 _SKIP_KEYS = {"n", "alignment", "timing_s", "seconds", "skipped", "agent", "protocols", "suites", "counts"}
@@ -77,10 +78,8 @@ def collect_results(root: str) -> dict[str, list[dict[str, Any]]]:
     if not os.path.isdir(root):
         raise FileNotFoundError(f"--root: sweep root not found: {root}")
     sweeps: dict[str, list[dict[str, Any]]] = {}
-    for sweep in sorted(os.listdir(root)):
+    for sweep in family_dirs(root):
         sweep_dir = os.path.join(root, sweep)
-        if sweep.startswith(("_", ".")) or sweep == "report" or not os.path.isdir(sweep_dir):
-            continue
         names, overrides = _variant_order(sweep_dir)
         rows = []
         for name in names:

@@ -118,12 +118,11 @@ def plan(
     path, arg = spec_mod.split_config_arg(config)
     family = spec_mod.expand(spec_mod.load_module(path), sweep, arg)
     if variants is not None:
-        unknown = [n for n in variants if n not in {v.name for v in family}]
+        names, wanted = [v.name for v in family], set(variants)
+        unknown = [n for n in variants if n not in names]
         if unknown or not variants:
-            raise SweepError(
-                f"--variants: {unknown or 'none given'} not in sweep {sweep!r}; it has {[v.name for v in family]}"
-            )
-        family = [v for v in family if v.name in set(variants)]
+            raise SweepError(f"--variants: {unknown or 'none given'} not in sweep {sweep!r}; it has {names}")
+        family = [v for v in family if v.name in wanted]
     variants = family
     # Absolute paths: subprocess runs and later resumes need not start in the same directory.
     config = _absolute(config)

@@ -38,6 +38,16 @@ def label(run: RunSpec) -> str:
     return f"{run.variant}/seed_{run.seed}"
 
 
+def family_dirs(root: str) -> list[str]:
+    """The sweep families under a root (sorted): its directories but `_*` / `.*` (the shared preparation,
+    the compile cache) and `report`."""
+    return [
+        s
+        for s in sorted(os.listdir(root))
+        if not s.startswith(("_", ".")) and s != "report" and os.path.isdir(os.path.join(root, s))
+    ]
+
+
 def read_json(path: str) -> Any:
     """The JSON file's content, or None when there is no such file."""
     if not os.path.isfile(path):
